@@ -1,0 +1,205 @@
+"""The functional environment protocol and the wrappers that every task shares.
+
+An environment is a plain object with sizes and two pure functions, `reset(key) -> State` and
+`step(state, action) -> State`, that work under `jax.jit`, `lax.scan` and `jax.vmap`. A task
+implements one control step of its simulator (`BaseEnv`); action clipping and the non-finite
+guard, action repeat, the episode limit and auto-reset are wrappers around it, so no task copies
+them.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class State:
+    """One environment's state after a reset or a step (unbatched shapes; vmap adds axes).
+
+    data:      the simulator state: `mjx.Data` for MJX tasks, host lane handles for MetaWorld.
+    obs:       [M] float32 observation of the post-step state.
+    reward:    [] float32, summed over the action repeat.
+    done:      [] bool, the episode is over (time limit or invalid action).
+    truncated: [] bool, it ended by the time limit, so the value of `obs` may be bootstrapped.
+    info:      dict with at least `success` ([] float32), `invalid_action` ([] bool) and
+               `steps` ([] int32, decisions taken in this episode).
+    """
+
+    data: Any
+    obs: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    truncated: jax.Array
+    info: dict[str, Any] = struct.field(default_factory=dict)
+
+
+def initial_info() -> dict[str, jax.Array]:
+    return {
+        "success": jnp.zeros((), jnp.float32),
+        "invalid_action": jnp.zeros((), jnp.bool_),
+        "steps": jnp.zeros((), jnp.int32),
+    }
+
+
+class Env:
+    """The protocol the agent sees: sizes plus `reset` and `step`.
+
+    observation_size: M.  action_size: N (actions live in [-1, 1]^N).
+    action_repeat: simulator control steps per decision.
+    episode_length: decisions per episode.
+    """
+
+    observation_size: int
+    action_size: int
+    action_repeat: int = 1
+    episode_length: int
+
+    def reset(self, key: jax.Array) -> State:
+        raise NotImplementedError
+
+    def step(self, state: State, action: jax.Array) -> State:
+        raise NotImplementedError
+
+    @property
+    def unwrapped(self) -> "Env":
+        return self
+
+
+class BaseEnv(Env):
+    """One control step of a simulator; wrap it with `wrap` to get the paper's protocol."""
+
+    name: str = "base"
+    control_timestep: float  # seconds of simulated time per control step
+
+
+class Wrapper(Env):
+    def __init__(self, env: Env):
+        self.env = env
+
+    def __getattr__(self, name: str) -> Any:  # sizes, models and the rest pass through
+        if name == "env":
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
+    @property
+    def unwrapped(self) -> Env:
+        return self.env.unwrapped
+
+    def reset(self, key: jax.Array) -> State:
+        return self.env.reset(key)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        return self.env.step(state, action)
+
+
+class ActionGuard(Wrapper):
+    """Clips actions to [-1, 1]; a non-finite action never reaches the simulator.
+
+    A NaN or infinite component is not silently turned into a number: the physics gets a zero
+    action instead, `info["invalid_action"]` is set and the episode ends (`done`, not truncated).
+    """
+
+    def step(self, state: State, action: jax.Array) -> State:
+        action = jnp.asarray(action, jnp.float32)
+        bad = ~jnp.all(jnp.isfinite(action))
+        safe = jnp.where(bad, 0.0, jnp.clip(jnp.nan_to_num(action), -1.0, 1.0))
+        nxt = self.env.step(state, safe)
+        info = dict(nxt.info, invalid_action=nxt.info["invalid_action"] | bad)
+        return nxt.replace(done=nxt.done | bad, info=info)
+
+
+class ActionRepeat(Wrapper):
+    """Repeats each action `repeat` control steps, summing rewards; success is the last step's.
+
+    A task may fuse the repeat into one simulator call by defining
+    `step_repeat(state, action, repeat)` (MetaWorld does, so that one decision is one host call).
+    """
+
+    def __init__(self, env: Env, repeat: int):
+        super().__init__(env)
+        if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
+            raise ValueError(f"invalid action_repeat={repeat!r}: accepted values are integers >= 1")
+        self.action_repeat = repeat
+
+    def step(self, state: State, action: jax.Array) -> State:
+        if self.action_repeat == 1:
+            return self.env.step(state, action)
+        fused = getattr(self.env, "step_repeat", None)
+        if fused is not None:
+            return fused(state, action, self.action_repeat)
+
+        def body(carry, _):
+            s, total = carry
+            s = self.env.step(s, action)
+            return (s, total + s.reward), None
+
+        (state, total), _ = jax.lax.scan(
+            body, (state, jnp.zeros((), jnp.float32)), None, length=self.action_repeat
+        )
+        return state.replace(reward=total)
+
+
+class EpisodeLimit(Wrapper):
+    """Ends the episode after `episode_length` decisions (truncation, never termination)."""
+
+    def __init__(self, env: Env, episode_length: int):
+        super().__init__(env)
+        if isinstance(episode_length, bool) or not isinstance(episode_length, int) or episode_length < 1:
+            raise ValueError(f"invalid episode_length={episode_length!r}: accepted values are "
+                             "integers >= 1")
+        self.episode_length = episode_length
+
+    def reset(self, key: jax.Array) -> State:
+        state = self.env.reset(key)
+        return state.replace(info=dict(state.info, steps=jnp.zeros((), jnp.int32)))
+
+    def step(self, state: State, action: jax.Array) -> State:
+        nxt = self.env.step(state, action)
+        steps = state.info["steps"] + 1
+        limit = steps >= self.episode_length
+        return nxt.replace(
+            done=nxt.done | limit,
+            truncated=(nxt.truncated | limit) & ~nxt.info["invalid_action"],
+            info=dict(nxt.info, steps=steps),
+        )
+
+
+class AutoReset(Wrapper):
+    """Starts a new episode after `done`, keeping the last observation for bootstrapping.
+
+    The step that ends an episode returns the *new* episode's first observation in `obs` and the
+    final observation of the old one in `info["final_obs"]` (with its `reward`, `done` and
+    `truncated`). Reset keys are `fold_in(reset key, episode index)`, so runs are reproducible.
+    """
+
+    def reset(self, key: jax.Array) -> State:
+        state = self.env.reset(key)
+        info = dict(state.info, final_obs=state.obs, episode=jnp.zeros((), jnp.int32),
+                    reset_key=key)
+        return state.replace(info=info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        keep = {k: state.info[k] for k in ("final_obs", "episode", "reset_key")}
+        inner = state.replace(info={k: v for k, v in state.info.items() if k not in keep})
+        nxt = self.env.step(inner, action)
+        episode = keep["episode"] + nxt.done.astype(jnp.int32)
+        key = jax.random.fold_in(keep["reset_key"], episode)
+        masked = getattr(self.env.unwrapped, "masked_reset", None)
+        if masked is not None:
+            # Host simulators reset only the lanes that are done (a select would reset them all).
+            fresh = masked(nxt, nxt.done, key)
+        else:
+            fresh = jax.lax.cond(nxt.done, lambda: self.env.reset(key), lambda: nxt)
+        data = jax.tree.map(lambda new, old: jnp.where(nxt.done, new, old), fresh.data, nxt.data)
+        info = dict(nxt.info, steps=jnp.where(nxt.done, 0, nxt.info["steps"]),
+                    final_obs=nxt.obs, episode=episode, reset_key=keep["reset_key"])
+        return nxt.replace(data=data, obs=jnp.where(nxt.done, fresh.obs, nxt.obs), info=info)
+
+
+def wrap(env: BaseEnv, action_repeat: int, episode_length: int) -> Env:
+    """The paper's protocol around one control step: guard, repeat, episode limit."""
+    return EpisodeLimit(ActionRepeat(ActionGuard(env), action_repeat), episode_length)

@@ -1,0 +1,1 @@
+"""Command-line faces of qttdm-jax: training, benchmarks, description and plots."""

@@ -1,0 +1,395 @@
+"""Typed, frozen configuration for QT-TDM, with the paper's presets and strict overrides.
+
+Every number that the paper fixes (Tables 1-4) is a default here; the per-task differences
+(action repeat, budget, Monte-Carlo returns for the sparse task, MetaWorld's QT learning-rate
+decay and slower target updates) live in `TASK_PRESETS`. A config is built with
+`make_config(task, agent=..., preset=..., overrides=[...])`, and `override(config, "a.b=v")`
+changes one field, failing loudly on unknown sections, unknown keys and invalid values.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Iterable
+
+AGENTS = ("qt-tdm", "tdm", "qt")
+DTYPES = ("float32", "bfloat16")
+SAMPLING = ("uniform", "return")
+
+DMC_TASKS = ("walker-walk", "cheetah-run", "reacher-easy")
+METAWORLD_TASKS = (
+    "mw-drawer-open",
+    "mw-plate-slide",
+    "mw-reach-wall",
+    "mw-hammer",
+    "mw-door-unlock",
+    "mw-button-press-wall",
+)
+TASKS = DMC_TASKS + METAWORLD_TASKS
+
+
+def _fail(field_name: str, value: Any, accepted: str) -> None:
+    raise ValueError(f"invalid {field_name}={value!r}: accepted values are {accepted}")
+
+
+def _positive(section: str, obj: Any, *names: str) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            _fail(f"{section}.{n}", v, "integers > 0")
+
+
+def _nonneg(section: str, obj: Any, *names: str) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
+            _fail(f"{section}.{n}", v, "numbers >= 0")
+
+
+def _prob(section: str, obj: Any, *names: str) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v < 1.0:
+            _fail(f"{section}.{n}", v, "numbers in [0, 1)")
+
+
+def _choice(section: str, name: str, value: Any, choices: Iterable[str]) -> None:
+    choices = tuple(choices)
+    if value not in choices:
+        _fail(f"{section}.{name}", value, "one of " + ", ".join(choices))
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """What is shared by the TDM, the QT and the planner."""
+
+    kind: str = "qt-tdm"  # "qt-tdm" (paper), "tdm" (no terminal Q), "qt" (model-free)
+    num_bins: int = 256  # K: bins per action dimension
+    discount: float = 0.98  # gamma
+    compute_dtype: str = "float32"  # matmul/activation dtype; parameters stay float32
+
+    def __post_init__(self):
+        _choice("agent", "kind", self.kind, AGENTS)
+        _positive("agent", self, "num_bins")
+        if self.num_bins < 2:
+            _fail("agent.num_bins", self.num_bins, "integers >= 2")
+        if not 0.0 < self.discount <= 1.0:
+            _fail("agent.discount", self.discount, "numbers in (0, 1]")
+        _choice("agent", "compute_dtype", self.compute_dtype, DTYPES)
+
+
+@dataclass(frozen=True)
+class TDMConfig:
+    """Transformer Dynamics Model (paper Tables 3-4)."""
+
+    n_layer: int = 5
+    n_head: int = 4
+    d_model: int = 256
+    context_steps: int = 20  # L: steps per training segment
+    embd_pdrop: float = 0.1
+    attn_pdrop: float = 0.1
+    resid_pdrop: float = 0.1
+    head_hidden: int = 512  # width of the next-state and reward MLPs
+    head_layers: int = 3  # hidden layers in each head
+    head_pdrop: float = 0.01
+    state_coef: float = 1.0  # beta_1 in eq. 8
+    reward_coef: float = 2.0  # beta_2 in eq. 8
+    lr: float = 1e-4
+    adam_b1: float = 0.9
+    adam_b2: float = 0.99
+    adam_eps: float = 1e-5
+    weight_decay: float = 1e-6  # L2 added to the gradient, as torch's Adam does
+    grad_clip: float = 30.0
+    batch_size: int = 512
+
+    def __post_init__(self):
+        _positive("tdm", self, "n_layer", "n_head", "d_model", "context_steps", "head_hidden",
+                  "head_layers", "batch_size")
+        if self.d_model % self.n_head:
+            _fail("tdm.n_head", self.n_head, f"divisors of tdm.d_model={self.d_model}")
+        _prob("tdm", self, "embd_pdrop", "attn_pdrop", "resid_pdrop", "head_pdrop")
+        _nonneg("tdm", self, "state_coef", "reward_coef", "weight_decay", "adam_eps")
+        _positive_float("tdm", self, "lr", "grad_clip")
+        _prob("tdm", self, "adam_b1", "adam_b2")
+
+
+@dataclass(frozen=True)
+class QTConfig:
+    """Q-Transformer (paper Tables 3-4)."""
+
+    n_layer: int = 2
+    n_head: int = 8
+    d_model: int = 128
+    embd_pdrop: float = 0.1
+    attn_pdrop: float = 0.1
+    resid_pdrop: float = 0.1
+    lr: float = 3e-4
+    lr_decay: bool = False  # linear decay to 0 over the run (MetaWorld)
+    adam_b1: float = 0.9
+    adam_b2: float = 0.99
+    adam_eps: float = 1e-5
+    weight_decay: float = 1e-6
+    grad_clip: float = 20.0
+    batch_size: int = 512
+    ema_tau: float = 0.005  # zeta
+    target_update_every: int = 5  # updates between EMA steps (10 on MetaWorld)
+    n_step: int = 3
+    mc_lower_bound: bool = False  # max(bootstrap, Monte-Carlo return); sparse tasks
+    conservative_weight: float = 0.0  # Q-Transformer's push of non-taken bins to 0 (off online)
+
+    def __post_init__(self):
+        _positive("qt", self, "n_layer", "n_head", "d_model", "batch_size", "target_update_every",
+                  "n_step")
+        if self.d_model % self.n_head:
+            _fail("qt.n_head", self.n_head, f"divisors of qt.d_model={self.d_model}")
+        _prob("qt", self, "embd_pdrop", "attn_pdrop", "resid_pdrop", "adam_b1", "adam_b2")
+        _nonneg("qt", self, "weight_decay", "adam_eps", "conservative_weight")
+        _positive_float("qt", self, "lr", "grad_clip")
+        if not 0.0 < self.ema_tau <= 1.0:
+            _fail("qt.ema_tau", self.ema_tau, "numbers in (0, 1]")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """MPPI with a terminal Q-value (paper Algorithm 2, Table 2)."""
+
+    horizon: int = 3  # H
+    num_samples: int = 512  # J: Gaussian samples
+    num_qt_samples: int = 24  # J_QT: sequences sampled with the QT and the TDM
+    iterations: int = 6  # I
+    num_elites: int = 64  # top-k
+    temperature: float = 0.5  # tau in eq. 11
+    init_std: float = 2.0  # sigma_0
+    min_std: float = 0.05
+    max_std: float = 2.0
+    qt_random_prob: float = 0.1  # per-dimension random bins in the QT-sampled sequences
+    explore_prob: float = 0.1  # per-dimension random bins on executed training actions
+    use_kv_cache: bool = True  # chunked KV cache in rollouts (False: full recompute)
+
+    def __post_init__(self):
+        _positive("planner", self, "horizon", "num_samples", "iterations", "num_elites")
+        _nonneg("planner", self, "num_qt_samples")
+        if isinstance(self.num_qt_samples, bool) or not isinstance(self.num_qt_samples, int):
+            _fail("planner.num_qt_samples", self.num_qt_samples, "integers >= 0")
+        if self.num_elites > self.num_samples + self.num_qt_samples:
+            _fail("planner.num_elites", self.num_elites,
+                  f"integers <= num_samples + num_qt_samples = "
+                  f"{self.num_samples + self.num_qt_samples}")
+        _positive_float("planner", self, "temperature", "init_std", "min_std", "max_std")
+        if self.min_std > self.max_std:
+            _fail("planner.min_std", self.min_std, f"numbers <= planner.max_std={self.max_std}")
+        _prob("planner", self, "qt_random_prob", "explore_prob")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Environment overrides passed to `envs.make`; None keeps the task's paper default."""
+
+    action_repeat: int | None = None
+    episode_env_steps: int | None = None  # env steps per episode (1000 DMC, 200 MetaWorld)
+
+    def __post_init__(self):
+        for n in ("action_repeat", "episode_env_steps"):
+            v = getattr(self, n)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v <= 0):
+                _fail(f"env.{n}", v, "integers > 0 or None")
+
+    def overrides(self) -> dict[str, int]:
+        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Paper Algorithm 1 and the run around it."""
+
+    env_steps: int = 500_000  # budget in env steps (action repeat included)
+    seed_steps: int = 2000  # decisions of uniform random bins before planning
+    updates_per_step: float = 1.0  # updates per decision of the episode just collected
+    replay_sampling: str = "uniform"  # "uniform" or "return" (authors' return-weighted)
+    buffer_episodes: int = 0  # capacity in episodes; 0: enough for the whole budget
+    eval_every: int = 10_000  # env steps between evaluations
+    eval_episodes: int = 10
+    envs_per_seed: int = 1
+    checkpoint_every: int = 10  # episodes between checkpoints (0: only at the end / on signal)
+    max_skipped_updates: int = 5  # consecutive non-finite updates that stop the run
+
+    def __post_init__(self):
+        _positive("train", self, "env_steps", "eval_every", "eval_episodes", "envs_per_seed",
+                  "max_skipped_updates")
+        _nonneg("train", self, "seed_steps", "buffer_episodes", "checkpoint_every")
+        for n in ("seed_steps", "buffer_episodes", "checkpoint_every"):
+            v = getattr(self, n)
+            if isinstance(v, bool) or not isinstance(v, int):
+                _fail(f"train.{n}", v, "integers >= 0")
+        _positive_float("train", self, "updates_per_step")
+        _choice("train", "replay_sampling", self.replay_sampling, SAMPLING)
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    task: str = "walker-walk"
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+    tdm: TDMConfig = field(default_factory=TDMConfig)
+    qt: QTConfig = field(default_factory=QTConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def __post_init__(self):
+        _choice("config", "task", self.task, TASKS)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ExperimentConfig":
+        d = dict(d)
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown config keys {sorted(unknown)}: accepted keys are "
+                             f"{', '.join(f.name for f in dataclasses.fields(cls))}")
+        kwargs: dict[str, Any] = {}
+        for f in dataclasses.fields(cls):
+            if f.name not in d:
+                continue
+            sub = _SECTIONS.get(f.name)
+            if sub is None:
+                kwargs[f.name] = d[f.name]
+            else:
+                known = {g.name for g in dataclasses.fields(sub)}
+                bad = set(d[f.name]) - known
+                if bad:
+                    raise ValueError(f"unknown keys {sorted(bad)} in section {f.name!r}: "
+                                     f"accepted keys are {', '.join(sorted(known))}")
+                kwargs[f.name] = sub(**d[f.name])
+        return cls(**kwargs)
+
+
+def _positive_float(section: str, obj: Any, *names: str) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+            _fail(f"{section}.{n}", v, "numbers > 0")
+
+
+_SECTIONS: dict[str, type] = {
+    "agent": AgentConfig,
+    "env": EnvConfig,
+    "tdm": TDMConfig,
+    "qt": QTConfig,
+    "planner": PlannerConfig,
+    "train": TrainConfig,
+}
+
+# Per-task differences from the defaults (paper Tables 1 and 4, REFERENCE.md).
+_DMC = {"train.env_steps": 500_000}
+_MW = {"train.env_steps": 1_000_000, "qt.lr_decay": True, "qt.target_update_every": 10}
+TASK_PRESETS: dict[str, dict[str, Any]] = {
+    "walker-walk": dict(_DMC),
+    "cheetah-run": dict(_DMC),
+    "reacher-easy": {**_DMC, "qt.mc_lower_bound": True},
+    **{t: dict(_MW) for t in METAWORLD_TASKS},
+}
+
+# Size presets: "paper" is the default; "tiny" trains on a CPU in minutes.
+SIZE_PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "tiny": {
+        "tdm.n_layer": 1, "tdm.n_head": 2, "tdm.d_model": 32, "tdm.context_steps": 4,
+        "tdm.head_hidden": 64, "tdm.head_layers": 2, "tdm.batch_size": 32, "tdm.lr": 1e-3,
+        "qt.n_layer": 1, "qt.n_head": 2, "qt.d_model": 32, "qt.batch_size": 32, "qt.lr": 1e-3,
+        "agent.num_bins": 32,
+        "planner.num_samples": 64, "planner.num_qt_samples": 4, "planner.iterations": 2,
+        "planner.num_elites": 8,
+        "train.seed_steps": 500, "train.eval_every": 5_000, "train.eval_episodes": 2,
+        "train.env_steps": 20_000, "train.checkpoint_every": 5,
+    },
+}
+
+
+def _parse_value(key: str, raw: str, tp: Any) -> Any:
+    """Parse `raw` as the annotated type `tp` of field `key` (int, float, bool, str, or X | None)."""
+    if isinstance(tp, str):
+        tp = eval(tp, vars(typing) | {"types": types})  # annotations are strings under __future__
+    args = typing.get_args(tp)
+    if type(None) in args:
+        if raw.lower() in ("none", "null"):
+            return None
+        (tp,) = [a for a in args if a is not type(None)]
+    try:
+        if tp is bool:
+            low = raw.lower()
+            if low in ("true", "1", "yes"):
+                return True
+            if low in ("false", "0", "no"):
+                return False
+            raise ValueError
+        if tp is int:
+            f = float(raw)
+            if not f.is_integer():
+                raise ValueError
+            return int(f)
+        if tp is float:
+            return float(raw)
+        return str(raw)
+    except ValueError:
+        accepted = {bool: "true or false", int: "integers", float: "numbers"}.get(tp, "strings")
+        raise ValueError(f"invalid value {raw!r} for {key}: accepted values are {accepted}") from None
+
+
+def override(config: ExperimentConfig, assignment: str | tuple[str, Any]) -> ExperimentConfig:
+    """Return `config` with one field changed, e.g. ``override(c, "planner.horizon=9")``.
+
+    `assignment` is "section.key=value" (value parsed by the field's type) or a
+    ("section.key", value) pair with an already typed value. Unknown sections and keys raise
+    ValueError listing the accepted ones; invalid values raise the section's own ValueError.
+    """
+    if isinstance(assignment, str):
+        if "=" not in assignment:
+            raise ValueError(f"override {assignment!r} must look like section.key=value")
+        key, raw = assignment.split("=", 1)
+        key, value, parse = key.strip(), raw.strip(), True
+    else:
+        (key, value), parse = assignment, False
+    if key == "task":
+        return dataclasses.replace(config, task=value)
+    if "." not in key:
+        raise ValueError(f"unknown config key {key!r}: accepted keys are task or section.key with "
+                         f"section one of {', '.join(_SECTIONS)}")
+    section, name = key.split(".", 1)
+    if section not in _SECTIONS:
+        raise ValueError(f"unknown config section {section!r} in {key!r}: accepted sections are "
+                         f"{', '.join(_SECTIONS)}")
+    sub = getattr(config, section)
+    fields = {f.name: f for f in dataclasses.fields(sub)}
+    if name not in fields:
+        raise ValueError(f"unknown config key {key!r}: accepted keys in {section!r} are "
+                         f"{', '.join(sorted(fields))}")
+    if parse:
+        value = _parse_value(key, value, fields[name].type)
+    return dataclasses.replace(config, **{section: dataclasses.replace(sub, **{name: value})})
+
+
+def make_config(
+    task: str = "walker-walk",
+    agent: str = "qt-tdm",
+    preset: str = "paper",
+    overrides: Iterable[str | tuple[str, Any]] = (),
+) -> ExperimentConfig:
+    """The paper's configuration for `task`, then the size preset, then user overrides."""
+    _choice("config", "task", task, TASKS)
+    _choice("config", "agent", agent, AGENTS)
+    _choice("config", "preset", preset, SIZE_PRESETS)
+    config = ExperimentConfig(task=task, agent=AgentConfig(kind=agent))
+    for item in list(TASK_PRESETS[task].items()) + list(SIZE_PRESETS[preset].items()):
+        config = override(config, item)
+    for item in overrides:
+        config = override(config, item)
+    return config

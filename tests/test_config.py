@@ -1,0 +1,59 @@
+"""Configuration: presets from the paper, strict overrides, round trip."""
+
+import pytest
+
+from qttdm_jax.config import ExperimentConfig, TASKS, make_config, override
+
+
+def test_paper_defaults_match_tables():
+    c = make_config("walker-walk")
+    assert (c.tdm.n_layer, c.tdm.n_head, c.tdm.d_model, c.tdm.context_steps) == (5, 4, 256, 20)
+    assert (c.qt.n_layer, c.qt.n_head, c.qt.d_model, c.qt.n_step) == (2, 8, 128, 3)
+    p = c.planner
+    assert (p.horizon, p.num_samples, p.num_qt_samples, p.iterations, p.num_elites) == (3, 512, 24, 6, 64)
+    assert (p.temperature, p.init_std, p.min_std, p.max_std) == (0.5, 2.0, 0.05, 2.0)
+    assert c.agent.num_bins == 256 and c.agent.discount == 0.98
+    assert c.train.env_steps == 500_000 and not c.qt.mc_lower_bound and not c.qt.lr_decay
+
+
+def test_task_presets():
+    assert make_config("reacher-easy").qt.mc_lower_bound
+    mw = make_config("mw-hammer")
+    assert mw.train.env_steps == 1_000_000 and mw.qt.lr_decay and mw.qt.target_update_every == 10
+
+
+@pytest.mark.parametrize(
+    "assignment, words",
+    [
+        ("planner.hrizon=3", ["planner.hrizon", "horizon"]),
+        ("nope.x=1", ["nope", "planner"]),
+        ("tdm.n_head=3", ["tdm.n_head", "divisors"]),
+        ("planner.horizon=abc", ["planner.horizon", "integers"]),
+        ("planner.horizon=0", ["planner.horizon", "> 0"]),
+        ("agent.kind=ppo", ["agent.kind", "qt-tdm"]),
+        ("train.replay_sampling=prioritised", ["train.replay_sampling", "uniform"]),
+        ("planner.num_elites=10000", ["planner.num_elites"]),
+        ("horizon", ["section.key=value"]),
+    ],
+)
+def test_bad_overrides_name_the_field(assignment, words):
+    with pytest.raises(ValueError) as err:
+        override(make_config("walker-walk"), assignment)
+    for w in words:
+        assert w in str(err.value)
+
+
+def test_unknown_task_lists_valid_names():
+    with pytest.raises(ValueError) as err:
+        make_config("walker-run")
+    assert "walker-walk" in str(err.value) and "mw-hammer" in str(err.value)
+
+
+def test_override_parses_types_and_round_trips():
+    c = make_config("cheetah-run", overrides=["planner.horizon=9", "qt.mc_lower_bound=true",
+                                              "env.action_repeat=1", "tdm.lr=3e-4"])
+    assert c.planner.horizon == 9 and c.qt.mc_lower_bound and c.env.overrides() == {"action_repeat": 1}
+    assert c.tdm.lr == 3e-4
+    assert ExperimentConfig.from_dict(c.to_dict()) == c
+    hash(c)  # usable as a static jit argument
+    assert len(TASKS) == 9
