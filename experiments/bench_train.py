@@ -1,0 +1,163 @@
+"""Throughput of the training loop: updates/s, decisions/s and env steps/s, for 1..S seeds.
+
+    python -m experiments.bench_train --task walker-walk --seeds 1,8 [--precision bfloat16]
+        [--set section.key=value ...] [--preset tiny] [--loop] [--json out.json]
+
+Three measurements per (seeds, precision), each after a warm-up call, timed around a blocking
+call of a jitted, seed-vmapped program:
+- update: a `lax.scan` of `--updates` TDM+QT updates (batch 512 x 20 steps at paper sizes) from a
+  buffer of random episodes;
+- decision: a `lax.scan` of `--decisions` planning decisions (the training `act`, exploration on);
+- loop (with --loop): whole training iterations (collect an episode with planning and the env,
+  store it, one update per decision), giving env steps/s and ms per agent step.
+Speed claims live here and in BENCHMARKS.md, never in a unit test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from qttdm_jax import flops, planner, replay
+from qttdm_jax import train as train_lib
+from qttdm_jax.config import SIZE_PRESETS, TASKS, make_config
+from qttdm_jax.update import update_step
+
+
+def _block(x):
+    jax.block_until_ready(x)
+    return x
+
+
+def _timed(fn, *args, repeats: int = 3):
+    """(compile+first-call seconds, median seconds of `repeats` further calls)."""
+    t0 = time.perf_counter()
+    _block(fn(*args))
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        _block(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return first, float(np.median(times))
+
+
+def _random_buffer(trainer, key, episodes: int):
+    s, M, N, K = trainer.schedule, trainer.obs_size, trainer.action_size, trainer.config.agent.num_bins
+    buf = replay.init(max(episodes, 1), s.episode_length, M, N)
+    for e in range(episodes):
+        k1, k2, k3 = jax.random.split(jax.random.fold_in(key, e), 3)
+        buf = replay.add(buf, jax.random.normal(k1, (s.episode_length + 1, M)),
+                         jax.random.randint(k2, (s.episode_length, N), 0, K),
+                         jax.random.uniform(k3, (s.episode_length,)))
+    return buf
+
+
+def bench(config, num_seeds: int, updates: int, decisions: int, loop: int, repeats: int):
+    env = envs.make(config.task, **config.env.overrides())
+    trainer = train_lib.make_train(config, env)
+    keys = train_lib.seed_keys(range(num_seeds))
+    states = jax.jit(jax.vmap(trainer.init))(keys)
+    buffer = _random_buffer(trainer, jax.random.PRNGKey(1), 4)
+    buffers = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_seeds,) + x.shape), buffer)
+    s = trainer.schedule
+    row = {"seeds": num_seeds, "precision": config.agent.compute_dtype}
+
+    def many_updates(learner, buf, key):
+        def one(l, j):
+            return update_step(config, trainer.tdm_spec, trainer.qt_spec, s.total_updates, l, buf,
+                               jax.random.fold_in(key, j))
+        return jax.lax.scan(one, learner, jnp.arange(updates))
+
+    f_upd = jax.jit(jax.vmap(many_updates))
+    first, t = _timed(f_upd, states.learner, buffers, keys, repeats=repeats)
+    row.update(update_compile_s=first - t, ms_per_update=1e3 * t / updates,
+               updates_per_s=num_seeds * updates / t,
+               update_tflops=num_seeds * updates * flops.update(trainer.tdm_spec, trainer.qt_spec) / t / 1e12)
+
+    obs = jax.vmap(lambda k: env.reset(k).obs)(keys)
+
+    def many_decisions(params, obs, key):
+        ps = planner.init_state(config, trainer.action_size)
+
+        def one(ps, j):
+            a, ps, _ = planner.act(config, trainer.models, params, ps, obs, jax.random.fold_in(key, j), True)
+            return ps, a
+        return jax.lax.scan(one, ps, jnp.arange(decisions))
+
+    f_act = jax.jit(jax.vmap(many_decisions))
+    first, t = _timed(f_act, states.learner.params, obs, keys, repeats=repeats)
+    row.update(decision_compile_s=first - t, ms_per_decision=1e3 * t / decisions,
+               decisions_per_s=num_seeds * decisions / t)
+
+    if loop:
+        run = jax.jit(jax.vmap(trainer.run, in_axes=(0, None, None)), static_argnums=2)
+        # Start past the seed phase so every iteration plans and updates.
+        start = jnp.int32(-(-config.train.seed_steps // (s.episode_length * s.envs)))
+        states = states.replace(buffer=jax.vmap(lambda b: _fill(b, buffer))(states.buffer))
+        first, t = _timed(lambda st: run(st, start, loop), states, repeats=1)
+        agent_steps = loop * s.episode_length * s.envs
+        row.update(loop_compile_s=first - t, ms_per_agent_step=1e3 * t / agent_steps,
+                   env_steps_per_s=num_seeds * agent_steps * s.action_repeat / t)
+    return row
+
+
+def _fill(target: replay.Buffer, source: replay.Buffer) -> replay.Buffer:
+    for e in range(int(replay.size(source))):
+        target = replay.add(target, source.obs[e], source.action_bins[e], source.reward[e])
+    return target
+
+
+COLUMNS = ("seeds", "precision", "ms_per_update", "updates_per_s", "update_tflops",
+           "ms_per_decision", "decisions_per_s", "ms_per_agent_step", "env_steps_per_s")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.bench_train", description=__doc__.split("\n")[0])
+    p.add_argument("--task", default="walker-walk", choices=TASKS)
+    p.add_argument("--agent", default="qt-tdm")
+    p.add_argument("--seeds", default="1,8", help="comma-separated seed counts")
+    p.add_argument("--precision", default="float32,bfloat16", help="comma-separated compute dtypes")
+    p.add_argument("--preset", default="paper", choices=tuple(SIZE_PRESETS))
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    p.add_argument("--updates", type=int, default=20)
+    p.add_argument("--decisions", type=int, default=20)
+    p.add_argument("--loop", type=int, default=0, help="training iterations to time (0: skip)")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--json", help="write the results here")
+    args = p.parse_args(argv)
+    try:
+        seeds = [int(x) for x in args.seeds.split(",")]
+        precisions = args.precision.split(",")
+        configs = {pr: make_config(args.task, args.agent, args.preset,
+                                   list(args.set) + [f"agent.compute_dtype={pr}"]) for pr in precisions}
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    results = []
+    for pr in precisions:
+        for n in seeds:
+            results.append(bench(configs[pr], n, args.updates, args.decisions, args.loop, args.repeats))
+            print(json.dumps(results[-1]), file=sys.stderr, flush=True)
+    device = jax.devices()[0].device_kind
+    print(f"device: {device}; task {args.task}, agent {args.agent}, preset {args.preset}")
+    print(" | ".join(COLUMNS))
+    for r in results:
+        print(" | ".join(f"{r[c]:.4g}" if isinstance(r.get(c), float) else str(r.get(c, "-"))
+                         for c in COLUMNS))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"device": device, "task": args.task, "agent": args.agent,
+                       "preset": args.preset, "overrides": args.set, "results": results}, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

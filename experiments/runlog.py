@@ -1,0 +1,142 @@
+"""The files of a run directory: config.json, metrics.csv, eval.csv and TensorBoard events.
+
+CSV rows are appended as whole lines and flushed to disk at each chunk boundary; a resumed run
+first cuts each CSV back to the rows of the iterations its checkpoint holds, so an interrupted
+and resumed run ends with exactly the rows of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+METRICS_COLUMNS = ("seed", "iteration", "env", "env_step", "episode_return", "success",
+                   "tdm_loss", "state_loss", "reward_loss", "qt_loss", "tdm_grad_norm",
+                   "qt_grad_norm", "skipped_updates")
+EVAL_COLUMNS = ("seed", "iteration", "env_step", "return_mean", "return_std", "success_rate")
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, (float, np.floating)):
+        return "" if math.isnan(v) else repr(float(v))
+    return str(int(v)) if isinstance(v, (bool, np.bool_, np.integer)) else str(v)
+
+
+class CsvLog:
+    """An append-only CSV whose rows carry an `iteration` column."""
+
+    def __init__(self, path: Path, columns: Iterable[str]):
+        self.path, self.columns = Path(path), tuple(columns)
+        if not self.path.exists():
+            with open(self.path, "w", newline="") as f:
+                f.write(",".join(self.columns) + "\n")
+        self._f = open(self.path, "a", newline="")
+
+    def truncate_to(self, iterations: int) -> None:
+        """Keep only whole rows of iterations < `iterations` (a torn last line is dropped too)."""
+        self._f.close()
+        with open(self.path, newline="") as f:
+            text = f.read()
+        # The last element is "" after a final newline, or a torn line without one: drop it.
+        lines = text.split("\n")[:-1]
+        header = ",".join(self.columns)
+        if lines and lines[0] != header:
+            raise ValueError(f"{self.path} has columns {lines[0]!r}, expected {header!r}")
+        col = self.columns.index("iteration")
+        keep = [ln for ln in lines[1:]
+                if len(ln.split(",")) == len(self.columns) and int(ln.split(",")[col]) < iterations]
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with open(tmp, "w", newline="") as f:
+            f.write("\n".join([header] + keep) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+        self._f = open(self.path, "a", newline="")
+
+    def append(self, rows: Iterable[dict[str, Any]]) -> None:
+        w = csv.writer(self._f, lineterminator="\n")
+        for r in rows:
+            w.writerow([_fmt(r[c]) for c in self.columns])
+
+    def flush(self) -> None:
+        self._f.flush()
+        os.fsync(self._f.fileno())
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def rows_from_metrics(metrics: dict[str, np.ndarray], seeds: list[int]):
+    """Host copies of one chunk's metrics ([S, num, ...] leaves) -> (metrics rows, eval rows)."""
+    S, num = metrics["iteration"].shape[:2]
+    rows, evals = [], []
+    for si in range(S):
+        for j in range(num):
+            it = int(metrics["iteration"][si, j])
+            E = metrics["episode_return"].shape[-1]
+            for e in range(E):
+                rows.append(dict(
+                    seed=seeds[si], iteration=it, env=e, env_step=int(metrics["env_step"][si, j]),
+                    episode_return=float(metrics["episode_return"][si, j, e]),
+                    success=float(metrics["success"][si, j, e]),
+                    tdm_loss=float(metrics["tdm_loss"][si, j]),
+                    state_loss=float(metrics["state_loss"][si, j]),
+                    reward_loss=float(metrics["reward_loss"][si, j]),
+                    qt_loss=float(metrics["qt_loss"][si, j]),
+                    tdm_grad_norm=float(metrics["tdm_grad_norm"][si, j]),
+                    qt_grad_norm=float(metrics["qt_grad_norm"][si, j]),
+                    skipped_updates=int(metrics["skipped"][si, j]),
+                ))
+            if bool(metrics["evaluated"][si, j]):
+                evals.append(dict(
+                    seed=seeds[si], iteration=it, env_step=int(metrics["env_step"][si, j]),
+                    return_mean=float(metrics["eval_return_mean"][si, j]),
+                    return_std=float(metrics["eval_return_std"][si, j]),
+                    success_rate=float(metrics["eval_success"][si, j]),
+                ))
+    return rows, evals
+
+
+class TensorBoard:
+    """One event directory per seed under `<out>/tb/seed_<s>`."""
+
+    def __init__(self, out: Path, seeds: list[int]):
+        from tensorboardX import SummaryWriter
+
+        self.writers = {s: SummaryWriter(str(Path(out) / "tb" / f"seed_{s}")) for s in seeds}
+
+    def write(self, rows: list[dict[str, Any]], evals: list[dict[str, Any]]) -> None:
+        for r in rows:
+            w, step = self.writers[r["seed"]], r["env_step"]
+            for k in ("episode_return", "success", "tdm_loss", "qt_loss", "state_loss",
+                      "reward_loss", "tdm_grad_norm", "qt_grad_norm", "skipped_updates"):
+                v = r[k]
+                if not (isinstance(v, float) and math.isnan(v)):
+                    w.add_scalar(f"train/{k}", v, step)
+        for r in evals:
+            w, step = self.writers[r["seed"]], r["env_step"]
+            w.add_scalar("eval/return_mean", r["return_mean"], step)
+            w.add_scalar("eval/success_rate", r["success_rate"], step)
+
+    def flush(self) -> None:
+        for w in self.writers.values():
+            w.flush()
+
+    def close(self) -> None:
+        for w in self.writers.values():
+            w.close()

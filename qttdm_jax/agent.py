@@ -1,0 +1,33 @@
+"""The agent's parts assembled from a config: model specs and the planner's view of the models."""
+
+from __future__ import annotations
+
+from qttdm_jax import planner, qt, tdm
+from qttdm_jax.config import ExperimentConfig
+
+
+def make_specs(config: ExperimentConfig, obs_size: int, action_size: int):
+    """(TDMSpec, QTSpec) for an environment with these sizes."""
+    return (tdm.TDMSpec.from_config(config, obs_size, action_size),
+            qt.QTSpec.from_config(config, obs_size, action_size))
+
+
+def make_models(config: ExperimentConfig, tdm_spec, qt_spec) -> planner.Models:
+    """The planner sees the TDM and the QT only through these functions of `params`
+    (`{"tdm": ..., "qt": ...}`)."""
+    use_cache = config.planner.use_kv_cache
+
+    def rollout(params, obs0, action_bins):
+        return tdm.rollout(tdm_spec, params["tdm"], obs0, action_bins, use_cache=use_cache)
+
+    def rollout_init(params, batch, horizon):
+        return tdm.rollout_init(tdm_spec, params["tdm"], batch, horizon)
+
+    def rollout_step(params, cache, obs, action_bins):
+        return tdm.rollout_step(tdm_spec, params["tdm"], cache, obs, action_bins)
+
+    def greedy(params, obs, key, random_prob):
+        return qt.greedy(qt_spec, params["qt"], obs, key=key, random_prob=random_prob)
+
+    return planner.Models(rollout=rollout, rollout_init=rollout_init, rollout_step=rollout_step,
+                          greedy=greedy, num_bins=config.agent.num_bins)

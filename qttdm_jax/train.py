@@ -1,0 +1,214 @@
+"""The whole experiment as one pure function (paper Algorithm 1), in the purejaxrl style.
+
+`make_train(config, env)` returns a `Trainer`; `trainer.train(key)` runs every iteration of a run
+(collect one episode per env, store it, then one update per decision collected, and evaluate
+every `eval_every` env steps) and `jax.jit(jax.vmap(trainer.train))(keys)` runs many seeds at once.
+For progress, checkpoints and logs, a host loop calls `trainer.run(state, start, num)` on chunks of
+iterations instead; both use the same iteration function, so a run's numbers do not depend on how
+it is chunked. Randomness is `fold_in(run key, iteration)`, so a resumed run is exact.
+
+Branches that depend on the iteration index (random seed phase, whether to update, whether to
+evaluate) use `lax.cond` on that index. The index is shared by all seeds (it is not vmapped), so
+under `vmap` the conds stay conds: the seed phase never pays for planning, and MetaWorld's host
+simulator is only stepped by the branch that runs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs.core import Env
+from qttdm_jax import agent, bins, planner, replay
+from qttdm_jax.config import ExperimentConfig
+from qttdm_jax.update import Learner, METRIC_NAMES, fill_metrics, init_learner, update_step
+
+
+@struct.dataclass
+class RunState:
+    """Everything that determines the rest of a run (per seed; vmap adds a leading seed axis)."""
+
+    learner: Learner
+    buffer: replay.Buffer
+    key: jax.Array  # [2] uint32: iteration i draws from fold_in(key, i)
+    iteration: jax.Array  # [] int32, iterations done (one episode per env each)
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """Sizes of a run, derived once from the config and the env."""
+
+    episode_length: int  # T, decisions per episode
+    envs: int  # E, envs per seed
+    action_repeat: int
+    iterations: int  # episode groups in the whole run
+    updates_per_iteration: int
+    total_updates: int
+    buffer_episodes: int
+
+    @property
+    def env_steps_per_iteration(self) -> int:
+        return self.episode_length * self.envs * self.action_repeat
+
+    def env_steps_after(self, iteration: int) -> int:
+        return (iteration + 1) * self.env_steps_per_iteration
+
+
+def make_schedule(config: ExperimentConfig, env: Env) -> Schedule:
+    t = config.train
+    T, E, repeat = env.episode_length, t.envs_per_seed, env.action_repeat
+    per_iteration = T * E * repeat
+    iterations = math.ceil(t.env_steps / per_iteration)
+    random_iterations = math.ceil(t.seed_steps / (T * E))
+    if iterations <= random_iterations:
+        raise ValueError(
+            f"invalid train.env_steps={t.env_steps}: the run would end inside the random seed phase "
+            f"(train.seed_steps={t.seed_steps} decisions = {random_iterations * per_iteration} env "
+            f"steps here); accepted values are > {random_iterations * per_iteration}")
+    updates = max(1, round(t.updates_per_step * T * E))
+    update_iterations = iterations - max(random_iterations - 1, 0)
+    capacity = t.buffer_episodes or iterations * E
+    return Schedule(T, E, repeat, iterations, updates, updates * update_iterations, capacity)
+
+
+class Trainer:
+    """A run of `config` on `env`: `init`, `run` (a chunk of iterations) and `train` (all)."""
+
+    def __init__(self, config: ExperimentConfig, env: Env):
+        self.config = config
+        self.env = env
+        self.schedule = make_schedule(config, env)
+        self.obs_size, self.action_size = env.observation_size, env.action_size
+        self.tdm_spec, self.qt_spec = agent.make_specs(config, self.obs_size, self.action_size)
+        self.models = agent.make_models(config, self.tdm_spec, self.qt_spec)
+
+    # -- state -------------------------------------------------------------------------------
+    def init(self, key: jax.Array) -> RunState:
+        """A fresh run from a raw [2] uint32 key (`jax.random.PRNGKey(seed)`)."""
+        k_learner, k_run = jax.random.split(key)
+        s = self.schedule
+        return RunState(
+            learner=init_learner(self.config, self.tdm_spec, self.qt_spec, k_learner, s.total_updates),
+            buffer=replay.init(s.buffer_episodes, s.episode_length, self.obs_size, self.action_size),
+            key=k_run,
+            iteration=jnp.zeros((), jnp.int32),
+        )
+
+    # -- acting ------------------------------------------------------------------------------
+    def _episode(self, params, key: jax.Array, mode: str):
+        """One episode of one env. mode: "random" (seed phase), "explore" (training), "eval".
+
+        Returns (obs [T+1, M], action_bins [T, N], reward [T], success [] of the last step).
+        """
+        cfg, env, K = self.config, self.env, self.config.agent.num_bins
+        k_reset, k_steps = jax.random.split(key)
+        s0 = env.reset(k_reset)
+        p0 = planner.init_state(cfg, self.action_size)
+
+        def step(carry, t):
+            es, ps = carry
+            kt = jax.random.fold_in(k_steps, t)
+            if mode == "random":
+                a = planner.random_action(kt, self.action_size, K)
+            else:
+                a, ps, _ = planner.act(cfg, self.models, params, ps, es.obs, kt, mode == "explore")
+            nxt = env.step(es, bins.from_bins(a, K))
+            return (nxt, ps), (nxt.obs, a, nxt.reward, nxt.info["success"])
+
+        _, (obs, acts, rew, succ) = jax.lax.scan(step, (s0, p0), jnp.arange(self.schedule.episode_length))
+        return jnp.concatenate([s0.obs[None], obs]), acts, rew, succ[-1]
+
+    def _collect(self, params, key: jax.Array, mode: str, count: int):
+        keys = jax.random.split(key, count)
+        return jax.vmap(lambda k: self._episode(params, k, mode))(keys)
+
+    # -- one iteration -----------------------------------------------------------------------
+    def _iteration(self, state: RunState, i: jax.Array):
+        cfg, s = self.config, self.schedule
+        k = jax.random.fold_in(state.key, i)
+        k_collect, k_update, k_eval = jax.random.split(k, 3)
+        params = state.learner.params
+        decisions_before = i * s.episode_length * s.envs
+
+        episodes = jax.lax.cond(
+            decisions_before < cfg.train.seed_steps,
+            lambda: self._collect(params, k_collect, "random", s.envs),
+            lambda: self._collect(params, k_collect, "explore", s.envs),
+        )
+        obs, acts, rew, succ = episodes
+        buffer = state.buffer
+        for e in range(s.envs):
+            buffer = replay.add(buffer, obs[e], acts[e], rew[e])
+
+        def do_updates(learner):
+            def one(learner, j):
+                return update_step(cfg, self.tdm_spec, self.qt_spec, s.total_updates, learner,
+                                   buffer, jax.random.fold_in(k_update, j))
+            learner, m = jax.lax.scan(one, learner, jnp.arange(s.updates_per_iteration))
+            m = fill_metrics(m)
+            means = {k: jnp.mean(v) for k, v in m.items() if k != "skipped"}
+            return learner, dict(means, skipped=jnp.sum(m["skipped"]))
+
+        def no_updates(learner):
+            nan = jnp.full((), jnp.nan, jnp.float32)
+            return learner, dict({k: nan for k in METRIC_NAMES}, skipped=jnp.zeros((), jnp.float32))
+
+        decisions_after = decisions_before + s.episode_length * s.envs
+        learner, upd = jax.lax.cond(decisions_after >= cfg.train.seed_steps, do_updates, no_updates,
+                                    state.learner)
+
+        steps_before = i * s.env_steps_per_iteration
+        steps_after = steps_before + s.env_steps_per_iteration
+        every = cfg.train.eval_every
+        evaluate = (steps_after // every > steps_before // every) | (i == s.iterations - 1)
+
+        def do_eval():
+            _, _, r, sc = self._collect(learner.params, k_eval, "eval", cfg.train.eval_episodes)
+            ret = jnp.sum(r, axis=-1)
+            return dict(eval_return_mean=jnp.mean(ret), eval_return_std=jnp.std(ret),
+                        eval_success=jnp.mean(sc))
+
+        def no_eval():
+            nan = jnp.full((), jnp.nan, jnp.float32)
+            return dict(eval_return_mean=nan, eval_return_std=nan, eval_success=nan)
+
+        ev = jax.lax.cond(evaluate, do_eval, no_eval)
+        metrics = dict(
+            iteration=i,
+            env_step=steps_after,
+            episode_return=jnp.sum(rew, axis=-1),  # [E]
+            success=succ,  # [E]
+            evaluated=evaluate,
+            skipped_consecutive=learner.skipped,
+            **upd,
+            **ev,
+        )
+        return state.replace(learner=learner, buffer=buffer, iteration=i + 1), metrics
+
+    # -- drivers -----------------------------------------------------------------------------
+    def run(self, state: RunState, start: jax.Array, num: int):
+        """Iterations start .. start+num-1 (num static). Returns (state, metrics stacked [num])."""
+        idx = jnp.asarray(start, jnp.int32) + jnp.arange(num, dtype=jnp.int32)
+        return jax.lax.scan(self._iteration, state, idx)
+
+    def train(self, key: jax.Array):
+        """The whole run from a raw key: (final state, per-iteration metrics)."""
+        return self.run(self.init(key), 0, self.schedule.iterations)
+
+
+def make_train(config: ExperimentConfig, env: Env) -> Trainer:
+    return Trainer(config, env)
+
+
+def seed_keys(seeds) -> jax.Array:
+    """[S, 2] raw keys for these integer seeds."""
+    return jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
+
+
+def stack_states(states: list[Any]) -> Any:
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *states)

@@ -1,0 +1,149 @@
+"""One learning step of the agent (paper Algorithm 1, inner loop): TDM, then QT, then EMA target.
+
+The optimisers follow paper Table 4: Adam(0.9, 0.99, eps 1e-5) with L2 weight decay added to the
+gradient (torch's Adam semantics), global-norm clipping, and for MetaWorld a QT learning rate that
+decays linearly to 0 over the run. A step whose losses or gradients are not finite is skipped
+(parameters and optimiser states unchanged) and counted, so one bad batch cannot poison a run.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from qttdm_jax import qt, replay, tdm
+from qttdm_jax.config import ExperimentConfig
+
+
+@struct.dataclass
+class Learner:
+    """Everything an update changes. `params = {"tdm": ..., "qt": ...}`."""
+
+    params: dict[str, Any]
+    target_qt: Any
+    opt_tdm: Any
+    opt_qt: Any
+    updates: jax.Array  # [] int32, updates applied or skipped so far
+    skipped: jax.Array  # [] int32, consecutive non-finite updates
+    skipped_total: jax.Array  # [] int32
+
+
+def _adam(lr, b1, b2, eps, weight_decay, clip) -> optax.GradientTransformation:
+    return optax.chain(
+        optax.clip_by_global_norm(clip),
+        optax.add_decayed_weights(weight_decay),
+        optax.scale_by_adam(b1=b1, b2=b2, eps=eps),
+        optax.scale_by_learning_rate(lr),
+    )
+
+
+def optimizers(config: ExperimentConfig, total_updates: int):
+    """(tdm optimiser, qt optimiser) from paper Table 4."""
+    t, q = config.tdm, config.qt
+    tdm_opt = _adam(t.lr, t.adam_b1, t.adam_b2, t.adam_eps, t.weight_decay, t.grad_clip)
+    qt_lr = optax.linear_schedule(q.lr, 0.0, max(int(total_updates), 1)) if q.lr_decay else q.lr
+    qt_opt = _adam(qt_lr, q.adam_b1, q.adam_b2, q.adam_eps, q.weight_decay, q.grad_clip)
+    return tdm_opt, qt_opt
+
+
+def uses_tdm(config: ExperimentConfig) -> bool:
+    return config.agent.kind in ("qt-tdm", "tdm")
+
+
+def uses_qt(config: ExperimentConfig) -> bool:
+    return config.agent.kind in ("qt-tdm", "qt")
+
+
+def init_learner(config: ExperimentConfig, tdm_spec, qt_spec, key: jax.Array,
+                 total_updates: int) -> Learner:
+    k_tdm, k_qt = jax.random.split(key)
+    params = {"tdm": tdm.init(tdm_spec, k_tdm), "qt": qt.init(qt_spec, k_qt)}
+    tdm_opt, qt_opt = optimizers(config, total_updates)
+    zero = jnp.zeros((), jnp.int32)
+    return Learner(
+        params=params,
+        target_qt=jax.tree.map(jnp.copy, params["qt"]),
+        opt_tdm=tdm_opt.init(params["tdm"]),
+        opt_qt=qt_opt.init(params["qt"]),
+        updates=zero,
+        skipped=zero,
+        skipped_total=zero,
+    )
+
+
+def _all_finite(*trees) -> jax.Array:
+    leaves = [x for t in trees for x in jax.tree.leaves(t)]
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
+def update_step(config: ExperimentConfig, tdm_spec, qt_spec, total_updates: int,
+                learner: Learner, buffer: replay.Buffer, key: jax.Array):
+    """One update: sample, TDM step (eq. 8), QT step (eq. 9), EMA target every k updates.
+
+    Returns (learner, metrics) with scalar metrics: tdm_loss, state_loss, reward_loss, qt_loss,
+    tdm_grad_norm, qt_grad_norm, skipped (1.0 when this update was not applied).
+    """
+    tdm_opt, qt_opt = optimizers(config, total_updates)
+    k_seg, k_tdm, k_nstep, k_qt = jax.random.split(key, 4)
+    params = learner.params
+    metrics: dict[str, jax.Array] = {}
+    new_tdm, new_opt_tdm = params["tdm"], learner.opt_tdm
+    new_qt, new_opt_qt = params["qt"], learner.opt_qt
+    finite = jnp.ones((), jnp.bool_)
+
+    if uses_tdm(config):
+        seg = replay.sample_segments(buffer, k_seg, config.tdm.batch_size, config.tdm.context_steps,
+                                     config.train.replay_sampling)
+        (loss, aux), grads = jax.value_and_grad(
+            lambda p: tdm.loss(tdm_spec, p, seg, k_tdm), has_aux=True)(params["tdm"])
+        upd, new_opt_tdm = tdm_opt.update(grads, learner.opt_tdm, params["tdm"])
+        new_tdm = optax.apply_updates(params["tdm"], upd)
+        finite &= _all_finite(loss, grads)
+        metrics.update(tdm_loss=loss, tdm_grad_norm=optax.global_norm(grads),
+                       state_loss=aux["state_loss"], reward_loss=aux["reward_loss"])
+
+    if uses_qt(config):
+        batch = replay.sample_nstep(buffer, k_nstep, config.qt.batch_size, config.qt.n_step,
+                                    config.agent.discount, config.train.replay_sampling)
+        (loss, _), grads = jax.value_and_grad(
+            lambda p: qt.loss(qt_spec, p, learner.target_qt, batch, k_qt), has_aux=True)(params["qt"])
+        upd, new_opt_qt = qt_opt.update(grads, learner.opt_qt, params["qt"])
+        new_qt = optax.apply_updates(params["qt"], upd)
+        finite &= _all_finite(loss, grads)
+        metrics.update(qt_loss=loss, qt_grad_norm=optax.global_norm(grads))
+
+    def keep_if_finite(new, old):
+        return jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)
+
+    new_params = keep_if_finite({"tdm": new_tdm, "qt": new_qt}, params)
+    updates = learner.updates + 1
+    target = learner.target_qt
+    if uses_qt(config):
+        do_ema = finite & (updates % config.qt.target_update_every == 0)
+        ema = qt.ema(target, new_params["qt"], config.qt.ema_tau)
+        target = jax.tree.map(lambda e, t: jnp.where(do_ema, e, t), ema, target)
+    skipped = (~finite).astype(jnp.int32)
+    learner = learner.replace(
+        params=new_params,
+        target_qt=target,
+        opt_tdm=keep_if_finite(new_opt_tdm, learner.opt_tdm),
+        opt_qt=keep_if_finite(new_opt_qt, learner.opt_qt),
+        updates=updates,
+        skipped=jnp.where(finite, 0, learner.skipped + 1),
+        skipped_total=learner.skipped_total + skipped,
+    )
+    metrics["skipped"] = skipped.astype(jnp.float32)
+    return learner, metrics
+
+
+METRIC_NAMES = ("tdm_loss", "state_loss", "reward_loss", "qt_loss", "tdm_grad_norm",
+                "qt_grad_norm", "skipped")
+
+
+def fill_metrics(metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
+    """Give every metric name a value (NaN for a model this agent does not train)."""
+    return {k: metrics.get(k, jnp.full((), jnp.nan, jnp.float32)) for k in METRIC_NAMES}

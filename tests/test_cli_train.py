@@ -1,0 +1,184 @@
+"""`python -m experiments.train` as a user runs it: files, resume, ablations, sharding, bad input."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from experiments import train as cli
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = [
+    "env.episode_env_steps=160", "train.seed_steps=80", "train.eval_every=480",
+    "train.eval_episodes=2", "train.checkpoint_every=2", "tdm.context_steps=4",
+    "tdm.batch_size=8", "qt.batch_size=8", "planner.num_samples=16", "planner.num_qt_samples=2",
+    "planner.iterations=2", "planner.num_elites=4", "agent.num_bins=16",
+]
+
+
+def args_for(out, *extra, steps=960, task="reacher-easy", agent="qt-tdm", seeds=1, sets=SMALL):
+    a = ["--task", task, "--agent", agent, "--seeds", str(seeds), "--env-steps", str(steps),
+         "--preset", "tiny", "--out", str(out), "--no-progress"]
+    for s in sets:
+        a += ["--set", s]
+    return a + list(extra)
+
+
+def read_csv(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def subprocess_env(**extra):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+    env.update(extra)
+    return env
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "full"
+    assert cli.main(args_for(out, "--seeds", "2")) == 0
+    return out
+
+
+def test_run_directory_contents(full_run):
+    config = json.loads((full_run / "config.json").read_text())
+    assert config["config"]["task"] == "reacher-easy" and config["seeds"] == [0, 1]
+    rows = read_csv(full_run / "metrics.csv")
+    assert len(rows) == 2 * 6  # 2 seeds x 6 episodes
+    assert {r["seed"] for r in rows} == {"0", "1"}
+    assert [int(r["env_step"]) for r in rows if r["seed"] == "0"] == [160 * (i + 1) for i in range(6)]
+    assert all(r["tdm_loss"] == "" for r in rows if r["iteration"] == "0")  # seed phase: no updates
+    assert all(float(r["tdm_loss"]) > 0 for r in rows if r["iteration"] != "0")
+    evals = read_csv(full_run / "eval.csv")
+    assert sorted((r["seed"], r["env_step"]) for r in evals) == [
+        ("0", "480"), ("0", "960"), ("1", "480"), ("1", "960")]
+    assert any((full_run / "tb").rglob("events.out.tfevents.*"))
+    assert (full_run / "checkpoints").is_dir()
+
+
+def test_existing_run_is_never_overwritten(full_run, capsys):
+    before = (full_run / "metrics.csv").read_text()
+    assert cli.main(args_for(full_run)) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert (full_run / "metrics.csv").read_text() == before
+
+
+def test_resume_of_finished_run_extends_it_exactly(full_run, tmp_path):
+    """Resuming a finished run with a larger budget equals running the larger budget at once."""
+    import shutil
+
+    grown = tmp_path / "grown"
+    shutil.copytree(full_run, grown)
+    assert cli.main(["--out", str(grown), "--resume", "--env-steps", "1280", "--no-progress"]) == 0
+    direct = tmp_path / "direct"
+    assert cli.main(args_for(direct, "--seeds", "2", steps=1280)) == 0
+    assert read_csv(grown / "metrics.csv") == read_csv(direct / "metrics.csv")
+    assert read_csv(grown / "eval.csv") == read_csv(direct / "eval.csv")
+
+
+def test_interrupt_and_resume_equals_uninterrupted(full_run, tmp_path):
+    out = tmp_path / "interrupted"
+    cmd = [sys.executable, "-m", "experiments.train"] + args_for(out, "--seeds", "2")
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=subprocess_env(), stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 600
+    while not any((out / "checkpoints").glob("2*")) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode in (0, 128 + signal.SIGINT), err
+    if proc.returncode != 0:
+        assert "--resume" in err
+        assert len(read_csv(out / "metrics.csv")) < 12
+    assert cli.main(["--out", str(out), "--resume", "--no-progress"]) == 0
+    assert read_csv(out / "metrics.csv") == read_csv(full_run / "metrics.csv")
+    assert read_csv(out / "eval.csv") == read_csv(full_run / "eval.csv")
+
+
+def test_sharded_over_two_devices_equals_unsharded(full_run, tmp_path):
+    out = tmp_path / "sharded"
+    code = ("import jax, sys; from experiments import train; assert jax.device_count() == 2; "
+            f"sys.exit(train.main({args_for(out, '--seeds', '2')!r}))")
+    env = subprocess_env(XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=900)
+    assert res.returncode == 0, res.stderr
+    assert "2 device(s)" in res.stderr
+    assert read_csv(out / "metrics.csv") == read_csv(full_run / "metrics.csv")
+
+
+@pytest.mark.parametrize("agent", ["tdm", "qt"])
+def test_ablations_run_end_to_end(agent, tmp_path):
+    out = tmp_path / agent
+    assert cli.main(args_for(out, agent=agent, steps=640)) == 0
+    rows = read_csv(out / "metrics.csv")
+    assert len(rows) == 4
+    trained = [r for r in rows if r["iteration"] != "0"]
+    if agent == "tdm":
+        assert all(r["qt_loss"] == "" and float(r["tdm_loss"]) > 0 for r in trained)
+    else:
+        assert all(r["tdm_loss"] == "" and r["qt_loss"] != "" for r in trained)
+
+
+def run_cli_error(argv, capsys):
+    code = cli.main(argv)
+    return code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "sets, words",
+    [
+        (["planner.hrizon=3"], ["planner.hrizon", "horizon"]),
+        (["tdm.n_head=3"], ["tdm.n_head", "divisors"]),
+        (["train.replay_sampling=best"], ["train.replay_sampling", "uniform"]),
+    ],
+)
+def test_bad_overrides_fail_before_compiling(sets, words, tmp_path, capsys):
+    code, err = run_cli_error(args_for(tmp_path / "x", sets=sets), capsys)
+    assert code == 2 and all(w in err for w in words)
+    assert not (tmp_path / "x").exists()
+
+
+def test_bad_task_and_agent(tmp_path, capsys):
+    for flag, value in (("--task", "walker-run"), ("--agent", "ppo")):
+        argv = args_for(tmp_path / "x")
+        argv[argv.index(flag) + 1] = value
+        with pytest.raises(SystemExit) as e:
+            cli.main(argv)
+        assert e.value.code == 2
+        err = capsys.readouterr().err
+        assert value in err and ("walker-walk" in err or "qt-tdm" in err)
+
+
+def test_budget_below_seed_phase(tmp_path, capsys):
+    code, err = run_cli_error(args_for(tmp_path / "x", steps=160), capsys)
+    assert code == 2 and "train.env_steps" in err and "seed" in err
+
+
+def test_unwritable_out(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    code, err = run_cli_error(args_for(blocker / "run"), capsys)
+    assert code == 2 and "cannot write" in err
+
+
+def test_resume_without_run_and_corrupt_checkpoint(full_run, tmp_path, capsys):
+    code, err = run_cli_error(["--out", str(tmp_path / "none"), "--resume"], capsys)
+    assert code == 2 and "nothing to resume" in err
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(full_run, broken)
+    for f in (broken / "checkpoints").rglob("*"):
+        if f.is_file() and f.stat().st_size > 0 and "metadata" not in f.name:
+            f.write_bytes(b"garbage")
+    code, err = run_cli_error(["--out", str(broken), "--resume", "--env-steps", "1280",
+                               "--no-progress"], capsys)
+    assert code == 2 and "checkpoint" in err.lower()
