@@ -1,0 +1,314 @@
+"""Device-resident replay buffer of whole episodes (paper Algorithm 1, line "B <- B u {...}").
+
+The buffer is a fixed-capacity ring of `C` episodes of `T` decisions each, held as device arrays
+so that collection, storage and sampling all stay inside one jitted program (no host copies).
+Every function is pure and works under `jax.jit` and `jax.vmap` (a leading seed axis over a stack
+of buffers: `jax.vmap(sample_nstep, in_axes=(0, 0, None, None, None))`).
+
+Layout (`C` capacity, `T` decisions per episode, `M` observation size, `N` action size):
+  obs          [C, T+1, M] float32  s_0 .. s_T of each episode
+  action_bins  [C, T, N]   uint8 when `num_bins <= 256` was given to `init`, else int32
+  reward       [C, T]      float32  r_0 .. r_{T-1}
+  episode_return [C]       float32  undiscounted sum of the episode's stored rewards
+  count        []          int32    episodes added so far (never wraps back)
+  pointer      []          int32    slot the next episode is written to (count mod C)
+Slots `0 .. size-1` hold stored episodes (the ring fills them in order before overwriting the
+oldest), so "stored" is simply `arange(C) < size`.
+
+Samplers return action bins as int32 whatever the storage dtype (the models' contract).
+
+Sampling from an empty buffer is the caller's contract: under `jit`/`vmap` nothing can raise, and
+the samplers then return the zero-initialised slot 0 (finite zeros, never NaN). Guard with
+`can_sample(buffer)` (a traced bool). Called eagerly (outside any transformation) on an empty
+buffer, the samplers raise ValueError.
+
+Episode weighting (`weighting`):
+  "uniform": every stored episode with probability 1 / size.
+  "return":  the authors' return-weighted replay: stored episode i with probability
+             w_i / sum_j w_j, where w_i = R_i - min(0, min_j R_j) and R_i is the episode's
+             undiscounted return (`episode_return`). With non-negative returns (all DMC and
+             MetaWorld rewards are >= 0) this is exactly "proportional to return", as in the
+             authors' code; the shift only matters if some return is negative, and then makes the
+             lowest-return episode weight 0 instead of producing negative probabilities. When
+             every weight is 0 (all returns 0, or all equal and negative), or the total is not
+             finite, it falls back to "uniform". Episodes whose return is not finite get weight 0.
+             Episodes with return 0 among positive ones are never drawn (as in the authors' code).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from qttdm_jax.config import SAMPLING
+
+__all__ = [
+    "Buffer",
+    "init",
+    "add",
+    "add_batch",
+    "size",
+    "can_sample",
+    "episode_probs",
+    "segment_indices",
+    "gather_segments",
+    "sample_segments",
+    "nstep_indices",
+    "gather_nstep",
+    "sample_nstep",
+]
+
+
+@struct.dataclass
+class Buffer:
+    """Ring buffer of whole episodes; see the module docstring for shapes and dtypes."""
+
+    obs: jax.Array  # [C, T+1, M] float32
+    action_bins: jax.Array  # [C, T, N] uint8 or int32
+    reward: jax.Array  # [C, T] float32
+    episode_return: jax.Array  # [C] float32
+    count: jax.Array  # [] int32
+    pointer: jax.Array  # [] int32
+
+    @property
+    def capacity(self) -> int:
+        return self.reward.shape[-2]
+
+    @property
+    def episode_length(self) -> int:
+        return self.reward.shape[-1]
+
+
+def _check_positive_int(name: str, value) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise ValueError(f"invalid {name}={value!r}: accepted values are integers > 0")
+
+
+def init(capacity: int, episode_length: int, obs_size: int, action_size: int,
+         num_bins: int | None = None) -> Buffer:
+    """An empty buffer for `capacity` episodes of `episode_length` decisions.
+
+    `num_bins` (optional): the number of action bins K; with K <= 256 the bins are stored as
+    uint8 (4x less memory), otherwise (or when not given) as int32.
+    """
+    _check_positive_int("capacity", capacity)
+    _check_positive_int("episode_length", episode_length)
+    _check_positive_int("obs_size", obs_size)
+    _check_positive_int("action_size", action_size)
+    if num_bins is not None:
+        _check_positive_int("num_bins", num_bins)
+    bins_dtype = jnp.uint8 if num_bins is not None and num_bins <= 256 else jnp.int32
+    c, t = capacity, episode_length
+    return Buffer(
+        obs=jnp.zeros((c, t + 1, obs_size), jnp.float32),
+        action_bins=jnp.zeros((c, t, action_size), bins_dtype),
+        reward=jnp.zeros((c, t), jnp.float32),
+        episode_return=jnp.zeros((c,), jnp.float32),
+        count=jnp.zeros((), jnp.int32),
+        pointer=jnp.zeros((), jnp.int32),
+    )
+
+
+def _check_shape(name: str, x, expected: tuple) -> None:
+    if tuple(x.shape) != expected:
+        raise ValueError(f"invalid {name} shape {tuple(x.shape)}: expected {expected}")
+
+
+def add(buffer: Buffer, obs, action_bins, reward) -> Buffer:
+    """Store one episode, overwriting the oldest when full.
+
+    obs: [T+1, M] (s_0 .. s_T), action_bins: [T, N] ints in [0, K), reward: [T].
+    """
+    c, t1, m = buffer.obs.shape[-3:]
+    n = buffer.action_bins.shape[-1]
+    t = t1 - 1
+    _check_shape("obs", obs, (t1, m))
+    _check_shape("action_bins", action_bins, (t, n))
+    _check_shape("reward", reward, (t,))
+    reward = jnp.asarray(reward, jnp.float32)
+    p = buffer.pointer
+    return buffer.replace(
+        obs=buffer.obs.at[p].set(jnp.asarray(obs, jnp.float32)),
+        action_bins=buffer.action_bins.at[p].set(
+            jnp.asarray(action_bins).astype(buffer.action_bins.dtype)),
+        reward=buffer.reward.at[p].set(reward),
+        episode_return=buffer.episode_return.at[p].set(jnp.sum(reward)),
+        count=buffer.count + 1,
+        pointer=(p + 1) % c,
+    )
+
+
+def add_batch(buffer: Buffer, obs, action_bins, reward) -> Buffer:
+    """Store E episodes in order (as E calls of `add`): obs [E, T+1, M], action_bins [E, T, N],
+    reward [E, T]; for several environments per seed."""
+    if obs.ndim != 3 or action_bins.ndim != 3 or reward.ndim != 2:
+        raise ValueError(
+            f"invalid add_batch shapes obs {tuple(obs.shape)}, action_bins "
+            f"{tuple(action_bins.shape)}, reward {tuple(reward.shape)}: expected "
+            "[E, T+1, M], [E, T, N], [E, T]")
+
+    def body(buf, episode):
+        return add(buf, *episode), None
+
+    buffer, _ = jax.lax.scan(body, buffer, (obs, action_bins, reward))
+    return buffer
+
+
+def size(buffer: Buffer) -> jax.Array:
+    """Episodes stored: [] int32, min(count, C)."""
+    return jnp.minimum(buffer.count, buffer.capacity)
+
+
+def can_sample(buffer: Buffer) -> jax.Array:
+    """[] bool: whether the samplers return real data (at least one stored episode)."""
+    return buffer.count > 0
+
+
+def _check_weighting(weighting: str) -> None:
+    if weighting not in SAMPLING:
+        raise ValueError(
+            f"invalid weighting={weighting!r}: accepted values are one of {', '.join(SAMPLING)}")
+
+
+def _check_not_empty_if_concrete(buffer: Buffer) -> None:
+    # Only an eager call can raise; under jit/vmap the count is a tracer and the contract holds.
+    try:
+        empty = bool(buffer.count == 0)
+    except jax.errors.ConcretizationTypeError:
+        return
+    if empty:
+        raise ValueError("cannot sample from an empty replay buffer (check can_sample(buffer))")
+
+
+def episode_probs(buffer: Buffer, weighting: str = "uniform") -> jax.Array:
+    """[C] float32 probability of drawing each slot (0 for slots not yet stored).
+
+    See the module docstring for the exact "return" rule; never NaN, sums to 1 whenever the
+    buffer is not empty (all zeros when it is).
+    """
+    _check_weighting(weighting)
+    stored = jnp.arange(buffer.capacity) < size(buffer)
+    uniform = stored.astype(jnp.float32) / jnp.maximum(size(buffer), 1).astype(jnp.float32)
+    if weighting == "uniform":
+        return uniform
+    ret = buffer.episode_return
+    ok = stored & jnp.isfinite(ret)
+    low = jnp.min(jnp.where(ok, ret, jnp.inf))
+    shift = jnp.minimum(0.0, jnp.where(jnp.isfinite(low), low, 0.0))
+    w = jnp.where(ok, ret - shift, 0.0)
+    total = jnp.sum(w)
+    usable = jnp.isfinite(total) & (total > 0)
+    return jnp.where(usable, w / jnp.where(usable, total, 1.0), uniform)
+
+
+def _draw_episodes(buffer: Buffer, key, batch: int, weighting: str) -> jax.Array:
+    if weighting == "uniform":
+        return jax.random.randint(key, (batch,), 0, jnp.maximum(size(buffer), 1), jnp.int32)
+    # Inverse-CDF draw (jax.random.choice): zero-probability slots have empty CDF intervals and
+    # so are never returned.
+    p = episode_probs(buffer, weighting)
+    return jax.random.choice(key, buffer.capacity, (batch,), replace=True, p=p).astype(jnp.int32)
+
+
+def segment_indices(buffer: Buffer, key, batch: int, length: int,
+                    weighting: str = "uniform") -> tuple[jax.Array, jax.Array]:
+    """Draw `batch` segments of `length` transitions: (episode [B] int32, start [B] int32).
+
+    The episode is drawn by `weighting`, the start uniformly in [0, T-L] (both ends included), so
+    the last transition of an episode can be drawn. Per episode, transition t then lies in a
+    drawn segment with probability (min(t, T-L) - max(0, t-L+1) + 1) / (T-L+1): L/(T-L+1) in the
+    middle, falling linearly to 1/(T-L+1) at t = 0 and t = T-1 (the edges are seen less often,
+    but every transition is seen).
+    """
+    _check_positive_int("batch", batch)
+    _check_positive_int("length", length)
+    _check_weighting(weighting)
+    t = buffer.episode_length
+    if length > t:
+        raise ValueError(f"invalid length={length}: accepted values are integers in [1, {t}] "
+                         "(the episode length)")
+    k_ep, k_start = jax.random.split(key)
+    episode = _draw_episodes(buffer, k_ep, batch, weighting)
+    start = jax.random.randint(k_start, (batch,), 0, t - length + 1, jnp.int32)
+    return episode, start
+
+
+def gather_segments(buffer: Buffer, episode, start, length: int) -> dict[str, jax.Array]:
+    """The TDM batch (paper eq. 8) at given indices: {"obs": [B, L+1, M] (s_start .. s_start+L),
+    "action_bins": [B, L, N] int32, "reward": [B, L]}."""
+    steps = start[:, None] + jnp.arange(length)  # [B, L]
+    ep = episode[:, None]
+    obs_steps = start[:, None] + jnp.arange(length + 1)
+    return {
+        "obs": buffer.obs[ep, obs_steps],
+        "action_bins": buffer.action_bins[ep, steps].astype(jnp.int32),
+        "reward": buffer.reward[ep, steps],
+    }
+
+
+def sample_segments(buffer: Buffer, key, batch: int, length: int,
+                    weighting: str = "uniform") -> dict[str, jax.Array]:
+    """`batch` segments of `length` consecutive transitions (tdm.loss's batch); indices as
+    `segment_indices(buffer, key, ...)` draws them. `length <= T`."""
+    _check_not_empty_if_concrete(buffer)
+    episode, start = segment_indices(buffer, key, batch, length, weighting)
+    return gather_segments(buffer, episode, start, length)
+
+
+def nstep_indices(buffer: Buffer, key, batch: int,
+                  weighting: str = "uniform") -> tuple[jax.Array, jax.Array]:
+    """Draw `batch` transitions: (episode [B] int32, t [B] int32), t uniform over all T
+    transitions of the episode (t = T-1 included: it bootstraps from s_T, episodes only
+    truncate)."""
+    _check_positive_int("batch", batch)
+    _check_weighting(weighting)
+    k_ep, k_t = jax.random.split(key)
+    episode = _draw_episodes(buffer, k_ep, batch, weighting)
+    t = jax.random.randint(k_t, (batch,), 0, buffer.episode_length, jnp.int32)
+    return episode, t
+
+
+def gather_nstep(buffer: Buffer, episode, t, n: int, discount) -> dict[str, jax.Array]:
+    """The QT batch (paper eq. 2, 9 with n-step returns) at given indices.
+
+    With n_eff = min(n, T - t):
+      obs [B, M] = s_t, action_bins [B, N] int32 = a_t,
+      rewards [B, n] = r_t .. r_{t+n-1}, zero past the episode end,
+      discount [B] = gamma^n_eff (the bootstrap weight of Q(next_obs)),
+      next_obs [B, M] = s_{t+n_eff} (s_T at the end: episodes are truncated, not terminated),
+      mc_return [B] = sum_{k=0}^{T-1-t} gamma^k r_{t+k} (return-to-go to the episode end; the
+      Monte-Carlo lower bound of the sparse tasks).
+    """
+    _check_positive_int("n", n)
+    if isinstance(discount, (int, float)) and not 0.0 <= discount <= 1.0:
+        raise ValueError(f"invalid discount={discount!r}: accepted values are numbers in [0, 1]")
+    big_t = buffer.episode_length
+    gamma = jnp.asarray(discount, jnp.float32)
+    rows = buffer.reward[episode]  # [B, T]
+    k = jnp.arange(n)
+    idx = t[:, None] + k  # [B, n]
+    inside = idx < big_t
+    rewards = jnp.where(inside, jnp.take_along_axis(rows, jnp.minimum(idx, big_t - 1), axis=1),
+                        0.0)
+    n_eff = jnp.minimum(n, big_t - t)
+    # Return-to-go over the whole remaining episode; masked powers keep it one pass over [B, T].
+    offset = jnp.arange(big_t)[None, :] - t[:, None]  # [B, T]
+    weights = jnp.where(offset >= 0, gamma ** jnp.maximum(offset, 0).astype(jnp.float32), 0.0)
+    return {
+        "obs": buffer.obs[episode, t],
+        "action_bins": buffer.action_bins[episode, t].astype(jnp.int32),
+        "rewards": rewards,
+        "discount": gamma ** n_eff.astype(jnp.float32),
+        "next_obs": buffer.obs[episode, t + n_eff],
+        "mc_return": jnp.sum(weights * rows, axis=1),
+    }
+
+
+def sample_nstep(buffer: Buffer, key, batch: int, n: int, discount,
+                 weighting: str = "uniform") -> dict[str, jax.Array]:
+    """`batch` n-step transitions (qt.loss's batch, see `gather_nstep`); indices as
+    `nstep_indices(buffer, key, ...)` draws them."""
+    _check_not_empty_if_concrete(buffer)
+    episode, t = nstep_indices(buffer, key, batch, weighting)
+    return gather_nstep(buffer, episode, t, n, discount)
