@@ -1,0 +1,378 @@
+"""checkpoint.py: bitwise round trips of a realistic run state, retention, crash safety (a real
+SIGKILL of a writer mid-save), and clear errors for damaged checkpoints and wrong templates."""
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from flax import struct
+
+from qttdm_jax import checkpoint as ckpt
+from qttdm_jax import replay
+
+
+@struct.dataclass
+class Agent:
+    params: dict
+    opt_state: optax.OptState
+    target: dict
+    step: jax.Array
+    name: str = struct.field(pytree_node=False, default="agent")
+
+
+def run_state(seed=0, num_seeds=2):
+    """A run state like train.py's: params, adam state, EMA target, replay buffer, keys, counters,
+    with a leading seed axis on the agent part."""
+    rng = np.random.default_rng(seed)
+    params = {
+        "dense": {"w": jnp.asarray(rng.normal(size=(num_seeds, 5, 3)), jnp.float32),
+                  "b": jnp.asarray(rng.normal(size=(num_seeds, 3)), jnp.bfloat16)},
+        "emb": jnp.asarray(rng.normal(size=(num_seeds, 4, 2)), jnp.float16),
+    }
+    opt = optax.adam(1e-3, eps=1e-4)  # optax refuses eps below float16's smallest normal
+    opt_state = jax.vmap(opt.init)(params)
+    # one real update, so mu/nu/count are not zeros
+    grads = jax.tree.map(lambda p: jnp.ones_like(p) * 0.1, params)
+    _, opt_state = jax.vmap(opt.update)(grads, opt_state, params)
+    # NaN payloads and -0.0 must survive bit for bit
+    special = np.array([np.nan, -0.0, np.inf, -np.inf, 1e-45], np.float32)
+    special = special.view(np.uint32)
+    special[0] = 0x7FC00123  # a NaN with a payload
+    buf = replay.init(3, 4, 2, 2, num_bins=256)
+    buf = replay.add(buf, rng.normal(size=(5, 2)), rng.integers(0, 256, (4, 2)),
+                     rng.normal(size=4))
+    return {
+        "agent": Agent(params=params, opt_state=opt_state,
+                       target=jax.tree.map(lambda p: p * 0.5, params),
+                       step=jnp.array([7, 9], jnp.int32)),
+        "buffer": buf,
+        "keys": {"typed": jax.random.split(jax.random.key(seed), num_seeds),
+                 "typed_rbg": jax.random.key(seed, impl="rbg"),
+                 "raw": jax.random.PRNGKey(seed)},
+        "planner_mean": jnp.zeros((num_seeds, 3, 2)),
+        "flags": jnp.array([True, False]),
+        "small_ints": np.arange(6, dtype=np.int8).reshape(2, 3),
+        "special": special.view(np.float32),
+        "empty": np.zeros((0, 4), np.float32),
+        "env_steps": 12_000,
+        "lr": 3e-4,
+        "numpy_scalar": np.float64(0.25),
+    }
+
+
+def bits(x):
+    if isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+        x = jax.random.key_data(x)
+    a = np.asarray(x)
+    return a.dtype.str, a.shape, a.tobytes()
+
+
+def assert_bitwise_equal(a, b):
+    la, ta = jax.tree_util.tree_flatten(a)
+    lb, tb = jax.tree_util.tree_flatten(b)
+    assert ta == tb
+    for x, y in zip(la, lb):
+        assert type(x) is type(y), (type(x), type(y))
+        assert str(getattr(x, "dtype", "")) == str(getattr(y, "dtype", ""))
+        assert bits(x) == bits(y)
+
+
+# ----------------------------------------------------------------------------- round trip
+
+def test_round_trip_bitwise(tmp_path):
+    state = run_state()
+    meta = {"config": {"task": "walker-walk", "horizon": 3}, "env_steps": 12_000, "version": 1}
+    path = ckpt.save(tmp_path, 5, state, meta)
+    assert path == tmp_path / "5" and (path / ckpt.MANIFEST).is_file()
+    template = run_state(seed=1)  # same structure, other values
+    restored, got_meta = ckpt.restore(tmp_path, template)
+    assert got_meta == meta
+    assert_bitwise_equal(restored, state)
+    assert restored["agent"].name == "agent"
+    # the restored typed keys work as keys, and give the saved streams
+    np.testing.assert_array_equal(
+        np.asarray(jax.random.uniform(restored["keys"]["typed"][1], (3,))),
+        np.asarray(jax.random.uniform(state["keys"]["typed"][1], (3,))))
+    # restored arrays live where the template's do
+    leaf = restored["agent"].params["dense"]["w"]
+    assert isinstance(leaf, jax.Array) and leaf.sharding == template["agent"].params["dense"][
+        "w"].sharding
+    assert isinstance(restored["small_ints"], np.ndarray) and type(restored["env_steps"]) is int
+
+
+def test_restore_into_abstract_template(tmp_path):
+    state = run_state()
+    ckpt.save(tmp_path, 1, state, {})
+    abstract = jax.tree.map(
+        lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype) if isinstance(s, jax.Array) else s,
+        state)
+    restored, _ = ckpt.restore(tmp_path, abstract)
+    assert_bitwise_equal(restored, state)
+
+
+def test_mjx_data_round_trip(tmp_path):
+    mujoco = pytest.importorskip("mujoco")
+    from mujoco import mjx
+    model = mujoco.MjModel.from_xml_string(
+        "<mujoco><worldbody><body><joint type='hinge'/><geom size='.1'/></body>"
+        "<body pos='0 0 1'><freejoint/><geom size='.1'/></body></worldbody></mujoco>")
+    mx = mjx.put_model(model)
+    data = jax.vmap(lambda q: mjx.make_data(mx).replace(qpos=q))(
+        jnp.arange(2 * model.nq, dtype=jnp.float32).reshape(2, model.nq))
+    ckpt.save(tmp_path, 0, {"env": data}, {})
+    restored, _ = ckpt.restore(tmp_path, {"env": jax.vmap(lambda _: mjx.make_data(mx))(
+        jnp.arange(2))})
+    assert_bitwise_equal(restored, {"env": data})
+
+
+def test_resave_same_step_replaces_it(tmp_path):
+    ckpt.save(tmp_path, 3, {"x": jnp.zeros(3)}, {"n": 1})
+    ckpt.save(tmp_path, 3, {"x": jnp.ones(3)}, {"n": 2})
+    state, meta = ckpt.restore(tmp_path, {"x": jnp.zeros(3)})
+    assert meta == {"n": 2} and np.all(np.asarray(state["x"]) == 1)
+    assert ckpt.all_steps(tmp_path) == [3]
+
+
+# ----------------------------------------------------------------------------- retention
+
+def test_keep_last_n_and_latest_step(tmp_path):
+    assert ckpt.latest_step(tmp_path / "nothing") is None
+    assert ckpt.latest_step(tmp_path) is None
+    s = {"x": jnp.arange(3)}
+    for step in range(5):
+        ckpt.save(tmp_path, step * 10, s, {"step": step * 10})  # default keep=2
+    assert ckpt.all_steps(tmp_path) == [30, 40]
+    assert ckpt.latest_step(tmp_path) == 40
+    ckpt.save(tmp_path, 50, s, {}, keep=3)
+    assert ckpt.all_steps(tmp_path) == [30, 40, 50]
+    ckpt.save(tmp_path, 60, s, {}, keep=1)
+    assert ckpt.all_steps(tmp_path) == [60]
+    # the checkpoint just written is always kept, with the highest others
+    ckpt.save(tmp_path, 70, s, {}, keep=2)
+    ckpt.save(tmp_path, 65, s, {}, keep=2)
+    assert ckpt.all_steps(tmp_path) == [65, 70]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["65", "70"]  # no leftovers
+    _, meta = ckpt.restore(tmp_path, s, step=65)
+    assert meta == {}
+
+
+@pytest.mark.parametrize("kwargs,field", [
+    ({"step": -1}, "step"), ({"step": True}, "step"), ({"step": 1.0}, "step"),
+    ({"keep": 0}, "keep"), ({"metadata": {"x": object()}}, "metadata"),
+    ({"metadata": [1]}, "metadata"), ({"state": {"s": "text"}}, "text|leaf"),
+])
+def test_save_rejects_bad_arguments(tmp_path, kwargs, field):
+    args = {"step": 1, "state": {"x": jnp.zeros(2)}, "metadata": {}, "keep": 2, **kwargs}
+    with pytest.raises(ValueError, match=field):
+        ckpt.save(tmp_path, args["step"], args["state"], args["metadata"], keep=args["keep"])
+    assert ckpt.latest_step(tmp_path) is None
+
+
+# ----------------------------------------------------------------------------- crash safety
+
+def test_partial_leftovers_are_ignored(tmp_path):
+    good = {"x": jnp.arange(4.0)}
+    ckpt.save(tmp_path, 1, good, {"ok": True})
+    # what a crash could leave: a half-written temporary dir (even one with a manifest), a
+    # half-deleted old checkpoint, and a step directory that something else left incomplete
+    tmp = tmp_path / ".tmp-2-deadbeef"
+    (tmp / "state").mkdir(parents=True)
+    (tmp / "state" / "partial").write_bytes(b"\0" * 10)
+    (tmp / ckpt.MANIFEST).write_text("{\"format\": ")
+    trash = tmp_path / ".trash-0-cafe"
+    trash.mkdir()
+    (trash / ckpt.MANIFEST).write_text("{}")
+    (tmp_path / "3").mkdir()
+    (tmp_path / "3" / "state").mkdir()
+    assert ckpt.latest_step(tmp_path) == 1
+    state, meta = ckpt.restore(tmp_path, good)
+    assert meta == {"ok": True} and bits(state["x"]) == bits(good["x"])
+    with pytest.raises(ckpt.CheckpointError, match="not a complete checkpoint"):
+        ckpt.restore(tmp_path, good, step=3)
+    ckpt.save(tmp_path, 4, good, {})
+    assert not tmp.exists() and not trash.exists()
+
+
+CHILD = textwrap.dedent("""
+    import sys, time
+    import jax, jax.numpy as jnp, numpy as np
+    from qttdm_jax import checkpoint
+    directory, n = sys.argv[1], int(sys.argv[2])
+    step = 0
+    while True:
+        state = {"big": np.arange(n, dtype=np.float32) + step,
+                 "key": jax.random.key(step), "step": jnp.int32(step)}
+        print("start", step, flush=True)
+        t = time.perf_counter()
+        checkpoint.save(directory, step, state, {"step": step}, keep=2)
+        print("done", step, time.perf_counter() - t, flush=True)
+        step += 1
+""")
+
+
+def expected_state(step, n):
+    return {"big": np.arange(n, dtype=np.float32) + step, "key": jax.random.key(step),
+            "step": jnp.int32(step)}
+
+
+def kill_writer_mid_save(directory: pathlib.Path, n: int, fraction: float) -> bool:
+    """Run a writer that saves forever; once two saves are complete, SIGKILL it `fraction` of
+    the last save's duration into the third. Returns whether the kill landed before that save
+    returned (judged from the writer's own output, not from the files)."""
+    script = directory.parent / "child.py"
+    script.write_text(CHILD)
+    env = dict(os.environ, PYTHONPATH=str(pathlib.Path(__file__).resolve().parents[1]),
+               JAX_PLATFORMS="cpu")
+    proc = subprocess.Popen([sys.executable, str(script), str(directory), str(n)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        duration = None
+        for line in proc.stdout:
+            word, step, *rest = line.split()
+            if word == "done":
+                duration = float(rest[0])
+            elif word == "start" and int(step) == 2:
+                time.sleep(fraction * duration)
+                os.kill(proc.pid, signal.SIGKILL)
+                break
+        else:
+            raise AssertionError(proc.stderr.read()[-2000:])
+        tail = proc.stdout.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    return "done 2" not in tail
+
+
+def check_every_checkpoint_restores(directory, n):
+    steps = ckpt.all_steps(directory)
+    assert steps and ckpt.latest_step(directory) == steps[-1]
+    for step in steps:
+        state, meta = ckpt.restore(directory, expected_state(0, n), step=step)
+        assert meta == {"step": step}
+        assert_bitwise_equal(state, expected_state(step, n))
+
+
+def test_sigkill_mid_save_never_leaves_a_bad_checkpoint(tmp_path):
+    n = 8_000_000  # 32 MB: a save lasts long enough to be interrupted in its middle
+    landed = 0
+    for attempt, fraction in enumerate((0.3, 0.6, 0.1)):
+        directory = tmp_path / f"run{attempt}"
+        landed += kill_writer_mid_save(directory, n, fraction)
+        check_every_checkpoint_restores(directory, n)
+        assert ckpt.latest_step(directory) in (1, 2)
+        if landed:
+            break
+    assert landed, "no kill landed inside a save"
+    # the next save cleans the leftovers
+    ckpt.save(directory, 1000, expected_state(1000, n), {"step": 1000})
+    assert not any(p.name.startswith(".") for p in directory.iterdir())
+    check_every_checkpoint_restores(directory, n)
+
+
+@pytest.mark.slow
+def test_sigkill_at_many_points(tmp_path):
+    n = 8_000_000
+    for attempt, fraction in enumerate(np.linspace(0.0, 1.2, 13)):
+        directory = tmp_path / f"run{attempt}"
+        kill_writer_mid_save(directory, n, fraction)
+        check_every_checkpoint_restores(directory, n)
+
+
+# ----------------------------------------------------------------------------- errors
+
+def data_files(path):
+    return sorted((p for p in (path / ckpt.STATE_DIR).rglob("*") if p.is_file()
+                   and "/d/" in str(p)), key=lambda p: p.stat().st_size)
+
+
+def saved(tmp_path):
+    state = {"w": jnp.arange(50_000, dtype=jnp.float32), "b": jnp.ones(3, jnp.int32)}
+    return state, ckpt.save(tmp_path, 7, state, {"m": 1})
+
+
+def test_missing_directory_and_checkpoint(tmp_path):
+    with pytest.raises(ckpt.CheckpointError, match="no checkpoint directory .*nope"):
+        ckpt.restore(tmp_path / "nope", {})
+    with pytest.raises(ckpt.CheckpointError, match="no complete checkpoint in"):
+        ckpt.restore(tmp_path, {})
+    state, _ = saved(tmp_path)
+    with pytest.raises(ckpt.CheckpointError, match=r"no checkpoint .*8.*\[7\]"):
+        ckpt.restore(tmp_path, state, step=8)
+    assert issubclass(ckpt.CheckpointError, ValueError)
+
+
+def test_flipped_byte_is_detected(tmp_path):
+    state, path = saved(tmp_path)
+    biggest = data_files(path)[-1]
+    data = bytearray(biggest.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    biggest.write_bytes(bytes(data))
+    with pytest.raises(ckpt.CheckpointError, match=f"{path}.*corrupt"):
+        ckpt.restore(tmp_path, state)
+
+
+def test_truncated_data_file_is_detected(tmp_path):
+    state, path = saved(tmp_path)
+    biggest = data_files(path)[-1]
+    biggest.write_bytes(biggest.read_bytes()[: biggest.stat().st_size // 3])
+    with pytest.raises(ckpt.CheckpointError, match=f"{path}.*(corrupt|truncated)"):
+        ckpt.restore(tmp_path, state)
+
+
+def test_missing_state_files_are_detected(tmp_path):
+    state, path = saved(tmp_path)
+    for f in data_files(path):
+        f.unlink()
+    with pytest.raises(ckpt.CheckpointError, match=f"{path}.*(corrupt|truncated)"):
+        ckpt.restore(tmp_path, state)
+
+
+def test_corrupt_manifest_and_wrong_version(tmp_path):
+    state, path = saved(tmp_path)
+    manifest = path / ckpt.MANIFEST
+    text = manifest.read_text()
+    manifest.write_text(text[: len(text) // 2])
+    with pytest.raises(ckpt.CheckpointError, match=f"{manifest}.*corrupt"):
+        ckpt.restore(tmp_path, state)
+    m = json.loads(text)
+    m["version"] = ckpt.FORMAT_VERSION + 1
+    manifest.write_text(json.dumps(m))
+    with pytest.raises(ckpt.CheckpointError, match=f"{path}.*version {ckpt.FORMAT_VERSION + 1}"):
+        ckpt.restore(tmp_path, state)
+
+
+@pytest.mark.parametrize("template,message", [
+    ({"w": jnp.zeros(50_000)}, r"structure.*\['b'\]"),
+    ({"w": jnp.zeros(50_000), "b": jnp.ones(3, jnp.int32), "c": jnp.zeros(1)},
+     r"structure.*\['c'\]"),
+    ({"w": jnp.zeros(49_999), "b": jnp.ones(3, jnp.int32)}, r"\['w'\].*shape \(50000,\).*\(49999,\)"),
+    ({"w": jnp.zeros(50_000, jnp.bfloat16), "b": jnp.ones(3, jnp.int32)},
+     r"\['w'\].*float32.*bfloat16"),
+    ({"w": jnp.zeros(50_000), "b": jax.random.split(jax.random.key(0), 3)},
+     r"\['b'\].*typed PRNG key"),
+    ({"w": jnp.zeros(50_000), "b": [jnp.ones(3, jnp.int32)]}, r"structure"),
+])
+def test_mismatched_template(tmp_path, template, message):
+    _, path = saved(tmp_path)
+    with pytest.raises(ckpt.CheckpointError, match=message) as info:
+        ckpt.restore(tmp_path, template)
+    assert str(path) in str(info.value)
+
+
+def test_mismatched_key_impl(tmp_path):
+    ckpt.save(tmp_path, 0, {"k": jax.random.key(0)}, {})
+    with pytest.raises(ckpt.CheckpointError, match="key"):
+        ckpt.restore(tmp_path, {"k": jax.random.key(0, impl="rbg")})
