@@ -221,7 +221,7 @@ def save(directory, step: int, state, metadata: dict, keep: int = 2) -> pathlib.
         raise
 
     others = [s for s in all_steps(directory) if s != step]
-    kept = set(others[len(others) - (keep - 1):]) if keep > 1 else set()
+    kept = set(others[max(0, len(others) - (keep - 1)):]) if keep > 1 else set()
     for s in others:
         if s not in kept:
             _remove(directory / str(s), directory)
@@ -250,6 +250,13 @@ def _read_manifest(path: pathlib.Path) -> dict:
     if not isinstance(manifest.get("leaves"), list) or not isinstance(manifest.get("metadata"),
                                                                       dict):
         raise CheckpointError(f"{mpath} is corrupt: missing 'leaves' or 'metadata'")
+    for spec in manifest["leaves"]:
+        ok = isinstance(spec, dict) and all(
+            isinstance(spec.get(k), t) for k, t in (
+                ("path", str), ("kind", str), ("shape", list), ("dtype", str),
+                ("data_shape", list), ("data_dtype", str), ("crc32", int)))
+        if not ok:
+            raise CheckpointError(f"{mpath} is corrupt: malformed leaf entry {spec!r:.200}")
     return manifest
 
 
@@ -321,14 +328,20 @@ def restore(directory, target_state, step: int | None = None) -> tuple[Any, dict
         raise CheckpointError(f"no checkpoint {path}; complete checkpoints in {directory}: "
                               f"{available or 'none'}")
     manifest = _read_manifest(path)
+    if manifest.get("step") != step:
+        raise CheckpointError(f"{path} holds step {manifest.get('step')!r}, not {step} "
+                              "(renamed or copied by hand?)")
     leaves, paths, treedef = _flatten(target_state)
     kinds = _check_template(path, manifest, leaves, paths)
     specs = manifest["leaves"]
 
     stored = {}
-    for spec in specs:
-        if "name" in spec:
-            stored[spec["name"]] = np.empty(spec["data_shape"], np.dtype(spec["data_dtype"]))
+    try:
+        for spec in specs:
+            if "name" in spec:
+                stored[spec["name"]] = np.empty(spec["data_shape"], np.dtype(spec["data_dtype"]))
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path / MANIFEST} is corrupt: bad leaf shape/dtype ({e})") from e
     restored = {}
     if stored:
         try:

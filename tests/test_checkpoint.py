@@ -155,6 +155,8 @@ def test_keep_last_n_and_latest_step(tmp_path):
     assert ckpt.latest_step(tmp_path) == 40
     ckpt.save(tmp_path, 50, s, {}, keep=3)
     assert ckpt.all_steps(tmp_path) == [30, 40, 50]
+    ckpt.save(tmp_path, 55, s, {}, keep=6)  # fewer checkpoints than keep: none deleted
+    assert ckpt.all_steps(tmp_path) == [30, 40, 50, 55]
     ckpt.save(tmp_path, 60, s, {}, keep=1)
     assert ckpt.all_steps(tmp_path) == [60]
     # the checkpoint just written is always kept, with the highest others
@@ -348,6 +350,12 @@ def test_corrupt_manifest_and_wrong_version(tmp_path):
     with pytest.raises(ckpt.CheckpointError, match=f"{manifest}.*corrupt"):
         ckpt.restore(tmp_path, state)
     m = json.loads(text)
+    manifest.write_text(json.dumps({**m, "step": 8}))
+    with pytest.raises(ckpt.CheckpointError, match=f"{path} holds step 8"):
+        ckpt.restore(tmp_path, state)
+    manifest.write_text(json.dumps({**m, "leaves": [{"path": "['w']"}]}))
+    with pytest.raises(ckpt.CheckpointError, match=f"{manifest}.*malformed"):
+        ckpt.restore(tmp_path, state)
     m["version"] = ckpt.FORMAT_VERSION + 1
     manifest.write_text(json.dumps(m))
     with pytest.raises(ckpt.CheckpointError, match=f"{path}.*version {ckpt.FORMAT_VERSION + 1}"):
@@ -358,7 +366,8 @@ def test_corrupt_manifest_and_wrong_version(tmp_path):
     ({"w": jnp.zeros(50_000)}, r"structure.*\['b'\]"),
     ({"w": jnp.zeros(50_000), "b": jnp.ones(3, jnp.int32), "c": jnp.zeros(1)},
      r"structure.*\['c'\]"),
-    ({"w": jnp.zeros(49_999), "b": jnp.ones(3, jnp.int32)}, r"\['w'\].*shape \(50000,\).*\(49999,\)"),
+    ({"w": jnp.zeros(49_999), "b": jnp.ones(3, jnp.int32)},
+     r"\['w'\].*shape \(50000,\).*\(49999,\)"),
     ({"w": jnp.zeros(50_000, jnp.bfloat16), "b": jnp.ones(3, jnp.int32)},
      r"\['w'\].*float32.*bfloat16"),
     ({"w": jnp.zeros(50_000), "b": jax.random.split(jax.random.key(0), 3)},

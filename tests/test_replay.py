@@ -213,6 +213,14 @@ def test_segment_index_distribution_covers_exactly_valid_starts():
     counts = np.zeros((size_, T - L + 1), np.int64)
     np.add.at(counts, (ep, start), 1)
     assert_uniform_counts(counts, draws)
+    # the documented per-position coverage: P(t in segment) = (min(t, T-L) - max(0, t-L+1) + 1)
+    # / (T-L+1), checked against the drawn segments counted position by position
+    covered = np.zeros(T)
+    for s in start:
+        covered[s:s + L] += 1
+    formula = np.array([(min(t, T - L) - max(0, t - L + 1) + 1) / (T - L + 1) for t in range(T)])
+    np.testing.assert_allclose(covered / draws, formula, atol=0.01)
+    assert formula[0] == formula[-1] == 1 / (T - L + 1) and formula[T // 2] == L / (T - L + 1)
 
 
 def test_nstep_index_distribution_covers_every_transition():
