@@ -155,6 +155,28 @@ def add_batch(buffer: Buffer, obs, action_bins, reward) -> Buffer:
     return buffer
 
 
+def grow(buffer: Buffer, capacity: int) -> Buffer:
+    """The same stored episodes in a buffer of larger `capacity` (a run resumed with a larger
+    budget). Episodes keep their order of arrival; when none was overwritten yet they also keep
+    their slots, so sampling draws exactly what it would have drawn from the original buffer."""
+    old = buffer.capacity
+    _check_positive_int("capacity", capacity)
+    if capacity < old:
+        raise ValueError(f"invalid capacity={capacity}: accepted values are >= the current "
+                         f"capacity {old}")
+    stored = jnp.minimum(buffer.count, old)
+    # Oldest first: from the write pointer once the ring has wrapped, from slot 0 before.
+    order = jnp.where(buffer.count > old, (buffer.pointer + jnp.arange(old)) % old, jnp.arange(old))
+
+    def widen(x):
+        pad = jnp.zeros((capacity - old,) + x.shape[1:], x.dtype)
+        return jnp.concatenate([x[order], pad])
+
+    return buffer.replace(obs=widen(buffer.obs), action_bins=widen(buffer.action_bins),
+                          reward=widen(buffer.reward), episode_return=widen(buffer.episode_return),
+                          count=stored, pointer=stored % capacity)
+
+
 def size(buffer: Buffer) -> jax.Array:
     """Episodes stored: [] int32, min(count, C)."""
     return jnp.minimum(buffer.count, buffer.capacity)

@@ -94,7 +94,8 @@ class Trainer:
         s = self.schedule
         return RunState(
             learner=init_learner(self.config, self.tdm_spec, self.qt_spec, k_learner, s.total_updates),
-            buffer=replay.init(s.buffer_episodes, s.episode_length, self.obs_size, self.action_size),
+            buffer=replay.init(s.buffer_episodes, s.episode_length, self.obs_size, self.action_size,
+                               num_bins=self.config.agent.num_bins),
             key=k_run,
             iteration=jnp.zeros((), jnp.int32),
         )
@@ -141,9 +142,7 @@ class Trainer:
             lambda: self._collect(params, k_collect, "explore", s.envs),
         )
         obs, acts, rew, succ = episodes
-        buffer = state.buffer
-        for e in range(s.envs):
-            buffer = replay.add(buffer, obs[e], acts[e], rew[e])
+        buffer = replay.add_batch(state.buffer, obs, acts, rew)
 
         def do_updates(learner):
             def one(learner, j):

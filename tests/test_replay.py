@@ -425,3 +425,31 @@ def test_empty_buffer_contract():
         assert all(np.all(v == 0) for k, v in out.items() if k != "discount")
         assert np.all(np.isfinite(out.get("discount", 0.0)))
     assert bool(replay.can_sample(add(buf, *random_episode(np.random.default_rng(0)))))
+
+
+def test_grow_keeps_episodes_in_order_and_sampling():
+    rng = np.random.default_rng(0)
+    T, M, N = 5, 3, 2
+    eps = [(rng.normal(size=(T + 1, M)).astype(np.float32), rng.integers(0, 8, (T, N)),
+            rng.normal(size=T).astype(np.float32)) for _ in range(5)]
+    # Not wrapped (3 of capacity 3): slots and samples unchanged.
+    buf = replay.init(3, T, M, N)
+    for e in eps[:3]:
+        buf = replay.add(buf, *e)
+    big = replay.grow(buf, 7)
+    assert big.capacity == 7 and int(replay.size(big)) == 3
+    np.testing.assert_array_equal(np.asarray(big.obs[:3]), np.stack([e[0] for e in eps[:3]]))
+    key = jax.random.PRNGKey(3)
+    a = replay.sample_nstep(buf, key, 16, 2, 0.9)
+    b = replay.sample_nstep(big, key, 16, 2, 0.9)
+    jax.tree.map(np.testing.assert_array_equal, a, b)
+    big = replay.add(big, *eps[3])
+    np.testing.assert_array_equal(np.asarray(big.obs[3]), eps[3][0])
+    # Wrapped (5 added to capacity 3): the three newest, oldest first.
+    for e in eps[3:]:
+        buf = replay.add(buf, *e)
+    big = replay.grow(buf, 4)
+    np.testing.assert_array_equal(np.asarray(big.reward[:3]), np.stack([e[2] for e in eps[2:5]]))
+    assert int(replay.size(big)) == 3 and int(big.pointer) == 3
+    with pytest.raises(ValueError, match="capacity"):
+        replay.grow(buf, 2)
