@@ -1,0 +1,359 @@
+"""One planning decision of QT-TDM (paper Algorithm 2, eq. 10-11) as one jitted pure function.
+
+The planner is MPPI over discretised action sequences: each iteration draws J sequences from a
+time-dependent diagonal Gaussian, clips and discretises them to bins, rolls them through the
+dynamics model, scores them with eq. 10 (discounted predicted rewards plus, for "qt-tdm", the
+Q-Transformer's terminal value of the last action dimension), and refits the Gaussian to the
+top-k with exponential weights (eq. 11). J_QT more sequences are chosen by the QT while the TDM
+rolls forward; the models are deterministic, so these are built and scored once per decision and
+compete in every iteration's top-k.
+
+The models are seen only through `Models`, a bundle of functions, so this module knows nothing of
+transformers, optimisers or buffers; the parameters are an opaque pytree passed through.
+
+Shapes: `M` observation size, `N` action size, `H` horizon, `K` bins, `J` Gaussian samples,
+`J_QT` QT-sampled sequences, `k` elites, `B` any batch of sequences.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jax import lax
+
+from qttdm_jax.config import ExperimentConfig
+
+KINDS = ("qt-tdm", "tdm", "qt")
+
+# The I planning iterations run as a `lax.fori_loop` rather than an unrolled Python loop. Each
+# iteration depends on the previous one's mean and std, so unrolling buys XLA no overlap worth
+# having, while it multiplies the compiled size of the rollout (the TDM and QT calls inside) by I.
+# Measured on CPU with a small transformer inside the model (see the lead's report): unrolling
+# cost several times the compile time for no measurable run-time gain.
+_UNROLL_ITERATIONS = False
+
+# A score that is not finite (a diverging model) is demoted to this, so it can neither be an elite
+# ahead of a finite one nor turn the weights of eq. 11 into NaN.
+_WORST_SCORE = -1e30
+
+
+@struct.dataclass
+class PlannerState:
+    """What one agent carries from decision to decision.
+
+    mean: [H, N] float32, the warm start of the next decision's Gaussian (the previous plan's mean
+          shifted by one step, last step 0).
+    """
+
+    mean: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Models:
+    """The planner's view of the models: pure functions, `params` opaque to the planner.
+
+    rollout(params, obs0 [B, M], bins [B, H, N] int32) -> (next_obs [B, H, M], reward [B, H])
+    rollout_init(params, batch: int, horizon: int) -> cache
+    rollout_step(params, cache, obs_t [B, M], bins_t [B, N] int32)
+        -> (next_obs [B, M], reward [B], cache)
+    greedy(params, obs [B, M], key, random_prob: float) -> (bins [B, N] int32, value [B])
+        `value` is the QT's terminal value of the last action dimension (eq. 10).
+    num_bins: K, bins per action dimension.
+
+    Callables a kind does not use may be None: "tdm" needs only `rollout`; "qt" only `greedy`;
+    "qt-tdm" all four (the rollout_init/rollout_step pair only when J_QT > 0). The bundle is a
+    static argument of `act`, so its callables must be hashable (functions and partials are).
+    """
+
+    num_bins: int
+    rollout: Callable[..., Any] | None = None
+    rollout_init: Callable[..., Any] | None = None
+    rollout_step: Callable[..., Any] | None = None
+    greedy: Callable[..., Any] | None = None
+
+
+# ---------------------------------------------------------------------------------------------
+# Bins (the same mapping as ARCHITECTURE.md's bins.py: bin b stands for -1 + 2 b / (K - 1)).
+
+
+def _to_bins(x: jax.Array, num_bins: int) -> jax.Array:
+    """Nearest bin of x in [-1, 1] (clipped first): [...] float -> [...] int32."""
+    x = jnp.clip(x, -1.0, 1.0)
+    return jnp.clip(jnp.round((x + 1.0) * (0.5 * (num_bins - 1))), 0, num_bins - 1).astype(jnp.int32)
+
+
+def _from_bins(b: jax.Array, num_bins: int) -> jax.Array:
+    """Continuous value of bins: [...] int -> [...] float32 in [-1, 1]."""
+    return b.astype(jnp.float32) * (2.0 / (num_bins - 1)) - 1.0
+
+
+# ---------------------------------------------------------------------------------------------
+# State.
+
+
+def init_state(cfg: ExperimentConfig, action_size: int) -> PlannerState:
+    """A fresh agent: mean [H, N] zeros (mu^0 = 0, Algorithm 2)."""
+    if isinstance(action_size, bool) or not isinstance(action_size, int) or action_size <= 0:
+        raise ValueError(f"invalid action_size={action_size!r}: accepted values are integers > 0")
+    return PlannerState(mean=jnp.zeros((cfg.planner.horizon, action_size), jnp.float32))
+
+
+def reset_state(pstate: PlannerState, done: jax.Array | bool = True) -> PlannerState:
+    """Episode start: the warm start is dropped (mean 0). `done` ([] bool, may be traced) resets
+    only where true, so a vmapped batch of agents can reset lane by lane."""
+    return PlannerState(mean=jnp.where(done, jnp.zeros_like(pstate.mean), pstate.mean))
+
+
+def random_action(key: jax.Array, action_size: int, num_bins: int) -> jax.Array:
+    """Uniform random bins [N] int32 (the seed phase of Algorithm 1)."""
+    return jax.random.randint(key, (action_size,), 0, num_bins, dtype=jnp.int32)
+
+
+# ---------------------------------------------------------------------------------------------
+# Pieces of a decision, each a small pure function.
+
+
+def sample_sequences(key: jax.Array, mean: jax.Array, std: jax.Array, num_samples: int,
+                     num_bins: int) -> jax.Array:
+    """J sequences from N(mean, std^2), clipped to [-1, 1] and discretised.
+
+    mean, std: [H, N]. Returns bins [J, H, N] int32.
+    """
+    eps = jax.random.normal(key, (num_samples,) + mean.shape, jnp.float32)
+    return _to_bins(mean + std * eps, num_bins)
+
+
+def discounted_return(reward: jax.Array, terminal_value: jax.Array | None,
+                      discount: float) -> jax.Array:
+    """Eq. 10: F = sum_{t<H} gamma^t r_t + gamma^H V(s_H).
+
+    reward: [B, H]; terminal_value: [B] or None (the "tdm" agent). Returns [B] float32.
+    """
+    horizon = reward.shape[-1]
+    weights = jnp.asarray([discount ** t for t in range(horizon)], jnp.float32)
+    f = reward.astype(jnp.float32) @ weights
+    if terminal_value is not None:
+        f = f + (discount ** horizon) * terminal_value.astype(jnp.float32)
+    return f
+
+
+def _use_value(cfg: ExperimentConfig) -> bool:
+    return cfg.agent.kind == "qt-tdm"
+
+
+def _terminal_value(cfg, models, params, final_obs, key):
+    """V(s_H) [B] for "qt-tdm" (the QT's value at its own greedy prefix, no random bins); None
+    for "tdm"."""
+    if not _use_value(cfg):
+        return None
+    _, value = models.greedy(params, final_obs, key, 0.0)
+    return value
+
+
+def sequence_returns(cfg: ExperimentConfig, models: Models, params: Any, obs: jax.Array,
+                     bins: jax.Array, key: jax.Array) -> jax.Array:
+    """Eq. 10 for given sequences: roll them out from obs and score them.
+
+    obs: [M]; bins: [B, H, N] int32. Returns F [B] float32.
+    """
+    batch = bins.shape[0]
+    obs0 = jnp.broadcast_to(obs, (batch,) + obs.shape)
+    next_obs, reward = models.rollout(params, obs0, bins)
+    _check_shape("models.rollout next_obs", next_obs, (batch, bins.shape[1], obs.shape[0]))
+    _check_shape("models.rollout reward", reward, (batch, bins.shape[1]))
+    value = _terminal_value(cfg, models, params, next_obs[:, -1], key)
+    return discounted_return(reward, value, cfg.agent.discount)
+
+
+def qt_sequences(cfg: ExperimentConfig, models: Models, params: Any, obs: jax.Array,
+                 key: jax.Array, random_prob: float) -> tuple[jax.Array, jax.Array]:
+    """The J_QT sequences chosen by the QT while the TDM rolls forward, and their eq. 10 returns.
+
+    At each imagined state the QT picks the action greedily (each dimension a uniform bin with
+    probability `random_prob`), then the TDM predicts the next state and reward from its cache.
+    obs: [M]. Returns (bins [J_QT, H, N] int32, F [J_QT] float32).
+    """
+    num, horizon = cfg.planner.num_qt_samples, cfg.planner.horizon
+    s = jnp.broadcast_to(obs, (num,) + obs.shape)
+    cache = models.rollout_init(params, num, horizon)
+    keys = jax.random.split(key, horizon + 1)
+    actions, rewards = [], []
+    # H is small and static; a Python loop also leaves the cache free to hold static fields.
+    for t in range(horizon):
+        a, _ = models.greedy(params, s, keys[t], random_prob)
+        s, r, cache = models.rollout_step(params, cache, s, a)
+        actions.append(a.astype(jnp.int32))
+        rewards.append(r)
+    bins = jnp.stack(actions, axis=1)
+    value = _terminal_value(cfg, models, params, s, keys[horizon])
+    return bins, discounted_return(jnp.stack(rewards, axis=1), value, cfg.agent.discount)
+
+
+def update_distribution(values: jax.Array, scores: jax.Array, num_elites: int, temperature: float,
+                        min_std: float, max_std: float):
+    """Top-k refit of the Gaussian (eq. 11).
+
+    values: [B, H, N] continuous action values of the candidates (their bin values);
+    scores: [B] their returns F. Omega_i = exp(tau (F_i - max F)) over the k elites (the shift by
+    max F leaves the normalised weights of eq. 11 unchanged and keeps exp finite).
+    Returns (mean [H, N], std [H, N] clamped to [min_std, max_std], elite_idx [k] int32 best
+    first, log_weights [k] = tau (F_i - max F)).
+    """
+    elite_scores, elite_idx = lax.top_k(scores, num_elites)
+    log_w = temperature * (elite_scores - elite_scores[0])
+    w = jnp.exp(log_w)
+    w = w / jnp.sum(w)
+    elites = values[elite_idx]
+    mean = jnp.einsum("k,khn->hn", w, elites)
+    var = jnp.einsum("k,khn->hn", w, jnp.square(elites - mean))
+    std = jnp.clip(jnp.sqrt(var), min_std, max_std)
+    return mean, std, elite_idx, log_w
+
+
+def _explore(key: jax.Array, bins: jax.Array, prob: float, num_bins: int) -> jax.Array:
+    """Each dimension replaced by a uniform random bin with probability `prob`.
+
+    One draw of raw bits serves both the coin and the bin (one random kernel instead of three);
+    `bits % K` is off uniform by at most K / 2^32, nothing for K <= 2^16.
+    """
+    bits = jax.random.bits(key, (2,) + bins.shape, jnp.uint32)
+    mask = bits[0] < jnp.uint32(min(int(prob * 2.0**32), 2**32 - 1))
+    return jnp.where(mask, (bits[1] % jnp.uint32(num_bins)).astype(jnp.int32), bins)
+
+
+# ---------------------------------------------------------------------------------------------
+# Validation (at trace time: plain Python on static config and shapes).
+
+
+def _check_shape(name: str, x: jax.Array, shape: tuple[int, ...]) -> None:
+    if tuple(x.shape) != tuple(shape):
+        raise ValueError(f"{name} has shape {tuple(x.shape)}: expected {tuple(shape)}")
+
+
+def _validate(cfg: ExperimentConfig, models: Models, pstate: PlannerState, obs: jax.Array,
+              explore: Any) -> None:
+    kind = cfg.agent.kind
+    if kind not in KINDS:
+        raise ValueError(f"invalid agent.kind={kind!r}: accepted values are one of "
+                         f"{', '.join(KINDS)}")
+    if not isinstance(models, Models):
+        raise ValueError(f"models must be a planner.Models bundle, got {type(models).__name__}")
+    if models.num_bins != cfg.agent.num_bins:
+        raise ValueError(f"models.num_bins={models.num_bins!r} does not match "
+                         f"agent.num_bins={cfg.agent.num_bins!r}: accepted values are equal ones")
+    if not isinstance(explore, bool):
+        raise ValueError(f"invalid explore={explore!r}: accepted values are True or False "
+                         "(a Python bool, static)")
+    if obs.ndim != 1:
+        raise ValueError(f"obs has shape {tuple(obs.shape)}: expected [M] (one agent; "
+                         "jax.vmap over agents)")
+    needed = {"qt": ("greedy",), "tdm": ("rollout",), "qt-tdm": ("rollout", "greedy")}[kind]
+    if kind == "qt-tdm" and cfg.planner.num_qt_samples > 0:
+        needed += ("rollout_init", "rollout_step")
+    for name in needed:
+        if getattr(models, name) is None:
+            raise ValueError(f"models.{name} is None but agent.kind={kind!r} needs it: accepted "
+                             "values are callables")
+    if kind == "qt":
+        return
+    h = cfg.planner.horizon
+    if pstate.mean.ndim != 2 or pstate.mean.shape[0] != h:
+        raise ValueError(f"pstate.mean has shape {tuple(pstate.mean.shape)}: expected "
+                         f"[planner.horizon={h}, N] (build it with init_state(cfg, N))")
+    candidates = cfg.planner.num_samples + (cfg.planner.num_qt_samples if kind == "qt-tdm" else 0)
+    if cfg.planner.num_elites > candidates:
+        raise ValueError(f"invalid planner.num_elites={cfg.planner.num_elites}: accepted values "
+                         f"are integers <= {candidates}, the sequences agent.kind={kind!r} "
+                         "scores per iteration")
+
+
+# ---------------------------------------------------------------------------------------------
+# One decision.
+
+
+def _plan(cfg: ExperimentConfig, models: Models, params, pstate: PlannerState, obs, key,
+          explore: bool):
+    p, num_bins = cfg.planner, cfg.agent.num_bins
+    k_iter, k_qt, k_pick, k_explore = jax.random.split(key, 4)
+    use_qt = cfg.agent.kind == "qt-tdm" and p.num_qt_samples > 0
+    if use_qt:
+        qt_bins, qt_f = qt_sequences(cfg, models, params, obs, k_qt,
+                                     p.qt_random_prob if explore else 0.0)
+        qt_f = jnp.where(jnp.isfinite(qt_f), qt_f, _WORST_SCORE)
+    init_std = jnp.full(pstate.mean.shape, p.init_std, jnp.float32)
+
+    def iteration(i, carry):
+        mean, std = carry[0], carry[1]
+        k_sample, k_value = jax.random.split(jax.random.fold_in(k_iter, i))
+        bins = sample_sequences(k_sample, mean, std, p.num_samples, num_bins)
+        f = sequence_returns(cfg, models, params, obs, bins, k_value)
+        if use_qt:
+            bins = jnp.concatenate([bins, qt_bins], axis=0)
+            f = jnp.concatenate([f, qt_f], axis=0)
+        f = jnp.where(jnp.isfinite(f), f, _WORST_SCORE)
+        mean, std, idx, log_w = update_distribution(
+            _from_bins(bins, num_bins), f, p.num_elites, p.temperature, p.min_std, p.max_std)
+        first = bins[idx, 0]
+        qt_frac = jnp.mean((idx >= p.num_samples).astype(jnp.float32))
+        return mean, std, first, f[idx], log_w, qt_frac
+
+    n, k = pstate.mean.shape[1], p.num_elites
+    carry = (pstate.mean.astype(jnp.float32), init_std, jnp.zeros((k, n), jnp.int32),
+             jnp.zeros((k,), jnp.float32), jnp.zeros((k,), jnp.float32), jnp.zeros((), jnp.float32))
+    if _UNROLL_ITERATIONS:
+        for i in range(p.iterations):
+            carry = iteration(i, carry)
+    else:
+        carry = lax.fori_loop(0, p.iterations, iteration, carry)
+    mean, std, first, elite_f, log_w, qt_frac = carry
+
+    # Algorithm 2's return: the first action of one elite drawn by its weight Omega.
+    j = jax.random.categorical(k_pick, log_w)
+    action = first[j]
+    if explore:
+        action = _explore(k_explore, action, p.explore_prob, num_bins)
+    new_mean = jnp.concatenate([mean[1:], jnp.zeros_like(mean[:1])], axis=0)
+    info = {
+        "elite_return": elite_f[j],
+        "elite_return_mean": jnp.mean(elite_f),
+        "std_mean": jnp.mean(std),
+        "qt_elite_frac": qt_frac,
+    }
+    return action, PlannerState(mean=new_mean), info
+
+
+def _greedy_act(cfg: ExperimentConfig, models: Models, params, pstate: PlannerState, obs, key,
+                explore: bool):
+    # The QT explores inside its own autoregression (later dimensions see the random earlier
+    # ones), as the Q-Transformer acts; `greedy`'s random_prob is exactly that per-dimension rate.
+    prob = cfg.planner.explore_prob if explore else 0.0
+    bins, value = models.greedy(params, obs[None], key, prob)
+    return bins[0].astype(jnp.int32), pstate, {"value": value[0]}
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "models", "explore"))
+def act(cfg: ExperimentConfig, models: Models, params: Any, pstate: PlannerState, obs: jax.Array,
+        key: jax.Array, explore: bool):
+    """One decision of one agent (paper Algorithm 2); `jax.vmap` it over agents.
+
+    cfg, models, explore: static. params: the models' pytree. pstate: PlannerState (mean [H, N]).
+    obs: [M]. key: a PRNG key. explore: True in training (QT-sampled sequences keep
+    planner.qt_random_prob random bins, and each executed dimension becomes a uniform random bin
+    with probability planner.explore_prob), False in evaluation.
+
+    agent.kind "qt-tdm": MPPI with the QT's terminal value (eq. 10) and J_QT QT-sampled sequences;
+    "tdm": the same without either; "qt": the QT's greedy action, model-free.
+    Returns (action_bins [N] int32, new pstate, info). info for "qt-tdm"/"tdm":
+    `elite_return` (F of the executed elite), `elite_return_mean` (mean F of the last top-k),
+    `std_mean` (mean of the final std), `qt_elite_frac` (share of the last top-k that are
+    QT-sampled); for "qt": `value` (the QT's terminal value at obs).
+    """
+    _validate(cfg, models, pstate, obs, explore)
+    if cfg.agent.kind == "qt":
+        return _greedy_act(cfg, models, params, pstate, obs, key, explore)
+    return _plan(cfg, models, params, pstate, obs, key, explore)
