@@ -30,11 +30,12 @@ from qttdm_jax.config import ExperimentConfig
 
 KINDS = ("qt-tdm", "tdm", "qt")
 
-# The I planning iterations run as a `lax.fori_loop` rather than an unrolled Python loop. Each
-# iteration depends on the previous one's mean and std, so unrolling buys XLA no overlap worth
-# having, while it multiplies the compiled size of the rollout (the TDM and QT calls inside) by I.
-# Measured on CPU with a small transformer inside the model (see the lead's report): unrolling
-# cost several times the compile time for no measurable run-time gain.
+# The I planning iterations run as a `lax.fori_loop`, not an unrolled Python loop. Each iteration
+# needs the previous one's mean and std, so unrolling leaves XLA nothing to overlap, while it copies
+# the rollout (every TDM and QT call) I times into the program. On CPU, at paper sizes (J=512+24,
+# I=6, H=3, N=6, K=256) with a hand-built 2-layer d=64 transformer in the rollout, compile took
+# 13.5 s looped vs 42.9 s unrolled and a decision 2.65 s vs 3.28 s; 5 layers: 22.6 s vs 42.5 s
+# compile, 3.5 s vs 6.5 s run. The loop's price on a GPU is one predicate per iteration.
 _UNROLL_ITERATIONS = False
 
 # A score that is not finite (a diverging model) is demoted to this, so it can neither be an elite
@@ -124,8 +125,10 @@ def sample_sequences(key: jax.Array, mean: jax.Array, std: jax.Array, num_sample
 
     mean, std: [H, N]. Returns bins [J, H, N] int32.
     """
-    eps = jax.random.normal(key, (num_samples,) + mean.shape, jnp.float32)
-    return _to_bins(mean + std * eps, num_bins)
+    # Drawn flat and reshaped: the same distribution, and XLA:CPU compiles the flat threefry
+    # about 4x faster than a rank-3 one (2.8 s vs 0.6 s here; the tests compile it many times).
+    eps = jax.random.normal(key, (num_samples * mean.size,), jnp.float32)
+    return _to_bins(mean + std * eps.reshape((num_samples,) + mean.shape), num_bins)
 
 
 def discounted_return(reward: jax.Array, terminal_value: jax.Array | None,
@@ -221,7 +224,7 @@ def _explore(key: jax.Array, bins: jax.Array, prob: float, num_bins: int) -> jax
     One draw of raw bits serves both the coin and the bin (one random kernel instead of three);
     `bits % K` is off uniform by at most K / 2^32, nothing for K <= 2^16.
     """
-    bits = jax.random.bits(key, (2,) + bins.shape, jnp.uint32)
+    bits = jax.random.bits(key, (2 * bins.size,), jnp.uint32).reshape((2,) + bins.shape)
     mask = bits[0] < jnp.uint32(min(int(prob * 2.0**32), 2**32 - 1))
     return jnp.where(mask, (bits[1] % jnp.uint32(num_bins)).astype(jnp.int32), bins)
 
@@ -284,7 +287,6 @@ def _plan(cfg: ExperimentConfig, models: Models, params, pstate: PlannerState, o
     if use_qt:
         qt_bins, qt_f = qt_sequences(cfg, models, params, obs, k_qt,
                                      p.qt_random_prob if explore else 0.0)
-        qt_f = jnp.where(jnp.isfinite(qt_f), qt_f, _WORST_SCORE)
     init_std = jnp.full(pstate.mean.shape, p.init_std, jnp.float32)
 
     def iteration(i, carry):

@@ -62,7 +62,7 @@ def make_models(k):
         x = jnp.clip(p["pol_bias"] + p["pol_gain"] * s, -1, 1)
         b = jnp.clip(jnp.floor((x + 1) * (k - 1) / 2 + 0.5), 0, k - 1).astype(jnp.int32)
         if random_prob:  # a static float: no random ops are traced for the value calls
-            u = jax.random.uniform(key, (2,) + b.shape)
+            u = jax.random.uniform(key, (2 * b.size,)).reshape((2,) + b.shape)
             b = jnp.where(u[0] < random_prob, jnp.floor(u[1] * k).astype(jnp.int32), b)
         return b, -p["vw"] * jnp.sum((s - p["goal"]) ** 2, -1)
 
@@ -105,12 +105,17 @@ def config(kind="qt-tdm", k=32, **planner):
     return make_config("walker-walk", agent=kind, overrides=over)
 
 
-@functools.lru_cache(maxsize=None)
 def over_keys(cfg, explore):
-    """act jitted and vmapped over keys only (params, pstate, obs shared)."""
+    """One decision per key (params, pstate, obs shared), stacked. A loop over the single-agent
+    act rather than a vmap: on this CPU a vmapped compile costs more than the calls (the vmapped
+    planner is tested on its own)."""
     m = models_for(cfg.agent.num_bins)
-    return jax.jit(jax.vmap(lambda p, s, o, kk: P.act(cfg, m, p, s, o, kk, explore),
-                            in_axes=(None, None, None, 0)))
+
+    def run(p, s, o, ks):
+        outs = [P.act(cfg, m, p, s, o, kk, explore) for kk in ks]
+        return jax.tree.map(lambda *x: np.stack(x), *outs)
+
+    return run
 
 
 # Shared configurations, so the (CPU-slow) compilations are reused between tests.
@@ -151,13 +156,14 @@ def test_discounted_return_hand_computed():
 def test_sequence_returns_match_python_loop(kind):
     k = 16
     cfg = config(kind, k)
-    m = make_models(k)
+    m = models_for(k)
     rng = np.random.default_rng(1)
     p = make_params(rng.uniform(-0.5, 0.5, (H, N)), scale=0.7, state_cost=0.3, gain=0.5,
                     goal=rng.uniform(-1, 1, N), vw=2.0)
     obs = rng.uniform(-1, 1, N).astype(np.float32)
     bins = rng.integers(0, k, (5, H, N)).astype(np.int32)
-    f = P.sequence_returns(cfg, m, p, jnp.asarray(obs), jnp.asarray(bins), jax.random.key(0))
+    f = jax.jit(P.sequence_returns, static_argnums=(0, 1))(cfg, m, p, jnp.asarray(obs),
+                                                         jnp.asarray(bins), jax.random.key(0))
     ref = [np_rollout_return(p, k, obs, b, 0.98, kind == "qt-tdm") for b in bins]
     np.testing.assert_allclose(f, ref, rtol=1e-5, atol=1e-5)
 
@@ -184,10 +190,9 @@ def test_update_distribution_matches_numpy_eq11():
 
 
 def test_sample_sequences_shapes_keys_and_clipping():
-    mean = jnp.full((H, N), 0.9)
-    a = P.sample_sequences(jax.random.key(0), mean, jnp.full((H, N), 2.0), 300, 32)
-    b = P.sample_sequences(jax.random.key(0), mean, jnp.full((H, N), 2.0), 300, 32)
-    c = P.sample_sequences(jax.random.key(1), mean, jnp.full((H, N), 2.0), 300, 32)
+    mean, std = jnp.full((H, N), 0.9), jnp.full((H, N), 2.0)
+    sample = jax.jit(P.sample_sequences, static_argnums=(3, 4))
+    a, b, c = (sample(jax.random.key(i), mean, std, 300, 32) for i in (0, 0, 1))
     assert a.shape == (300, H, N) and a.dtype == jnp.int32
     np.testing.assert_array_equal(a, b)
     assert np.mean(np.asarray(a) != np.asarray(c)) > 0.5
@@ -197,8 +202,8 @@ def test_sample_sequences_shapes_keys_and_clipping():
 
 
 def test_random_action_uniform_bins():
-    a = jax.vmap(lambda kk: P.random_action(kk, 3, 4))(keys(4000))
-    assert a.shape == (4000, 3) and a.dtype == jnp.int32
+    a = P.random_action(jax.random.key(0), 12000, 4)
+    assert a.shape == (12000,) and a.dtype == jnp.int32
     freq = np.bincount(np.asarray(a).ravel(), minlength=4) / a.size
     np.testing.assert_allclose(freq, 0.25, atol=0.02)
 
@@ -223,13 +228,14 @@ def test_init_and_reset_state():
 def test_qt_sequences_equal_greedy_rolled_through_tdm():
     k = 32
     cfg = config("qt-tdm", k, num_qt_samples=5)
-    m = make_models(k)
+    m = models_for(k)
     rng = np.random.default_rng(3)
     p = make_params(rng.uniform(-0.5, 0.5, (H, N)), state_cost=0.2, gain=0.4,
                     pol_bias=rng.uniform(-0.6, 0.6, N), pol_gain=-0.7, goal=rng.uniform(-1, 1, N),
                     vw=1.5)
     obs = rng.uniform(-1, 1, N).astype(np.float32)
-    bins, f = P.qt_sequences(cfg, m, p, jnp.asarray(obs), jax.random.key(0), 0.0)
+    qt_sequences = jax.jit(P.qt_sequences, static_argnums=(0, 1, 5))
+    bins, f = qt_sequences(cfg, m, p, jnp.asarray(obs), jax.random.key(0), 0.0)
 
     # Reference: a Python loop calling the models one step at a time, and a numpy policy.
     s, cache, ref = jnp.asarray(obs)[None], m.rollout_init(p, 1, H), []
@@ -248,7 +254,7 @@ def test_qt_sequences_equal_greedy_rolled_through_tdm():
     np.testing.assert_allclose(f, np_rollout_return(p, k, obs, ref, 0.98, True), rtol=1e-5)
 
     # With random bins switched on, the sequences differ from the greedy ones (and each other).
-    noisy, _ = P.qt_sequences(cfg, m, p, jnp.asarray(obs), jax.random.key(0), 0.5)
+    noisy, _ = qt_sequences(cfg, m, p, jnp.asarray(obs), jax.random.key(0), 0.5)
     assert np.mean(np.asarray(noisy) != ref[None]) > 0.2
     assert len({np.asarray(noisy[j]).tobytes() for j in range(5)}) > 1
 
@@ -313,6 +319,25 @@ def test_terminal_value_changes_choice_as_eq10():
     a, new, _ = over_keys(BIG_TDM, False)(p, ps, jnp.zeros(N), keys(8))
     np.testing.assert_allclose(new.mean[:, 0], 0.0, atol=1.5 * width)
     np.testing.assert_allclose(np_from_bins(np.asarray(a), k), 0.0, atol=2.6 * width)
+
+
+def test_executed_elite_is_drawn_by_weight():
+    """Two groups of identical candidates: the 512 pinned Gaussian samples (all 0, return F_g)
+    and the 24 QT sequences (the target, return 0). The top-64 are the 24 QT ones and 40 Gaussian
+    ones, so a QT one is executed with probability 24 / (24 + 40 exp(tau F_g)); F_g is set to
+    make that 2/3 (uniform weights would give 3/8, the argmax 1)."""
+    gamma, tau = 0.98, 0.5  # K = 33 (TINY_STD)
+    target = 0.25  # bin 20 of 33; the Gaussian sits at bin 16 (0)
+    per_unit = sum(gamma**t for t in range(H)) * N * target**2
+    scale = -np.log(0.3) / tau / per_unit  # exp(tau F_g) = 0.3
+    p = make_params(np.full((H, N), target), scale=scale, pol_bias=np.full(N, target))
+    a, _, info = over_keys(TINY_STD["qt-tdm"], False)(p, P.init_state(TINY_STD["qt-tdm"], N),
+                                                       jnp.zeros(N), keys(400))
+    qt = np.all(a == 20, axis=1)
+    assert np.all(qt | np.all(a == 16, axis=1))
+    np.testing.assert_allclose(info["elite_return"], np.where(qt, 0.0, -scale * per_unit),
+                               atol=1e-5)
+    assert abs(qt.mean() - 2 / 3) < 0.08, qt.mean()  # sd 0.024
 
 
 def test_warm_start_is_the_sampling_centre_and_is_shifted():
@@ -384,17 +409,27 @@ def test_same_key_same_decision_different_keys_differ():
 def test_explore_replaces_dims_at_explore_prob():
     """With "tdm" the plan itself does not depend on `explore`, so explore=True vs False under the
     same key differ only by the per-dimension random bins: rate p (1 - 1/K)."""
-    k, lanes = 32, 1500
+    k, lanes = 32, 600
     cfg = config("tdm", k, num_samples=32, num_elites=4, iterations=1)
     args = (make_params(np.full((H, N), 0.3)), P.init_state(cfg, N), jnp.zeros(N), keys(lanes))
     (a0, s0, _), (a1, s1, _) = over_keys(cfg, False)(*args), over_keys(cfg, True)(*args)
     np.testing.assert_array_equal(s0.mean, s1.mean)
     changed = np.asarray(a0) != np.asarray(a1)
-    want = cfg.planner.explore_prob * (1 - 1 / k)  # sd ~ 0.0031 over 9000 dims
-    assert abs(changed.mean() - want) < 0.015, (changed.mean(), want)
-    # The replacement bins are uniform over all K (new bins of the changed dims).
-    hist = np.bincount(np.asarray(a1)[changed], minlength=k)
-    assert hist.min() > 0 and hist.max() < 4 * changed.sum() / k
+    want = cfg.planner.explore_prob * (1 - 1 / k)  # sd ~ 0.005 over 3600 dims
+    assert abs(changed.mean() - want) < 0.025, (changed.mean(), want)
+
+
+def test_explore_bins_are_uniform():
+    """The replacement bins themselves: with probability 1 every one is replaced, uniformly over
+    all K bins (a chi-square test at the 0.1% level); with probability 0 none is."""
+    k, n = 32, 32000
+    bins = jnp.zeros((n,), jnp.int32)
+    out = np.asarray(jax.jit(lambda kk: P._explore(kk, bins, 1.0, k))(jax.random.key(0)))
+    hist = np.bincount(out, minlength=k)
+    chi2 = np.sum((hist - n / k) ** 2 / (n / k))
+    assert len(hist) == k and chi2 < 61.1  # 0.999 quantile of chi-square with 31 dof
+    same = jax.jit(lambda kk: P._explore(kk, bins + 5, 0.0, k))(jax.random.key(1))
+    np.testing.assert_array_equal(same, 5)
 
 
 def test_qt_agent_acts_greedily():
@@ -409,9 +444,9 @@ def test_qt_agent_acts_greedily():
     np.testing.assert_array_equal(a, np_to_bins(np.asarray(p["pol_bias"]) + 0.5 * obs, k))
     np.testing.assert_allclose(info["value"], -np.sum((obs - 1.0) ** 2), rtol=1e-5)
     np.testing.assert_array_equal(new.mean, ps.mean)
-    a1, _, _ = over_keys(cfg, True)(p, ps, jnp.asarray(obs), keys(1500))
+    a1, _, _ = over_keys(cfg, True)(p, ps, jnp.asarray(obs), keys(600))
     rate = np.mean(np.asarray(a1) != np.asarray(a)[None])
-    assert abs(rate - cfg.planner.explore_prob * (1 - 1 / k)) < 0.015
+    assert abs(rate - cfg.planner.explore_prob * (1 - 1 / k)) < 0.025
 
 
 def test_non_finite_returns_are_never_chosen():
