@@ -32,10 +32,10 @@ KINDS = ("qt-tdm", "tdm", "qt")
 
 # The I planning iterations run as a `lax.fori_loop`, not an unrolled Python loop. Each iteration
 # needs the previous one's mean and std, so unrolling leaves XLA nothing to overlap, while it copies
-# the rollout (every TDM and QT call) I times into the program. On CPU, at paper sizes (J=512+24,
-# I=6, H=3, N=6, K=256) with a hand-built 2-layer d=64 transformer in the rollout, compile took
-# 13.5 s looped vs 42.9 s unrolled and a decision 2.65 s vs 3.28 s; 5 layers: 22.6 s vs 42.5 s
-# compile, 3.5 s vs 6.5 s run. The loop's price on a GPU is one predicate per iteration.
+# the rollout (every TDM and QT call) I times into the program. On CPU at paper sizes (J=512+24,
+# I=6, H=3, N=6, K=256) with a hand-built 2-layer d=64 transformer in the rollout: compile 15-18 s
+# of CPU looped vs 22-25 s unrolled, and the same decision time within noise (1.33 vs 1.41 s CPU).
+# On a GPU the loop costs one predicate per iteration; flip this to compare there.
 _UNROLL_ITERATIONS = False
 
 # A score that is not finite (a diverging model) is demoted to this, so it can neither be an elite
