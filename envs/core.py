@@ -55,7 +55,9 @@ class Env:
 
     observation_size: int
     action_size: int
-    action_repeat: int = 1
+    # Annotations only: a class-level value here would shadow the wrappers' attribute forwarding
+    # (`Wrapper.__getattr__` runs only for names not found on the class).
+    action_repeat: int
     episode_length: int
 
     def reset(self, key: jax.Array) -> State:
@@ -73,6 +75,7 @@ class BaseEnv(Env):
     """One control step of a simulator; wrap it with `wrap` to get the paper's protocol."""
 
     name: str = "base"
+    action_repeat: int = 1  # a base env is one control step; ActionRepeat sets the real value
     control_timestep: float  # seconds of simulated time per control step
 
 

@@ -1,0 +1,66 @@
+"""cheetah-run: dm_control's planar cheetah (suite/cheetah.py, task `run`) on MJX.
+
+Physics: timestep 0.01 s; the suite builds the environment without a control timestep, so one
+control step is one physics step. Observation [17]: position = qpos[1:] [8] (the horizontal
+root position is left out), velocity = qvel [9]. Reward: tolerance(subtree linear velocity x of
+the torso, (10, inf), margin 10, linear, value_at_margin 0).
+Initial state: the limited joints (the six leg hinges) U(range), then 200 physics steps with
+zero controls, then time reset to 0. Never terminates; success is 0.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from dm_control.suite import cheetah as dm_cheetah
+from mujoco import mjx
+
+from envs.core import Env
+from envs.dmc import common
+from envs.dmc.rewards import tolerance
+
+RUN_SPEED = 10.0
+SETTLE_STEPS = 200
+
+
+class CheetahRun(common.DMCEnv):
+    name = "cheetah-run"
+    observation_size = 17
+    n_sub_steps = 1
+
+    def __init__(self):
+        super().__init__(common.load_model(dm_cheetah))
+        m = self.mj_model
+        if m.nq != m.njnt:  # dm_control's own indexing assumption
+            raise ValueError(f"cheetah model has nq={m.nq} != njnt={m.njnt}")
+        limited = np.flatnonzero(m.jnt_limited == 1)
+        self._limited_qpos = m.jnt_qposadr[limited]
+        self.init_low, self.init_high = m.jnt_range[limited, 0], m.jnt_range[limited, 1]
+        self._subtreelinvel_x = int(m.sensor("torso_subtreelinvel").adr[0])
+
+    def _initial_data(self, draws: jax.Array) -> mjx.Data:
+        m = self.mjx_model
+        # As dm_control: qpos is written after the reset's forward pass at qpos0, so the first
+        # settling step's step2 sees the stale qpos0 position stage (see common.py).
+        d = common.reset_data(m, jnp.asarray(self.mj_model.qpos0, jnp.float32))
+        d = d.replace(qpos=d.qpos.at[self._limited_qpos].set(draws))
+        d = common.physics_step(m, d, jnp.zeros((m.nu,), jnp.float32), SETTLE_STEPS)
+        return d.replace(time=jnp.zeros_like(d.time))
+
+    def _observe(self, data: mjx.Data) -> jax.Array:
+        return jnp.concatenate([data.qpos[1:], data.qvel])
+
+    def _reward(self, data: mjx.Data) -> jax.Array:
+        return tolerance(data.sensordata[self._subtreelinvel_x], bounds=(RUN_SPEED, float("inf")),
+                         margin=RUN_SPEED, value_at_margin=0.0, sigmoid="linear")
+
+
+def make_cheetah_run(**overrides: Any) -> Env:
+    """cheetah-run with the paper's settings (action repeat 4, 1000 env steps per episode).
+
+    Overrides: `action_repeat`, `episode_env_steps` (see `common.make_task`).
+    """
+    return common.make_task("cheetah-run", CheetahRun, 4, overrides)

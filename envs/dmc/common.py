@@ -1,0 +1,243 @@
+"""What the three DMC ports share: dm_control's models on MJX, its step order, the task skeleton.
+
+dm_control (`Physics.step` with `legacy_step=True`, the suite's default) keeps the MuJoCo data
+"one half-step ahead": after every control step it has run `mj_step1` (positions, velocities,
+their sensors), so observations and rewards read an up-to-date state, and the next step begins
+with `mj_step2` (actuation, acceleration, constraints, integration). `physics_step` runs the same
+split with MJX's stage functions, which costs no more than `mjx.step` (it does the same work in
+another order) and leaves observations in sync with the post-step state. It also reproduces what
+dm_control does when a task edits `qpos` between steps without a forward pass (cheetah's reset):
+the first `step2` then uses the stale position stage, exactly as `mj_step2` does.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from envs.core import BaseEnv, State, initial_info, wrap
+
+
+def load_model(domain_module: Any) -> mujoco.MjModel:
+    """The MuJoCo model of a dm_control suite domain (e.g. `dm_control.suite.walker`), unchanged."""
+    xml, assets = domain_module.get_model_and_assets()
+    return mujoco.MjModel.from_xml_string(xml, assets)
+
+
+def put_model(mj_model: mujoco.MjModel) -> mjx.Model:
+    """The MJX (pure-JAX implementation) copy of `mj_model`, float32 under JAX's defaults.
+
+    The JAX implementation is named explicitly so that CPU and GPU run the same code (MJX could
+    otherwise pick its Warp backend on CUDA when that is installed).
+    """
+    if mj_model.opt.integrator != mujoco.mjtIntegrator.mjINT_EULER:
+        # dm_control's legacy step treats RK4 differently; the three DMC tasks all use Euler.
+        raise ValueError(f"unsupported integrator {mujoco.mjtIntegrator(mj_model.opt.integrator)}:"
+                         " the DMC ports implement dm_control's step for mjINT_EULER only")
+    return mjx.put_model(mj_model, impl="jax")
+
+
+def step1(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """`mj_step1`: the position and velocity stages and their sensors."""
+    d = mjx.fwd_position(m, d)
+    d = mjx.sensor_pos(m, d)
+    d = mjx.fwd_velocity(m, d)
+    return mjx.sensor_vel(m, d)
+
+
+def step2(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """`mj_step2` for the Euler integrator: actuation, acceleration, constraints, integration.
+
+    Uses whatever position/velocity stage `d` holds (normally from the last `step1`).
+    """
+    d = mjx.fwd_actuation(m, d)
+    d = mjx.fwd_acceleration(m, d)
+    if d._impl.efc_J.size == 0:  # no constraint rows at all (as `mjx.forward` does)
+        d = d.replace(qacc=d.qacc_smooth)
+    else:
+        d = mjx.solve(m, d)
+        d = mjx.sensor_acc(m, d)
+    return mjx.euler(m, d)
+
+
+def physics_step(m: mjx.Model, d: mjx.Data, ctrl: jax.Array, n_sub_steps: int) -> mjx.Data:
+    """One dm_control control step: set `ctrl` [nu], then `n_sub_steps` times step2 + step1."""
+    d = d.replace(ctrl=jnp.asarray(ctrl, d.ctrl.dtype))
+
+    def sub(d, _):
+        return step1(m, step2(m, d)), None
+
+    if n_sub_steps == 1:
+        return sub(d, None)[0]
+    d, _ = jax.lax.scan(sub, d, None, length=n_sub_steps)
+    return d
+
+
+def reset_data(m: mjx.Model, qpos: jax.Array) -> mjx.Data:
+    """Fresh data (as after `mj_resetData`: zero velocity, time and warm start) at `qpos` [nq],
+    brought up to date by `step1`.
+
+    dm_control's reset ends with `mj_forward`; only its position/velocity stages reach the
+    observation or the next step (the solver warm-starts from `qacc_warmstart`, zero after a
+    reset), so `step1` gives the same next step for less work.
+    """
+    d = mjx.make_data(m)
+    return step1(m, d.replace(qpos=jnp.asarray(qpos, d.qpos.dtype)))
+
+
+def randomized_joints(mj_model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What dm_control's `randomize_limited_and_rotational_joints` draws, in its order.
+
+    Returns (qpos addresses [K], lows [K], highs [K]): in joint order, a limited hinge or slide
+    is drawn U(range), an unlimited hinge U(-pi, pi); an unlimited slide is left alone. (Ball and
+    free joints do not occur in the three tasks and are rejected.)
+    """
+    hinge, slide = int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)
+    adrs, lows, highs = [], [], []
+    for j in range(mj_model.njnt):
+        kind = int(mj_model.jnt_type[j])
+        if kind not in (hinge, slide):
+            raise ValueError(f"joint {j} has type {mujoco.mjtJoint(kind)}: only hinge and slide "
+                             "joints are supported")
+        if mj_model.jnt_limited[j]:
+            lo, hi = mj_model.jnt_range[j]
+        elif kind == hinge:
+            lo, hi = -np.pi, np.pi
+        else:
+            continue
+        adrs.append(int(mj_model.jnt_qposadr[j]))
+        lows.append(float(lo))
+        highs.append(float(hi))
+    return np.array(adrs, np.int32), np.array(lows), np.array(highs)
+
+
+class DMCEnv(BaseEnv):
+    """One dm_control control step of a suite task on MJX (subclasses define the task).
+
+    Every reset of the three tasks is a function of K independent uniform numbers, drawn by
+    dm_control in a fixed order: `init_low`/`init_high` [K] are their ranges, `sample_init(key)`
+    draws them and `reset_with(draws)` builds the episode's first state from them, so a reset
+    can be replayed from dm_control's own draws.
+
+    Subclasses set `name`, `n_sub_steps`, `observation_size`, `init_low`, `init_high`, and
+    implement `_initial_data(draws [K]) -> mjx.Data` (brought up to date), `_observe(data) ->
+    [M]` and `_reward(data) -> []`; `_success(data, reward)` defaults to 0.
+    """
+
+    n_sub_steps: int
+    init_low: np.ndarray
+    init_high: np.ndarray
+
+    def __init__(self, mj_model: mujoco.MjModel):
+        self.mj_model = mj_model
+        self.mjx_model = put_model(mj_model)
+        self.action_size = int(mj_model.nu)
+        self.control_timestep = float(mj_model.opt.timestep) * self.n_sub_steps
+
+    # -- task hooks ------------------------------------------------------------------------
+    def _initial_data(self, draws: jax.Array) -> mjx.Data:
+        raise NotImplementedError
+
+    def _observe(self, data: mjx.Data) -> jax.Array:
+        raise NotImplementedError
+
+    def _reward(self, data: mjx.Data) -> jax.Array:
+        raise NotImplementedError
+
+    def _success(self, data: mjx.Data, reward: jax.Array) -> jax.Array:
+        return jnp.zeros((), jnp.float32)
+
+    # -- protocol --------------------------------------------------------------------------
+    def _state(self, data: mjx.Data, reward: jax.Array, success: jax.Array) -> State:
+        info = dict(initial_info(), success=jnp.asarray(success, jnp.float32))
+        return State(data=data, obs=self._observe(data).astype(jnp.float32),
+                     reward=jnp.asarray(reward, jnp.float32), done=jnp.zeros((), jnp.bool_),
+                     truncated=jnp.zeros((), jnp.bool_), info=info)
+
+    def sample_init(self, key: jax.Array) -> jax.Array:
+        """The random numbers of one reset [K], U(init_low, init_high)."""
+        return jax.random.uniform(key, self.init_low.shape, jnp.float32,
+                                  jnp.asarray(self.init_low, jnp.float32),
+                                  jnp.asarray(self.init_high, jnp.float32))
+
+    def reset_with(self, draws: jax.Array) -> State:
+        """The first state of the episode that `draws` [K] (dm_control's order) define."""
+        zero = jnp.zeros((), jnp.float32)
+        return self._state(self._initial_data(jnp.asarray(draws, jnp.float32)), zero, zero)
+
+    def reset(self, key: jax.Array) -> State:
+        """A new episode from dm_control's initial-state distribution; reward 0."""
+        return self.reset_with(self.sample_init(key))
+
+    def _advance(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
+        return physics_step(self.mjx_model, data, action, self.n_sub_steps)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One control step (`n_sub_steps` physics steps) with `action` [N] as the controls.
+
+        Reads the physics only from `state.data`; never terminates. `info["steps"]` is left to
+        the episode-limit wrapper.
+        """
+        data = self._advance(state.data, action)
+        reward = self._reward(data)
+        nxt = self._state(data, reward, self._success(data, reward))
+        # Keep the caller's info entries (the wrappers' counters) so that the structure is
+        # unchanged through lax.scan; this step's own entries are fresh.
+        return nxt.replace(info=dict(state.info, success=nxt.info["success"],
+                                     invalid_action=nxt.info["invalid_action"]))
+
+    def _physics_data(self, qpos: Any, qvel: Any, time: float, qacc_warmstart: Any,
+                      act: Any) -> mjx.Data:
+        m = self.mjx_model
+        d = mjx.make_data(m)
+        d = d.replace(qpos=jnp.asarray(qpos, d.qpos.dtype), qvel=jnp.asarray(qvel, d.qvel.dtype),
+                      time=jnp.asarray(time, d.time.dtype))
+        if qacc_warmstart is not None:
+            d = d.replace(qacc_warmstart=jnp.asarray(qacc_warmstart, d.qacc_warmstart.dtype))
+        if act is not None and m.na:
+            d = d.replace(act=jnp.asarray(act, d.act.dtype))
+        return step1(m, d)
+
+    def state_from_physics(self, qpos: Any, qvel: Any, *, time: float = 0.0,
+                           qacc_warmstart: Any = None, act: Any = None) -> State:
+        """The state whose physics is the given MuJoCo state (after dm_control's forward pass).
+
+        qpos: [nq], qvel: [nv], act: [na], qacc_warmstart: [nv] (the solver's starting point;
+        zero as after a reset if None). Reward and success are 0, as after a reset. Tasks with
+        randomised model parts (the reacher's target) take them as extra keyword arguments.
+        """
+        zero = jnp.zeros((), jnp.float32)
+        return self._state(self._physics_data(qpos, qvel, time, qacc_warmstart, act), zero, zero)
+
+
+def make_task(name: str, base_factory: Callable[[], DMCEnv], default_action_repeat: int,
+              overrides: dict[str, Any]):
+    """Validate `overrides`, build the base env and wrap it with the paper's protocol.
+
+    Accepted keys: `action_repeat` (default `default_action_repeat`) and `episode_env_steps`
+    (default 1000, dm_control's time limit in control steps); None keeps the default.
+    The episode is `episode_env_steps // action_repeat` decisions.
+    """
+    accepted = ("action_repeat", "episode_env_steps")
+    unknown = sorted(set(overrides) - set(accepted))
+    if unknown:
+        raise ValueError(f"unknown override(s) {', '.join(map(repr, unknown))} for {name}: "
+                         f"accepted keys are {', '.join(accepted)}")
+    action_repeat = overrides.get("action_repeat")
+    action_repeat = default_action_repeat if action_repeat is None else action_repeat
+    env_steps = overrides.get("episode_env_steps")
+    env_steps = 1000 if env_steps is None else env_steps
+    for field, value in (("action_repeat", action_repeat), ("episode_env_steps", env_steps)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"invalid {field}={value!r} for {name}: accepted values are "
+                             "integers >= 1")
+    if env_steps % action_repeat:
+        raise ValueError(f"episode_env_steps={env_steps} is not a multiple of "
+                         f"action_repeat={action_repeat} for {name}: an episode must be a whole "
+                         "number of decisions")
+    return wrap(base_factory(), action_repeat, env_steps // action_repeat)

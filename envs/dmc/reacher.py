@@ -1,0 +1,101 @@
+"""reacher-easy: dm_control's two-link reacher (suite/reacher.py, task `easy`) on MJX.
+
+Physics: timestep 0.02 s, one physics step per control step; contacts are disabled by the
+model's own XML (`<flag contact="disable"/>`), which MJX honours unchanged.
+Observation [6]: position = qpos [2], to_target = target - finger (geom xy) [2], velocity [2].
+Reward (sparse): tolerance(|finger - target|, (0, target size 0.05 + finger size 0.01)) with
+margin 0, i.e. 1 within 6 cm of the target centre, else 0.
+Initial state: shoulder U(-pi, pi), wrist U(+-160 deg), zero velocity; target at angle
+U(0, 2 pi), radius U(0.05, 0.20): (x, y) = radius (sin angle, cos angle).
+
+The target is the only thing dm_control randomises in the model (`geom_pos`). The geom sits on
+the world body and contacts are off, so no physics reads it; the port keeps the per-episode
+target in the data's `geom_xpos` row of the target (where dm_control's observation reads it)
+and writes it back after every step, so one compiled model serves a batch of targets.
+`info["success"]` is `reward > 0` as a float (dm_control defines no success for reacher).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from dm_control.suite import reacher as dm_reacher
+from mujoco import mjx
+
+from envs.core import Env, State
+from envs.dmc import common
+from envs.dmc.rewards import tolerance
+
+BIG_TARGET = 0.05  # dm_control.suite.reacher._BIG_TARGET (the easy task)
+
+
+class ReacherEasy(common.DMCEnv):
+    name = "reacher-easy"
+    observation_size = 6
+    n_sub_steps = 1
+
+    def __init__(self, target_size: float = BIG_TARGET):
+        mj_model = common.load_model(dm_reacher)
+        self._target = mj_model.geom("target").id
+        self._finger = mj_model.geom("finger").id
+        # dm_control sets the size on the model in every initialize_episode; it is a constant
+        # of the task, so it is set once here (before the MJX copy is made).
+        mj_model.geom_size[self._target, 0] = target_size
+        super().__init__(mj_model)
+        self.target_size = target_size
+        self._radii = float(mj_model.geom_size[self._target, 0] + mj_model.geom_size[self._finger, 0])
+        self._target_z = float(mj_model.geom_pos[self._target, 2])
+        # dm_control's draws: the joints (randomize_limited_and_rotational_joints), then the
+        # target's angle and radius.
+        self._random_qpos, low, high = common.randomized_joints(mj_model)
+        self.init_low = np.concatenate([low, [0.0, 0.05]])
+        self.init_high = np.concatenate([high, [2 * np.pi, 0.20]])
+
+    def _with_target(self, d: mjx.Data, target: jax.Array) -> mjx.Data:
+        return d.replace(geom_xpos=d.geom_xpos.at[self._target].set(target))
+
+    def _initial_data(self, draws: jax.Array) -> mjx.Data:
+        k = len(self._random_qpos)
+        qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32).at[self._random_qpos].set(draws[:k])
+        angle, radius = draws[k], draws[k + 1]
+        target = jnp.stack([radius * jnp.sin(angle), radius * jnp.cos(angle),
+                            jnp.asarray(self._target_z, jnp.float32)])
+        return self._with_target(common.reset_data(self.mjx_model, qpos), target)
+
+    def _advance(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
+        # Kinematics rewrites geom_xpos from the model's geom_pos; the episode's target survives.
+        target = data.geom_xpos[self._target]
+        return self._with_target(super()._advance(data, action), target)
+
+    def _observe(self, data: mjx.Data) -> jax.Array:
+        return jnp.concatenate([data.qpos, self._finger_to_target(data), data.qvel])
+
+    def _finger_to_target(self, data: mjx.Data) -> jax.Array:
+        return data.geom_xpos[self._target, :2] - data.geom_xpos[self._finger, :2]
+
+    def _reward(self, data: mjx.Data) -> jax.Array:
+        dist = jnp.linalg.norm(self._finger_to_target(data))
+        return tolerance(dist, (0.0, self._radii))
+
+    def _success(self, data: mjx.Data, reward: jax.Array) -> jax.Array:
+        return (reward > 0).astype(jnp.float32)
+
+    def state_from_physics(self, qpos: Any, qvel: Any, *, target: Any, time: float = 0.0,
+                           qacc_warmstart: Any = None, act: Any = None) -> State:
+        """As `DMCEnv.state_from_physics`, with the target's (x, y) [2] (model `geom_pos`)."""
+        data = self._physics_data(qpos, qvel, time, qacc_warmstart, act)
+        xy = jnp.asarray(target, jnp.float32)[:2]
+        data = self._with_target(data, jnp.concatenate([xy, jnp.full((1,), self._target_z)]))
+        zero = jnp.zeros((), jnp.float32)
+        return self._state(data, zero, zero)
+
+
+def make_reacher_easy(**overrides: Any) -> Env:
+    """reacher-easy with the paper's settings (action repeat 4, 1000 env steps per episode).
+
+    Overrides: `action_repeat`, `episode_env_steps` (see `common.make_task`).
+    """
+    return common.make_task("reacher-easy", ReacherEasy, 4, overrides)

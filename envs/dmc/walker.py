@@ -1,0 +1,72 @@
+"""walker-walk: dm_control's planar walker (suite/walker.py, task `walk`) on MJX.
+
+Physics: timestep 0.0025 s, control timestep 0.025 s (10 physics steps per control step).
+Observation [24] (dm_control's OrderedDict, flattened in order):
+  orientations [14]: xmat xx and xz of the 7 bodies after the world,
+  height [1]: torso z, velocity [9]: qvel.
+Reward: (3 standing + upright) / 4 * (5 move + 1) / 6 with
+  standing = tolerance(torso z, (1.2, inf), margin 0.6), upright = (1 + torso xmat zz) / 2,
+  move = tolerance(subtree linear velocity x, (1, inf), margin 0.5, linear, value_at_margin 0.5).
+Initial state: `randomize_limited_and_rotational_joints` (rooty U(-pi, pi), the six leg hinges
+U(range), the root slides unchanged), zero velocity. Never terminates; success is 0.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from dm_control.suite import walker as dm_walker
+from mujoco import mjx
+
+from envs.core import Env
+from envs.dmc import common
+from envs.dmc.rewards import tolerance
+
+CONTROL_TIMESTEP = 0.025  # dm_control.suite.walker._CONTROL_TIMESTEP
+STAND_HEIGHT = 1.2
+WALK_SPEED = 1.0
+
+
+class WalkerWalk(common.DMCEnv):
+    name = "walker-walk"
+    observation_size = 24
+
+    def __init__(self, move_speed: float = WALK_SPEED):
+        mj_model = common.load_model(dm_walker)
+        self.n_sub_steps = round(CONTROL_TIMESTEP / mj_model.opt.timestep)
+        super().__init__(mj_model)
+        self.move_speed = move_speed
+        self._torso = mj_model.body("torso").id
+        self._subtreelinvel_x = int(mj_model.sensor("torso_subtreelinvel").adr[0])
+        self._random_qpos, self.init_low, self.init_high = common.randomized_joints(mj_model)
+
+    def _initial_data(self, draws: jax.Array) -> mjx.Data:
+        qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32).at[self._random_qpos].set(draws)
+        return common.reset_data(self.mjx_model, qpos)
+
+    def _observe(self, data: mjx.Data) -> jax.Array:
+        orientations = data.xmat[1:, 0, [0, 2]].reshape(-1)
+        height = data.xpos[self._torso, 2:3]
+        return jnp.concatenate([orientations, height, data.qvel])
+
+    def _reward(self, data: mjx.Data) -> jax.Array:
+        height = data.xpos[self._torso, 2]
+        standing = tolerance(height, bounds=(STAND_HEIGHT, float("inf")), margin=STAND_HEIGHT / 2)
+        upright = (1.0 + data.xmat[self._torso, 2, 2]) / 2.0
+        stand_reward = (3.0 * standing + upright) / 4.0
+        if self.move_speed == 0:
+            return stand_reward
+        move = tolerance(data.sensordata[self._subtreelinvel_x],
+                         bounds=(self.move_speed, float("inf")), margin=self.move_speed / 2,
+                         value_at_margin=0.5, sigmoid="linear")
+        return stand_reward * (5.0 * move + 1.0) / 6.0
+
+
+def make_walker_walk(**overrides: Any) -> Env:
+    """walker-walk with the paper's settings (action repeat 2, 1000 env steps per episode).
+
+    Overrides: `action_repeat`, `episode_env_steps` (see `common.make_task`).
+    """
+    return common.make_task("walker-walk", WalkerWalk, 2, overrides)
