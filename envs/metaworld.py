@@ -1,0 +1,254 @@
+"""The six MetaWorld tasks of the paper (Table 1), the real CPU simulator stepped from jitted code.
+
+Each task is MetaWorld v3's `<task>-v3` (obs 39, action 4), goal observable, with goals and object
+placements drawn afresh at every reset. `make_<task>(**overrides)` returns the paper's protocol
+(`envs.core.wrap`: action guard, action repeat, episode limit) around `MetaWorldEnv`:
+
+- `action_repeat` (default 2) env steps per decision, rewards summed, `info["success"]` the last
+  env step's success as float32 (the paper's metric; the authors report the last step's success);
+- `episode_env_steps` (default 200, so 100 decisions); MetaWorld's own `max_path_length` is set to
+  it, so the episode fits and a lane stepped past its end raises (reset it: AutoReset does);
+- `reward_scale` (default 1.0) multiplies MetaWorld's reward (in [0, 10] per env step); the
+  authors' code trains on 0.5 x the reward, so pass `reward_scale=0.5` to match it;
+- `max_lanes` (default 128), `workers` (default 1) and `parallel` ("thread" or "process"): the host
+  pool (`envs/metaworld_host.py`), see below.
+Episodes never terminate, they are truncated by the episode limit.
+
+Host calls. `State.data` is a receipt `{"lane", "gen", "t"}` (int32 each) naming a simulator in the
+Env's host pool; see `envs/metaworld_host.py` for how lanes are allocated, seeded (the reset key's
+bits seed the lane's goal sampler: same key, same episode), recycled (the pool never exceeds
+`max_lanes` simulators; programs sharing one Env get disjoint lanes) and validated (a copied,
+replayed or stale State raises a `MetaWorldError` naming the task and the lane, as does any
+exception inside MetaWorld). Every host call is `io_callback(..., ordered=True)`, so XLA never drops,
+duplicates or reorders it, wrapped in `jax.custom_batching.custom_vmap`: under `jax.vmap` the rule
+stacks the lanes and calls the op again on the stacked arrays, so one decision of a whole batch is
+ONE host call, also under nested vmaps (seeds x envs), `lax.scan` and `jax.jit`. The ops accept any
+leading batch shape and flatten it themselves: an unbatched call is a batch of one lane.
+
+One decision (`step_repeat`, used by `ActionRepeat`) is one host call whatever the repeat;
+`masked_reset` (used by `AutoReset`) is one host call for the batch, skipped with `lax.cond` when no
+lane of the batch is done. On GPU each host call is a device-host round trip.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+from jax.custom_batching import custom_vmap
+from jax.experimental import io_callback
+
+from envs.core import BaseEnv, Env, State, initial_info, wrap
+from envs.metaworld_host import ACTION_SIZE, OBS_SIZE, PARALLEL_KINDS, LanePool, MetaWorldError
+
+__all__ = [
+    "MetaWorldEnv", "MetaWorldError", "TASKS", "make", "make_drawer_open", "make_plate_slide",
+    "make_reach_wall", "make_hammer", "make_door_unlock", "make_button_press_wall",
+]
+
+# Registry name -> MetaWorld v3 task, in the paper's order.
+TASKS = {
+    "mw-drawer-open": "drawer-open",
+    "mw-plate-slide": "plate-slide",
+    "mw-reach-wall": "reach-wall",
+    "mw-hammer": "hammer",
+    "mw-door-unlock": "door-unlock",
+    "mw-button-press-wall": "button-press-wall",
+}
+
+# MetaWorld's Sawyer models: timestep 0.0025 s, frame_skip 5 per env step.
+_CONTROL_TIMESTEP = 0.0125
+
+
+def _host_op(callback: Callable, core_ndims: tuple[int, ...], out_core,
+             skip: Callable | None = None) -> Callable:
+    """A jittable, vmappable, ordered host call over lanes.
+
+    callback(*flat_args) takes each argument flattened to `[B, *core]` and returns numpy arrays
+    `[B, *core_out]` with the dtypes of `out_core` (a tuple of (core shape, dtype)). The returned op
+    takes arguments with any common leading batch shape `lead` and returns outputs `lead + core`.
+    Under vmap its rule broadcasts the unbatched arguments, and calls the op again on the stacked
+    arrays, so any number of vmaps collapse into one callback. With `skip(*flat_args) -> (pred,
+    outs)`, the callback runs only where `pred` (a scalar for the whole batch) is false.
+    """
+
+    def flat_call(*args):
+        lead = args[0].shape[: args[0].ndim - core_ndims[0]]
+        n = math.prod(lead)
+        flat = [a.reshape((n,) + a.shape[a.ndim - c:]) for a, c in zip(args, core_ndims)]
+        shapes = tuple(jax.ShapeDtypeStruct((n,) + tuple(s), d) for s, d in out_core)
+
+        def call():
+            return tuple(io_callback(callback, shapes, *flat, ordered=True))
+
+        if skip is None:
+            outs = call()
+        else:
+            pred, fallback = skip(*flat)
+            outs = jax.lax.cond(pred, lambda: tuple(fallback), call)
+        return tuple(o.reshape(lead + o.shape[1:]) for o in outs)
+
+    @custom_vmap
+    def op(*args):
+        return flat_call(*args)
+
+    @op.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        args = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
+                for a, b in zip(args, in_batched)]
+        return op(*args), tuple(True for _ in out_core)
+
+    return op
+
+
+class MetaWorldEnv(BaseEnv):
+    """One MetaWorld v3 task; `step` is one env step, `step_repeat` a whole decision.
+
+    obs [39] float32 (hand, gripper, objects, the previous frame of those, goal), action [4] in
+    [-1, 1] (hand xyz delta, gripper effort). Wrap with `envs.core.wrap` (the factories do).
+    """
+
+    observation_size = OBS_SIZE
+    action_size = ACTION_SIZE
+    control_timestep = _CONTROL_TIMESTEP
+
+    def __init__(self, task: str, *, episode_env_steps: int = 200, reward_scale: float = 1.0,
+                 max_lanes: int = 128, workers: int = 1, parallel: str = "thread"):
+        self.task = task
+        self.name = f"mw-{task}"
+        self.episode_env_steps = episode_env_steps
+        self.reward_scale = float(reward_scale)
+        self.pool = LanePool(task, max_path_length=episode_env_steps, max_lanes=max_lanes,
+                             workers=workers, parallel=parallel)
+        self.episode_length = episode_env_steps
+        pool = self.pool
+        self._reset_op = _host_op(pool.reset, (1,), (((), jnp.int32), ((), jnp.int32),
+                                                     ((OBS_SIZE,), jnp.float32)))
+        self._masked_reset_op = _host_op(pool.masked_reset, (0, 0, 0, 1),
+                                         (((OBS_SIZE,), jnp.float32), ((), jnp.int32)),
+                                         skip=_nothing_done)
+        self._step_ops: dict[int, Callable] = {}
+
+    def _step_op(self, repeat: int) -> Callable:
+        if repeat not in self._step_ops:
+            cb = functools.partial(_step_callback, self.pool, repeat)
+            self._step_ops[repeat] = _host_op(
+                cb, (0, 0, 0, 1),
+                (((OBS_SIZE,), jnp.float32), ((), jnp.float32), ((), jnp.float32)))
+        return self._step_ops[repeat]
+
+    def close(self) -> None:
+        """Frees the simulators and worker processes (States of this Env become stale)."""
+        self.pool.close()
+
+    @staticmethod
+    def _seeds(key: jax.Array) -> jax.Array:
+        return jax.random.bits(key, (2,), jnp.uint32)
+
+    def reset(self, key: jax.Array) -> State:
+        lane, gen, obs = self._reset_op(self._seeds(key))
+        data = {"lane": lane, "gen": gen, "t": jnp.zeros((), jnp.int32)}
+        zero = jnp.zeros((), jnp.float32)
+        return State(data=data, obs=obs, reward=zero, done=jnp.zeros((), jnp.bool_),
+                     truncated=jnp.zeros((), jnp.bool_), info=initial_info())
+
+    def step(self, state: State, action: jax.Array) -> State:
+        return self.step_repeat(state, action, 1)
+
+    def step_repeat(self, state: State, action: jax.Array, repeat: int) -> State:
+        """`repeat` env steps with the same action in ONE host call; reward summed, success last."""
+        d = state.data
+        action = jnp.asarray(action, jnp.float32)
+        obs, reward, success = self._step_op(repeat)(d["lane"], d["gen"], d["t"], action)
+        data = dict(d, t=d["t"] + repeat)
+        return state.replace(data=data, obs=obs, reward=reward * self.reward_scale,
+                             done=jnp.zeros((), jnp.bool_), truncated=jnp.zeros((), jnp.bool_),
+                             info=dict(state.info, success=success))
+
+    def masked_reset(self, state: State, done: jax.Array, key: jax.Array) -> State:
+        """A new episode (seeded by `key`) in the lanes where `done`; other lanes are untouched.
+
+        Returns a State whose data/obs are the new episode's where done and `state`'s elsewhere
+        (reward, done, truncated and info are `state`'s; AutoReset takes data and obs from it).
+        """
+        d = state.data
+        done = jnp.asarray(done, jnp.bool_)
+        obs, gen = self._masked_reset_op(d["lane"], d["gen"], done, self._seeds(key))
+        data = dict(d, gen=gen, t=jnp.where(done, 0, d["t"]))
+        return state.replace(data=data, obs=jnp.where(done, obs, state.obs))
+
+
+def _nothing_done(lanes, gens, done, seeds):
+    # Most decisions end no episode: no host call (no device-host round trip on GPU) for them.
+    return ~jnp.any(done), (jnp.zeros(lanes.shape + (OBS_SIZE,), jnp.float32), gens)
+
+
+def _step_callback(pool: LanePool, repeat: int, lanes, gens, ts, actions):
+    return pool.step(lanes, gens, ts, actions, repeat)
+
+
+_DEFAULTS = dict(action_repeat=2, episode_env_steps=200, reward_scale=1.0, max_lanes=128,
+                 workers=1, parallel="thread")
+
+
+def _positive_int(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"invalid {name}={value!r}: accepted values are integers >= 1")
+    return value
+
+
+def make(task: str, **overrides: Any) -> Env:
+    """The paper's protocol around MetaWorld `task` (e.g. "hammer"); see the module docstring."""
+    if task not in TASKS.values():
+        raise ValueError(f"unknown MetaWorld task {task!r}: valid tasks are "
+                         f"{', '.join(TASKS.values())}")
+    unknown = sorted(set(overrides) - set(_DEFAULTS))
+    if unknown:
+        raise ValueError(f"unknown override(s) {', '.join(map(repr, unknown))} for mw-{task}: "
+                         f"accepted keys are {', '.join(_DEFAULTS)}")
+    cfg = dict(_DEFAULTS, **overrides)
+    repeat = _positive_int("action_repeat", cfg["action_repeat"])
+    env_steps = _positive_int("episode_env_steps", cfg["episode_env_steps"])
+    if env_steps % repeat:
+        raise ValueError(f"episode_env_steps={env_steps} is not a multiple of action_repeat="
+                         f"{repeat}: accepted values make episode_env_steps / action_repeat an "
+                         "integer number of decisions")
+    scale = cfg["reward_scale"]
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not math.isfinite(scale):
+        raise ValueError(f"invalid reward_scale={scale!r}: accepted values are finite numbers")
+    _positive_int("max_lanes", cfg["max_lanes"])
+    _positive_int("workers", cfg["workers"])
+    if cfg["parallel"] not in PARALLEL_KINDS:
+        raise ValueError(f"invalid parallel={cfg['parallel']!r}: accepted values are "
+                         f"{', '.join(PARALLEL_KINDS)}")
+    base = MetaWorldEnv(task, episode_env_steps=env_steps, reward_scale=float(scale),
+                        max_lanes=cfg["max_lanes"], workers=cfg["workers"],
+                        parallel=cfg["parallel"])
+    return wrap(base, repeat, env_steps // repeat)
+
+
+def make_drawer_open(**overrides: Any) -> Env:
+    return make("drawer-open", **overrides)
+
+
+def make_plate_slide(**overrides: Any) -> Env:
+    return make("plate-slide", **overrides)
+
+
+def make_reach_wall(**overrides: Any) -> Env:
+    return make("reach-wall", **overrides)
+
+
+def make_hammer(**overrides: Any) -> Env:
+    return make("hammer", **overrides)
+
+
+def make_door_unlock(**overrides: Any) -> Env:
+    return make("door-unlock", **overrides)
+
+
+def make_button_press_wall(**overrides: Any) -> Env:
+    return make("button-press-wall", **overrides)

@@ -1,0 +1,465 @@
+"""Host side of the MetaWorld tasks: a bounded pool of real MetaWorld simulators ("lanes").
+
+Nothing here imports JAX: this module runs inside JAX host callbacks (where calling JAX would
+deadlock) and inside worker processes. `envs/metaworld.py` is the jittable face of it.
+
+Lanes and receipts
+------------------
+A lane is one MetaWorld environment object (`<task>-v3-goal-observable`, the variant the paper's
+authors use, with `_freeze_rand_vec = False` so every reset draws a new goal and object placement
+from `_random_reset_space`, as MetaWorld does outside its fixed-task benchmarks). The random vector
+comes from the lane's own `np_random`, which is re-created at every reset from the two uint32 seed
+words that the caller derives from its JAX key: the same key gives the same episode, in any lane,
+whatever the lane ran before (MuJoCo's `mj_resetData` clears the physics; MetaWorld recomputes the
+task's bookkeeping at reset).
+
+The jitted side never holds a simulator, only a receipt `(lane, gen, t)`: the lane index, the lane's
+generation (bumped at every reset of that lane, never 0 once handed out) and the env steps taken in
+the episode. Every call checks the receipt against the pool, so a State that was copied (the same
+lane twice in a batch), replayed (t behind the host), kept after its lane was reset or recycled
+(gen mismatch), or never came from a reset (gen 0) raises a `MetaWorldError` naming the task, the
+lane and what went wrong, instead of silently stepping someone else's episode.
+
+Allocation: `reset` hands out fresh lanes in this order: lanes never handed out, lanes whose episode
+is over (t reached `max_path_length`, so MetaWorld itself would refuse another step; AutoReset
+resets such a lane in place within the same jitted step, before any other call can see it), new
+lanes while fewer than `max_lanes` exist, and finally the least recently used lanes. Two jitted
+programs sharing one Env (training with 8 lanes, evaluation with 10) therefore get disjoint lanes,
+an evaluation that resets every time reuses the previous evaluation's finished lanes, and the pool
+never grows beyond `max_lanes` simulators (about 15 MB each, created on first use). Only when more
+than `max_lanes` lanes are in use at once does recycling take a live lane; its holder then gets the
+stale-receipt error rather than corrupted data.
+
+Parallelism: lanes are spread over `workers` shards. Shard 0 lives in the calling process and is
+stepped by the callback's own thread; with `parallel="thread"` the other shards are stepped by
+threads of this process (MuJoCo's `mj_step` releases the GIL, MetaWorld's Python reward code does
+not), with `parallel="process"` by spawned worker processes that own their simulators (results come
+back through pipes). A batch is split by shard and every shard's part runs at the same time.
+"""
+
+from __future__ import annotations
+
+import itertools
+import multiprocessing
+import threading
+import traceback
+import weakref
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+OBS_SIZE = 39
+ACTION_SIZE = 4
+_MAX_GEN = 2**31 - 1
+PARALLEL_KINDS = ("thread", "process")
+
+
+class MetaWorldError(RuntimeError):
+    """A MetaWorld lane could not do what was asked (simulator exception or an invalid receipt)."""
+
+
+def make_simulator(task: str, max_path_length: int):
+    """One real MetaWorld environment for `task` (e.g. "hammer"), goals randomised at each reset."""
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+
+    cls = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{task}-v3-goal-observable"]
+    # seed=0 makes the constructor's own reset leave the global numpy RNG untouched.
+    env = cls(seed=0)
+    env._freeze_rand_vec = False
+    env.seeded_rand_vec = True  # draw goals from env.np_random (re-seeded per episode), not np.random
+    env.max_path_length = max_path_length
+    return env
+
+
+def seed_simulator(env, seed_words) -> None:
+    """Make the next `env.reset()` a deterministic function of two uint32 words."""
+    words = [int(w) for w in np.asarray(seed_words, np.uint32).reshape(2)]
+    env.np_random = np.random.Generator(np.random.PCG64(np.random.SeedSequence(words)))
+
+
+def _describe(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}\n{''.join(traceback.format_exception(exc)).rstrip()}"
+
+
+class _Shard:
+    """Simulators of some lanes, in the process where it lives. Errors are returned, not raised."""
+
+    def __init__(self, task: str, max_path_length: int):
+        self.task = task
+        self.max_path_length = max_path_length
+        self.envs: dict[int, Any] = {}
+
+    def _env(self, lane: int):
+        env = self.envs.get(lane)
+        if env is None:
+            env = self.envs[lane] = make_simulator(self.task, self.max_path_length)
+        return env
+
+    def reset(self, lanes, seeds):
+        obs = np.zeros((len(lanes), OBS_SIZE), np.float32)
+        errors = []
+        for i, lane in enumerate(lanes):
+            try:
+                env = self._env(int(lane))
+                seed_simulator(env, seeds[i])
+                o, _ = env.reset()
+                obs[i] = o
+            except Exception as exc:  # reported with the lane by the pool
+                errors.append((i, _describe(exc)))
+        return obs, errors
+
+    def step(self, lanes, actions, repeat):
+        n = len(lanes)
+        obs = np.zeros((n, OBS_SIZE), np.float32)
+        reward = np.zeros((n,), np.float32)
+        success = np.zeros((n,), np.float32)
+        errors = []
+        for i, lane in enumerate(lanes):
+            try:
+                env = self.envs[int(lane)]
+                total = 0.0
+                for _ in range(repeat):
+                    o, r, _, _, info = env.step(actions[i])
+                    total += float(r)
+                obs[i] = o
+                reward[i] = total
+                success[i] = float(info["success"])
+            except Exception as exc:
+                errors.append((i, _describe(exc)))
+        return (obs, reward, success), errors
+
+    def run(self, op: str, args: tuple):
+        return getattr(self, op)(*args)
+
+
+def _worker_main(conn, task: str, max_path_length: int) -> None:
+    shard = _Shard(task, max_path_length)
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:
+            return
+        if msg is None:
+            return
+        op, args = msg
+        try:
+            conn.send(("ok", shard.run(op, args)))
+        except Exception as exc:  # a bug outside the per-lane guard; keep serving
+            conn.send(("fatal", _describe(exc)))
+
+
+class _ProcessShard:
+    def __init__(self, task: str, max_path_length: int, index: int):
+        ctx = multiprocessing.get_context("spawn")  # fork after JAX started its threads can deadlock
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker_main, args=(child, task, max_path_length),
+                                name=f"metaworld-{task}-worker{index}", daemon=True)
+        self.proc.start()
+        child.close()
+        self.index = index
+        self.task = task
+
+    def submit(self, op: str, args: tuple) -> None:
+        self.conn.send((op, args))
+
+    def result(self):
+        while not self.conn.poll(1.0):
+            if not self.proc.is_alive():
+                raise MetaWorldError(f"mw-{self.task}: worker process {self.index} died "
+                                     f"(exit code {self.proc.exitcode})")
+        status, payload = self.conn.recv()
+        if status != "ok":
+            raise MetaWorldError(f"mw-{self.task}: worker process {self.index} failed: {payload}")
+        return payload
+
+    def close(self) -> None:
+        try:
+            self.conn.send(None)
+        except (BrokenPipeError, OSError):
+            pass
+        self.proc.join(timeout=5)
+        if self.proc.is_alive():
+            self.proc.kill()
+
+
+class _LocalShard:
+    """A shard in this process; with an executor its work runs on a thread of that executor."""
+
+    def __init__(self, task: str, max_path_length: int, executor: ThreadPoolExecutor | None):
+        self.shard = _Shard(task, max_path_length)
+        self.executor = executor
+        self._pending = None
+
+    def submit(self, op: str, args: tuple) -> None:
+        if self.executor is None:
+            self._pending = (op, args)
+        else:
+            self._pending = self.executor.submit(self.shard.run, op, args)
+
+    def result(self):
+        pending, self._pending = self._pending, None
+        if self.executor is None:
+            return self.shard.run(*pending)
+        return pending.result()
+
+    def close(self) -> None:
+        self.shard.envs.clear()
+
+
+@dataclass
+class _Lane:
+    shard: int
+    gen: int = 0  # 0: never handed out
+    t: int = 0  # env steps taken in the current episode
+    alive: bool = False  # reset succeeded and nothing failed since
+    last_use: int = 0
+    ended: str = ""  # how the previous generation ended (for the stale-receipt message)
+    failure: str = ""  # why the current generation is not alive
+
+
+def _close_shards(shards, executor) -> None:
+    for s in shards:
+        s.close()
+    if executor is not None:
+        executor.shutdown(wait=False)
+
+
+class LanePool:
+    """The lanes of one Env object. All arrays are batched over lanes: `[B]`, `[B, 2]`, `[B, 39]`.
+
+    task: MetaWorld task name without version ("hammer"); max_path_length: env steps per episode
+    (MetaWorld raises when a lane is stepped past it); max_lanes: most simulators alive at once;
+    workers: shards stepped in parallel (1: all in the calling thread); parallel: "thread" or
+    "process", how shards other than the first run.
+    """
+
+    def __init__(self, task: str, max_path_length: int, max_lanes: int = 128, workers: int = 1,
+                 parallel: str = "thread"):
+        self.task = task
+        self.name = f"mw-{task}"
+        self.max_path_length = max_path_length
+        self.max_lanes = max_lanes
+        self.workers = workers
+        self.parallel = parallel
+        self._lock = threading.Lock()
+        self._clock = itertools.count(1)
+        self._lanes: list[_Lane] = []
+        self._executor: ThreadPoolExecutor | None = None
+        self._shards: list[Any] | None = None  # started on first use
+        self.last_error: MetaWorldError | None = None
+        self.host_calls = 0
+
+    # ---- shards -------------------------------------------------------------------------------
+    def _start(self) -> list[Any]:
+        if self._shards is None:
+            shards: list[Any] = [_LocalShard(self.task, self.max_path_length, None)]
+            if self.parallel == "thread" and self.workers > 1:
+                self._executor = ThreadPoolExecutor(self.workers - 1,
+                                                    thread_name_prefix=f"{self.name}-lanes")
+                shards += [_LocalShard(self.task, self.max_path_length, self._executor)
+                           for _ in range(self.workers - 1)]
+            elif self.parallel == "process":
+                shards += [_ProcessShard(self.task, self.max_path_length, k)
+                           for k in range(1, self.workers)]
+            self._shards = shards
+            self._finalizer = weakref.finalize(self, _close_shards, shards, self._executor)
+        return self._shards
+
+    def close(self) -> None:
+        """Stops worker processes and frees every simulator; the pool restarts empty if used."""
+        with self._lock:
+            if self._shards is not None:
+                self._finalizer()
+                self._shards = None
+                self._executor = None
+            self._lanes = []
+
+    def _run(self, op: str, index: np.ndarray, shard_args) -> list:
+        """Runs `op` on lanes `index`, every shard's part at once -> [(rows, result)] per shard.
+
+        `shard_args(lanes, rows)` builds one shard's arguments from its lanes and their rows.
+        """
+        shards = self._start()
+        owner = np.array([self._lanes[i].shard for i in index], np.int64)
+        groups = [(k, np.nonzero(owner == k)[0]) for k in range(len(shards))]
+        groups = [(k, rows) for k, rows in groups if rows.size]
+        for k, rows in groups:
+            shards[k].submit(op, shard_args(index[rows], rows))
+        # Shard 0 runs in this thread on `result()`, overlapping with the others; wait last on them.
+        groups.sort(key=lambda g: g[0] != 0)
+        return [(rows, shards[k].result()) for k, rows in groups]
+
+    # ---- receipts -----------------------------------------------------------------------------
+    def _fail(self, msg: str):
+        self.last_error = MetaWorldError(f"{self.name}: {msg}")
+        raise self.last_error
+
+    def _check(self, lanes, gens, ts, what: str) -> np.ndarray:
+        """Validates receipts (ts=None: any t) and returns the lanes as int64 [B]."""
+        lanes = np.asarray(lanes, np.int64).reshape(-1)
+        gens = np.asarray(gens, np.int64).reshape(-1)
+        for lane, gen in zip(lanes, gens):
+            if lane < 0 or lane >= len(self._lanes) or self._lanes[lane].gen == 0 or gen == 0:
+                self._fail(f"lane {lane} was never reset: {what} needs a State that comes from "
+                           "this env's reset")
+        uniq, counts = np.unique(lanes, return_counts=True)
+        if np.any(counts > 1):
+            self._fail(f"lane {int(uniq[counts > 1][0])} appears {int(counts.max())} times in one "
+                       f"{what} batch: the State was duplicated (e.g. vmap over an unbatched State);"
+                       " a host simulator cannot be copied")
+        ts = None if ts is None else np.asarray(ts, np.int64).reshape(-1)
+        for j, (lane, gen) in enumerate(zip(lanes, gens)):
+            rec = self._lanes[lane]
+            if gen != rec.gen:
+                self._fail(f"lane {lane} is stale in {what}: its episode (generation {gen}) is "
+                           f"gone, {rec.ended or 'the lane was reset since'} (now generation "
+                           f"{rec.gen})")
+            if ts is None:
+                continue
+            if not rec.alive:
+                self._fail(f"lane {lane} cannot {what}: {rec.failure}; reset it first")
+            if ts[j] != rec.t:
+                self._fail(f"lane {lane} is at env step {rec.t} of its episode but the State says "
+                           f"{ts[j]}: the State was reused or replayed in {what}; a host simulator "
+                           "cannot branch or rewind")
+        return lanes
+
+    def _collect_errors(self, what: str, lanes: np.ndarray, errors) -> str | None:
+        """Marks failed lanes dead; returns the message for the first failure (None: no failure)."""
+        if not errors:
+            return None
+        for i, _ in errors:
+            rec = self._lanes[lanes[i]]
+            rec.alive = False
+            rec.failure = f"MetaWorld raised in its {what}"
+        i, text = min(errors)
+        rec = self._lanes[lanes[i]]
+        more = f" ({len(errors) - 1} more lanes of the batch failed too)" if len(errors) > 1 else ""
+        return (f"MetaWorld {self.task}-v3 raised in {what} of lane {lanes[i]} (generation "
+                f"{rec.gen}, at env step {rec.t} of {self.max_path_length}){more}: {text}")
+
+    # ---- allocation ---------------------------------------------------------------------------
+    def _allocate(self, n: int) -> np.ndarray:
+        if n > self.max_lanes:
+            self._fail(f"reset of {n} lanes exceeds max_lanes={self.max_lanes}: raise the "
+                       "max_lanes override")
+        taken: list[int] = []
+        chosen: set[int] = set()
+        load = np.zeros(max(self.workers, 1), np.int64)
+
+        def pick(candidates, ended):
+            # Spread one batch over the shards, so that every shard steps its part in parallel.
+            candidates = [i for i in candidates if i not in chosen]
+            while len(taken) < n and candidates:
+                best = min(candidates, key=lambda i: (load[self._lanes[i].shard], i))
+                candidates.remove(best)
+                taken.append(best)
+                chosen.add(best)
+                load[self._lanes[best].shard] += 1
+                self._lanes[best].ended = ended
+
+        lanes = self._lanes
+        pick([i for i, l in enumerate(lanes) if not l.alive],
+             "its lane failed and another reset took it")
+        pick([i for i, l in enumerate(lanes) if l.t >= self.max_path_length],
+             "its episode was over and another reset took the lane")
+        while len(taken) < n and len(lanes) < self.max_lanes:
+            shard = int(np.argmin(load))
+            lanes.append(_Lane(shard=shard))
+            taken.append(len(lanes) - 1)
+            chosen.add(len(lanes) - 1)
+            load[shard] += 1
+        rest = sorted((i for i in range(len(lanes)) if i not in chosen),
+                      key=lambda i: lanes[i].last_use)
+        for i in rest[: n - len(taken)]:
+            taken.append(i)
+            lanes[i].ended = (f"recycled by another reset because more than max_lanes="
+                              f"{self.max_lanes} lanes were in use")
+        return np.array(taken, np.int64)
+
+    def _reset_lanes(self, lanes: np.ndarray, seeds: np.ndarray, what: str):
+        """Starts a new generation in `lanes` -> (obs [B, 39] float32, gens [B] int32)."""
+        stamp = next(self._clock)
+        for i in lanes:
+            rec = self._lanes[i]
+            rec.gen = rec.gen % _MAX_GEN + 1
+            rec.t = 0
+            rec.alive = True
+            rec.failure = ""
+            rec.last_use = stamp
+        obs = np.zeros((len(lanes), OBS_SIZE), np.float32)
+        errors = []
+        for rows, (o, errs) in self._run("reset", lanes, lambda idx, rows: (idx, seeds[rows])):
+            obs[rows] = o
+            errors += [(int(rows[i]), text) for i, text in errs]
+        msg = self._collect_errors(what, lanes, errors)
+        if msg:
+            self._fail(msg)
+        return obs, np.array([self._lanes[i].gen for i in lanes], np.int32)
+
+    # ---- the three host calls -----------------------------------------------------------------
+    def reset(self, seeds):
+        """seeds [B, 2] uint32 -> (lanes [B] int32, gens [B] int32, obs [B, 39] float32)."""
+        with self._lock:
+            self.host_calls += 1
+            seeds = np.array(seeds, np.uint32).reshape(-1, 2)
+            lanes = self._allocate(len(seeds))
+            obs, gens = self._reset_lanes(lanes, seeds, "reset")
+            return lanes.astype(np.int32), gens, obs
+
+    def step(self, lanes, gens, ts, actions, repeat: int):
+        """Steps each lane `repeat` env steps with its action [B, 4]; ts [B]: the State's env steps.
+
+        Returns obs [B, 39] float32 after the last step, reward [B] float32 summed over the
+        repeat, success [B] float32 of the last step.
+        """
+        with self._lock:
+            self.host_calls += 1
+            lanes = self._check(lanes, gens, ts, "step")
+            actions = np.array(actions, np.float32).reshape(-1, ACTION_SIZE)
+            n = len(lanes)
+            obs = np.zeros((n, OBS_SIZE), np.float32)
+            reward = np.zeros((n,), np.float32)
+            success = np.zeros((n,), np.float32)
+            errors = []
+            args = lambda idx, rows: (idx, actions[rows], repeat)  # noqa: E731
+            for rows, ((o, r, s), errs) in self._run("step", lanes, args):
+                obs[rows], reward[rows], success[rows] = o, r, s
+                errors += [(int(rows[i]), text) for i, text in errs]
+            msg = self._collect_errors("step", lanes, errors)
+            stamp = next(self._clock)
+            for i in lanes:
+                self._lanes[i].t += repeat
+                self._lanes[i].last_use = stamp
+            if msg:
+                self._fail(msg)
+            return obs, reward, success
+
+    def masked_reset(self, lanes, gens, done, seeds):
+        """Starts a new episode in the lanes where `done` [B] bool; the others are untouched.
+
+        Returns obs [B, 39] float32 (zeros where not done) and the lanes' gens [B] int32.
+        """
+        with self._lock:
+            self.host_calls += 1
+            done = np.asarray(done, bool).reshape(-1)
+            lanes = np.asarray(lanes, np.int64).reshape(-1)
+            gens_out = np.array(gens, np.int32).reshape(-1)
+            obs = np.zeros((len(lanes), OBS_SIZE), np.float32)
+            rows = np.nonzero(done)[0]
+            if rows.size:
+                # Any t: the step that ended the episode may even have failed; a reset repairs it.
+                sel = self._check(lanes[rows], gens_out[rows], None, "masked_reset")
+                for i in sel:
+                    self._lanes[i].ended = "masked_reset started a new episode in the lane"
+                seeds = np.array(seeds, np.uint32).reshape(-1, 2)[rows]
+                obs[rows], gens_out[rows] = self._reset_lanes(sel, seeds, "masked_reset")
+            return obs, gens_out
+
+    # ---- introspection (tests, benchmarks) ----------------------------------------------------
+    @property
+    def num_lanes(self) -> int:
+        """Simulators created so far (never more than max_lanes)."""
+        return len(self._lanes)

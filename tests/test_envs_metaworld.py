@@ -1,0 +1,369 @@
+"""MetaWorld through the host callback: call counts and order, lanes, references, errors.
+
+References: a plain MetaWorld loop on `<task>-v3-goal-observable` (the same simulator, driven
+directly from numpy, seeded per the documented recipe: the reset key's `jax.random.bits(key, (2,),
+uint32)` as a numpy SeedSequence), MetaWorld's own scripted policies, and hand-checked counts.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs.core import AutoReset
+from envs.metaworld import TASKS
+
+POLICIES = {
+    "mw-drawer-open": "SawyerDrawerOpenV3Policy",
+    "mw-plate-slide": "SawyerPlateSlideV3Policy",
+    "mw-reach-wall": "SawyerReachWallV3Policy",
+    "mw-hammer": "SawyerHammerV3Policy",
+    "mw-door-unlock": "SawyerDoorUnlockV3Policy",
+    "mw-button-press-wall": "SawyerButtonPressWallV3Policy",
+}
+
+
+class Reference:
+    """A plain MetaWorld environment stepped from numpy, seeded as our reset documents."""
+
+    def __init__(self, task: str, max_path_length: int):
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+
+        self.env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{task}-v3-goal-observable"](seed=0)
+        self.env._freeze_rand_vec = False
+        self.env.seeded_rand_vec = True
+        self.env.max_path_length = max_path_length
+
+    def reset(self, key) -> np.ndarray:
+        words = [int(w) for w in np.asarray(jax.random.bits(key, (2,), jnp.uint32))]
+        self.env.np_random = np.random.Generator(np.random.PCG64(np.random.SeedSequence(words)))
+        obs, _ = self.env.reset()
+        return obs
+
+    def decision(self, action, repeat: int):
+        total = 0.0
+        for _ in range(repeat):
+            obs, r, _, _, info = self.env.step(np.asarray(action, np.float32))
+            total += r
+        return obs, total, float(info["success"])
+
+
+def rollout(env, state, actions):
+    """actions [T, ...] -> (final state, (obs, reward, success, done) stacked over T)."""
+
+    def body(s, a):
+        s = env.step(s, a)
+        return s, (s.obs, s.reward, s.info["success"], s.done)
+
+    return jax.lax.scan(body, state, actions)
+
+
+def record_steps(monkeypatch, env):
+    """Wraps the pool's step so each host call's lanes and actions are recorded in order."""
+    pool = env.unwrapped.pool
+    calls = []
+    inner = pool.step
+
+    def step(lanes, gens, ts, actions, repeat):
+        calls.append((np.array(lanes), np.array(actions), repeat))
+        return inner(lanes, gens, ts, actions, repeat)
+
+    monkeypatch.setattr(pool, "step", step)
+    return calls
+
+
+# ---- factory and registry ---------------------------------------------------------------------
+
+def test_registry_defaults_and_override_errors():
+    assert set(TASKS) <= set(envs.names())
+    env = envs.make("mw-hammer")
+    assert (env.observation_size, env.action_size) == (39, 4)
+    assert (env.action_repeat, env.episode_length) == (2, 100)
+    assert env.unwrapped.pool.max_path_length == 200
+    env = envs.make("mw-drawer-open", action_repeat=4, episode_env_steps=400, reward_scale=0.5)
+    assert (env.action_repeat, env.episode_length, env.unwrapped.reward_scale) == (4, 100, 0.5)
+    assert env.unwrapped.pool.max_path_length == 400
+
+    with pytest.raises(ValueError, match="mw-nope.*valid names are.*mw-hammer"):
+        envs.make("mw-nope")
+    with pytest.raises(ValueError, match="'frame_skip'.*accepted keys are action_repeat, "
+                                         "episode_env_steps, reward_scale"):
+        envs.make("mw-hammer", frame_skip=3)
+    with pytest.raises(ValueError, match="episode_env_steps=200.*action_repeat=3"):
+        envs.make("mw-plate-slide", action_repeat=3)
+    for bad in (dict(action_repeat=0), dict(episode_env_steps=2.5), dict(reward_scale="x"),
+                dict(max_lanes=0), dict(workers=True), dict(parallel="gpu")):
+        with pytest.raises(ValueError, match=f"invalid {next(iter(bad))}="):
+            envs.make("mw-reach-wall", **bad)
+
+
+def test_control_timestep_matches_metaworld():
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+
+    sim = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE["door-unlock-v3-goal-observable"](seed=0)
+    assert envs.make("mw-door-unlock").unwrapped.control_timestep == pytest.approx(sim.dt)
+
+
+# ---- host calls: one per decision, whole batch, program order ----------------------------------
+
+def test_one_ordered_host_call_per_decision_matches_plain_loop(monkeypatch):
+    env = envs.make("mw-hammer", episode_env_steps=20)
+    calls = record_steps(monkeypatch, env)
+    keys = jax.random.split(jax.random.key(1), 3)
+    actions = jax.random.uniform(jax.random.key(2), (3, 5, 4), minval=-1.0, maxval=1.0)
+
+    state0 = jax.jit(jax.vmap(env.reset))(keys)
+    final, (obs, rew, succ, done) = jax.jit(jax.vmap(rollout, in_axes=(None, 0, 0)),
+                                            static_argnums=0)(env, state0, actions)
+    jax.block_until_ready(obs)
+
+    assert len(calls) == 5  # one per decision for the whole batch, the repeat fused
+    for t, (lanes, acts, repeat) in enumerate(calls):
+        assert repeat == 2 and lanes.shape == (3,)
+        np.testing.assert_array_equal(acts, np.asarray(actions[:, t]))  # in step order
+    assert obs.dtype == jnp.float32 and obs.shape == (3, 5, 39)
+    assert rew.dtype == jnp.float32 and succ.dtype == jnp.float32
+    np.testing.assert_array_equal(np.asarray(final.data["t"]), 10)
+    assert not np.any(np.asarray(done))
+
+    for lane in range(3):  # every lane equals the plain loop with the same seed and actions
+        ref = Reference("hammer", 20)
+        np.testing.assert_array_equal(np.asarray(state0.obs[lane]),
+                                      ref.reset(keys[lane]).astype(np.float32))
+        for t in range(5):
+            o, r, s = ref.decision(actions[lane, t], 2)
+            np.testing.assert_array_equal(np.asarray(obs[lane, t]), o.astype(np.float32))
+            np.testing.assert_allclose(float(rew[lane, t]), r, rtol=1e-6)
+            assert float(succ[lane, t]) == s
+
+
+def test_nested_vmap_and_unbatched_are_single_calls(monkeypatch):
+    env = envs.make("mw-reach-wall", episode_env_steps=20)
+    calls = record_steps(monkeypatch, env)
+    keys = jax.random.split(jax.random.key(3), 6).reshape(2, 3)
+    actions = jax.random.uniform(jax.random.key(4), (2, 3, 4, 4), minval=-1.0, maxval=1.0)
+    nested = jax.jit(jax.vmap(jax.vmap(rollout, in_axes=(None, 0, 0)), in_axes=(None, 0, 0)),
+                     static_argnums=0)
+    state = jax.jit(jax.vmap(jax.vmap(env.reset)))(keys)
+    _, (obs, *_rest) = nested(env, state, actions)
+    jax.block_until_ready(obs)
+    assert [c[0].shape for c in calls] == [(6,)] * 4  # seeds x envs flattened into one call
+    for t, (_, acts, _) in enumerate(calls):
+        np.testing.assert_array_equal(acts, np.asarray(actions[:, :, t]).reshape(6, 4))
+
+    calls.clear()
+    one = jax.jit(env.reset)(keys[1, 2])
+    _, (obs1, *_rest) = jax.jit(rollout, static_argnums=0)(env, one, actions[1, 2])
+    assert [c[0].shape for c in calls] == [(1,)] * 4
+    assert obs1.shape == (4, 39)
+    # Same key, same actions: the unbatched lane repeats the nested batch's lane (1, 2).
+    np.testing.assert_array_equal(np.asarray(obs1), np.asarray(obs[1, 2]))
+
+
+# ---- lanes: determinism, goals, sharing, bounded growth ----------------------------------------
+
+def test_same_key_same_episode_different_keys_different_goals():
+    env = envs.make("mw-plate-slide", episode_env_steps=10)
+    ka, kb, kc = jax.random.split(jax.random.key(5), 3)
+    actions = jax.random.uniform(jax.random.key(6), (5, 4), minval=-1.0, maxval=1.0)
+    reset = jax.jit(jax.vmap(env.reset))
+    run = jax.jit(jax.vmap(rollout, in_axes=(None, 0, None)), static_argnums=0)
+
+    s = reset(jnp.stack([ka, kb, ka]))
+    _, (obs, rew, _, _) = run(env, s, actions)
+    np.testing.assert_array_equal(np.asarray(s.obs[0]), np.asarray(s.obs[2]))
+    np.testing.assert_array_equal(np.asarray(obs[0]), np.asarray(obs[2]))
+    np.testing.assert_array_equal(np.asarray(rew[0]), np.asarray(rew[2]))
+    assert not np.allclose(s.obs[0, -3:], s.obs[1, -3:])  # goal (last 3 entries) re-drawn
+
+    # Later, in whatever lanes the pool hands out after other episodes: the same episodes.
+    s2 = reset(jnp.stack([kc, ka]))
+    _, (obs2, _, _, _) = run(env, s2, actions)
+    np.testing.assert_array_equal(np.asarray(obs2[1]), np.asarray(obs[0]))
+    goals = {tuple(np.asarray(g)) for g in (s.obs[0, -3:], s.obs[1, -3:], s2.obs[0, -3:])}
+    assert len(goals) == 3
+
+
+def test_two_programs_share_an_env_without_corrupting_lanes():
+    env = envs.make("mw-door-unlock", episode_env_steps=8)
+    shared_train, shared_eval = [], []
+    keys_train = jax.random.split(jax.random.key(7), 2)
+    keys_eval = jax.random.split(jax.random.key(8), 3)
+    a_train = jax.random.uniform(jax.random.key(9), (2, 4), minval=-1.0, maxval=1.0)
+    a_eval = -a_train[0]
+
+    step_train = jax.jit(jax.vmap(env.step))
+    step_eval = jax.jit(jax.vmap(env.step, in_axes=(0, None)))
+    reset = jax.jit(jax.vmap(env.reset))
+    st, se = reset(keys_train), reset(keys_eval)
+    for _ in range(4):  # interleaved, as collection and evaluation would be
+        st = step_train(st, a_train)
+        se = step_eval(se, a_eval)
+        shared_train.append(np.asarray(st.obs))
+        shared_eval.append(np.asarray(se.obs))
+
+    for keys, acts, got, in_axes in ((keys_train, a_train, shared_train, 0),
+                                     (keys_eval, a_eval, shared_eval, None)):
+        alone = envs.make("mw-door-unlock", episode_env_steps=8)  # independent pool
+        s = jax.jit(jax.vmap(alone.reset))(keys)
+        step = jax.jit(jax.vmap(alone.step, in_axes=(0, in_axes)))
+        for t in range(4):
+            s = step(s, acts)
+            np.testing.assert_array_equal(np.asarray(s.obs), got[t])
+
+
+def test_repeated_episodes_reuse_lanes_and_the_pool_is_bounded():
+    env = envs.make("mw-reach-wall", episode_env_steps=2, action_repeat=2)  # 1 decision
+    pool = env.unwrapped.pool
+    reset = jax.jit(jax.vmap(env.reset))
+    step = jax.jit(jax.vmap(env.step))
+    zeros = jnp.zeros((3, 4))
+    for i in range(6):  # evaluation-style: reset, play the episode to its end, drop the State
+        s = step(reset(jax.random.split(jax.random.key(i), 3)), zeros)
+        assert bool(np.all(s.done))
+    assert pool.num_lanes == 3
+
+    # AutoReset: thousands of episodes would reset lanes in place; a few hundred decisions here.
+    auto = AutoReset(env)
+    s = jax.jit(jax.vmap(auto.reset))(jax.random.split(jax.random.key(10), 3))
+    run = jax.jit(jax.vmap(rollout, in_axes=(None, 0, None)), static_argnums=0)
+    s, (_, _, _, done) = run(auto, s, jnp.zeros((15, 4)))
+    assert int(np.sum(done)) == 45 and int(s.info["episode"][0]) == 15
+    assert pool.num_lanes == 3  # AutoReset's reset took the finished lanes, then kept them
+
+    # Unfinished episodes abandoned: never more than max_lanes simulators, stale States raise.
+    small = envs.make("mw-reach-wall", episode_env_steps=10, max_lanes=4)
+    sreset = jax.jit(jax.vmap(small.reset))
+    first = sreset(jax.random.split(jax.random.key(11), 3))
+    for i in range(3):
+        sreset(jax.random.split(jax.random.key(12 + i), 3))
+    assert small.unwrapped.pool.num_lanes == 4
+    with pytest.raises(Exception, match=r"mw-reach-wall: lane \d is stale in step.*max_lanes=4"):
+        jax.block_until_ready(jax.jit(jax.vmap(small.step))(first, zeros).obs)
+
+
+def test_auto_reset_resets_only_done_lanes():
+    env = AutoReset(envs.make("mw-button-press-wall"))
+    keys = jax.random.split(jax.random.key(13), 2)
+    s0 = jax.jit(jax.vmap(env.reset))(keys)
+    act = jnp.array([[jnp.nan, 0.0, 0.0, 0.0], [0.3, -0.2, 0.1, 1.0]])
+    s1 = jax.jit(jax.vmap(env.step))(s0, act)
+    assert bool(s1.done[0]) and not bool(s1.done[1])
+    assert bool(s1.info["invalid_action"][0]) and not bool(s1.truncated[0])
+
+    # Lane 0: new episode seeded by fold_in(reset key, 1); lane 1: its episode goes on.
+    ref = Reference("button-press-wall", 200)
+    np.testing.assert_array_equal(np.asarray(s1.obs[0]),
+                                  ref.reset(jax.random.fold_in(keys[0], 1)).astype(np.float32))
+    ref.reset(keys[1])
+    o, _, _ = ref.decision(act[1], 2)
+    np.testing.assert_array_equal(np.asarray(s1.obs[1]), o.astype(np.float32))
+    assert s1.data["t"].tolist() == [0, 2] and s1.info["steps"].tolist() == [0, 1]
+    # The NaN never reached the simulator: the zero action was played instead.
+    ref.reset(keys[0])
+    o, _, _ = ref.decision(np.zeros(4), 2)
+    np.testing.assert_array_equal(np.asarray(s1.info["final_obs"][0]), o.astype(np.float32))
+
+
+def test_invalid_action_is_flagged_and_out_of_range_actions_are_clipped():
+    env = envs.make("mw-hammer")
+    key = jax.random.key(14)
+    step = jax.jit(jax.vmap(env.step))
+    s = jax.vmap(env.reset)(jnp.stack([key, key, key]))
+    acts = jnp.array([[jnp.inf, 0.0, 0.0, 0.0], [5.0, -7.0, 0.5, 3.0], [1.0, -1.0, 0.5, 1.0]])
+    s = step(s, acts)
+    assert s.info["invalid_action"].tolist() == [True, False, False]
+    assert s.done.tolist() == [True, False, False] and s.truncated.tolist() == [False] * 3
+    np.testing.assert_array_equal(np.asarray(s.obs[1]), np.asarray(s.obs[2]))  # clipped in JAX
+
+
+# ---- errors surface with the task and the lane --------------------------------------------------
+
+def test_simulator_and_receipt_errors_name_task_and_lane():
+    env = envs.make("mw-hammer", episode_env_steps=4)  # 2 decisions
+    pool = env.unwrapped.pool
+    step = jax.jit(jax.vmap(env.step))
+    keys = jax.random.split(jax.random.key(15), 2)
+    zeros = jnp.zeros((2, 4))
+    s = jax.jit(jax.vmap(env.reset))(keys)
+    s = step(step(s, zeros), zeros)
+    assert bool(np.all(s.done))
+
+    # Past MetaWorld's own truncation its step raises ValueError; we report task, lane and cause.
+    with pytest.raises(Exception) as info:
+        jax.block_until_ready(step(s, zeros).obs)
+    msg = str(info.value)
+    assert "mw-hammer: MetaWorld hammer-v3 raised in step of lane 0" in msg
+    assert "env step 4 of 4" in msg and "You must reset the env manually" in msg
+    assert "1 more lanes" in msg
+    assert "raised in step of lane 0" in str(pool.last_error)
+
+    # The failed lanes must be reset; a fresh reset works and reuses them.
+    with pytest.raises(Exception, match=r"lane 1 cannot step: MetaWorld raised"):
+        jax.block_until_ready(jax.jit(env.step)(jax.tree.map(lambda x: x[1], s),
+                                                jnp.zeros(4)).obs)
+    s = jax.jit(jax.vmap(env.reset))(keys)
+    assert pool.num_lanes == 2
+
+    fresh = step(s, zeros)
+    with pytest.raises(Exception, match=r"mw-hammer: lane 0 is at env step 2 .* says 0.*cannot "
+                                        r"branch or rewind"):
+        jax.block_until_ready(step(s, zeros).obs)  # the old State again: a replay
+    with pytest.raises(Exception, match=r"mw-hammer: lane 1 appears 2 times in one step batch"):
+        one = jax.tree.map(lambda x: x[1], fresh)
+        jax.block_until_ready(jax.jit(jax.vmap(env.step, in_axes=(None, 0)))(one, zeros).obs)
+    never = jax.tree.map(jnp.zeros_like, fresh)
+    with pytest.raises(Exception, match=r"mw-hammer: lane 0 was never reset"):
+        jax.block_until_ready(step(never, zeros).obs)
+
+
+# ---- MetaWorld's scripted policies succeed through our env --------------------------------------
+
+@pytest.mark.parametrize("name", list(POLICIES))
+def test_scripted_policy_succeeds(name):
+    import metaworld.policies
+
+    policy = getattr(metaworld.policies, POLICIES[name])()
+    env = envs.make(name)  # the paper's settings: repeat 2, 200 env steps
+    keys = jax.random.split(jax.random.key(16), 2)
+    s = jax.jit(jax.vmap(env.reset))(keys)
+    step = jax.jit(jax.vmap(env.step))
+    ever = np.zeros(2, bool)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "Constant(s) may be too high": MetaWorld clips
+        for _ in range(env.episode_length):
+            obs = np.asarray(s.obs)
+            assert obs.dtype == np.float32 and obs.shape == (2, 39)
+            a = np.stack([policy.get_action(o) for o in obs]).astype(np.float32)
+            s = step(s, a)
+            ever |= np.asarray(s.info["success"]) > 0
+    assert bool(np.all(s.done)) and bool(np.all(s.truncated))
+    assert ever.all(), f"{name}: success {ever}"
+    if name != "mw-button-press-wall":  # its policy lets go of the button late in some episodes
+        assert np.all(np.asarray(s.info["success"]) == 1.0), "success at the episode's last step"
+
+
+# ---- parallel shards give the serial results ----------------------------------------------------
+
+@pytest.mark.parametrize("parallel", ["thread", pytest.param("process", marks=pytest.mark.slow)])
+def test_parallel_shards_match_serial(parallel):
+    keys = jax.random.split(jax.random.key(17), 4)
+    actions = jax.random.uniform(jax.random.key(18), (4, 3, 4), minval=-1.0, maxval=1.0)
+    out = {}
+    for workers in (1, 2):
+        env = envs.make("mw-drawer-open", workers=workers, parallel=parallel)
+        s = jax.jit(jax.vmap(env.reset))(keys)
+        _, (obs, rew, _, _) = jax.jit(jax.vmap(rollout, in_axes=(None, 0, 0)),
+                                      static_argnums=0)(env, s, actions)
+        out[workers] = (np.asarray(obs), np.asarray(rew))
+        if workers == 2:
+            shards = [lane.shard for lane in env.unwrapped.pool._lanes]
+            assert sorted(shards) == [0, 0, 1, 1]
+        env.unwrapped.close()
+    np.testing.assert_array_equal(out[1][0], out[2][0])
+    np.testing.assert_array_equal(out[1][1], out[2][1])
