@@ -39,7 +39,11 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 from jax.custom_batching import custom_vmap
-from jax.experimental import io_callback
+
+try:  # the public path if a later JAX promotes it; jax 0.10 has it only here
+    from jax import io_callback  # type: ignore[attr-defined]
+except ImportError:
+    from jax.experimental import io_callback
 
 from envs.core import BaseEnv, Env, State, initial_info, wrap
 from envs.metaworld_host import ACTION_SIZE, OBS_SIZE, PARALLEL_KINDS, LanePool, MetaWorldError
@@ -124,17 +128,16 @@ class MetaWorldEnv(BaseEnv):
         self.pool = LanePool(task, max_path_length=episode_env_steps, max_lanes=max_lanes,
                              workers=workers, parallel=parallel)
         self.episode_length = episode_env_steps
-        pool = self.pool
-        self._reset_op = _host_op(pool.reset, (1,), (((), jnp.int32), ((), jnp.int32),
-                                                     ((OBS_SIZE,), jnp.float32)))
-        self._masked_reset_op = _host_op(pool.masked_reset, (0, 0, 0, 1),
-                                         (((OBS_SIZE,), jnp.float32), ((), jnp.int32)),
-                                         skip=_nothing_done)
+        self._reset_op = _host_op(functools.partial(_pool_call, self.pool, "reset"), (1,),
+                                  (((), jnp.int32), ((), jnp.int32), ((OBS_SIZE,), jnp.float32)))
+        self._masked_reset_op = _host_op(
+            functools.partial(_pool_call, self.pool, "masked_reset"), (0, 0, 0, 1),
+            (((OBS_SIZE,), jnp.float32), ((), jnp.int32)), skip=_nothing_done)
         self._step_ops: dict[int, Callable] = {}
 
     def _step_op(self, repeat: int) -> Callable:
         if repeat not in self._step_ops:
-            cb = functools.partial(_step_callback, self.pool, repeat)
+            cb = functools.partial(_pool_call, self.pool, "step", repeat=repeat)
             self._step_ops[repeat] = _host_op(
                 cb, (0, 0, 0, 1),
                 (((OBS_SIZE,), jnp.float32), ((), jnp.float32), ((), jnp.float32)))
@@ -186,8 +189,9 @@ def _nothing_done(lanes, gens, done, seeds):
     return ~jnp.any(done), (jnp.zeros(lanes.shape + (OBS_SIZE,), jnp.float32), gens)
 
 
-def _step_callback(pool: LanePool, repeat: int, lanes, gens, ts, actions):
-    return pool.step(lanes, gens, ts, actions, repeat)
+def _pool_call(pool: LanePool, method: str, *args, **kwargs):
+    # Looked up at call time, so the pool's methods can be instrumented (tests count calls).
+    return getattr(pool, method)(*args, **kwargs)
 
 
 _DEFAULTS = dict(action_repeat=2, episode_env_steps=200, reward_scale=1.0, max_lanes=128,

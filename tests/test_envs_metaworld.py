@@ -367,3 +367,20 @@ def test_parallel_shards_match_serial(parallel):
         env.unwrapped.close()
     np.testing.assert_array_equal(out[1][0], out[2][0])
     np.testing.assert_array_equal(out[1][1], out[2][1])
+
+
+@pytest.mark.slow
+def test_thousand_episodes_keep_host_memory_flat():
+    import resource
+
+    env = AutoReset(envs.make("mw-drawer-open", episode_env_steps=2))  # 1 decision per episode
+    pool = env.unwrapped.pool
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(19), 2))
+    run = jax.jit(jax.vmap(rollout, in_axes=(None, 0, None)), static_argnums=0)
+    s, _ = run(env, s, jnp.zeros((100, 4)))  # warm up allocator and caches
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    for _ in range(5):
+        s, (_, _, _, done) = run(env, s, jnp.zeros((100, 4)))
+    assert int(s.info["episode"][0]) == 600 and pool.num_lanes == 2
+    grown_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
+    assert grown_mb < 50, f"peak RSS grew {grown_mb:.0f} MB over 1000 episodes"
