@@ -46,6 +46,7 @@ except ImportError:
     from jax.experimental import io_callback
 
 from envs.core import BaseEnv, Env, State, initial_info, wrap
+from envs import metaworld_host as host
 from envs.metaworld_host import ACTION_SIZE, OBS_SIZE, PARALLEL_KINDS, LanePool, MetaWorldError
 
 __all__ = [
@@ -67,45 +68,55 @@ TASKS = {
 _CONTROL_TIMESTEP = 0.0125
 
 
-def _host_op(callback: Callable, core_ndims: tuple[int, ...], out_core,
+def _host_op(callback: Callable, in_width: int, out_width: int, out_dtype,
              skip: Callable | None = None) -> Callable:
-    """A jittable, vmappable, ordered host call over lanes.
+    """A jittable, vmappable, ordered host call over lanes: `op(packed [..., in_width] int32)
+    -> [..., out_width] out_dtype`, any leading batch shape.
 
-    callback(*flat_args) takes each argument flattened to `[B, *core]` and returns numpy arrays
-    `[B, *core_out]` with the dtypes of `out_core` (a tuple of (core shape, dtype)). The returned op
-    takes arguments with any common leading batch shape `lead` and returns outputs `lead + core`.
-    Under vmap its rule broadcasts the unbatched arguments, and calls the op again on the stacked
-    arrays, so any number of vmaps collapse into one callback. With `skip(*flat_args) -> (pred,
-    outs)`, the callback runs only where `pred` (a scalar for the whole batch) is false.
+    `callback(flat [B, in_width])` returns a numpy array [B, out_width]. Under vmap the rule
+    broadcasts an unbatched input and calls the op again on the stacked array, so any number of
+    vmaps collapse into one callback over all lanes. With `skip(flat) -> (pred, out)`, the callback
+    is not made when `pred` (one scalar for the whole batch) is true.
     """
 
-    def flat_call(*args):
-        lead = args[0].shape[: args[0].ndim - core_ndims[0]]
-        n = math.prod(lead)
-        flat = [a.reshape((n,) + a.shape[a.ndim - c:]) for a, c in zip(args, core_ndims)]
-        shapes = tuple(jax.ShapeDtypeStruct((n,) + tuple(s), d) for s, d in out_core)
+    def flat_call(packed):
+        lead = packed.shape[:-1]
+        flat = packed.reshape(math.prod(lead), in_width)
+        spec = jax.ShapeDtypeStruct((flat.shape[0], out_width), out_dtype)
 
         def call():
-            return tuple(io_callback(callback, shapes, *flat, ordered=True))
+            return io_callback(callback, spec, flat, ordered=True)
 
         if skip is None:
-            outs = call()
+            out = call()
         else:
-            pred, fallback = skip(*flat)
-            outs = jax.lax.cond(pred, lambda: tuple(fallback), call)
-        return tuple(o.reshape(lead + o.shape[1:]) for o in outs)
+            pred, fallback = skip(flat)
+            out = jax.lax.cond(pred, lambda: fallback, call)
+        return out.reshape(lead + (out_width,))
 
     @custom_vmap
-    def op(*args):
-        return flat_call(*args)
+    def op(packed):
+        return flat_call(packed)
 
     @op.def_vmap
-    def _rule(axis_size, in_batched, *args):
-        args = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
-                for a, b in zip(args, in_batched)]
-        return op(*args), tuple(True for _ in out_core)
+    def _rule(axis_size, in_batched, packed):
+        if not in_batched[0]:
+            packed = jnp.broadcast_to(packed, (axis_size,) + packed.shape)
+        return op(packed), True
 
     return op
+
+
+def _bits(x: jax.Array) -> jax.Array:
+    return jax.lax.bitcast_convert_type(x, jnp.int32)
+
+
+def _floats(x: jax.Array) -> jax.Array:
+    return jax.lax.bitcast_convert_type(x, jnp.float32)
+
+
+def _column(x: jax.Array) -> jax.Array:
+    return jnp.asarray(x, jnp.int32)[..., None]
 
 
 class MetaWorldEnv(BaseEnv):
@@ -128,19 +139,18 @@ class MetaWorldEnv(BaseEnv):
         self.pool = LanePool(task, max_path_length=episode_env_steps, max_lanes=max_lanes,
                              workers=workers, parallel=parallel)
         self.episode_length = episode_env_steps
-        self._reset_op = _host_op(functools.partial(_pool_call, self.pool, "reset"), (1,),
-                                  (((), jnp.int32), ((), jnp.int32), ((OBS_SIZE,), jnp.float32)))
-        self._masked_reset_op = _host_op(
-            functools.partial(_pool_call, self.pool, "masked_reset"), (0, 0, 0, 1),
-            (((OBS_SIZE,), jnp.float32), ((), jnp.int32)), skip=_nothing_done)
+        pool = self.pool
+        self._reset_op = _host_op(functools.partial(host.packed_reset, pool), host.RESET_IN,
+                                  host.RESET_OUT, jnp.int32)
+        self._masked_reset_op = _host_op(functools.partial(host.packed_masked_reset, pool),
+                                         host.MASKED_IN, host.MASKED_OUT, jnp.int32,
+                                         skip=_nothing_done)
         self._step_ops: dict[int, Callable] = {}
 
     def _step_op(self, repeat: int) -> Callable:
         if repeat not in self._step_ops:
-            cb = functools.partial(_pool_call, self.pool, "step", repeat=repeat)
-            self._step_ops[repeat] = _host_op(
-                cb, (0, 0, 0, 1),
-                (((OBS_SIZE,), jnp.float32), ((), jnp.float32), ((), jnp.float32)))
+            self._step_ops[repeat] = _host_op(functools.partial(host.packed_step, self.pool, repeat),
+                                              host.STEP_IN, host.STEP_OUT, jnp.float32)
         return self._step_ops[repeat]
 
     def close(self) -> None:
@@ -152,11 +162,12 @@ class MetaWorldEnv(BaseEnv):
         return jax.random.bits(key, (2,), jnp.uint32)
 
     def reset(self, key: jax.Array) -> State:
-        lane, gen, obs = self._reset_op(self._seeds(key))
-        data = {"lane": lane, "gen": gen, "t": jnp.zeros((), jnp.int32)}
+        out = self._reset_op(_bits(self._seeds(key)))
+        data = {"lane": out[..., 0], "gen": out[..., 1], "t": jnp.zeros((), jnp.int32)}
         zero = jnp.zeros((), jnp.float32)
-        return State(data=data, obs=obs, reward=zero, done=jnp.zeros((), jnp.bool_),
-                     truncated=jnp.zeros((), jnp.bool_), info=initial_info())
+        return State(data=data, obs=_floats(out[..., 2:]), reward=zero,
+                     done=jnp.zeros((), jnp.bool_), truncated=jnp.zeros((), jnp.bool_),
+                     info=initial_info())
 
     def step(self, state: State, action: jax.Array) -> State:
         return self.step_repeat(state, action, 1)
@@ -165,11 +176,17 @@ class MetaWorldEnv(BaseEnv):
         """`repeat` env steps with the same action in ONE host call; reward summed, success last."""
         d = state.data
         action = jnp.asarray(action, jnp.float32)
-        obs, reward, success = self._step_op(repeat)(d["lane"], d["gen"], d["t"], action)
+        packed = jnp.concatenate([_column(d["lane"]), _column(d["gen"]), _column(d["t"]),
+                                  _bits(action)], axis=-1)
+        out = self._step_op(repeat)(packed)
         data = dict(d, t=d["t"] + repeat)
-        return state.replace(data=data, obs=obs, reward=reward * self.reward_scale,
+        return state.replace(data=data, obs=out[..., :OBS_SIZE],
+                             reward=self._scaled(out[..., OBS_SIZE]),
                              done=jnp.zeros((), jnp.bool_), truncated=jnp.zeros((), jnp.bool_),
-                             info=dict(state.info, success=success))
+                             info=dict(state.info, success=out[..., OBS_SIZE + 1]))
+
+    def _scaled(self, reward: jax.Array) -> jax.Array:
+        return reward if self.reward_scale == 1.0 else reward * self.reward_scale
 
     def masked_reset(self, state: State, done: jax.Array, key: jax.Array) -> State:
         """A new episode (seeded by `key`) in the lanes where `done`; other lanes are untouched.
@@ -179,19 +196,17 @@ class MetaWorldEnv(BaseEnv):
         """
         d = state.data
         done = jnp.asarray(done, jnp.bool_)
-        obs, gen = self._masked_reset_op(d["lane"], d["gen"], done, self._seeds(key))
-        data = dict(d, gen=gen, t=jnp.where(done, 0, d["t"]))
-        return state.replace(data=data, obs=jnp.where(done, obs, state.obs))
+        packed = jnp.concatenate([_column(d["lane"]), _column(d["gen"]), _column(done),
+                                  _bits(self._seeds(key))], axis=-1)
+        out = self._masked_reset_op(packed)
+        data = dict(d, gen=out[..., 0], t=jnp.where(done, 0, d["t"]))
+        return state.replace(data=data, obs=jnp.where(done, _floats(out[..., 1:]), state.obs))
 
 
-def _nothing_done(lanes, gens, done, seeds):
+def _nothing_done(flat):
     # Most decisions end no episode: no host call (no device-host round trip on GPU) for them.
-    return ~jnp.any(done), (jnp.zeros(lanes.shape + (OBS_SIZE,), jnp.float32), gens)
-
-
-def _pool_call(pool: LanePool, method: str, *args, **kwargs):
-    # Looked up at call time, so the pool's methods can be instrumented (tests count calls).
-    return getattr(pool, method)(*args, **kwargs)
+    fallback = jnp.zeros((flat.shape[0], host.MASKED_OUT), jnp.int32).at[:, 0].set(flat[:, 1])
+    return ~jnp.any(flat[:, 2] != 0), fallback
 
 
 _DEFAULTS = dict(action_repeat=2, episode_env_steps=200, reward_scale=1.0, max_lanes=128,

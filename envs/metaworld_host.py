@@ -219,6 +219,10 @@ class _Lane:
     failure: str = ""  # why the current generation is not alive
 
 
+def _row(rows, i: int) -> int:
+    return i if isinstance(rows, slice) else int(rows[i])
+
+
 def _close_shards(shards, executor) -> None:
     for s in shards:
         s.close()
@@ -279,9 +283,12 @@ class LanePool:
     def _run(self, op: str, index: np.ndarray, shard_args) -> list:
         """Runs `op` on lanes `index`, every shard's part at once -> [(rows, result)] per shard.
 
-        `shard_args(lanes, rows)` builds one shard's arguments from its lanes and their rows.
+        `shard_args(lanes, rows)` builds one shard's arguments from its lanes and their rows
+        (rows=None: all of them).
         """
         shards = self._start()
+        if len(shards) == 1:
+            return [(slice(None), shards[0].shard.run(op, shard_args(index, slice(None))))]
         owner = np.array([self._lanes[i].shard for i in index], np.int64)
         groups = [(k, np.nonzero(owner == k)[0]) for k in range(len(shards))]
         groups = [(k, rows) for k, rows in groups if rows.size]
@@ -299,31 +306,34 @@ class LanePool:
     def _check(self, lanes, gens, ts, what: str) -> np.ndarray:
         """Validates receipts (ts=None: any t) and returns the lanes as int64 [B]."""
         lanes = np.asarray(lanes, np.int64).reshape(-1)
-        gens = np.asarray(gens, np.int64).reshape(-1)
-        for lane, gen in zip(lanes, gens):
-            if lane < 0 or lane >= len(self._lanes) or self._lanes[lane].gen == 0 or gen == 0:
+        # Plain Python on lists: batches are small and this runs on every host call.
+        lane_l = lanes.tolist()
+        gen_l = np.asarray(gens).reshape(-1).tolist()
+        recs = self._lanes
+        for lane, gen in zip(lane_l, gen_l):
+            if lane < 0 or lane >= len(recs) or recs[lane].gen == 0 or gen == 0:
                 self._fail(f"lane {lane} was never reset: {what} needs a State that comes from "
                            "this env's reset")
-        uniq, counts = np.unique(lanes, return_counts=True)
-        if np.any(counts > 1):
-            self._fail(f"lane {int(uniq[counts > 1][0])} appears {int(counts.max())} times in one "
-                       f"{what} batch: the State was duplicated (e.g. vmap over an unbatched State);"
-                       " a host simulator cannot be copied")
-        ts = None if ts is None else np.asarray(ts, np.int64).reshape(-1)
-        for j, (lane, gen) in enumerate(zip(lanes, gens)):
-            rec = self._lanes[lane]
+        if len(set(lane_l)) != len(lane_l):
+            dup = max(set(lane_l), key=lane_l.count)
+            self._fail(f"lane {dup} appears {lane_l.count(dup)} times in one {what} batch: the "
+                       "State was duplicated (e.g. vmap over an unbatched State); a host simulator "
+                       "cannot be copied")
+        t_l = None if ts is None else np.asarray(ts).reshape(-1).tolist()
+        for j, (lane, gen) in enumerate(zip(lane_l, gen_l)):
+            rec = recs[lane]
             if gen != rec.gen:
                 self._fail(f"lane {lane} is stale in {what}: its episode (generation {gen}) is "
                            f"gone, {rec.ended or 'the lane was reset since'} (now generation "
                            f"{rec.gen})")
-            if ts is None:
+            if t_l is None:
                 continue
             if not rec.alive:
                 self._fail(f"lane {lane} cannot {what}: {rec.failure}; reset it first")
-            if ts[j] != rec.t:
+            if t_l[j] != rec.t:
                 self._fail(f"lane {lane} is at env step {rec.t} of its episode but the State says "
-                           f"{ts[j]}: the State was reused or replayed in {what}; a host simulator "
-                           "cannot branch or rewind")
+                           f"{t_l[j]}: the State was reused or replayed in {what}; a host "
+                           "simulator cannot branch or rewind")
         return lanes
 
     def _collect_errors(self, what: str, lanes: np.ndarray, errors) -> str | None:
@@ -393,7 +403,7 @@ class LanePool:
         errors = []
         for rows, (o, errs) in self._run("reset", lanes, lambda idx, rows: (idx, seeds[rows])):
             obs[rows] = o
-            errors += [(int(rows[i]), text) for i, text in errs]
+            errors += [(_row(rows, i), text) for i, text in errs]
         msg = self._collect_errors(what, lanes, errors)
         if msg:
             self._fail(msg)
@@ -427,12 +437,13 @@ class LanePool:
             args = lambda idx, rows: (idx, actions[rows], repeat)  # noqa: E731
             for rows, ((o, r, s), errs) in self._run("step", lanes, args):
                 obs[rows], reward[rows], success[rows] = o, r, s
-                errors += [(int(rows[i]), text) for i, text in errs]
+                errors += [(_row(rows, i), text) for i, text in errs]
             msg = self._collect_errors("step", lanes, errors)
             stamp = next(self._clock)
-            for i in lanes:
-                self._lanes[i].t += repeat
-                self._lanes[i].last_use = stamp
+            for i in lanes.tolist():
+                rec = self._lanes[i]
+                rec.t += repeat
+                rec.last_use = stamp
             if msg:
                 self._fail(msg)
             return obs, reward, success
@@ -463,3 +474,36 @@ class LanePool:
     def num_lanes(self) -> int:
         """Simulators created so far (never more than max_lanes)."""
         return len(self._lanes)
+
+
+# ---- the packed layout of the host calls ------------------------------------------------------
+# Each host call takes ONE int32 array and returns ONE array: io_callback pays per argument (about
+# 50 us each on CPU), so lanes, receipts, actions and seeds travel together, floats bit-cast.
+# step:         in  [B, 7]  int32: lane, gen, t, action (4 x float32 bits)
+#               out [B, 41] float32: obs (39), reward, success
+# reset:        in  [B, 2]  int32: seed words (uint32 bits)
+#               out [B, 41] int32: lane, gen, obs (39 x float32 bits)
+# masked_reset: in  [B, 5]  int32: lane, gen, done, seed words
+#               out [B, 40] int32: gen, obs (39 x float32 bits)
+STEP_IN, STEP_OUT = 3 + ACTION_SIZE, OBS_SIZE + 2
+RESET_IN, RESET_OUT = 2, 2 + OBS_SIZE
+MASKED_IN, MASKED_OUT = 5, 1 + OBS_SIZE
+
+
+def packed_step(pool: LanePool, repeat: int, packed) -> np.ndarray:
+    packed = np.asarray(packed)
+    actions = np.ascontiguousarray(packed[:, 3:]).view(np.float32)
+    obs, reward, success = pool.step(packed[:, 0], packed[:, 1], packed[:, 2], actions, repeat)
+    return np.concatenate([obs, reward[:, None], success[:, None]], axis=1)
+
+
+def packed_reset(pool: LanePool, packed) -> np.ndarray:
+    lanes, gens, obs = pool.reset(np.asarray(packed).view(np.uint32))
+    return np.concatenate([lanes[:, None], gens[:, None], obs.view(np.int32)], axis=1)
+
+
+def packed_masked_reset(pool: LanePool, packed) -> np.ndarray:
+    packed = np.asarray(packed)
+    seeds = np.ascontiguousarray(packed[:, 3:]).view(np.uint32)
+    obs, gens = pool.masked_reset(packed[:, 0], packed[:, 1], packed[:, 2] != 0, seeds)
+    return np.concatenate([gens[:, None], obs.view(np.int32)], axis=1)

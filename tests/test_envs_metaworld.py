@@ -188,6 +188,13 @@ def test_same_key_same_episode_different_keys_different_goals():
     goals = {tuple(np.asarray(g)) for g in (s.obs[0, -3:], s.obs[1, -3:], s2.obs[0, -3:])}
     assert len(goals) == 3
 
+    # reward_scale multiplies MetaWorld's reward and nothing else (0.5: the authors' scaling).
+    half = envs.make("mw-plate-slide", episode_env_steps=10, reward_scale=0.5)
+    sh = jax.vmap(half.reset)(jnp.stack([ka]))
+    _, (obs_h, rew_h, _, _) = run(half, sh, actions)
+    np.testing.assert_array_equal(np.asarray(obs_h[0]), np.asarray(obs[0]))
+    np.testing.assert_allclose(np.asarray(rew_h[0]), 0.5 * np.asarray(rew[0]), rtol=1e-6)
+
 
 def test_two_programs_share_an_env_without_corrupting_lanes():
     env = envs.make("mw-door-unlock", episode_env_steps=8)
@@ -383,4 +390,4 @@ def test_thousand_episodes_keep_host_memory_flat():
         s, (_, _, _, done) = run(env, s, jnp.zeros((100, 4)))
     assert int(s.info["episode"][0]) == 600 and pool.num_lanes == 2
     grown_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
-    assert grown_mb < 50, f"peak RSS grew {grown_mb:.0f} MB over 1000 episodes"
+    assert grown_mb < 50, f"peak RSS grew {grown_mb:.0f} MB over 1000 episodes (2 lanes x 500)"
