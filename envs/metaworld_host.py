@@ -161,18 +161,35 @@ class _ProcessShard:
         self.index = index
         self.task = task
 
+    def _died(self) -> MetaWorldError:
+        self.proc.join(timeout=1)
+        return MetaWorldError(f"mw-{self.task}: worker process {self.index} died (exit code "
+                              f"{self.proc.exitcode}); its lanes are lost and must be reset")
+
     def submit(self, op: str, args: tuple) -> None:
-        self.conn.send((op, args))
+        try:
+            self.conn.send((op, args))
+            self._sent = True
+        except (BrokenPipeError, EOFError, OSError):
+            self._sent = False
 
     def result(self):
-        while not self.conn.poll(1.0):
-            if not self.proc.is_alive():
-                raise MetaWorldError(f"mw-{self.task}: worker process {self.index} died "
-                                     f"(exit code {self.proc.exitcode})")
-        status, payload = self.conn.recv()
+        if not self._sent:
+            raise self._died()
+        try:
+            while not self.conn.poll(1.0):
+                if not self.proc.is_alive():
+                    raise self._died()
+            status, payload = self.conn.recv()
+        except (BrokenPipeError, EOFError, OSError):
+            raise self._died() from None
         if status != "ok":
             raise MetaWorldError(f"mw-{self.task}: worker process {self.index} failed: {payload}")
         return payload
+
+    @property
+    def alive(self) -> bool:
+        return self.proc.is_alive()
 
     def close(self) -> None:
         try:
@@ -295,8 +312,29 @@ class LanePool:
         for k, rows in groups:
             shards[k].submit(op, shard_args(index[rows], rows))
         # Shard 0 runs in this thread on `result()`, overlapping with the others; wait last on them.
+        # Every result is collected even after a failure, so no pipe is left with a stale answer.
         groups.sort(key=lambda g: g[0] != 0)
-        return [(rows, shards[k].result()) for k, rows in groups]
+        results, failure = [], None
+        for k, rows in groups:
+            try:
+                results.append((rows, shards[k].result()))
+            except MetaWorldError as exc:
+                failure = failure or exc
+        if failure is not None:
+            self._replace_dead_workers()
+            self.last_error = failure
+            raise failure
+        return results
+
+    def _replace_dead_workers(self) -> None:
+        for k, shard in enumerate(self._shards or []):
+            if isinstance(shard, _ProcessShard) and not shard.alive:
+                for lane in self._lanes:
+                    if lane.shard == k:
+                        lane.alive = False
+                        lane.failure = f"its worker process {k} died"
+                shard.close()
+                self._shards[k] = _ProcessShard(self.task, self.max_path_length, k)
 
     # ---- receipts -----------------------------------------------------------------------------
     def _fail(self, msg: str):
@@ -336,19 +374,34 @@ class LanePool:
                            "simulator cannot branch or rewind")
         return lanes
 
-    def _collect_errors(self, what: str, lanes: np.ndarray, errors) -> str | None:
-        """Marks failed lanes dead; returns the message for the first failure (None: no failure)."""
+    def _execute(self, op: str, lanes: np.ndarray, shard_args, what: str) -> list:
+        """`_run`, raising on any failure. The jitted caller then gets no State back, so no lane of
+        the batch can go on: all of them are left needing a reset (failed ones say why)."""
+        try:
+            results = self._run(op, lanes, shard_args)
+        except MetaWorldError:
+            self._abandon(lanes, f"another part of its batch failed in {what}")
+            raise
+        errors = [(_row(rows, i), text) for rows, (_, errs) in results for i, text in errs]
         if not errors:
-            return None
-        for i, _ in errors:
-            rec = self._lanes[lanes[i]]
-            rec.alive = False
-            rec.failure = f"MetaWorld raised in its {what}"
+            return results
         i, text = min(errors)
         rec = self._lanes[lanes[i]]
         more = f" ({len(errors) - 1} more lanes of the batch failed too)" if len(errors) > 1 else ""
-        return (f"MetaWorld {self.task}-v3 raised in {what} of lane {lanes[i]} (generation "
-                f"{rec.gen}, at env step {rec.t} of {self.max_path_length}){more}: {text}")
+        msg = (f"MetaWorld {self.task}-v3 raised in {what} of lane {lanes[i]} (generation "
+               f"{rec.gen}, at env step {rec.t} of {self.max_path_length}){more}: {text}")
+        for j, _ in errors:
+            self._lanes[lanes[j]].alive = False
+            self._lanes[lanes[j]].failure = f"MetaWorld raised in its {what}"
+        self._abandon(lanes, f"another lane of its batch failed in {what}")
+        self._fail(msg)
+
+    def _abandon(self, lanes, why: str) -> None:
+        for i in lanes:
+            rec = self._lanes[i]
+            if rec.alive:
+                rec.alive = False
+                rec.failure = why
 
     # ---- allocation ---------------------------------------------------------------------------
     def _allocate(self, n: int) -> np.ndarray:
@@ -400,13 +453,9 @@ class LanePool:
             rec.failure = ""
             rec.last_use = stamp
         obs = np.zeros((len(lanes), OBS_SIZE), np.float32)
-        errors = []
-        for rows, (o, errs) in self._run("reset", lanes, lambda idx, rows: (idx, seeds[rows])):
+        args = lambda idx, rows: (idx, seeds[rows])  # noqa: E731
+        for rows, (o, _) in self._execute("reset", lanes, args, what):
             obs[rows] = o
-            errors += [(_row(rows, i), text) for i, text in errs]
-        msg = self._collect_errors(what, lanes, errors)
-        if msg:
-            self._fail(msg)
         return obs, np.array([self._lanes[i].gen for i in lanes], np.int32)
 
     # ---- the three host calls -----------------------------------------------------------------
@@ -433,19 +482,14 @@ class LanePool:
             obs = np.zeros((n, OBS_SIZE), np.float32)
             reward = np.zeros((n,), np.float32)
             success = np.zeros((n,), np.float32)
-            errors = []
             args = lambda idx, rows: (idx, actions[rows], repeat)  # noqa: E731
-            for rows, ((o, r, s), errs) in self._run("step", lanes, args):
+            for rows, ((o, r, s), _) in self._execute("step", lanes, args, "step"):
                 obs[rows], reward[rows], success[rows] = o, r, s
-                errors += [(_row(rows, i), text) for i, text in errs]
-            msg = self._collect_errors("step", lanes, errors)
             stamp = next(self._clock)
             for i in lanes.tolist():
                 rec = self._lanes[i]
                 rec.t += repeat
                 rec.last_use = stamp
-            if msg:
-                self._fail(msg)
             return obs, reward, success
 
     def masked_reset(self, lanes, gens, done, seeds):

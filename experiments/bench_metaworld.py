@@ -6,7 +6,8 @@ For each batch size B it times, on this machine and in the same process:
 - `gym`: a plain gymnasium loop over B `gymnasium.make("Meta-World/MT1", env_name=<task>-v3, seed=i)`
   envs, `env.step(a)` for every env and env step (what a PyTorch agent does);
 - `raw`: the same loop over B bare `<task>-v3-goal-observable` simulators (no gymnasium wrappers,
-  the simulator our lanes run), the cost floor of stepping MetaWorld from Python;
+  the simulator our lanes run) started in the same episodes as our lanes: the same physics work,
+  the cost floor of stepping MetaWorld from Python;
 - `cb/<parallel>x<workers>`: `jax.jit` of a `lax.scan` over decisions of `jax.vmap(env.step)`
   (one ordered host call per decision for the whole batch, `action_repeat` env steps fused),
   with the pool's lanes in 1 shard or spread over worker threads/processes.
@@ -27,6 +28,12 @@ import warnings
 import numpy as np
 
 
+def _keys(rep: int, batch: int):
+    import jax
+
+    return jax.random.split(jax.random.key(rep), batch)
+
+
 def _plain_envs(task: str, batch: int, kind: str):
     if kind == "gym":
         import gymnasium as gym
@@ -38,15 +45,22 @@ def _plain_envs(task: str, batch: int, kind: str):
     return [make_simulator(task, 10**9) for _ in range(batch)]
 
 
-def _time_plain(envs, actions: np.ndarray) -> float:
-    """actions [steps, B, 4]; steps every env once per env step, as a sequential loop does."""
-    for e in envs:
+def _time_plain(envs, actions: np.ndarray, seeds=None) -> tuple[float, float]:
+    """actions [steps, B, 4]; steps every env once per env step, as a sequential loop does.
+
+    seeds [B, 2] (raw simulators only) start each env in the episode our lane b starts in.
+    Returns (wall seconds, CPU seconds of this process)."""
+    from envs.metaworld_host import seed_simulator
+
+    for b, e in enumerate(envs):
+        if seeds is not None:
+            seed_simulator(e, seeds[b])
         e.reset()
-    t0 = time.perf_counter()
+    c0, t0 = time.process_time(), time.perf_counter()
     for a_t in actions:
         for e, a in zip(envs, a_t):
             e.step(a)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
 def _callback_runner(task: str, batch: int, steps: int, repeat: int, workers: int, parallel: str):
@@ -65,17 +79,14 @@ def _callback_runner(task: str, batch: int, steps: int, repeat: int, workers: in
 
     reset = jax.jit(jax.vmap(env.reset))
     run = jax.jit(rollout)
-    counter = [0]
 
-    def timed(actions: np.ndarray) -> float:
-        # One env step per decision of the fused repeat: take every repeat-th row of actions.
+    def timed(actions: np.ndarray, rep: int) -> tuple[float, float]:
+        # One decision per `repeat` env steps (the actions are held that long).
         decisions = jax.numpy.asarray(actions[::repeat])
-        counter[0] += 1
-        keys = jax.random.split(jax.random.key(counter[0]), batch)
-        state = jax.block_until_ready(reset(keys))
-        t0 = time.perf_counter()
+        state = jax.block_until_ready(reset(_keys(rep, batch)))
+        c0, t0 = time.process_time(), time.perf_counter()
         jax.block_until_ready(run(state, decisions))
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, time.process_time() - c0
 
     return env, timed
 
@@ -107,35 +118,49 @@ def main(argv=None) -> None:
 
     results = []
     for batch in batches:
+        import jax
+
         rng = np.random.default_rng(batch)
-        actions = rng.uniform(-1, 1, (args.steps, batch, 4)).astype(np.float32)
+        held = rng.uniform(-1, 1, (args.steps // args.action_repeat, batch, 4)).astype(np.float32)
+        actions = np.repeat(held, args.action_repeat, axis=0)  # [steps, B, 4], each held `repeat`
+        seeds = {r: np.asarray(jax.vmap(lambda k: jax.random.bits(k, (2,), jax.numpy.uint32))(
+            _keys(r, batch))) for r in range(-1, args.repeats)}
         paths = {}
-        for kind in ("gym", "raw"):
-            envs_ = _plain_envs(task, batch, kind)
-            paths[kind] = (lambda es=envs_: _time_plain(es, actions), envs_)
+        gym_envs = _plain_envs(task, batch, "gym")
+        raw_envs = _plain_envs(task, batch, "raw")
+        paths["gym"] = lambda r: _time_plain(gym_envs, actions)
+        # The same episodes (seeds) and actions as the callback path: the same physics work.
+        paths["raw"] = lambda r: _time_plain(raw_envs, actions, seeds[r])
         closers = []
         for w in workers:
             for kind in (kinds if w > 1 else ["serial"]):
                 env, timed = _callback_runner(task, batch, args.steps, args.action_repeat, w,
                                               "thread" if kind == "serial" else kind)
-                timed(actions)  # compile, create the lanes, start the workers
-                paths[f"cb/{kind}x{w}"] = (lambda t=timed: t(actions), None)
+                timed(actions, -1)  # compile, create the lanes, start the workers
+                paths[f"cb/{kind}x{w}"] = lambda r, t=timed: t(actions, r)
                 closers.append(env.unwrapped.close)
         times = {name: [] for name in paths}
-        for _ in range(args.repeats):
-            for name, (fn, _) in paths.items():
-                times[name].append(fn())
+        for r in range(args.repeats):
+            for name, fn in paths.items():
+                times[name].append(fn(r))
         for close in closers:
             close()
         env_steps = batch * args.steps
         row = {"batch": batch, "env_steps": env_steps}
         for name, ts in times.items():
-            row[name] = {"env_steps_per_s": env_steps / min(ts), "seconds": sorted(ts)}
+            walls = sorted(w for w, _ in ts)
+            row[name] = {"env_steps_per_s": env_steps / walls[0],
+                         "median_env_steps_per_s": env_steps / float(np.median(walls)),
+                         "wall_s": walls, "cpu_s_this_process": sorted(c for _, c in ts)}
         results.append(row)
         gym_rate = row["gym"]["env_steps_per_s"]
-        line = "  ".join(f"{n} {row[n]['env_steps_per_s']:7.0f} ({row[n]['env_steps_per_s'] / gym_rate:4.2f}x)"
-                         for n in times)
+        line = "  ".join(f"{n} {row[n]['env_steps_per_s']:6.0f} "
+                         f"({row[n]['env_steps_per_s'] / gym_rate:4.2f}x)" for n in times)
         print(f"batch {batch:3d}: {line}", flush=True)
+        cpu_line = "  ".join(f"{n} {min(row[n]['cpu_s_this_process']) / env_steps * 1e6:6.0f}"
+                             for n in times)
+        print(f"  CPU us per env step in this process (worker processes not counted): {cpu_line}",
+              flush=True)
 
     meta = {"task": args.task, "steps": args.steps, "action_repeat": args.action_repeat,
             "repeats": args.repeats, "cpu_count": os.cpu_count(), "machine": platform.processor()

@@ -391,3 +391,25 @@ def test_thousand_episodes_keep_host_memory_flat():
     assert int(s.info["episode"][0]) == 600 and pool.num_lanes == 2
     grown_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
     assert grown_mb < 50, f"peak RSS grew {grown_mb:.0f} MB over 1000 episodes (2 lanes x 500)"
+
+
+@pytest.mark.slow
+def test_dead_worker_process_is_an_error_not_a_hang():
+    import os
+    import signal
+
+    env = envs.make("mw-hammer", workers=2, parallel="process")
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(20), 2))
+    pool = env.unwrapped.pool
+    worker = pool._shards[1].proc
+    os.kill(worker.pid, signal.SIGKILL)
+    worker.join(timeout=10)
+    step = jax.jit(jax.vmap(env.step))
+    with pytest.raises(Exception, match=r"mw-hammer: worker process 1 died"):
+        jax.block_until_ready(step(s, jnp.zeros((2, 4))).obs)
+    with pytest.raises(Exception, match=r"lane 0 cannot step: another part of its batch failed"):
+        jax.block_until_ready(step(s, jnp.zeros((2, 4))).obs)
+    assert [lane.failure for lane in pool._lanes][1] == "its worker process 1 died"
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(20), 2))  # a new worker
+    assert bool(np.all(np.isfinite(np.asarray(step(s, jnp.zeros((2, 4))).obs))))
+    env.unwrapped.close()
