@@ -27,7 +27,20 @@ leading batch shape and flatten it themselves: an unbatched call is a batch of o
 
 One decision (`step_repeat`, used by `ActionRepeat`) is one host call whatever the repeat;
 `masked_reset` (used by `AutoReset`) is one host call for the batch, skipped with `lax.cond` when no
-lane of the batch is done. On GPU each host call is a device-host round trip.
+lane of the batch is done. Each call carries one packed int32 array and returns one array (JAX
+pays per callback argument). On GPU each host call is a device-host round trip.
+
+Limits that come with a host simulator: a State cannot be branched, replayed or differentiated;
+do not step lanes inside a `lax.cond` or `lax.while_loop` whose predicate differs between vmapped
+lanes (vmap turns those into "run every lane, select afterwards", which would step lanes that
+should not move; the receipts turn that into an error, not silent drift).
+
+Scripted policies (`metaworld.policies.Sawyer<Task>V3Policy`) driven through this env with the
+paper's action repeat 2 reach success within 200 env steps on all six tasks (tests check it), so no
+task needs action_repeat=1; button-press-wall's policy sometimes lets go of the button before the
+episode ends, so its last-step success can drop back to 0 (the paper's metric is that last step).
+The authors' wrapper also takes one zero-action step after each reset and returns the pre-step
+observation; we do not copy that quirk: the first observation is the reset's own.
 """
 
 from __future__ import annotations

@@ -151,15 +151,24 @@ def _worker_main(conn, task: str, max_path_length: int) -> None:
 
 
 class _ProcessShard:
+    """Lanes simulated in a spawned worker process, started when its first lane is used."""
+
     def __init__(self, task: str, max_path_length: int, index: int):
-        ctx = multiprocessing.get_context("spawn")  # fork after JAX started its threads can deadlock
-        self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_worker_main, args=(child, task, max_path_length),
-                                name=f"metaworld-{task}-worker{index}", daemon=True)
-        self.proc.start()
-        child.close()
-        self.index = index
         self.task = task
+        self.max_path_length = max_path_length
+        self.index = index
+        self.proc = None
+        self._sent = False
+
+    def _ensure_started(self) -> None:
+        if self.proc is None:
+            ctx = multiprocessing.get_context("spawn")  # fork after JAX started threads can hang
+            self.conn, child = ctx.Pipe()
+            self.proc = ctx.Process(target=_worker_main,
+                                    args=(child, self.task, self.max_path_length),
+                                    name=f"metaworld-{self.task}-worker{self.index}", daemon=True)
+            self.proc.start()
+            child.close()
 
     def _died(self) -> MetaWorldError:
         self.proc.join(timeout=1)
@@ -167,6 +176,7 @@ class _ProcessShard:
                               f"{self.proc.exitcode}); its lanes are lost and must be reset")
 
     def submit(self, op: str, args: tuple) -> None:
+        self._ensure_started()
         try:
             self.conn.send((op, args))
             self._sent = True
@@ -176,6 +186,7 @@ class _ProcessShard:
     def result(self):
         if not self._sent:
             raise self._died()
+        self._sent = False
         try:
             while not self.conn.poll(1.0):
                 if not self.proc.is_alive():
@@ -189,9 +200,11 @@ class _ProcessShard:
 
     @property
     def alive(self) -> bool:
-        return self.proc.is_alive()
+        return self.proc is None or self.proc.is_alive()
 
     def close(self) -> None:
+        if self.proc is None:
+            return
         try:
             self.conn.send(None)
         except (BrokenPipeError, OSError):
@@ -199,6 +212,7 @@ class _ProcessShard:
         self.proc.join(timeout=5)
         if self.proc.is_alive():
             self.proc.kill()
+        self.conn.close()
 
 
 class _LocalShard:

@@ -164,6 +164,25 @@ def test_nested_vmap_and_unbatched_are_single_calls(monkeypatch):
     # Same key, same actions: the unbatched lane repeats the nested batch's lane (1, 2).
     np.testing.assert_array_equal(np.asarray(obs1), np.asarray(obs[1, 2]))
 
+    # AutoReset under the nested vmap: masked_reset is one call for all 6 lanes, made only on
+    # the decision that ends the episodes (the 10th), skipped on the other 9.
+    auto = AutoReset(env)
+    pool = env.unwrapped.pool
+    resets = []
+    inner = pool.masked_reset
+
+    def masked_reset(lanes, gens, done, seeds):
+        resets.append(np.array(done))
+        return inner(lanes, gens, done, seeds)
+
+    monkeypatch.setattr(pool, "masked_reset", masked_reset)
+    calls.clear()
+    s = jax.jit(jax.vmap(jax.vmap(auto.reset)))(keys)
+    s, (_, _, _, done) = nested(auto, s, jnp.zeros((2, 3, 10, 4)))
+    assert len(calls) == 10 and [d.tolist() for d in resets] == [[True] * 6]
+    assert bool(np.all(done[:, :, -1])) and not bool(np.any(done[:, :, :-1]))
+    assert np.asarray(s.data["t"]).tolist() == [[0] * 3] * 2
+
 
 # ---- lanes: determinism, goals, sharing, bounded growth ----------------------------------------
 
