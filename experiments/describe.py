@@ -1,0 +1,104 @@
+"""Print one JSON object describing a configuration's models and their compute.
+
+    python -m experiments.describe --task walker-walk [--agent qt-tdm] [--preset paper]
+                                   [--set planner.horizon=5 ...]
+
+Parameter counts come from the real `init` functions (shapes only, through `jax.eval_shape`, so
+nothing is allocated); FLOPs from `qttdm_jax.flops`. Observation and action sizes come from
+`TASK_SIZES` below, the one place they are written down for this command (so that describing a
+model needs neither MJX nor MetaWorld); tests check the table against dm_control and MetaWorld.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import jax
+
+from qttdm_jax import flops, qt, tdm
+from qttdm_jax.config import AGENTS, METAWORLD_TASKS, SIZE_PRESETS, TASKS, make_config
+
+# task -> (observation size M, action size N), as the environments report them.
+TASK_SIZES: dict[str, tuple[int, int]] = {
+    "walker-walk": (24, 6),
+    "cheetah-run": (17, 6),
+    "reacher-easy": (6, 2),
+    **{t: (39, 4) for t in METAWORLD_TASKS},
+}
+
+
+def count_params(init_fn, spec) -> int:
+    shapes = jax.eval_shape(lambda k: init_fn(spec, k), jax.random.key(0))
+    return int(sum(x.size for x in jax.tree.leaves(shapes)))
+
+
+def describe(task: str, agent: str = "qt-tdm", preset: str = "paper", overrides=()) -> dict:
+    """The description as a dict (see the module docstring). Unknown names raise ValueError."""
+    if task not in TASK_SIZES:
+        raise ValueError(f"unknown task {task!r}: accepted values are {', '.join(TASKS)}")
+    cfg = make_config(task, agent=agent, preset=preset, overrides=list(overrides))
+    M, N = TASK_SIZES[task]
+    uses_tdm, uses_qt = cfg.agent.kind in ("qt-tdm", "tdm"), cfg.agent.kind in ("qt-tdm", "qt")
+    tdm_spec = tdm.TDMSpec.from_config(cfg, M, N)
+    qt_spec = qt.QTSpec.from_config(cfg, M, N)
+    tdm_params = count_params(tdm.init, tdm_spec) if uses_tdm else 0
+    qt_params = count_params(qt.init, qt_spec) if uses_qt else 0
+    p = cfg.planner
+    out = {
+        "task": task, "agent": cfg.agent.kind, "preset": preset,
+        "obs_size": M, "action_size": N, "num_bins": cfg.agent.num_bins,
+        "compute_dtype": cfg.agent.compute_dtype,
+        "tdm_params": tdm_params, "qt_params": qt_params, "total_params": tdm_params + qt_params,
+        "tokens_per_step": tdm_spec.tokens_per_step,
+        "tdm_training_tokens": cfg.tdm.context_steps * tdm_spec.tokens_per_step,
+        "qt_tokens": N,
+    }
+    if uses_tdm:
+        cost = flops.planning(p, tdm_spec, qt_spec if uses_qt else None)
+        other = flops.planning(p, tdm_spec, qt_spec if uses_qt else None,
+                               use_cache=not p.use_kv_cache)
+        out["planning"] = {
+            "horizon": p.horizon, "samples": p.num_samples,
+            "qt_samples": p.num_qt_samples if uses_qt else 0, "iterations": p.iterations,
+            "rollouts": cost["rollouts"],
+            "context_tokens_per_rollout": p.horizon * tdm_spec.tokens_per_step,
+            "kv_cache": p.use_kv_cache,
+            "tdm_calls": cost["tdm_calls"], "qt_calls": cost["qt_calls"],
+            "sequential_calls": cost["tdm_calls"] + cost["qt_calls"],
+            "flops": cost["flops"],
+            "flops_breakdown": {k: v for k, v in cost.items()
+                                if k.endswith("_flops") and k != "flops"},
+            ("flops_without_cache" if p.use_kv_cache else "flops_with_cache"): other["flops"],
+        }
+    else:  # model-free: one greedy QT decode per decision
+        out["planning"] = {"horizon": 0, "samples": 0, "qt_samples": 0, "iterations": 0,
+                           "tdm_calls": 0, "qt_calls": N, "sequential_calls": N,
+                           "flops": flops.qt_greedy(qt_spec)}
+    upd = flops.update(tdm_spec if uses_tdm else None, qt_spec if uses_qt else None)
+    out["update_flops"] = upd["flops"]
+    out["update_flops_breakdown"] = {"tdm": upd["tdm_flops"], "qt": upd["qt_flops"]}
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.describe", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--task", required=True, help="one of " + ", ".join(TASKS))
+    ap.add_argument("--agent", default="qt-tdm", help="one of " + ", ".join(AGENTS))
+    ap.add_argument("--preset", default="paper", help="one of " + ", ".join(SIZE_PRESETS))
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override, e.g. planner.horizon=5 (repeatable)")
+    args = ap.parse_args(argv)
+    try:
+        out = describe(args.task, args.agent, args.preset, args.overrides)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

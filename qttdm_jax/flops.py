@@ -1,0 +1,136 @@
+"""Analytic FLOP counts of the models, a planning decision and a training update.
+
+Convention: one multiply-add is 2 FLOPs; only matrix products are counted (projections, MLPs,
+heads, attention scores and attention-weighted values). Embedding lookups, LayerNorm, softmax,
+activations and bias adds are O(T*D) against the O(T*D^2) matmuls and are left out. Attention is
+counted as the causal computation needs it (token i of a chunk after P cached tokens scores P+i+1
+keys), not as the dense masked tensors an implementation may compute; counts are per sequence
+(batch 1) unless a batch is named.
+"""
+
+from __future__ import annotations
+
+from qttdm_jax.config import PlannerConfig
+from qttdm_jax.gpt import GPTSpec
+from qttdm_jax.qt import QTSpec
+from qttdm_jax.tdm import TDMSpec
+
+
+def gpt_forward(spec: GPTSpec, new_tokens: int, prefix_tokens: int = 0) -> int:
+    """One GPT call over `new_tokens` tokens appended after `prefix_tokens` cached ones.
+
+    Per layer: QKV 6TD^2 + output projection 2TD^2 + MLP 16TD^2, plus attention 4D per
+    (query, key) pair, with T*P + T(T+1)/2 causal pairs.
+    """
+    T, P, D = new_tokens, prefix_tokens, spec.d_model
+    pairs = T * P + T * (T + 1) // 2
+    return spec.n_layer * (24 * T * D * D + 4 * D * pairs)
+
+
+def _mlp(sizes) -> int:
+    return 2 * sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+
+def tdm_heads(spec: TDMSpec) -> int:
+    """Next-state and reward heads on one hidden state."""
+    c = spec.cfg
+    hidden = [c.d_model] + [c.head_hidden] * c.head_layers
+    return _mlp(hidden + [spec.obs_size]) + _mlp(hidden + [1])
+
+
+def tdm_forward(spec: TDMSpec, steps: int) -> int:
+    """`tdm.forward` over one segment of `steps` steps (heads at every step)."""
+    n = spec.tokens_per_step
+    return (steps * 2 * spec.obs_size * spec.cfg.d_model
+            + gpt_forward(spec.gpt_spec, steps * n)
+            + steps * tdm_heads(spec))
+
+
+def tdm_rollout(spec: TDMSpec, horizon: int, use_cache: bool = True) -> int:
+    """`tdm.rollout` of one sequence: H calls of N+1 tokens after t(N+1) cached ones, or (no cache)
+    H calls over the whole (t+1)(N+1)-token prefix; heads once per step either way."""
+    n, emb = spec.tokens_per_step, 2 * spec.obs_size * spec.cfg.d_model
+    total = 0
+    for t in range(horizon):
+        if use_cache:
+            total += emb + gpt_forward(spec.gpt_spec, n, t * n)
+        else:
+            total += (t + 1) * emb + gpt_forward(spec.gpt_spec, (t + 1) * n)
+        total += tdm_heads(spec)
+    return total
+
+
+def qt_heads(spec: QTSpec) -> int:
+    """Both Q heads on one hidden state."""
+    D, K = spec.cfg.d_model, spec.num_bins
+    return 2 * _mlp([D, D, K])
+
+
+def qt_forward(spec: QTSpec, tokens: int | None = None) -> int:
+    """`qt.q_values` on one state: `tokens` (default N) tokens, heads on each."""
+    T = spec.action_size if tokens is None else tokens
+    return (2 * spec.obs_size * spec.cfg.d_model + gpt_forward(spec.gpt_spec, T)
+            + T * qt_heads(spec))
+
+
+def qt_greedy(spec: QTSpec, use_cache: bool = True) -> int:
+    """`qt.greedy` on one state: N calls of one token after i cached ones (or i+1 recomputed)."""
+    N = spec.action_size
+    total = 2 * spec.obs_size * spec.cfg.d_model
+    for i in range(N):
+        if use_cache:
+            total += gpt_forward(spec.gpt_spec, 1, i)
+        else:
+            total += gpt_forward(spec.gpt_spec, i + 1) + (2 * spec.obs_size * spec.cfg.d_model
+                                                         if i else 0)
+        total += qt_heads(spec)
+    return total
+
+
+def planning(planner: PlannerConfig, tdm_spec: TDMSpec, qt_spec: QTSpec | None = None,
+             use_cache: bool | None = None) -> dict:
+    """One planning decision (paper Algorithm 2), FLOPs and sequential model calls.
+
+    With a QT (`qt_spec`): the J_QT QT-sampled sequences are built once (H steps of a greedy decode
+    and a TDM step each), then each of the I iterations rolls out J + J_QT sequences for H steps
+    and decodes the terminal value of each. Without a QT (agent "tdm"): I iterations of J rollouts,
+    no terminal value and no QT-sampled sequences. `use_cache` defaults to the planner's setting.
+    Returns a dict of FLOP totals and sequential call counts (calls batched over sequences).
+    """
+    use_cache = planner.use_kv_cache if use_cache is None else use_cache
+    H, I, J = planner.horizon, planner.iterations, planner.num_samples
+    roll = tdm_rollout(tdm_spec, H, use_cache)
+    if qt_spec is None:
+        rollouts = I * J * roll
+        return {"flops": rollouts, "rollout_flops": rollouts, "terminal_flops": 0,
+                "qt_sampling_flops": 0, "tdm_calls": I * H, "qt_calls": 0,
+                "rollouts": I * J}
+    jq = planner.num_qt_samples
+    N = qt_spec.action_size
+    dec = qt_greedy(qt_spec, use_cache)
+    rollouts = I * (J + jq) * roll
+    terminal = I * (J + jq) * dec
+    sampling = jq * (roll + H * dec)
+    return {"flops": rollouts + terminal + sampling, "rollout_flops": rollouts,
+            "terminal_flops": terminal, "qt_sampling_flops": sampling,
+            "tdm_calls": I * H + (H if jq else 0), "qt_calls": I * N + (H * N if jq else 0),
+            "rollouts": I * (J + jq)}
+
+
+def update(tdm_spec: TDMSpec | None, qt_spec: QTSpec | None, tdm_batch: int | None = None,
+           qt_batch: int | None = None) -> dict:
+    """One training update: TDM and/or QT forward + backward (~3x forward), plus the QT's two
+    target forwards (all N tokens at s_t, the state token at s_{t+n}) without backward.
+
+    Batches default to the specs' configs; the TDM segment has `context_steps` steps.
+    """
+    out = {"tdm_flops": 0, "qt_flops": 0}
+    if tdm_spec is not None:
+        B = tdm_spec.cfg.batch_size if tdm_batch is None else tdm_batch
+        out["tdm_flops"] = 3 * B * tdm_forward(tdm_spec, tdm_spec.cfg.context_steps)
+    if qt_spec is not None:
+        B = qt_spec.cfg.batch_size if qt_batch is None else qt_batch
+        out["qt_flops"] = B * (3 * qt_forward(qt_spec) + qt_forward(qt_spec)
+                               + qt_forward(qt_spec, 1))
+    out["flops"] = out["tdm_flops"] + out["qt_flops"]
+    return out

@@ -1,0 +1,323 @@
+"""A causal pre-LayerNorm GPT with a chunked key/value cache, as pure functions.
+
+The block is minGPT's (the one the paper's TDM and QT use): `x + Attn(LN(x))`, then
+`x + MLP(LN(x))` with a 4x GELU MLP, a final LayerNorm, learned positional embeddings and dropout
+on the embedding, the attention probabilities and both residual branches. This module knows
+nothing of states, actions or rewards: it maps token embeddings `[B, T, D]` to hidden states.
+
+Chunked cache. `apply(..., cache=c)` appends a chunk of T >= 1 tokens after the `c.length` tokens
+already cached: the chunk is causal inside itself and attends to the whole cached prefix, and its
+keys/values are written into the cache. A dynamics-model rollout thus costs one call per imagined
+step (all N+1 tokens of the step at once) instead of one call per token.
+
+Attention is computed in two parts, against the cached prefix (masked by the filled length) and
+against the chunk itself (a static causal mask), joined in one softmax. This reads the cache once
+per layer and writes only the T new slots (one in-place `dynamic_update_slice` per call), rather
+than copying a concatenated or updated cache per layer.
+
+Design choices for XLA (the code runs batch ~536 x 7-token chunks many times per decision and
+batch 512 x 140 tokens in training):
+- one fused QKV projection per layer; parameters stacked on a leading layer axis;
+- layers unrolled in Python by default (`scan_layers=False`): with 2-5 layers the unrolled graph
+  compiles quickly and lets XLA fuse across layer boundaries (LayerNorm into the next matmul,
+  residual adds) and schedule the small planning calls without a while-loop; `scan_layers=True`
+  runs the same stacked parameters through `lax.scan` (smaller graph for deep models);
+- `attention="einsum"` (default, any backend, supports attention dropout) or `"xla"` / `"cudnn"`
+  through `jax.nn.dot_product_attention` (no dropout there: training with `attn_pdrop > 0` always
+  takes the einsum path). cuDNN needs a half-precision `dtype`.
+- compute dtype: parameters stay float32 and are cast to `dtype` at each matmul; matmuls that feed
+  the residual stream accumulate and return float32; the residual stream, LayerNorm statistics and
+  softmax are float32.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+ATTENTION = ("einsum", "xla", "cudnn")
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+LN_EPS = 1e-5  # torch.nn.LayerNorm's default, as in the authors' model
+INIT_STD = 0.02  # paper's code: Linear and Embedding weights N(0, 0.02)
+
+
+def _bad(name, value, accepted):
+    raise ValueError(f"invalid {name}={value!r}: accepted values are {accepted}")
+
+
+@dataclass(frozen=True)
+class GPTSpec:
+    """Static shape and behaviour of a GPT (hashable: a static argument of `jax.jit`).
+
+    `max_len` is the number of learned positions (and the longest sequence or cache).
+    `input_ln` applies a LayerNorm to token + position embeddings before the blocks (the TDM does).
+    """
+
+    n_layer: int
+    n_head: int
+    d_model: int
+    max_len: int
+    embd_pdrop: float = 0.0
+    attn_pdrop: float = 0.0
+    resid_pdrop: float = 0.0
+    dtype: str = "float32"
+    input_ln: bool = False
+    attention: str = "einsum"
+    scan_layers: bool = False
+
+    def __post_init__(self):
+        for n in ("n_layer", "n_head", "d_model", "max_len"):
+            v = getattr(self, n)
+            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+                _bad(f"GPTSpec.{n}", v, "integers > 0")
+        if self.d_model % self.n_head:
+            _bad("GPTSpec.n_head", self.n_head, f"divisors of d_model={self.d_model}")
+        for n in ("embd_pdrop", "attn_pdrop", "resid_pdrop"):
+            v = getattr(self, n)
+            if not 0.0 <= v < 1.0:
+                _bad(f"GPTSpec.{n}", v, "numbers in [0, 1)")
+        if self.dtype not in DTYPES:
+            _bad("GPTSpec.dtype", self.dtype, ", ".join(DTYPES))
+        if self.attention not in ATTENTION:
+            _bad("GPTSpec.attention", self.attention, ", ".join(ATTENTION))
+
+    @property
+    def head_dim(self) -> int:
+        return self.d_model // self.n_head
+
+    @property
+    def compute_dtype(self):
+        return DTYPES[self.dtype]
+
+
+class Cache(NamedTuple):
+    """Keys and values of the tokens seen so far.
+
+    `k`, `v`: `[n_layer, B, S, n_head, head_dim]` in the compute dtype (S slots);
+    `length`: `int32 []`, the number of filled slots (the next token's position).
+    """
+
+    k: jax.Array
+    v: jax.Array
+    length: jax.Array
+
+
+# ----------------------------------------------------------------------------- parameters
+
+def _normal(key, shape):
+    return INIT_STD * jax.random.normal(key, shape, jnp.float32)
+
+
+def _ln_params(*lead, d):
+    return {"scale": jnp.ones((*lead, d), jnp.float32), "bias": jnp.zeros((*lead, d), jnp.float32)}
+
+
+def init(spec: GPTSpec, key) -> dict:
+    """Parameters (float32): weights and positions N(0, 0.02), biases 0, LayerNorms (1, 0).
+
+    Blocks are stacked on a leading axis of size `n_layer`:
+    `{"pos": [S, D], ["ln_in"], "blocks": {"ln1", "qkv": {"w": [L, D, 3D], "b"}, "proj",
+    "ln2", "fc": {"w": [L, D, 4D]}, "out": {"w": [L, 4D, D]}}, "ln_f"}`. The QKV columns are
+    [queries | keys | values], each split into heads of `head_dim` consecutive columns.
+    """
+    L, D = spec.n_layer, spec.d_model
+    k = jax.random.split(key, 5)
+    blocks = {
+        "ln1": _ln_params(L, d=D),
+        "qkv": {"w": _normal(k[1], (L, D, 3 * D)), "b": jnp.zeros((L, 3 * D), jnp.float32)},
+        "proj": {"w": _normal(k[2], (L, D, D)), "b": jnp.zeros((L, D), jnp.float32)},
+        "ln2": _ln_params(L, d=D),
+        "fc": {"w": _normal(k[3], (L, D, 4 * D)), "b": jnp.zeros((L, 4 * D), jnp.float32)},
+        "out": {"w": _normal(k[4], (L, 4 * D, D)), "b": jnp.zeros((L, D), jnp.float32)},
+    }
+    params = {"pos": _normal(k[0], (spec.max_len, D)), "blocks": blocks, "ln_f": _ln_params(d=D)}
+    if spec.input_ln:
+        params["ln_in"] = _ln_params(d=D)
+    return params
+
+
+def init_cache(spec: GPTSpec, batch: int, max_len: int | None = None) -> Cache:
+    """An empty cache of `max_len` slots (default `spec.max_len`) for `batch` sequences."""
+    max_len = spec.max_len if max_len is None else max_len
+    if isinstance(max_len, bool) or not isinstance(max_len, int) or not 0 < max_len <= spec.max_len:
+        _bad("max_len", max_len, f"integers in [1, spec.max_len={spec.max_len}]")
+    shape = (spec.n_layer, batch, max_len, spec.n_head, spec.head_dim)
+    z = jnp.zeros(shape, spec.compute_dtype)
+    return Cache(k=z, v=z, length=jnp.zeros((), jnp.int32))
+
+
+# ----------------------------------------------------------------------------- layers
+
+def layer_norm(p, x):
+    """LayerNorm over the last axis with float32 statistics; returns float32."""
+    x = x.astype(jnp.float32)
+    mean = jnp.mean(x, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
+    return (x - mean) * lax.rsqrt(var + LN_EPS) * p["scale"] + p["bias"]
+
+
+def dense(p, x, dtype, out_dtype=None):
+    """`x @ w + b` with inputs cast to `dtype`; accumulates in and returns `out_dtype` (default
+    `dtype`)."""
+    out_dtype = dtype if out_dtype is None else out_dtype
+    y = jnp.matmul(x.astype(dtype), p["w"].astype(dtype), preferred_element_type=out_dtype)
+    return y + p["b"].astype(out_dtype)
+
+
+def dropout(x, rate: float, key, train: bool):
+    """Inverted dropout; identity unless `train` and `rate > 0`."""
+    if not train or rate == 0.0:
+        return x
+    keep = jax.random.bernoulli(key, 1.0 - rate, x.shape)
+    return jnp.where(keep, x / (1.0 - rate), jnp.zeros((), x.dtype)).astype(x.dtype)
+
+
+def _attend_einsum(spec, q, k_new, v_new, k_old, v_old, old_valid, drop_key, train):
+    """Softmax attention of the chunk over [cached prefix | chunk].
+
+    q, k_new, v_new: [B, T, H, hd]; k_old, v_old: [B, S, H, hd] or None; old_valid: [S] bool.
+    """
+    T = q.shape[1]
+    scale = 1.0 / math.sqrt(spec.head_dim)
+    f32 = jnp.float32
+    neg = jnp.finfo(f32).min
+    causal = jnp.tril(jnp.ones((T, T), bool))
+    logits = jnp.einsum("bthd,bshd->bhts", q, k_new, preferred_element_type=f32) * scale
+    logits = jnp.where(causal, logits, neg)
+    if k_old is not None:
+        lo = jnp.einsum("bthd,bshd->bhts", q, k_old, preferred_element_type=f32) * scale
+        lo = jnp.where(old_valid[None, None, None, :], lo, neg)
+        logits = jnp.concatenate([lo, logits], axis=-1)
+    probs = jax.nn.softmax(logits, axis=-1)
+    probs = dropout(probs, spec.attn_pdrop, drop_key, train).astype(q.dtype)
+    if k_old is None:
+        return jnp.einsum("bhts,bshd->bthd", probs, v_new)
+    S = k_old.shape[1]
+    return (jnp.einsum("bhts,bshd->bthd", probs[..., :S], v_old)
+            + jnp.einsum("bhts,bshd->bthd", probs[..., S:], v_new))
+
+
+def _attend_dpa(spec, q, k_new, v_new, k_old, v_old, old_valid):
+    """The same attention through `jax.nn.dot_product_attention` (no dropout)."""
+    if k_old is None:
+        return jax.nn.dot_product_attention(q, k_new, v_new, is_causal=True,
+                                            implementation=spec.attention)
+    T = q.shape[1]
+    k = jnp.concatenate([k_old, k_new], axis=1)
+    v = jnp.concatenate([v_old, v_new], axis=1)
+    mask = jnp.concatenate(
+        [jnp.broadcast_to(old_valid[None, :], (T, old_valid.shape[0])),
+         jnp.tril(jnp.ones((T, T), bool))], axis=1)
+    return jax.nn.dot_product_attention(q, k, v, mask=mask[None, None],
+                                        implementation=spec.attention)
+
+
+def _block(spec, p, h, k_old, v_old, old_valid, keys, train):
+    """One pre-LN block. h: [B, T, D] float32 -> (h, k_new, v_new [B, T, H, hd])."""
+    B, T, D = h.shape
+    dt = spec.compute_dtype
+    qkv = dense(p["qkv"], layer_norm(p["ln1"], h), dt).reshape(B, T, 3, spec.n_head, spec.head_dim)
+    q, k_new, v_new = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+    if spec.attention == "einsum" or (train and spec.attn_pdrop > 0):
+        att = _attend_einsum(spec, q, k_new, v_new, k_old, v_old, old_valid, keys[0], train)
+    else:
+        att = _attend_dpa(spec, q, k_new, v_new, k_old, v_old, old_valid)
+    a = dense(p["proj"], att.reshape(B, T, D), dt, jnp.float32)
+    h = h + dropout(a, spec.resid_pdrop, keys[1], train)
+    m = jax.nn.gelu(dense(p["fc"], layer_norm(p["ln2"], h), dt), approximate=False)
+    m = dense(p["out"], m, dt, jnp.float32)
+    h = h + dropout(m, spec.resid_pdrop, keys[2], train)
+    return h, k_new, v_new
+
+
+# ----------------------------------------------------------------------------- forward
+
+def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=None,
+          train: bool = False):
+    """Hidden states of a chunk of tokens. `x: [B, T, D]` token embeddings (no positions).
+
+    Positions are added here: token i of the chunk gets position `offset + i`, with offset the
+    cache's filled length (0 without a cache). Without a cache the chunk is a whole causal
+    sequence (T <= max_len); with one, the chunk is appended after the cached prefix and the
+    returned cache holds it too. The caller keeps `length + T` within the cache's slots: that is
+    checked when the length is concrete; under tracing an overflow is not detectable and
+    `dynamic_update_slice` would clamp the write position (wrong results).
+
+    `train=True` enables dropout and then needs `key` (when any dropout rate is > 0).
+
+    Returns `(y [B, T, D] float32 after the final LayerNorm, cache or None)`.
+    """
+    B, T, D = x.shape
+    if D != spec.d_model:
+        _bad("x.shape[-1]", D, f"d_model={spec.d_model}")
+    if T > spec.max_len:
+        _bad("x.shape[1]", T, f"lengths <= max_len={spec.max_len}")
+    needs_key = train and max(spec.embd_pdrop, spec.attn_pdrop, spec.resid_pdrop) > 0
+    if needs_key and key is None:
+        raise ValueError("apply(train=True) with dropout needs a PRNG key: pass key=...")
+    L = spec.n_layer
+
+    if cache is None:
+        offset = 0
+        pos = params["pos"][:T]
+        k_old = v_old = [None] * L
+        old_valid = None
+    else:
+        S = cache.k.shape[2]
+        if cache.k.shape[1] != B:
+            _bad("cache batch", cache.k.shape[1], f"the chunk's batch {B}")
+        if T > S:
+            _bad("x.shape[1]", T, f"lengths <= the cache's {S} slots")
+        if not isinstance(cache.length, jax.core.Tracer) and int(cache.length) + T > S:
+            raise ValueError(f"cache overflow: {int(cache.length)} cached + {T} new tokens > "
+                             f"{S} slots")
+        offset = cache.length
+        pos = lax.dynamic_slice_in_dim(params["pos"], offset, T, axis=0)
+        k_old, v_old = cache.k, cache.v
+        old_valid = jnp.arange(S) < offset
+
+    h = x.astype(jnp.float32) + pos
+    if spec.input_ln:
+        h = layer_norm(params["ln_in"], h)
+    if needs_key:
+        key, k_emb = jax.random.split(key)
+        layer_keys = jax.random.split(key, (L, 3))
+    else:
+        k_emb = None
+        layer_keys = jnp.zeros((L, 3), jnp.uint32)  # unused placeholders, keep one code path
+    h = dropout(h, spec.embd_pdrop, k_emb, train)
+
+    blocks = params["blocks"]
+    if spec.scan_layers:
+        def body(h, xs):
+            p, ko, vo, lk = xs
+            h, kn, vn = _block(spec, p, h, ko, vo, old_valid, lk, needs_key)
+            return h, (kn, vn)
+
+        xs = (blocks, k_old if cache is not None else None,
+              v_old if cache is not None else None, layer_keys)
+        h, (k_new, v_new) = lax.scan(body, h, xs)
+    else:
+        ks, vs = [], []
+        for l in range(L):
+            p = jax.tree.map(lambda a: a[l], blocks)
+            ko = None if cache is None else k_old[l]
+            vo = None if cache is None else v_old[l]
+            h, kn, vn = _block(spec, p, h, ko, vo, old_valid, layer_keys[l], needs_key)
+            ks.append(kn)
+            vs.append(vn)
+        k_new, v_new = (jnp.stack(ks), jnp.stack(vs)) if cache is not None else (None, None)
+    y = layer_norm(params["ln_f"], h)
+
+    if cache is None:
+        return y, None
+    start = (0, 0, offset, 0, 0)
+    new_cache = Cache(k=lax.dynamic_update_slice(cache.k, k_new.astype(cache.k.dtype), start),
+                      v=lax.dynamic_update_slice(cache.v, v_new.astype(cache.v.dtype), start),
+                      length=cache.length + T)
+    return y, new_cache

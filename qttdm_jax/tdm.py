@@ -1,0 +1,261 @@
+"""Transformer Dynamics Model (paper Sec. III-A, eq. 3 and eq. 8), as pure functions.
+
+Tokens: each step t contributes N+1 tokens `[s_t, a_t^1 .. a_t^N]`; the state token is a learned
+Linear of the observation, action dimension n has its own embedding table (`action_emb [N, K, D]`,
+zero at init as in the authors' code). A learned positional embedding is added and the sequence is
+layer-normalised before the GPT (the authors' TDM does both). The next-state and reward heads (MLPs
+D-512-512-512-out with LeakyReLU) read the hidden state of each step's LAST action token, which has
+seen `s_<=t, a_<=t` (eq. 3a); the state head predicts the absolute next state (eq. 3b), the reward
+head the mean of a unit-variance Gaussian (eq. 3c).
+
+Planning (`rollout`): one GPT call per imagined step, each appending that step's N+1 tokens to a
+chunked KV cache, the state token being the model's own prediction for t > 0. Positions start at
+0 for the current state, so a horizon H needs H*(N+1) <= context_steps*(N+1) learned positions.
+`use_cache=False` recomputes the whole growing sequence at every step (same result, for measuring).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from qttdm_jax import gpt
+from qttdm_jax.config import TDMConfig
+
+LEAKY_SLOPE = 0.01  # torch.nn.LeakyReLU's default, as in the authors' heads
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+@dataclass(frozen=True)
+class TDMSpec:
+    """Static description of a TDM (hashable). `dtype`: compute dtype, "float32" or "bfloat16";
+    `attention`: the GPT's attention implementation (see `gpt.GPTSpec`)."""
+
+    cfg: TDMConfig
+    obs_size: int
+    action_size: int
+    num_bins: int
+    dtype: str = "float32"
+    attention: str = "einsum"
+
+    def __post_init__(self):
+        for n in ("obs_size", "action_size", "num_bins"):
+            v = getattr(self, n)
+            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+                gpt._bad(f"TDMSpec.{n}", v, "integers > 0")
+        if self.num_bins < 2:
+            gpt._bad("TDMSpec.num_bins", self.num_bins, "integers >= 2")
+        self.gpt_spec  # validates dtype and attention
+
+    @classmethod
+    def from_config(cls, cfg, obs_size: int, action_size: int, attention: str = "einsum"):
+        """From an `ExperimentConfig`: its `tdm` section, `agent.num_bins` and
+        `agent.compute_dtype`."""
+        return cls(cfg.tdm, obs_size, action_size, cfg.agent.num_bins, cfg.agent.compute_dtype,
+                   attention)
+
+    @property
+    def tokens_per_step(self) -> int:
+        return self.action_size + 1
+
+    @property
+    def gpt_spec(self) -> gpt.GPTSpec:
+        c = self.cfg
+        return gpt.GPTSpec(c.n_layer, c.n_head, c.d_model, c.context_steps * self.tokens_per_step,
+                           c.embd_pdrop, c.attn_pdrop, c.resid_pdrop, self.dtype,
+                           input_ln=True, attention=self.attention)
+
+
+# ----------------------------------------------------------------------------- parameters
+
+def _linear(key, n_in, n_out, zero=False):
+    w = jnp.zeros((n_in, n_out), jnp.float32) if zero else (
+        gpt.INIT_STD * jax.random.normal(key, (n_in, n_out), jnp.float32))
+    return {"w": w, "b": jnp.zeros((n_out,), jnp.float32)}
+
+
+def _mlp_init(key, sizes):
+    """Linear layers of `sizes`; the last one zero (weights and bias), as in the authors' heads."""
+    keys = jax.random.split(key, len(sizes) - 1)
+    return [_linear(k, a, b, zero=(i == len(sizes) - 2))
+            for i, (k, a, b) in enumerate(zip(keys, sizes[:-1], sizes[1:]))]
+
+
+def init(spec: TDMSpec, key) -> dict:
+    """Parameters: `{"obs_emb": {"w": [M, D], "b"}, "action_emb": [N, K, D] (zeros), "gpt": ...,
+    "state_head": [Linear...], "reward_head": [Linear...]}`; heads' last layers zero."""
+    c = spec.cfg
+    k_obs, k_gpt, k_s, k_r = jax.random.split(key, 4)
+    hidden = [c.d_model] + [c.head_hidden] * c.head_layers
+    return {
+        "obs_emb": _linear(k_obs, spec.obs_size, c.d_model),
+        "action_emb": jnp.zeros((spec.action_size, spec.num_bins, c.d_model), jnp.float32),
+        "gpt": gpt.init(spec.gpt_spec, k_gpt),
+        "state_head": _mlp_init(k_s, hidden + [spec.obs_size]),
+        "reward_head": _mlp_init(k_r, hidden + [1]),
+    }
+
+
+# ----------------------------------------------------------------------------- pieces
+
+def _check_last(name, arr, size, what):
+    if arr.shape[-1] != size:
+        gpt._bad(f"{name}.shape[-1]", arr.shape[-1], f"{what}={size}")
+
+
+def state_tokens(spec: TDMSpec, params, obs):
+    """`obs [..., M]` -> `[..., D]` float32 (learned Linear; paper Sec. III-A)."""
+    _check_last("obs", obs, spec.obs_size, "obs_size")
+    return gpt.dense(params["obs_emb"], obs, spec.gpt_spec.compute_dtype, jnp.float32)
+
+
+def action_tokens(spec: TDMSpec, params, action_bins):
+    """`action_bins [..., N]` int -> `[..., N, D]`: dimension n looks up its own table."""
+    _check_last("action_bins", action_bins, spec.action_size, "action_size")
+    table = params["action_emb"]
+    return table[jnp.arange(spec.action_size), action_bins.astype(jnp.int32)]
+
+
+def tokens(spec: TDMSpec, params, obs, action_bins):
+    """`obs [B, T, M]`, `action_bins [B, T, N]` -> `[B, T*(N+1), D]` ordered
+    `[s_0, a_0^1..a_0^N, s_1, ...]`."""
+    B, T = action_bins.shape[:2]
+    s = state_tokens(spec, params, obs)[:, :, None, :]
+    a = action_tokens(spec, params, action_bins)
+    return jnp.concatenate([s, a], axis=2).reshape(B, T * spec.tokens_per_step, -1)
+
+
+def _mlp(layers, x, dtype, rate, key, train):
+    """LeakyReLU MLP with dropout after each hidden activation; float32 output."""
+    keys = jax.random.split(key, len(layers)) if (train and rate > 0) else [None] * len(layers)
+    for i, p in enumerate(layers[:-1]):
+        x = jax.nn.leaky_relu(gpt.dense(p, x, dtype), LEAKY_SLOPE)
+        x = gpt.dropout(x, rate, keys[i], train)
+    return gpt.dense(layers[-1], x, dtype, jnp.float32)
+
+
+def heads(spec: TDMSpec, params, h, *, key=None, train=False):
+    """Hidden states of last action tokens `h [..., D]` -> `(next_obs [..., M], reward [...])`
+    (eq. 3b, 3c: the reward head gives the Gaussian's mean)."""
+    dt = spec.gpt_spec.compute_dtype
+    rate = spec.cfg.head_pdrop
+    k_s, k_r = jax.random.split(key) if (train and rate > 0) else (None, None)
+    next_obs = _mlp(params["state_head"], h, dt, rate, k_s, train)
+    reward = _mlp(params["reward_head"], h, dt, rate, k_r, train)[..., 0]
+    return next_obs, reward
+
+
+def _need_key(spec, key, train):
+    c = spec.cfg
+    if train and key is None and max(c.embd_pdrop, c.attn_pdrop, c.resid_pdrop, c.head_pdrop) > 0:
+        raise ValueError("train=True with dropout needs a PRNG key: pass key=...")
+
+
+# ----------------------------------------------------------------------------- training
+
+def forward(spec: TDMSpec, params, obs, action_bins, *, key=None, train=False):
+    """Predictions of every step of a segment (eq. 3).
+
+    `obs [B, T, M]` (s_0..s_{T-1}), `action_bins [B, T, N]` -> `(next_obs [B, T, M] predicting
+    s_1..s_T, reward [B, T] predicting r_0..r_{T-1})`, read at each step's last action token.
+    """
+    _need_key(spec, key, train)
+    B, T = action_bins.shape[:2]
+    if obs.shape[:2] != (B, T):
+        gpt._bad("obs.shape[:2]", obs.shape[:2], f"action_bins.shape[:2]={(B, T)}")
+    if T > spec.cfg.context_steps:
+        gpt._bad("T (steps)", T, f"at most tdm.context_steps={spec.cfg.context_steps}")
+    k_gpt, k_head = jax.random.split(key) if key is not None else (None, None)
+    y, _ = gpt.apply(spec.gpt_spec, params["gpt"], tokens(spec, params, obs, action_bins),
+                     key=k_gpt, train=train)
+    h = y.reshape(B, T, spec.tokens_per_step, -1)[:, :, -1]
+    return heads(spec, params, h, key=k_head, train=train)
+
+
+def loss(spec: TDMSpec, params, batch, key=None):
+    """Eq. 8: `state_coef * MSE(next state) + reward_coef * NLL(reward | N(mean, 1))`.
+
+    `batch = {"obs": [B, L+1, M], "action_bins": [B, L, N], "reward": [B, L]}`; `key` enables
+    dropout (None: deterministic). Both terms are means over batch and steps; the squared error is
+    also averaged over the M state dimensions (as the authors' `mse_loss`, with which the 1:2
+    coefficients were tuned; eq. 8's squared norm would weigh it M times more). The NLL keeps its
+    constant 0.5 log(2 pi). Returns `(scalar, metrics)`.
+    """
+    obs, bins, reward = batch["obs"], batch["action_bins"], batch["reward"]
+    L = bins.shape[1]
+    if obs.shape[1] != L + 1:
+        gpt._bad("batch['obs'].shape[1]", obs.shape[1], f"action_bins steps + 1 = {L + 1}")
+    if reward.shape != bins.shape[:2]:
+        gpt._bad("batch['reward'].shape", reward.shape, f"{bins.shape[:2]}")
+    pred_obs, pred_r = forward(spec, params, obs[:, :-1], bins, key=key, train=key is not None)
+    state_mse = jnp.mean(jnp.square(pred_obs - obs[:, 1:]))
+    sq_r = jnp.square(pred_r - reward)
+    reward_nll = jnp.mean(0.5 * sq_r) + _HALF_LOG_2PI
+    total = spec.cfg.state_coef * state_mse + spec.cfg.reward_coef * reward_nll
+    return total, {"loss": total, "state_mse": state_mse, "reward_nll": reward_nll,
+                   "reward_mse": jnp.mean(sq_r)}
+
+
+# ----------------------------------------------------------------------------- planning
+
+def _check_horizon(spec: TDMSpec, horizon):
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon <= 0:
+        gpt._bad("horizon", horizon, "integers > 0")
+    if horizon > spec.cfg.context_steps:
+        n = spec.tokens_per_step
+        raise ValueError(f"invalid horizon={horizon}: a rollout needs horizon*(N+1)="
+                         f"{horizon * n} positions but the TDM has context_steps*(N+1)="
+                         f"{spec.cfg.context_steps * n}; accepted values are integers in "
+                         f"[1, tdm.context_steps={spec.cfg.context_steps}]")
+
+
+def rollout_init(spec: TDMSpec, params, batch: int, horizon: int) -> gpt.Cache:
+    """An empty cache for `batch` imagined sequences of up to `horizon` steps."""
+    del params  # the cache's shape and dtype depend on the spec only
+    _check_horizon(spec, horizon)
+    return gpt.init_cache(spec.gpt_spec, batch, horizon * spec.tokens_per_step)
+
+
+def rollout_step(spec: TDMSpec, params, cache: gpt.Cache, obs_t, action_bins_t):
+    """One imagined step: append `[s_t, a_t^1..a_t^N]` to the cache in ONE GPT call.
+
+    `obs_t [B, M]` (the real state at t = 0, the model's prediction after), `action_bins_t [B, N]`
+    -> `(next_obs [B, M], reward [B], cache)`.
+    """
+    x = tokens(spec, params, obs_t[:, None], action_bins_t[:, None])
+    y, cache = gpt.apply(spec.gpt_spec, params["gpt"], x, cache=cache)
+    next_obs, reward = heads(spec, params, y[:, -1])
+    return next_obs, reward, cache
+
+
+def rollout(spec: TDMSpec, params, obs0, action_bins, *, use_cache: bool = True):
+    """Imagine H steps from `obs0 [B, M]` under `action_bins [B, H, N]` (Algorithm 2's inner loop).
+
+    H sequential GPT calls. With the cache each call processes the step's N+1 new tokens; without
+    it, call t re-processes all (t+1)(N+1) tokens. The H loop is unrolled (H is small; XLA then
+    sees constant cache offsets). Returns `(next_obs [B, H, M], reward [B, H])`.
+    """
+    B, H = action_bins.shape[:2]
+    _check_horizon(spec, H)
+    _check_last("obs0", obs0, spec.obs_size, "obs_size")
+    states, rewards = [], []
+    s = obs0
+    if use_cache:
+        cache = rollout_init(spec, params, B, H)
+        for t in range(H):
+            s, r, cache = rollout_step(spec, params, cache, s, action_bins[:, t])
+            states.append(s)
+            rewards.append(r)
+    else:
+        seq = [obs0]
+        for t in range(H):
+            x = tokens(spec, params, jnp.stack(seq, axis=1), action_bins[:, :t + 1])
+            y, _ = gpt.apply(spec.gpt_spec, params["gpt"], x)
+            s, r = heads(spec, params, y[:, -1])
+            seq.append(s)
+            states.append(s)
+            rewards.append(r)
+    return jnp.stack(states, axis=1), jnp.stack(rewards, axis=1)
