@@ -109,12 +109,54 @@ class Cache(NamedTuple):
 
 # ----------------------------------------------------------------------------- parameters
 
-def _normal(key, shape):
-    return INIT_STD * jax.random.normal(key, shape, jnp.float32)
+class Normal:
+    """Placeholder for an N(0, 0.02^2) float32 weight of `shape`, filled by `fill_normal`."""
+
+    def __init__(self, *shape: int):
+        self.shape = tuple(shape)
+
+
+def fill_normal(template, key):
+    """Replace every `Normal` leaf of `template` by N(0, INIT_STD^2) values.
+
+    All of them come from ONE `jax.random.normal` draw, sliced: XLA on CPU takes about a second
+    to compile each random-number site, so a per-weight draw made `init` slow to compile.
+    """
+    is_normal = lambda x: isinstance(x, Normal)  # noqa: E731
+    leaves, treedef = jax.tree.flatten(template, is_leaf=is_normal)
+    sizes = [math.prod(x.shape) for x in leaves if is_normal(x)]
+    flat = INIT_STD * jax.random.normal(key, (sum(sizes),), jnp.float32)
+    out, i = [], 0
+    for x in leaves:
+        if is_normal(x):
+            n = math.prod(x.shape)
+            out.append(flat[i:i + n].reshape(x.shape))
+            i += n
+        else:
+            out.append(x)
+    return jax.tree.unflatten(treedef, out)
 
 
 def _ln_params(*lead, d):
     return {"scale": jnp.ones((*lead, d), jnp.float32), "bias": jnp.zeros((*lead, d), jnp.float32)}
+
+
+def template(spec: GPTSpec) -> dict:
+    """The parameter tree with `Normal` placeholders for the random weights (see `init`)."""
+    L, D = spec.n_layer, spec.d_model
+    z = lambda *shape: jnp.zeros(shape, jnp.float32)  # noqa: E731
+    blocks = {
+        "ln1": _ln_params(L, d=D),
+        "qkv": {"w": Normal(L, D, 3 * D), "b": z(L, 3 * D)},
+        "proj": {"w": Normal(L, D, D), "b": z(L, D)},
+        "ln2": _ln_params(L, d=D),
+        "fc": {"w": Normal(L, D, 4 * D), "b": z(L, 4 * D)},
+        "out": {"w": Normal(L, 4 * D, D), "b": z(L, D)},
+    }
+    params = {"pos": Normal(spec.max_len, D), "blocks": blocks, "ln_f": _ln_params(d=D)}
+    if spec.input_ln:
+        params["ln_in"] = _ln_params(d=D)
+    return params
 
 
 def init(spec: GPTSpec, key) -> dict:
@@ -125,20 +167,7 @@ def init(spec: GPTSpec, key) -> dict:
     "ln2", "fc": {"w": [L, D, 4D]}, "out": {"w": [L, 4D, D]}}, "ln_f"}`. The QKV columns are
     [queries | keys | values], each split into heads of `head_dim` consecutive columns.
     """
-    L, D = spec.n_layer, spec.d_model
-    k = jax.random.split(key, 5)
-    blocks = {
-        "ln1": _ln_params(L, d=D),
-        "qkv": {"w": _normal(k[1], (L, D, 3 * D)), "b": jnp.zeros((L, 3 * D), jnp.float32)},
-        "proj": {"w": _normal(k[2], (L, D, D)), "b": jnp.zeros((L, D), jnp.float32)},
-        "ln2": _ln_params(L, d=D),
-        "fc": {"w": _normal(k[3], (L, D, 4 * D)), "b": jnp.zeros((L, 4 * D), jnp.float32)},
-        "out": {"w": _normal(k[4], (L, 4 * D, D)), "b": jnp.zeros((L, D), jnp.float32)},
-    }
-    params = {"pos": _normal(k[0], (spec.max_len, D)), "blocks": blocks, "ln_f": _ln_params(d=D)}
-    if spec.input_ln:
-        params["ln_in"] = _ln_params(d=D)
-    return params
+    return fill_normal(template(spec), key)
 
 
 def init_cache(spec: GPTSpec, batch: int, max_len: int | None = None) -> Cache:

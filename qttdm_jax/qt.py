@@ -65,17 +65,13 @@ def init(spec: QTSpec, key) -> dict:
     """Parameters: `{"obs_emb": {"w": [M, D], "b"}, "action_emb": [N-1, K, D] (zeros), "gpt",
     "heads": {"w1": [2, D, D], "b1": [2, D], "w2": [2, D, K] (zeros), "b2": [2, K] (zeros)}}`."""
     D, K, N = spec.cfg.d_model, spec.num_bins, spec.action_size
-    k_obs, k_gpt, k_h = jax.random.split(key, 3)
-    f32 = jnp.float32
-    return {
-        "obs_emb": {"w": gpt.INIT_STD * jax.random.normal(k_obs, (spec.obs_size, D), f32),
-                    "b": jnp.zeros((D,), f32)},
-        "action_emb": jnp.zeros((N - 1, K, D), f32),
-        "gpt": gpt.init(spec.gpt_spec, k_gpt),
-        "heads": {"w1": gpt.INIT_STD * jax.random.normal(k_h, (2, D, D), f32),
-                  "b1": jnp.zeros((2, D), f32),
-                  "w2": jnp.zeros((2, D, K), f32), "b2": jnp.zeros((2, K), f32)},
-    }
+    z = lambda *shape: jnp.zeros(shape, jnp.float32)  # noqa: E731
+    return gpt.fill_normal({
+        "obs_emb": {"w": gpt.Normal(spec.obs_size, D), "b": z(D)},
+        "action_emb": z(N - 1, K, D),
+        "gpt": gpt.template(spec.gpt_spec),
+        "heads": {"w1": gpt.Normal(2, D, D), "b1": z(2, D), "w2": z(2, D, K), "b2": z(2, K)},
+    }, key)
 
 
 # ----------------------------------------------------------------------------- forward

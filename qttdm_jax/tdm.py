@@ -71,32 +71,30 @@ class TDMSpec:
 
 # ----------------------------------------------------------------------------- parameters
 
-def _linear(key, n_in, n_out, zero=False):
-    w = jnp.zeros((n_in, n_out), jnp.float32) if zero else (
-        gpt.INIT_STD * jax.random.normal(key, (n_in, n_out), jnp.float32))
+def _linear(n_in, n_out, zero=False):
+    w = jnp.zeros((n_in, n_out), jnp.float32) if zero else gpt.Normal(n_in, n_out)
     return {"w": w, "b": jnp.zeros((n_out,), jnp.float32)}
 
 
-def _mlp_init(key, sizes):
+def _mlp_template(sizes):
     """Linear layers of `sizes`; the last one zero (weights and bias), as in the authors' heads."""
-    keys = jax.random.split(key, len(sizes) - 1)
-    return [_linear(k, a, b, zero=(i == len(sizes) - 2))
-            for i, (k, a, b) in enumerate(zip(keys, sizes[:-1], sizes[1:]))]
+    n = len(sizes) - 1
+    return [_linear(a, b, zero=(i == n - 1)) for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:]))]
 
 
 def init(spec: TDMSpec, key) -> dict:
     """Parameters: `{"obs_emb": {"w": [M, D], "b"}, "action_emb": [N, K, D] (zeros), "gpt": ...,
-    "state_head": [Linear...], "reward_head": [Linear...]}`; heads' last layers zero."""
+    "state_head": [Linear...], "reward_head": [Linear...]}`; Linear weights N(0, 0.02), biases 0,
+    the heads' last layers zero."""
     c = spec.cfg
-    k_obs, k_gpt, k_s, k_r = jax.random.split(key, 4)
     hidden = [c.d_model] + [c.head_hidden] * c.head_layers
-    return {
-        "obs_emb": _linear(k_obs, spec.obs_size, c.d_model),
+    return gpt.fill_normal({
+        "obs_emb": _linear(spec.obs_size, c.d_model),
         "action_emb": jnp.zeros((spec.action_size, spec.num_bins, c.d_model), jnp.float32),
-        "gpt": gpt.init(spec.gpt_spec, k_gpt),
-        "state_head": _mlp_init(k_s, hidden + [spec.obs_size]),
-        "reward_head": _mlp_init(k_r, hidden + [1]),
-    }
+        "gpt": gpt.template(spec.gpt_spec),
+        "state_head": _mlp_template(hidden + [spec.obs_size]),
+        "reward_head": _mlp_template(hidden + [1]),
+    }, key)
 
 
 # ----------------------------------------------------------------------------- pieces

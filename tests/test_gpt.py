@@ -1,0 +1,191 @@
+"""gpt: causal pre-LN transformer with a chunked KV cache.
+
+References: a plain numpy minGPT forward written here from the block's definition, the uncached
+forward for the cache (which the numpy reference checks first), and exact causality.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.special import erf
+
+from qttdm_jax import gpt
+
+
+def random_params(init_fn, spec, seed=0, scale=0.3):
+    """Parameters of `init_fn`'s shapes filled with N(0, scale^2) values (numpy, so that no RNG
+    is compiled): the zero/one init would hide wiring mistakes."""
+    rng = np.random.default_rng(seed)
+    shapes = jax.eval_shape(lambda k: init_fn(spec, k), jax.random.key(0))
+    return jax.tree.map(lambda s: (scale * rng.standard_normal(s.shape)).astype(np.float32),
+                        shapes)
+
+
+def make(spec, seed=0):
+    return random_params(gpt.init, spec, seed)
+
+
+# Tests call the jitted functions: one compilation instead of many eager op dispatches.
+apply = jax.jit(gpt.apply, static_argnums=0, static_argnames="train")
+
+
+def numpy_gpt(spec, params, x):
+    """minGPT forward in float64 numpy: pos, [LN], (x + attn(LN x)), (x + mlp(LN x)), LN_f."""
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), params)
+    x = np.asarray(x, np.float64)
+    B, T, D = x.shape
+    H, hd = spec.n_head, spec.head_dim
+
+    def ln(q, v):
+        mu = v.mean(-1, keepdims=True)
+        var = ((v - mu) ** 2).mean(-1, keepdims=True)
+        return (v - mu) / np.sqrt(var + 1e-5) * q["scale"] + q["bias"]
+
+    h = x + p["pos"][:T]
+    if spec.input_ln:
+        h = ln(p["ln_in"], h)
+    for l in range(spec.n_layer):
+        b = jax.tree.map(lambda a: a[l], p["blocks"])
+        qkv = ln(b["ln1"], h) @ b["qkv"]["w"] + b["qkv"]["b"]
+        q, k, v = (qkv[..., i * D:(i + 1) * D].reshape(B, T, H, hd) for i in range(3))
+        y = np.zeros((B, T, H, hd))
+        for bi in range(B):
+            for hi in range(H):
+                for t in range(T):
+                    s = k[bi, :t + 1, hi] @ q[bi, t, hi] / math.sqrt(hd)
+                    w = np.exp(s - s.max())
+                    y[bi, t, hi] = (w / w.sum()) @ v[bi, :t + 1, hi]
+        h = h + y.reshape(B, T, D) @ b["proj"]["w"] + b["proj"]["b"]
+        m = ln(b["ln2"], h) @ b["fc"]["w"] + b["fc"]["b"]
+        m = 0.5 * m * (1 + erf(m / math.sqrt(2)))  # exact GELU (torch.nn.GELU)
+        h = h + m @ b["out"]["w"] + b["out"]["b"]
+    return ln(p["ln_f"], h)
+
+
+SPEC = gpt.GPTSpec(n_layer=2, n_head=2, d_model=16, max_len=12)
+RNG = np.random.default_rng(0)
+
+
+def randn(*shape):
+    # numpy inputs: no eager JAX op (each would be compiled separately) in these tests
+    return RNG.standard_normal(shape).astype(np.float32)
+
+
+@pytest.mark.parametrize("input_ln", [False, True])
+def test_forward_matches_numpy_reference(input_ln):
+    spec = gpt.GPTSpec(2, 2, 16, 12, input_ln=input_ln)
+    params = make(spec)
+    x = randn(2, 9, 16)
+    y, cache = apply(spec, params, x)
+    assert cache is None and y.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(y), numpy_gpt(spec, params, x), atol=2e-5)
+
+
+@pytest.mark.parametrize("variant", [{}, {"attention": "xla", "scan_layers": True}])
+def test_causality(variant):
+    spec = gpt.GPTSpec(2, 2, 16, 12, **variant)
+    params = make(spec)
+    x = randn(3, 10, 16)
+    x2 = x.copy()
+    for b, j in enumerate((1, 4, 9)):  # sequence b changes from token j on
+        x2[b, j:] += randn(10 - j, 16)
+    y, y2 = (np.asarray(apply(spec, params, v)[0]) for v in (x, x2))
+    for b, j in enumerate((1, 4, 9)):
+        np.testing.assert_allclose(y2[b, :j], y[b, :j], atol=1e-6)
+        assert np.abs(y2[b, j:] - y[b, j:]).min() > 0  # later tokens do change
+
+
+@pytest.mark.parametrize("variant", [{}, {"attention": "xla"},
+                                     {"input_ln": True, "scan_layers": True}])
+def test_chunked_cache_equals_full_recompute(variant):
+    spec = gpt.GPTSpec(2, 4, 32, 16, **variant)
+    params = make(spec, 3)
+    x = randn(3, 12, 32)
+    full = np.asarray(apply(spec, params, x)[0])
+    step = jax.jit(lambda p, x, c: gpt.apply(spec, p, x, cache=c))
+    _, ref_cache = step(params, x, gpt.init_cache(spec, 3, 14))  # a prefill of all 12 tokens
+    cache = gpt.init_cache(spec, 3, 14)  # more slots than tokens: unfilled slots are masked
+    outs, t = [], 0
+    for n in (5, 3, 1, 3):
+        y, cache = step(params, x[:, t:t + n], cache)
+        outs.append(y)
+        t += n
+    assert int(cache.length) == 12
+    np.testing.assert_allclose(np.concatenate(outs, 1), full, atol=1e-5)
+    # the chunks leave in the cache what a prefill of the whole sequence leaves
+    np.testing.assert_allclose(np.asarray(cache.k), np.asarray(ref_cache.k), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(cache.v), np.asarray(ref_cache.v), atol=1e-5)
+
+
+def test_cache_validation():
+    params = make(SPEC)
+    cache = gpt.init_cache(SPEC, 2, 6)
+    assert cache.k.shape == (2, 2, 6, 2, 8) and int(cache.length) == 0
+    _, cache = apply(SPEC, params, np.zeros((2, 4, 16)), cache=cache)
+    with pytest.raises(ValueError, match="cache overflow"):
+        gpt.apply(SPEC, params, np.zeros((2, 3, 16)), cache=cache)
+    with pytest.raises(ValueError, match="max_len"):
+        gpt.init_cache(SPEC, 2, 13)
+    with pytest.raises(ValueError, match="cache batch"):
+        gpt.apply(SPEC, params, np.zeros((3, 1, 16)), cache=cache)
+    with pytest.raises(ValueError, match="d_model"):
+        gpt.apply(SPEC, params, np.zeros((2, 3, 8)))
+    with pytest.raises(ValueError, match="GPTSpec.n_head"):
+        gpt.GPTSpec(2, 3, 16, 4)
+    with pytest.raises(ValueError, match="GPTSpec.attention"):
+        gpt.GPTSpec(2, 2, 16, 4, attention="flash")
+
+
+def test_dropout_needs_key_and_is_random_only_in_training():
+    spec = gpt.GPTSpec(1, 2, 16, 12, 0.1, 0.1, 0.1)
+    params = make(spec)
+    x = randn(2, 7, 16)
+    with pytest.raises(ValueError, match="key"):
+        apply(spec, params, x, train=True)
+    det = apply(spec, params, x)[0]
+    a = apply(spec, params, x, key=jax.random.key(0), train=True)[0]
+    b = apply(spec, params, x, key=jax.random.key(1), train=True)[0]
+    a2 = apply(spec, params, x, key=jax.random.key(0), train=True)[0]
+    assert not np.allclose(a, det) and not np.allclose(a, b)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(a2))
+    # rates of 0: training is deterministic and needs no key
+    spec0 = gpt.GPTSpec(1, 2, 16, 12)
+    np.testing.assert_array_equal(np.asarray(apply(spec0, params, x, train=True)[0]),
+                                  np.asarray(apply(spec0, params, x)[0]))
+
+
+def test_bfloat16_compute_is_close_to_float32():
+    spec32 = gpt.GPTSpec(2, 2, 32, 12)
+    spec16 = gpt.GPTSpec(2, 2, 32, 12, dtype="bfloat16")
+    params = random_params(gpt.init, spec32, 1, 0.05)
+    x = randn(2, 8, 32)
+    y32 = apply(spec32, params, x)[0]
+    y16, _ = apply(spec16, params, x)
+    assert y16.dtype == jnp.float32 and jax.tree.leaves(params)[0].dtype == jnp.float32
+    err = np.abs(np.asarray(y16 - y32)).max()
+    assert 0 < err < 0.1
+    cache = gpt.init_cache(spec16, 2)
+    assert cache.k.dtype == jnp.bfloat16
+    yc, _ = apply(spec16, params, x, cache=cache)
+    np.testing.assert_allclose(np.asarray(yc), np.asarray(y16), atol=0.05)
+
+
+def test_init_values():
+    spec = gpt.GPTSpec(3, 2, 64, 20, input_ln=True)
+    p = jax.jit(gpt.init, static_argnums=0)(spec, jax.random.key(0))
+    b = p["blocks"]
+    assert b["qkv"]["w"].shape == (3, 64, 192) and b["fc"]["w"].shape == (3, 64, 256)
+    for w in (p["pos"], b["qkv"]["w"], b["proj"]["w"], b["fc"]["w"], b["out"]["w"]):
+        assert abs(float(np.std(np.asarray(w))) - 0.02) < 0.002
+    for bias in (b["qkv"]["b"], b["proj"]["b"], b["fc"]["b"], b["out"]["b"]):
+        assert not np.any(np.asarray(bias))
+    for ln in (b["ln1"], b["ln2"], p["ln_f"], p["ln_in"]):
+        assert np.all(np.asarray(ln["scale"]) == 1) and not np.any(np.asarray(ln["bias"]))
+    # hand count: pos 20*64, per layer 2 LN (2*2*64) + qkv 64*192+192 + proj 64*64+64
+    # + fc 64*256+256 + out 256*64+64, final LN and input LN 2*64 each
+    per_layer = 4 * 64 + (64 * 192 + 192) + (64 * 64 + 64) + (64 * 256 + 256) + (256 * 64 + 64)
+    expected = 20 * 64 + 3 * per_layer + 2 * 128
+    assert sum(x.size for x in jax.tree.leaves(p)) == expected

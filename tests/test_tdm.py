@@ -1,0 +1,313 @@
+"""tdm (eq. 3, 8), its FLOP model and the describe command.
+
+References: hand-computed parameter and FLOP counts, exact causality, the uncached recompute and
+teacher forcing for the cached rollout, a numpy eq. 8, a known linear system, dm_control's and
+MetaWorld's own observation/action sizes, XLA's cost analysis.
+"""
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from experiments import describe
+from qttdm_jax import flops, tdm
+from qttdm_jax.config import TDMConfig, make_config
+
+CFG = TDMConfig(n_layer=1, n_head=2, d_model=16, context_steps=4, head_hidden=16, head_layers=2,
+                embd_pdrop=0.0, attn_pdrop=0.0, resid_pdrop=0.0, head_pdrop=0.0)
+SPEC = tdm.TDMSpec(CFG, obs_size=3, action_size=2, num_bins=5)
+
+forward = jax.jit(tdm.forward, static_argnums=0, static_argnames="train")
+rollout = jax.jit(tdm.rollout, static_argnums=0, static_argnames="use_cache")
+loss = jax.jit(tdm.loss, static_argnums=0)
+
+
+def random_params(spec, seed=0, scale=0.3):
+    """Every parameter N(0, scale^2) (numpy, no compiled RNG): zero init would hide wiring."""
+    rng = np.random.default_rng(seed)
+    shapes = jax.eval_shape(lambda k: tdm.init(spec, k), jax.random.key(0))
+    return jax.tree.map(lambda s: (scale * rng.standard_normal(s.shape)).astype(np.float32),
+                        shapes)
+
+
+def data(spec, B, T, seed=0):
+    rng = np.random.default_rng(seed)
+    obs = rng.standard_normal((B, T, spec.obs_size)).astype(np.float32)
+    bins = rng.integers(0, spec.num_bins, (B, T, spec.action_size)).astype(np.int32)
+    return obs, bins
+
+
+# ----------------------------------------------------------------------------- init and sizes
+
+def test_init_zero_tables_and_last_layers_and_counts():
+    p = jax.jit(tdm.init, static_argnums=0)(SPEC, jax.random.key(0))
+    assert p["action_emb"].shape == (2, 5, 16) and not np.any(np.asarray(p["action_emb"]))
+    for head in ("state_head", "reward_head"):
+        assert not np.any(np.asarray(p[head][-1]["w"])) and not np.any(np.asarray(p[head][-1]["b"]))
+        assert np.std(np.asarray(p[head][0]["w"])) > 0.01  # hidden layers are N(0, 0.02)
+    assert np.std(np.asarray(p["obs_emb"]["w"])) > 0.01
+    # hand count, M=3, N=2, K=5, D=16, L=4 steps x 3 tokens, 1 layer, heads 16-16-16-out
+    obs_emb = 3 * 16 + 16
+    action_emb = 2 * 5 * 16
+    pos, ln_in, ln_f = 12 * 16, 2 * 16, 2 * 16
+    layer = 2 * 2 * 16 + (16 * 48 + 48) + (16 * 16 + 16) + (16 * 64 + 64) + (64 * 16 + 16)
+    state_head = (16 * 16 + 16) + (16 * 16 + 16) + (16 * 3 + 3)
+    reward_head = (16 * 16 + 16) + (16 * 16 + 16) + (16 * 1 + 1)
+    expected = obs_emb + action_emb + pos + ln_in + layer + ln_f + state_head + reward_head
+    assert sum(x.size for x in jax.tree.leaves(p)) == expected
+
+
+def test_walker_parameter_count():
+    spec = tdm.TDMSpec.from_config(make_config("walker-walk"), 24, 6)
+    shapes = jax.eval_shape(lambda k: tdm.init(spec, k), jax.random.key(0))
+    D, M, N, K = 256, 24, 6, 256
+    layer = 4 * D + (D * 3 * D + 3 * D) + (D * D + D) + (D * 4 * D + 4 * D) + (4 * D * D + D)
+    head_body = (D * 512 + 512) + 2 * (512 * 512 + 512)
+    expected = ((M * D + D) + N * K * D + 20 * (N + 1) * D + 2 * D + 5 * layer + 2 * D
+                + head_body + (512 * M + M) + head_body + (512 + 1))
+    assert sum(x.size for x in jax.tree.leaves(shapes)) == expected == 5_711_897
+    assert spec.tokens_per_step == 7 and spec.gpt_spec.max_len == 140
+
+
+# ----------------------------------------------------------------------------- forward
+
+def test_causality():
+    params = random_params(SPEC)
+    obs, bins = data(SPEC, 1, 4)
+    obs = np.repeat(obs, 7, 0)
+    bins = np.repeat(bins, 7, 0)
+    # sequence 2t+1 changes s_{t+1}; sequence 2t+2 changes a_{t+1}^1 (t = 0, 1, 2); sequence 0 is
+    # the original. Predictions of steps <= t must not move.
+    for t in range(3):
+        obs[2 * t + 1, t + 1] += 1.0
+        bins[2 * t + 2, t + 1, 0] = (bins[2 * t + 2, t + 1, 0] + 1) % 5
+    s, r = (np.asarray(a) for a in forward(SPEC, params, obs, bins))
+    for t in range(3):
+        for b in (2 * t + 1, 2 * t + 2):
+            np.testing.assert_allclose(s[b, :t + 1], s[0, :t + 1], atol=1e-6)
+            np.testing.assert_allclose(r[b, :t + 1], r[0, :t + 1], atol=1e-6)
+            assert np.abs(s[b, t + 1] - s[0, t + 1]).min() > 0  # the changed step does move
+    # the last action dimension is read: changing a_t^N changes step t's prediction
+    bins2 = bins[:1].copy()
+    bins2[0, 1, -1] = (bins2[0, 1, -1] + 1) % 5
+    s2 = np.asarray(forward(SPEC, params, obs[:1], bins2)[0])
+    np.testing.assert_allclose(s2[0, 0], s[0, 0], atol=1e-6)
+    assert np.abs(s2[0, 1] - s[0, 1]).min() > 0
+
+
+def test_loss_is_eq8():
+    spec = tdm.TDMSpec(TDMConfig(n_layer=1, n_head=2, d_model=16, context_steps=4, head_hidden=16,
+                                 head_layers=2, state_coef=1.5, reward_coef=2.0), 3, 2, 5)
+    params = random_params(spec, 1)
+    obs, bins = data(spec, 4, 5, 1)
+    reward = np.random.default_rng(2).standard_normal((4, 4)).astype(np.float32)
+    batch = {"obs": obs, "action_bins": bins[:, :4], "reward": reward}
+    value, metrics = loss(spec, params, batch)
+    s, r = (np.asarray(a, np.float64) for a in forward(spec, params, obs[:, :4], bins[:, :4]))
+    mse = np.mean((s - obs[:, 1:]) ** 2)
+    nll = np.mean(0.5 * (reward - r) ** 2 + 0.5 * math.log(2 * math.pi))  # -log N(r; mu, 1)
+    np.testing.assert_allclose(float(value), 1.5 * mse + 2.0 * nll, rtol=1e-5)
+    np.testing.assert_allclose(float(metrics["state_mse"]), mse, rtol=1e-5)
+    np.testing.assert_allclose(float(metrics["reward_nll"]), nll, rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------- rollout
+
+def test_cached_rollout_equals_recompute_and_teacher_forcing():
+    horizon = SPEC.cfg.context_steps  # every learned position is used
+    params = random_params(SPEC, 3, 0.2)
+    obs, bins = data(SPEC, 5, horizon, 3)
+    s_c, r_c = (np.asarray(a) for a in rollout(SPEC, params, obs[:, 0], bins, use_cache=True))
+    s_f, r_f = (np.asarray(a) for a in rollout(SPEC, params, obs[:, 0], bins, use_cache=False))
+    assert s_c.shape == (5, horizon, 3) and r_c.shape == (5, horizon)
+    np.testing.assert_allclose(s_c, s_f, atol=1e-5, rtol=1e-5)
+    np.testing.assert_allclose(r_c, r_f, atol=1e-5, rtol=1e-5)
+    # forward on [s_0, own predictions] reproduces the rollout
+    seq = np.concatenate([obs[:, :1], s_c[:, :-1]], axis=1)
+    s_t, r_t = (np.asarray(a) for a in forward(SPEC, params, seq, bins))
+    np.testing.assert_allclose(s_t, s_c, atol=1e-5, rtol=1e-5)
+    np.testing.assert_allclose(r_t, r_c, atol=1e-5, rtol=1e-5)
+    # rollout_init / rollout_step, with the actions given one step at a time
+    step = jax.jit(tdm.rollout_step, static_argnums=0)
+    cache = tdm.rollout_init(SPEC, params, 5, horizon)
+    s = obs[:, 0]
+    for t in range(horizon):
+        s, r, cache = step(SPEC, params, cache, s, bins[:, t])
+        np.testing.assert_allclose(np.asarray(s), s_c[:, t], atol=1e-5, rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(r), r_c[:, t], atol=1e-5, rtol=1e-5)
+
+
+def test_horizon_and_shape_validation():
+    params = random_params(SPEC)
+    obs, bins = data(SPEC, 2, 5)
+    with pytest.raises(ValueError, match="context_steps"):
+        tdm.rollout(SPEC, params, obs[:, 0], bins)
+    with pytest.raises(ValueError, match="context_steps"):
+        tdm.rollout_init(SPEC, params, 2, 5)
+    with pytest.raises(ValueError, match="context_steps"):
+        tdm.forward(SPEC, params, obs, bins)
+    with pytest.raises(ValueError, match="obs_size"):
+        tdm.rollout(SPEC, params, obs[:, 0, :2], bins[:, :2])
+    with pytest.raises(ValueError, match="action_size"):
+        tdm.forward(SPEC, params, obs[:, :2], bins[:, :2, :1])
+    with pytest.raises(ValueError, match="key"):
+        tdm.forward(tdm.TDMSpec(TDMConfig(n_layer=1, n_head=2, d_model=16, context_steps=4), 3, 2, 5),
+                    params, obs[:, :2], bins[:, :2], train=True)
+    with pytest.raises(ValueError, match="compute_dtype|dtype"):
+        tdm.TDMSpec(CFG, 3, 2, 5, dtype="float16")
+
+
+# ----------------------------------------------------------------------------- jit / vmap
+
+def test_vmapped_seed_stack_equals_per_seed_losses():
+    spec = tdm.TDMSpec(TDMConfig(n_layer=1, n_head=2, d_model=16, context_steps=4, head_hidden=16,
+                                 head_layers=2, embd_pdrop=0.1, attn_pdrop=0.0, resid_pdrop=0.0,
+                                 head_pdrop=0.0), 3, 2, 5)  # one dropout site: cheap to compile
+    seeds = [random_params(spec, s) for s in range(3)]
+    stacked = jax.tree.map(lambda *a: np.stack(a), *seeds)
+    obs, bins = data(spec, 4, 4)
+    batch = {"obs": np.concatenate([obs, obs[:, :1]], 1), "action_bins": bins,
+             "reward": obs[..., 0]}
+    keys = jax.random.split(jax.random.key(7), 3)
+    f = jax.jit(lambda p, k: tdm.loss(spec, p, batch, k)[0])
+    vm = np.asarray(jax.jit(jax.vmap(lambda p, k: tdm.loss(spec, p, batch, k)[0]))(stacked, keys))
+    each = np.array([float(f(seeds[i], keys[i])) for i in range(3)])
+    np.testing.assert_allclose(vm, each, rtol=1e-5)
+    assert len(set(np.round(each, 4))) == 3  # the seeds do differ
+
+
+# ----------------------------------------------------------------------------- learning
+
+def test_learns_a_linear_system():
+    """s' = A s + B a, r = c.s (a from the bins): the TDM fits it to low error in seconds."""
+    spec = tdm.TDMSpec(TDMConfig(n_layer=1, n_head=2, d_model=32, context_steps=4, head_hidden=64,
+                                 head_layers=2, embd_pdrop=0.0, attn_pdrop=0.0, resid_pdrop=0.0,
+                                 head_pdrop=0.0), obs_size=3, action_size=2, num_bins=9)
+    rng = np.random.default_rng(0)
+    A = np.array([[0.9, -0.2, 0.0], [0.2, 0.9, 0.1], [0.0, -0.1, 0.8]])
+    Bm = np.array([[0.5, 0.0], [0.0, 0.5], [0.3, -0.3]])
+    c = np.array([1.0, -0.5, 0.25])
+
+    def segments(n, L=4):
+        s = np.zeros((n, L + 1, 3))
+        s[:, 0] = rng.uniform(-1, 1, (n, 3))
+        bins = rng.integers(0, 9, (n, L, 2))
+        a = -1 + 2 * bins / 8
+        for t in range(L):
+            s[:, t + 1] = s[:, t] @ A.T + a[:, t] @ Bm.T
+        return {"obs": s.astype(np.float32), "action_bins": bins.astype(np.int32),
+                "reward": (s[:, :L] @ c).astype(np.float32)}
+
+    train, test = segments(8192), segments(512)
+    opt = optax.adam(5e-3)
+
+    @jax.jit
+    def fit(params, data, idx):  # the whole training run in one compiled scan
+        def step(carry, i):
+            params, opt_state = carry
+            batch = jax.tree.map(lambda x: x[i], data)
+            g = jax.grad(lambda p: tdm.loss(spec, p, batch)[0])(params)
+            upd, opt_state = opt.update(g, opt_state)
+            return (optax.apply_updates(params, upd), opt_state), None
+
+        return jax.lax.scan(step, (params, opt.init(params)), idx)[0][0]
+
+    params = jax.jit(tdm.init, static_argnums=0)(spec, jax.random.key(0))
+    params = fit(params, train, rng.integers(0, 8192, (400, 128)))
+    _, m = loss(spec, params, test)
+    var_s = float(np.var(test["obs"][:, 1:]))
+    var_r = float(np.var(test["reward"]))
+    assert float(m["state_mse"]) < 0.01 * var_s, (float(m["state_mse"]), var_s)
+    assert float(m["reward_mse"]) < 0.01 * var_r, (float(m["reward_mse"]), var_r)
+    # the trained model's cached 3-step imagination tracks the true system
+    s_hat, r_hat = rollout(spec, params, test["obs"][:, 0], test["action_bins"][:, :3])
+    assert float(np.mean((np.asarray(s_hat) - test["obs"][:, 1:4]) ** 2)) < 0.03 * var_s
+
+
+# ----------------------------------------------------------------------------- FLOPs
+
+def test_rollout_and_update_flops_hand_counts():
+    spec = tdm.TDMSpec(TDMConfig(n_layer=1, n_head=1, d_model=4, context_steps=2, head_hidden=8,
+                                 head_layers=1), obs_size=3, action_size=1, num_bins=5)
+    g = spec.gpt_spec
+    # one step = 2 tokens; per token QKV 2*4*12, proj 2*4*4, MLP 2*(4*16 + 16*4) = 384 FLOPs
+    per_token = 2 * 4 * 12 + 2 * 4 * 4 + 2 * (4 * 16 + 16 * 4)
+    assert per_token == 384
+    # step 0: pairs 1 + 2 = 3; step 1 (2 cached): 3 + 4 = 7; each pair 2*4 (score) + 2*4 (value)
+    assert flops.gpt_forward(g, 2, 0) == 2 * per_token + 3 * 16
+    assert flops.gpt_forward(g, 2, 2) == 2 * per_token + 7 * 16
+    heads = 2 * (4 * 8 + 8 * 3) + 2 * (4 * 8 + 8 * 1)  # state head + reward head
+    emb = 2 * 3 * 4
+    cached = (emb + 2 * per_token + 3 * 16 + heads) + (emb + 2 * per_token + 7 * 16 + heads)
+    assert flops.tdm_rollout(spec, 2) == cached
+    # without cache, step 1 recomputes all 4 tokens (pairs 1+2+3+4 = 10) and both state tokens
+    recompute = (emb + 2 * per_token + 3 * 16 + heads) + (2 * emb + 4 * per_token + 10 * 16 + heads)
+    assert flops.tdm_rollout(spec, 2, use_cache=False) == recompute
+    # update: 3 x (forward over 2 steps with heads at both) x batch
+    fwd = 2 * emb + 4 * per_token + 10 * 16 + 2 * heads
+    assert flops.update(spec, None, tdm_batch=7)["flops"] == 3 * 7 * fwd
+
+
+def test_gpt_flops_agree_with_xla_cost_analysis():
+    spec = tdm.TDMSpec.from_config(make_config("walker-walk"), 24, 6).gpt_spec
+    shapes = jax.eval_shape(lambda k: tdm.init(tdm.TDMSpec.from_config(
+        make_config("walker-walk"), 24, 6), k), jax.random.key(0))["gpt"]
+    x = jax.ShapeDtypeStruct((1, 7, 256), jnp.float32)
+    ours = flops.gpt_forward(spec, 7)
+    from qttdm_jax import gpt
+    xla = jax.jit(lambda p, x: gpt.apply(spec, p, x)[0]).lower(shapes, x).cost_analysis()["flops"]
+    # XLA also counts elementwise work (LayerNorm, GELU, softmax) and the masked half of the
+    # attention matrix, which the analytic count leaves out: a few percent here
+    assert 0.95 < ours / xla <= 1.0, (ours, xla)
+
+
+def test_walker_planning_and_update_flops_near_reference_estimates():
+    cfg = make_config("walker-walk")
+    d = describe.describe("walker-walk")
+    p = d["planning"]
+    assert (p["horizon"], p["samples"], p["qt_samples"], p["iterations"]) == (3, 512, 24, 6)
+    assert p["context_tokens_per_rollout"] == 21 and p["rollouts"] == 6 * 536
+    assert p["tdm_calls"] == 6 * 3 + 3 and p["qt_calls"] == 6 * 6 + 3 * 6
+    # REFERENCE.md estimates: ~0.6 TFLOP per decision with the cache, ~1.1 without; update ~2
+    assert 0.5e12 < p["flops"] < 0.7e12 and 1.0e12 < p["flops_without_cache"] < 1.3e12
+    assert 1.6e12 < d["update_flops"] < 2.2e12
+    assert cfg.planner.use_kv_cache
+
+
+# ----------------------------------------------------------------------------- describe
+
+def test_describe_task_sizes_match_the_simulators():
+    from dm_control import suite
+    for task, (domain, name) in {"walker-walk": ("walker", "walk"),
+                                 "cheetah-run": ("cheetah", "run"),
+                                 "reacher-easy": ("reacher", "easy")}.items():
+        env = suite.load(domain, name)
+        m = sum(int(np.prod(v.shape)) for v in env.observation_spec().values())
+        assert describe.TASK_SIZES[task] == (m, env.action_spec().shape[0]), task
+    import gymnasium as gym
+    import metaworld  # noqa: F401  (registers Meta-World/MT1)
+    env = gym.make("Meta-World/MT1", env_name="hammer-v3", seed=0)
+    mw = {t: s for t, s in describe.TASK_SIZES.items() if t.startswith("mw-")}
+    assert len(mw) == 6
+    assert set(mw.values()) == {(env.observation_space.shape[0], env.action_space.shape[0])}
+
+
+def test_describe_command(capsys):
+    assert describe.main(["--task", "walker-walk"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["tdm_params"] == 5_711_897 and out["tokens_per_step"] == 7
+    assert out["total_params"] == out["tdm_params"] + out["qt_params"]
+    assert 5.5e6 < out["tdm_params"] < 5.8e6 and 0.6e6 < out["qt_params"] < 0.7e6
+    assert out["planning"]["sequential_calls"] == 75 and out["update_flops"] > 0
+    assert describe.main(["--task", "reacher-easy", "--set", "planner.horizon=5"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["planning"]["horizon"] == 5 and out["planning"]["context_tokens_per_rollout"] == 15
+    assert describe.main(["--task", "no-such-task"]) == 2
+    assert "unknown task" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="unknown task"):
+        describe.describe("walker-run")
