@@ -97,7 +97,7 @@ def _prefix_q(spec: QTSpec, params, obs, prefix_bins, *, key=None, train=False):
     j = prefix_bins.shape[1]
     s = _state_token(spec, params, obs)[:, None]
     if j:
-        a = params["action_emb"][jnp.arange(j), prefix_bins.astype(jnp.int32)]
+        a = jnp.asarray(params["action_emb"])[jnp.arange(j), jnp.asarray(prefix_bins, jnp.int32)]
         s = jnp.concatenate([s, a], axis=1)
     y, _ = gpt.apply(spec.gpt_spec, params["gpt"], s, key=key, train=train)
     return _heads(spec, params["heads"], y)
@@ -146,7 +146,10 @@ def greedy(spec: QTSpec, params, obs, *, key=None, random_prob=0.0, use_cache: b
     p = _random_prob(random_prob, key)
     N, K = spec.action_size, spec.num_bins
     B = obs.shape[0]
-    keys = jax.random.split(key, N) if p is not None else [None] * N
+    if p is not None:  # all random draws up front: two RNG sites, not two per dimension
+        k_u, k_b = jax.random.split(key)
+        use_random = jax.random.uniform(k_u, (N, B)) < p
+        random_bins = jax.random.randint(k_b, (N, B), 0, K, jnp.int32)
     gspec = spec.gpt_spec
     chosen = []
     if use_cache:
@@ -162,12 +165,10 @@ def greedy(spec: QTSpec, params, obs, *, key=None, random_prob=0.0, use_cache: b
         q = jnp.mean(q, axis=0)  # [B, K]
         a = jnp.argmax(q, axis=-1).astype(jnp.int32)
         if p is not None:
-            k_u, k_b = jax.random.split(keys[i])
-            rand = jax.random.randint(k_b, (B,), 0, K, jnp.int32)
-            a = jnp.where(jax.random.uniform(k_u, (B,)) < p, rand, a)
+            a = jnp.where(use_random[i], random_bins[i], a)
         chosen.append(a)
         if use_cache and i < N - 1:
-            tok = params["action_emb"][i][a][:, None]
+            tok = jnp.asarray(params["action_emb"])[i, a][:, None]
     return jnp.stack(chosen, axis=1), jnp.max(q, axis=-1)
 
 

@@ -113,7 +113,7 @@ def state_tokens(spec: TDMSpec, params, obs):
 def action_tokens(spec: TDMSpec, params, action_bins):
     """`action_bins [..., N]` int -> `[..., N, D]`: dimension n looks up its own table."""
     _check_last("action_bins", action_bins, spec.action_size, "action_size")
-    table = params["action_emb"]
+    table = jnp.asarray(params["action_emb"])  # numpy parameters index like device ones
     return table[jnp.arange(spec.action_size), action_bins.astype(jnp.int32)]
 
 
