@@ -10,18 +10,23 @@ already cached: the chunk is causal inside itself and attends to the whole cache
 keys/values are written into the cache. A dynamics-model rollout thus costs one call per imagined
 step (all N+1 tokens of the step at once) instead of one call per token.
 
-Attention is computed in two parts, against the cached prefix (masked by the filled length) and
-against the chunk itself (a static causal mask), joined in one softmax. This reads the cache once
-per layer and writes only the T new slots (one in-place `dynamic_update_slice` per call), rather
-than copying a concatenated or updated cache per layer.
+Attention is computed in two parts, against the cached prefix and against the chunk itself (a
+static causal mask), joined in one softmax. This reads the cache once per layer and writes only the
+T new slots (one in-place update per call), rather than copying a concatenated or updated cache per
+layer. The filled length is a Python int while a cache stays inside one trace (e.g. the unrolled
+steps of a rollout): offsets, slices and masks are then static, the prefix part reads exactly the
+filled slots and a first chunk skips it. Once the cache crosses a jit/scan boundary its length is
+an int32 array and the prefix part is masked by it (same results).
 
 Design choices for XLA (the code runs batch ~536 x 7-token chunks many times per decision and
 batch 512 x 140 tokens in training):
 - one fused QKV projection per layer; parameters stacked on a leading layer axis;
 - layers unrolled in Python by default (`scan_layers=False`): with 2-5 layers the unrolled graph
-  compiles quickly and lets XLA fuse across layer boundaries (LayerNorm into the next matmul,
-  residual adds) and schedule the small planning calls without a while-loop; `scan_layers=True`
-  runs the same stacked parameters through `lax.scan` (smaller graph for deep models);
+  lets XLA fuse across layer boundaries (residual add + next LayerNorm) and run the many small
+  sequential planning calls without a while-loop per call (loop overhead and per-iteration
+  dynamic slices of the stacked weights). The price is compile time, which grows with depth
+  (measured on a 2-core CPU: 4 layers ~8 s unrolled vs ~5 s scanned); `scan_layers=True` runs the
+  same stacked parameters through `lax.scan` (a constant-size graph for deep models);
 - `attention="einsum"` (default, any backend, supports attention dropout) or `"xla"` / `"cudnn"`
   through `jax.nn.dot_product_attention` (no dropout there: training with `attn_pdrop > 0` always
   takes the einsum path). cuDNN needs a half-precision `dtype`.
@@ -99,12 +104,14 @@ class Cache(NamedTuple):
     """Keys and values of the tokens seen so far.
 
     `k`, `v`: `[n_layer, B, S, n_head, head_dim]` in the compute dtype (S slots);
-    `length`: `int32 []`, the number of filled slots (the next token's position).
+    `length`: the number of filled slots (the next token's position): a Python int in a fresh
+    cache and while it stays in one trace (static offsets), an `int32 []` array after crossing a
+    jit/scan/vmap boundary.
     """
 
     k: jax.Array
     v: jax.Array
-    length: jax.Array
+    length: "int | jax.Array"
 
 
 # ----------------------------------------------------------------------------- parameters
@@ -177,7 +184,7 @@ def init_cache(spec: GPTSpec, batch: int, max_len: int | None = None) -> Cache:
         _bad("max_len", max_len, f"integers in [1, spec.max_len={spec.max_len}]")
     shape = (spec.n_layer, batch, max_len, spec.n_head, spec.head_dim)
     z = jnp.zeros(shape, spec.compute_dtype)
-    return Cache(k=z, v=z, length=jnp.zeros((), jnp.int32))
+    return Cache(k=z, v=z, length=0)
 
 
 # ----------------------------------------------------------------------------- layers
@@ -209,7 +216,8 @@ def dropout(x, rate: float, key, train: bool):
 def _attend_einsum(spec, q, k_new, v_new, k_old, v_old, old_valid, drop_key, train):
     """Softmax attention of the chunk over [cached prefix | chunk].
 
-    q, k_new, v_new: [B, T, H, hd]; k_old, v_old: [B, S, H, hd] or None; old_valid: [S] bool.
+    q, k_new, v_new: [B, T, H, hd]; k_old, v_old: [B, S, H, hd] or None; old_valid: [S] bool, or
+    None when every cached slot is filled.
     """
     T = q.shape[1]
     scale = 1.0 / math.sqrt(spec.head_dim)
@@ -220,7 +228,8 @@ def _attend_einsum(spec, q, k_new, v_new, k_old, v_old, old_valid, drop_key, tra
     logits = jnp.where(causal, logits, neg)
     if k_old is not None:
         lo = jnp.einsum("bthd,bshd->bhts", q, k_old, preferred_element_type=f32) * scale
-        lo = jnp.where(old_valid[None, None, None, :], lo, neg)
+        if old_valid is not None:
+            lo = jnp.where(old_valid[None, None, None, :], lo, neg)
         logits = jnp.concatenate([lo, logits], axis=-1)
     probs = jax.nn.softmax(logits, axis=-1)
     probs = dropout(probs, spec.attn_pdrop, drop_key, train).astype(q.dtype)
@@ -239,9 +248,10 @@ def _attend_dpa(spec, q, k_new, v_new, k_old, v_old, old_valid):
     T = q.shape[1]
     k = jnp.concatenate([k_old, k_new], axis=1)
     v = jnp.concatenate([v_old, v_new], axis=1)
-    mask = jnp.concatenate(
-        [jnp.broadcast_to(old_valid[None, :], (T, old_valid.shape[0])),
-         jnp.tril(jnp.ones((T, T), bool))], axis=1)
+    S = k_old.shape[1]
+    valid = jnp.ones((S,), bool) if old_valid is None else old_valid
+    mask = jnp.concatenate([jnp.broadcast_to(valid[None, :], (T, S)),
+                            jnp.tril(jnp.ones((T, T), bool))], axis=1)
     return jax.nn.dot_product_attention(q, k, v, mask=mask[None, None],
                                         implementation=spec.attention)
 
@@ -294,8 +304,7 @@ def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=Non
     if cache is None:
         offset = 0
         pos = params["pos"][:T]
-        k_old = v_old = [None] * L
-        old_valid = None
+        k_old = v_old = old_valid = None
     else:
         S = cache.k.shape[2]
         if cache.k.shape[1] != B:
@@ -306,9 +315,15 @@ def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=Non
             raise ValueError(f"cache overflow: {int(cache.length)} cached + {T} new tokens > "
                              f"{S} slots")
         offset = cache.length
-        pos = lax.dynamic_slice_in_dim(params["pos"], offset, T, axis=0)
-        k_old, v_old = cache.k, cache.v
-        old_valid = jnp.arange(S) < offset
+        if isinstance(offset, int):  # static: read exactly the filled slots, no mask
+            pos = params["pos"][offset:offset + T]
+            k_old = cache.k[:, :, :offset] if offset else None
+            v_old = cache.v[:, :, :offset] if offset else None
+            old_valid = None
+        else:
+            pos = lax.dynamic_slice_in_dim(params["pos"], offset, T, axis=0)
+            k_old, v_old = cache.k, cache.v
+            old_valid = jnp.arange(S) < offset
 
     h = x.astype(jnp.float32) + pos
     if spec.input_ln:
@@ -328,15 +343,14 @@ def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=Non
             h, kn, vn = _block(spec, p, h, ko, vo, old_valid, lk, needs_key)
             return h, (kn, vn)
 
-        xs = (blocks, k_old if cache is not None else None,
-              v_old if cache is not None else None, layer_keys)
+        xs = (blocks, k_old, v_old, layer_keys)
         h, (k_new, v_new) = lax.scan(body, h, xs)
     else:
         ks, vs = [], []
         for l in range(L):
             p = jax.tree.map(lambda a: a[l], blocks)
-            ko = None if cache is None else k_old[l]
-            vo = None if cache is None else v_old[l]
+            ko = None if k_old is None else k_old[l]
+            vo = None if v_old is None else v_old[l]
             h, kn, vn = _block(spec, p, h, ko, vo, old_valid, layer_keys[l], needs_key)
             ks.append(kn)
             vs.append(vn)

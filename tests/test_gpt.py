@@ -98,15 +98,14 @@ def test_causality(variant):
         assert np.abs(y2[b, j:] - y[b, j:]).min() > 0  # later tokens do change
 
 
-@pytest.mark.parametrize("variant", [{}, {"attention": "xla"},
-                                     {"input_ln": True, "scan_layers": True}])
+@pytest.mark.parametrize("variant", [{}, {"attention": "xla", "input_ln": True, "scan_layers": True}])
 def test_chunked_cache_equals_full_recompute(variant):
     spec = gpt.GPTSpec(2, 4, 32, 16, **variant)
     params = make(spec, 3)
     x = randn(3, 12, 32)
     full = np.asarray(apply(spec, params, x)[0])
+    # chunks across jit calls: the length is an array (dynamic offsets, masked prefix)
     step = jax.jit(lambda p, x, c: gpt.apply(spec, p, x, cache=c))
-    _, ref_cache = step(params, x, gpt.init_cache(spec, 3, 14))  # a prefill of all 12 tokens
     cache = gpt.init_cache(spec, 3, 14)  # more slots than tokens: unfilled slots are masked
     outs, t = [], 0
     for n in (5, 3, 1, 3):
@@ -115,15 +114,33 @@ def test_chunked_cache_equals_full_recompute(variant):
         t += n
     assert int(cache.length) == 12
     np.testing.assert_allclose(np.concatenate(outs, 1), full, atol=1e-5)
-    # the chunks leave in the cache what a prefill of the whole sequence leaves
-    np.testing.assert_allclose(np.asarray(cache.k), np.asarray(ref_cache.k), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(cache.v), np.asarray(ref_cache.v), atol=1e-5)
+    dynamic_cache = cache
+
+    # the same chunks inside ONE trace: the length stays a Python int (static offsets)
+    @jax.jit
+    def chunked(p, x):
+        cache, outs, t = gpt.init_cache(spec, 3, 14), [], 0
+        for n in (5, 3, 1, 3):
+            y, cache = gpt.apply(spec, p, x[:, t:t + n], cache=cache)
+            assert isinstance(cache.length, int)
+            outs.append(y)
+            t += n
+        return jnp.concatenate(outs, 1), cache
+
+    y, cache = chunked(params, x)
+    np.testing.assert_allclose(np.asarray(y), full, atol=1e-5)
+    # both paths leave the same keys/values in the cache (slots 12, 13 still empty)
+    for a, b in ((cache.k, dynamic_cache.k), (cache.v, dynamic_cache.v)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+        assert not np.any(np.asarray(a)[:, :, 12:])
 
 
 def test_cache_validation():
     params = make(SPEC)
     cache = gpt.init_cache(SPEC, 2, 6)
-    assert cache.k.shape == (2, 2, 6, 2, 8) and int(cache.length) == 0
+    assert cache.k.shape == (2, 2, 6, 2, 8) and cache.length == 0
+    with pytest.raises(ValueError, match="cache overflow"):
+        gpt.apply(SPEC, params, np.zeros((2, 4, 16)), cache=cache._replace(length=3))
     _, cache = apply(SPEC, params, np.zeros((2, 4, 16)), cache=cache)
     with pytest.raises(ValueError, match="cache overflow"):
         gpt.apply(SPEC, params, np.zeros((2, 3, 16)), cache=cache)

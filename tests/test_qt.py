@@ -5,7 +5,6 @@ the smooth-L1 definition, hand parameter counts, and a bandit with a known optim
 """
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
