@@ -56,6 +56,7 @@ def describe(task: str, agent: str = "qt-tdm", preset: str = "paper", overrides=
         "qt_tokens": N,
     }
     if uses_tdm:
+        tdm.check_horizon(tdm_spec, p.horizon)
         cost = flops.planning(p, tdm_spec, qt_spec if uses_qt else None)
         other = flops.planning(p, tdm_spec, qt_spec if uses_qt else None,
                                use_cache=not p.use_kv_cache)

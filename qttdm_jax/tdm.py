@@ -199,7 +199,8 @@ def loss(spec: TDMSpec, params, batch, key=None):
 
 # ----------------------------------------------------------------------------- planning
 
-def _check_horizon(spec: TDMSpec, horizon):
+def check_horizon(spec: TDMSpec, horizon):
+    """ValueError unless 1 <= horizon <= context_steps (the positions a rollout needs)."""
     if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon <= 0:
         gpt._bad("horizon", horizon, "integers > 0")
     if horizon > spec.cfg.context_steps:
@@ -213,7 +214,7 @@ def _check_horizon(spec: TDMSpec, horizon):
 def rollout_init(spec: TDMSpec, params, batch: int, horizon: int) -> gpt.Cache:
     """An empty cache for `batch` imagined sequences of up to `horizon` steps."""
     del params  # the cache's shape and dtype depend on the spec only
-    _check_horizon(spec, horizon)
+    check_horizon(spec, horizon)
     return gpt.init_cache(spec.gpt_spec, batch, horizon * spec.tokens_per_step)
 
 
@@ -237,7 +238,7 @@ def rollout(spec: TDMSpec, params, obs0, action_bins, *, use_cache: bool = True)
     sees constant cache offsets). Returns `(next_obs [B, H, M], reward [B, H])`.
     """
     B, H = action_bins.shape[:2]
-    _check_horizon(spec, H)
+    check_horizon(spec, H)
     _check_last("obs0", obs0, spec.obs_size, "obs_size")
     states, rewards = [], []
     s = obs0

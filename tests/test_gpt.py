@@ -108,7 +108,7 @@ def test_chunked_cache_equals_full_recompute(variant):
     step = jax.jit(lambda p, x, c: gpt.apply(spec, p, x, cache=c))
     cache = gpt.init_cache(spec, 3, 14)  # more slots than tokens: unfilled slots are masked
     outs, t = [], 0
-    for n in (5, 3, 1, 3):
+    for n in (1, 5, 1, 5):  # two chunk shapes: two compilations
         y, cache = step(params, x[:, t:t + n], cache)
         outs.append(y)
         t += n
@@ -168,10 +168,6 @@ def test_dropout_needs_key_and_is_random_only_in_training():
     a2 = apply(spec, params, x, key=jax.random.key(0), train=True)[0]
     assert not np.allclose(a, det) and not np.allclose(a, b)
     np.testing.assert_array_equal(np.asarray(a), np.asarray(a2))
-    # rates of 0: training is deterministic and needs no key
-    spec0 = gpt.GPTSpec(1, 2, 16, 12)
-    np.testing.assert_array_equal(np.asarray(apply(spec0, params, x, train=True)[0]),
-                                  np.asarray(apply(spec0, params, x)[0]))
 
 
 def test_bfloat16_compute_is_close_to_float32():

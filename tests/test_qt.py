@@ -106,16 +106,17 @@ def test_greedy_cache_and_recompute_agree_and_random_bins():
     b_r, v_r = greedy(SPEC, params, obs, use_cache=False)
     np.testing.assert_array_equal(np.asarray(b_c), np.asarray(b_r))
     np.testing.assert_allclose(np.asarray(v_c), np.asarray(v_r), atol=1e-5)
+    # random bins (random_prob traced: one compilation serves both probabilities)
+    noisy = jax.jit(lambda p, o, k, r: qt.greedy(SPEC, p, o, key=k, random_prob=r))
     # random_prob = 1: uniform bins in every dimension
-    b1, v1 = greedy(SPEC, params, obs, key=jax.random.key(0), random_prob=1.0)
+    b1, v1 = noisy(params, obs, jax.random.key(0), 1.0)
     counts = np.stack([np.bincount(np.asarray(b1)[:, i], minlength=5) for i in range(3)])
     assert np.all(np.abs(counts / 2000 - 0.2) < 0.04), counts
     # the value is Q_N's max given the prefix actually chosen, random or not
     q = np.asarray(q_values(SPEC, params, obs, np.asarray(b1))).mean(0)
     np.testing.assert_allclose(np.asarray(v1), q[:, -1].max(-1), rtol=1e-5, atol=1e-5)
-    # random_prob = 0.5 (traced here): the first dimension keeps the greedy bin w.p. 0.5 + 0.5/K
-    b5, _ = jax.jit(lambda p, o, k, r: qt.greedy(SPEC, p, o, key=k, random_prob=r))(
-        params, obs, jax.random.key(1), 0.5)
+    # random_prob = 0.5: the first dimension keeps the greedy bin w.p. 0.5 + 0.5/K
+    b5, _ = noisy(params, obs, jax.random.key(1), 0.5)
     same = np.mean(np.asarray(b5)[:, 0] == np.asarray(b_c)[:, 0])
     assert abs(same - 0.6) < 0.05, same
     with pytest.raises(ValueError, match="key"):

@@ -119,7 +119,7 @@ def test_loss_is_eq8():
 # ----------------------------------------------------------------------------- rollout
 
 def test_cached_rollout_equals_recompute_and_teacher_forcing():
-    horizon = SPEC.cfg.context_steps  # every learned position is used
+    horizon = 3  # the paper's H
     params = random_params(SPEC, 3, 0.2)
     obs, bins = data(SPEC, 5, horizon, 3)
     s_c, r_c = (np.asarray(a) for a in rollout(SPEC, params, obs[:, 0], bins, use_cache=True))
@@ -132,14 +132,21 @@ def test_cached_rollout_equals_recompute_and_teacher_forcing():
     s_t, r_t = (np.asarray(a) for a in forward(SPEC, params, seq, bins))
     np.testing.assert_allclose(s_t, s_c, atol=1e-5, rtol=1e-5)
     np.testing.assert_allclose(r_t, r_c, atol=1e-5, rtol=1e-5)
-    # rollout_init / rollout_step, with the actions given one step at a time
-    step = jax.jit(tdm.rollout_step, static_argnums=0)
-    cache = tdm.rollout_init(SPEC, params, 5, horizon)
-    s = obs[:, 0]
-    for t in range(horizon):
-        s, r, cache = step(SPEC, params, cache, s, bins[:, t])
-        np.testing.assert_allclose(np.asarray(s), s_c[:, t], atol=1e-5, rtol=1e-5)
-        np.testing.assert_allclose(np.asarray(r), r_c[:, t], atol=1e-5, rtol=1e-5)
+    # rollout_init / rollout_step inside a lax.scan (as a planner may use them: the cache is a
+    # loop carry, so its length is traced)
+    @jax.jit
+    def scanned(params, s0, bins):
+        def body(carry, a):
+            s, cache = carry
+            s, r, cache = tdm.rollout_step(SPEC, params, cache, s, a)
+            return (s, cache), (s, r)
+
+        init = (s0, tdm.rollout_init(SPEC, params, 5, horizon))
+        return jax.lax.scan(body, init, jnp.swapaxes(bins, 0, 1))[1]
+
+    s_s, r_s = (np.swapaxes(np.asarray(a), 0, 1) for a in scanned(params, obs[:, 0], bins))
+    np.testing.assert_allclose(s_s, s_c, atol=1e-5, rtol=1e-5)
+    np.testing.assert_allclose(r_s, r_c, atol=1e-5, rtol=1e-5)
 
 
 def test_horizon_and_shape_validation():
@@ -307,6 +314,8 @@ def test_describe_command(capsys):
     assert describe.main(["--task", "reacher-easy", "--set", "planner.horizon=5"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["planning"]["horizon"] == 5 and out["planning"]["context_tokens_per_rollout"] == 15
+    assert describe.main(["--task", "walker-walk", "--set", "planner.horizon=21"]) == 2
+    assert "context_steps" in capsys.readouterr().err
     assert describe.main(["--task", "no-such-task"]) == 2
     assert "unknown task" in capsys.readouterr().err
     with pytest.raises(ValueError, match="unknown task"):
