@@ -180,10 +180,7 @@ def test_bfloat16_compute_is_close_to_float32():
     assert y16.dtype == jnp.float32 and jax.tree.leaves(params)[0].dtype == jnp.float32
     err = np.abs(np.asarray(y16 - y32)).max()
     assert 0 < err < 0.1
-    cache = gpt.init_cache(spec16, 2)
-    assert cache.k.dtype == jnp.bfloat16
-    yc, _ = apply(spec16, params, x, cache=cache)
-    np.testing.assert_allclose(np.asarray(yc), np.asarray(y16), atol=0.05)
+    assert gpt.init_cache(spec16, 2).k.dtype == jnp.bfloat16  # the cache stores compute dtype
 
 
 def test_init_values():

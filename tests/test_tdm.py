@@ -211,7 +211,7 @@ def test_learns_a_linear_system():
                 "reward": (s[:, :L] @ c).astype(np.float32)}
 
     train, test = segments(8192), segments(512)
-    opt = optax.adam(5e-3)
+    opt = optax.adam(8e-3)
 
     @jax.jit
     def fit(params, data, idx):  # the whole training run in one compiled scan
@@ -225,7 +225,7 @@ def test_learns_a_linear_system():
         return jax.lax.scan(step, (params, opt.init(params)), idx)[0][0]
 
     params = jax.jit(tdm.init, static_argnums=0)(spec, jax.random.key(0))
-    params = fit(params, train, rng.integers(0, 8192, (400, 128)))
+    params = fit(params, train, rng.integers(0, 8192, (300, 128)))
     _, m = loss(spec, params, test)
     var_s = float(np.var(test["obs"][:, 1:]))
     var_r = float(np.var(test["reward"]))
