@@ -205,15 +205,31 @@ def dense(p, x, dtype, out_dtype=None):
     return y + p["b"].astype(out_dtype)
 
 
-def dropout(x, rate: float, key, train: bool):
-    """Inverted dropout; identity unless `train` and `rate > 0`."""
-    if not train or rate == 0.0:
+def _drop_threshold(rate: float) -> int:
+    return min(int(round(rate * 65536)), 65535)
+
+
+def dropout_bits(x, rate: float, bits):
+    """Inverted dropout from precomputed uint16 random bits of x's shape: an element is dropped
+    when its bits fall below round(rate * 2^16) (drop rate within 1e-5 of `rate`)."""
+    if rate == 0.0:
         return x
-    keep = jax.random.bernoulli(key, 1.0 - rate, x.shape)
+    keep = bits >= jnp.uint16(_drop_threshold(rate))
     return jnp.where(keep, x / (1.0 - rate), jnp.zeros((), x.dtype)).astype(x.dtype)
 
 
-def _attend_einsum(spec, q, k_new, v_new, k_old, v_old, old_valid, drop_key, train):
+def dropout(x, rate: float, key, train: bool):
+    """Inverted dropout; identity unless `train` and `rate > 0`.
+
+    16 random bits per element rather than a float32 uniform: half the random numbers, which is
+    what dropout costs on a GPU (threefry is arithmetic-heavy).
+    """
+    if not train or rate == 0.0:
+        return x
+    return dropout_bits(x, rate, jax.random.bits(key, x.shape, jnp.uint16))
+
+
+def _attend_einsum(spec, q, k_new, v_new, k_old, v_old, old_valid, drop_bits):
     """Softmax attention of the chunk over [cached prefix | chunk].
 
     q, k_new, v_new: [B, T, H, hd]; k_old, v_old: [B, S, H, hd] or None; old_valid: [S] bool, or
@@ -232,7 +248,9 @@ def _attend_einsum(spec, q, k_new, v_new, k_old, v_old, old_valid, drop_key, tra
             lo = jnp.where(old_valid[None, None, None, :], lo, neg)
         logits = jnp.concatenate([lo, logits], axis=-1)
     probs = jax.nn.softmax(logits, axis=-1)
-    probs = dropout(probs, spec.attn_pdrop, drop_key, train).astype(q.dtype)
+    if drop_bits is not None:
+        probs = dropout_bits(probs, spec.attn_pdrop, drop_bits.reshape(probs.shape))
+    probs = probs.astype(q.dtype)
     if k_old is None:
         return jnp.einsum("bhts,bshd->bthd", probs, v_new)
     S = k_old.shape[1]
@@ -256,21 +274,46 @@ def _attend_dpa(spec, q, k_new, v_new, k_old, v_old, old_valid):
                                         implementation=spec.attention)
 
 
-def _block(spec, p, h, k_old, v_old, old_valid, keys, train):
-    """One pre-LN block. h: [B, T, D] float32 -> (h, k_new, v_new [B, T, H, hd])."""
+def _site_shapes(spec: GPTSpec, B: int, T: int, S: int) -> list[tuple[int, ...]]:
+    """Shapes of one layer's dropout sites: attention probabilities over S + T keys, and the two
+    residual branches."""
+    shapes = [(B, T, spec.d_model), (B, T, spec.d_model)]
+    if spec.attn_pdrop > 0:
+        shapes.insert(0, (B, spec.n_head, T, S + T))
+    return shapes
+
+
+def _block(spec, p, h, k_old, v_old, old_valid, bits):
+    """One pre-LN block. h: [B, T, D] float32 -> (h, k_new, v_new [B, T, H, hd]).
+
+    bits: None (no dropout) or this layer's flat uint16 random bits for its dropout sites.
+    """
     B, T, D = h.shape
     dt = spec.compute_dtype
     qkv = dense(p["qkv"], layer_norm(p["ln1"], h), dt).reshape(B, T, 3, spec.n_head, spec.head_dim)
     q, k_new, v_new = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
-    if spec.attention == "einsum" or (train and spec.attn_pdrop > 0):
-        att = _attend_einsum(spec, q, k_new, v_new, k_old, v_old, old_valid, keys[0], train)
+    site = []
+    if bits is not None:
+        S = 0 if k_old is None else k_old.shape[1]
+        offs = 0
+        for shape in _site_shapes(spec, B, T, S):
+            n = math.prod(shape)
+            site.append(bits[offs:offs + n].reshape(shape))
+            offs += n
+    attn_bits = site.pop(0) if bits is not None and spec.attn_pdrop > 0 else None
+    if spec.attention == "einsum" or attn_bits is not None:
+        att = _attend_einsum(spec, q, k_new, v_new, k_old, v_old, old_valid, attn_bits)
     else:
         att = _attend_dpa(spec, q, k_new, v_new, k_old, v_old, old_valid)
     a = dense(p["proj"], att.reshape(B, T, D), dt, jnp.float32)
-    h = h + dropout(a, spec.resid_pdrop, keys[1], train)
+    if site:
+        a = dropout_bits(a, spec.resid_pdrop, site[0])
+    h = h + a
     m = jax.nn.gelu(dense(p["fc"], layer_norm(p["ln2"], h), dt), approximate=False)
     m = dense(p["out"], m, dt, jnp.float32)
-    h = h + dropout(m, spec.resid_pdrop, keys[2], train)
+    if site:
+        m = dropout_bits(m, spec.resid_pdrop, site[1])
+    h = h + m
     return h, k_new, v_new
 
 
@@ -328,22 +371,25 @@ def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=Non
     h = x.astype(jnp.float32) + pos
     if spec.input_ln:
         h = layer_norm(params["ln_in"], h)
+    layer_bits = None
     if needs_key:
-        key, k_emb = jax.random.split(key)
-        layer_keys = jax.random.split(key, (L, 3))
-    else:
-        k_emb = None
-        layer_keys = jnp.zeros((L, 3), jnp.uint32)  # unused placeholders, keep one code path
-    h = dropout(h, spec.embd_pdrop, k_emb, train)
+        # ONE random draw for every dropout site of the forward: XLA compiles each random site
+        # separately (about a second each on CPU) and a single large draw runs as fast as many.
+        S = 0 if k_old is None else k_old.shape[2]
+        per_layer = sum(math.prod(sh) for sh in _site_shapes(spec, B, T, S))
+        n_emb = B * T * D
+        bits = jax.random.bits(key, (n_emb + L * per_layer,), jnp.uint16)
+        h = dropout_bits(h, spec.embd_pdrop, bits[:n_emb].reshape(h.shape))
+        layer_bits = bits[n_emb:].reshape(L, per_layer)
 
     blocks = params["blocks"]
     if spec.scan_layers:
         def body(h, xs):
-            p, ko, vo, lk = xs
-            h, kn, vn = _block(spec, p, h, ko, vo, old_valid, lk, needs_key)
+            p, ko, vo, lb = xs
+            h, kn, vn = _block(spec, p, h, ko, vo, old_valid, lb)
             return h, (kn, vn)
 
-        xs = (blocks, k_old, v_old, layer_keys)
+        xs = (blocks, k_old, v_old, layer_bits)
         h, (k_new, v_new) = lax.scan(body, h, xs)
     else:
         ks, vs = [], []
@@ -351,7 +397,8 @@ def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=Non
             p = jax.tree.map(lambda a: a[l], blocks)
             ko = None if k_old is None else k_old[l]
             vo = None if v_old is None else v_old[l]
-            h, kn, vn = _block(spec, p, h, ko, vo, old_valid, layer_keys[l], needs_key)
+            lb = None if layer_bits is None else layer_bits[l]
+            h, kn, vn = _block(spec, p, h, ko, vo, old_valid, lb)
             ks.append(kn)
             vs.append(vn)
         k_new, v_new = (jnp.stack(ks), jnp.stack(vs)) if cache is not None else (None, None)

@@ -126,12 +126,14 @@ def tokens(spec: TDMSpec, params, obs, action_bins):
     return jnp.concatenate([s, a], axis=2).reshape(B, T * spec.tokens_per_step, -1)
 
 
-def _mlp(layers, x, dtype, rate, key, train):
-    """LeakyReLU MLP with dropout after each hidden activation; float32 output."""
-    keys = jax.random.split(key, len(layers)) if (train and rate > 0) else [None] * len(layers)
+def _mlp(layers, x, dtype, rate, bits):
+    """LeakyReLU MLP with dropout after each hidden activation; float32 output.
+
+    bits: None (no dropout) or [hidden layers, *x.shape[:-1], width] uint16 random bits."""
     for i, p in enumerate(layers[:-1]):
         x = jax.nn.leaky_relu(gpt.dense(p, x, dtype), LEAKY_SLOPE)
-        x = gpt.dropout(x, rate, keys[i], train)
+        if bits is not None:
+            x = gpt.dropout_bits(x, rate, bits[i])
     return gpt.dense(layers[-1], x, dtype, jnp.float32)
 
 
@@ -140,9 +142,15 @@ def heads(spec: TDMSpec, params, h, *, key=None, train=False):
     (eq. 3b, 3c: the reward head gives the Gaussian's mean)."""
     dt = spec.gpt_spec.compute_dtype
     rate = spec.cfg.head_pdrop
-    k_s, k_r = jax.random.split(key) if (train and rate > 0) else (None, None)
-    next_obs = _mlp(params["state_head"], h, dt, rate, k_s, train)
-    reward = _mlp(params["reward_head"], h, dt, rate, k_r, train)[..., 0]
+    bits = (None, None)
+    if train and rate > 0:
+        # Both heads' dropout masks from one draw (one random site to compile).
+        hidden = len(params["state_head"]) - 1
+        shape = (2, hidden) + h.shape[:-1] + (spec.cfg.head_hidden,)
+        both = jax.random.bits(key, shape, jnp.uint16)
+        bits = (both[0], both[1])
+    next_obs = _mlp(params["state_head"], h, dt, rate, bits[0])
+    reward = _mlp(params["reward_head"], h, dt, rate, bits[1])[..., 0]
     return next_obs, reward
 
 

@@ -101,9 +101,13 @@ class Trainer:
         )
 
     # -- acting ------------------------------------------------------------------------------
-    def _episode(self, params, key: jax.Array, mode: str):
-        """One episode of one env. mode: "random" (seed phase), "explore" (training), "eval".
+    def _episode(self, params, key: jax.Array, explore: bool, random_phase=False):
+        """One episode of one env: uniform random bins while `random_phase` (the seed phase; a
+        traced bool shared by all seeds), else planning with exploration (`explore`, training)
+        or without (evaluation).
 
+        The choice is a `lax.cond` per decision around the action only, so the episode holds one
+        copy of the simulator step and the seed phase never runs the planner.
         Returns (obs [T+1, M], action_bins [T, N], reward [T], success [] of the last step).
         """
         cfg, env, K = self.config, self.env, self.config.agent.num_bins
@@ -111,22 +115,29 @@ class Trainer:
         s0 = env.reset(k_reset)
         p0 = planner.init_state(cfg, self.action_size)
 
+        def plan(ps, obs, kt):
+            a, ps, _ = planner.act(cfg, self.models, params, ps, obs, kt, explore)
+            return a, ps
+
+        def uniform(ps, obs, kt):
+            return planner.random_action(kt, self.action_size, K), ps
+
         def step(carry, t):
             es, ps = carry
             kt = jax.random.fold_in(k_steps, t)
-            if mode == "random":
-                a = planner.random_action(kt, self.action_size, K)
+            if random_phase is False:
+                a, ps = plan(ps, es.obs, kt)
             else:
-                a, ps, _ = planner.act(cfg, self.models, params, ps, es.obs, kt, mode == "explore")
+                a, ps = jax.lax.cond(random_phase, uniform, plan, ps, es.obs, kt)
             nxt = env.step(es, bins.from_bins(a, K))
             return (nxt, ps), (nxt.obs, a, nxt.reward, nxt.info["success"])
 
         _, (obs, acts, rew, succ) = jax.lax.scan(step, (s0, p0), jnp.arange(self.schedule.episode_length))
         return jnp.concatenate([s0.obs[None], obs]), acts, rew, succ[-1]
 
-    def _collect(self, params, key: jax.Array, mode: str, count: int):
+    def _collect(self, params, key: jax.Array, count: int, explore: bool, random_phase=False):
         keys = jax.random.split(key, count)
-        return jax.vmap(lambda k: self._episode(params, k, mode))(keys)
+        return jax.vmap(lambda k: self._episode(params, k, explore, random_phase))(keys)
 
     # -- one iteration -----------------------------------------------------------------------
     def _iteration(self, state: RunState, i: jax.Array):
@@ -136,12 +147,8 @@ class Trainer:
         params = state.learner.params
         decisions_before = i * s.episode_length * s.envs
 
-        episodes = jax.lax.cond(
-            decisions_before < cfg.train.seed_steps,
-            lambda: self._collect(params, k_collect, "random", s.envs),
-            lambda: self._collect(params, k_collect, "explore", s.envs),
-        )
-        obs, acts, rew, succ = episodes
+        obs, acts, rew, succ = self._collect(params, k_collect, s.envs, True,
+                                             decisions_before < cfg.train.seed_steps)
         buffer = replay.add_batch(state.buffer, obs, acts, rew)
 
         def do_updates(learner):
@@ -167,7 +174,7 @@ class Trainer:
         evaluate = (steps_after // every > steps_before // every) | (i == s.iterations - 1)
 
         def do_eval():
-            _, _, r, sc = self._collect(learner.params, k_eval, "eval", cfg.train.eval_episodes)
+            _, _, r, sc = self._collect(learner.params, k_eval, cfg.train.eval_episodes, False)
             ret = jnp.sum(r, axis=-1)
             return dict(eval_return_mean=jnp.mean(ret), eval_return_std=jnp.std(ret),
                         eval_success=jnp.mean(sc))

@@ -104,7 +104,7 @@ def update_step(config: ExperimentConfig, tdm_spec, qt_spec, total_updates: int,
         new_tdm = optax.apply_updates(params["tdm"], upd)
         finite &= _all_finite(loss, grads)
         metrics.update(tdm_loss=loss, tdm_grad_norm=optax.global_norm(grads),
-                       state_loss=aux["state_loss"], reward_loss=aux["reward_loss"])
+                       state_loss=aux["state_mse"], reward_loss=aux["reward_nll"])
 
     if uses_qt(config):
         batch = replay.sample_nstep(buffer, k_nstep, config.qt.batch_size, config.qt.n_step,
