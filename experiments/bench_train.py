@@ -80,7 +80,7 @@ def bench(config, num_seeds: int, updates: int, decisions: int, loop: int, repea
     first, t = _timed(f_upd, states.learner, buffers, keys, repeats=repeats)
     row.update(update_compile_s=first - t, ms_per_update=1e3 * t / updates,
                updates_per_s=num_seeds * updates / t,
-               update_tflops=num_seeds * updates * flops.update(trainer.tdm_spec, trainer.qt_spec) / t / 1e12)
+               update_tflops=num_seeds * updates * _update_flops(config, trainer) / t / 1e12)
 
     obs = jax.vmap(lambda k: env.reset(k).obs)(keys)
 
@@ -107,6 +107,13 @@ def bench(config, num_seeds: int, updates: int, decisions: int, loop: int, repea
         row.update(loop_compile_s=first - t, ms_per_agent_step=1e3 * t / agent_steps,
                    env_steps_per_s=num_seeds * agent_steps * s.action_repeat / t)
     return row
+
+
+def _update_flops(config, trainer) -> int:
+    from qttdm_jax.update import uses_qt, uses_tdm
+
+    return flops.update(trainer.tdm_spec if uses_tdm(config) else None,
+                        trainer.qt_spec if uses_qt(config) else None)["flops"]
 
 
 def _fill(target: replay.Buffer, source: replay.Buffer) -> replay.Buffer:

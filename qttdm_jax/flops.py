@@ -99,10 +99,12 @@ def planning(planner: PlannerConfig, tdm_spec: TDMSpec, qt_spec: QTSpec | None =
              use_cache: bool | None = None) -> dict:
     """One planning decision (paper Algorithm 2), FLOPs and sequential model calls.
 
-    With a QT (`qt_spec`): the J_QT QT-sampled sequences are built once (H steps of a greedy decode
-    and a TDM step each), then each of the I iterations rolls out J + J_QT sequences for H steps
-    and decodes the terminal value of each. Without a QT (agent "tdm"): I iterations of J rollouts,
-    no terminal value and no QT-sampled sequences. `use_cache` defaults to the planner's setting.
+    With a QT (`qt_spec`): the J_QT QT-sampled sequences are built and scored once per decision
+    (H steps of a greedy decode and a TDM step each, then the terminal decode), as the planner
+    does (the model is deterministic, so re-scoring them each iteration would repeat the same
+    numbers); each of the I iterations rolls out the J Gaussian sequences for H steps and decodes
+    the terminal value of each. Without a QT (agent "tdm"): I iterations of J rollouts, no
+    terminal value and no QT-sampled sequences. `use_cache` defaults to the planner's setting.
     Returns a dict of FLOP totals and sequential call counts (calls batched over sequences).
     """
     use_cache = planner.use_kv_cache if use_cache is None else use_cache
@@ -116,13 +118,14 @@ def planning(planner: PlannerConfig, tdm_spec: TDMSpec, qt_spec: QTSpec | None =
     jq = planner.num_qt_samples
     N = qt_spec.action_size
     dec = qt_greedy(qt_spec, use_cache)
-    rollouts = I * (J + jq) * roll
-    terminal = I * (J + jq) * dec
-    sampling = jq * (roll + H * dec)
+    rollouts = I * J * roll
+    terminal = I * J * dec
+    sampling = jq * (roll + (H + 1) * dec)
     return {"flops": rollouts + terminal + sampling, "rollout_flops": rollouts,
             "terminal_flops": terminal, "qt_sampling_flops": sampling,
-            "tdm_calls": I * H + (H if jq else 0), "qt_calls": I * N + (H * N if jq else 0),
-            "rollouts": I * (J + jq)}
+            "tdm_calls": I * H + (H if jq else 0),
+            "qt_calls": I * N + ((H + 1) * N if jq else 0),
+            "rollouts": I * J + jq}
 
 
 def update(tdm_spec: TDMSpec | None, qt_spec: QTSpec | None, tdm_batch: int | None = None,

@@ -278,8 +278,9 @@ def test_walker_planning_and_update_flops_near_reference_estimates():
     d = describe.describe("walker-walk")
     p = d["planning"]
     assert (p["horizon"], p["samples"], p["qt_samples"], p["iterations"]) == (3, 512, 24, 6)
-    assert p["context_tokens_per_rollout"] == 21 and p["rollouts"] == 6 * 536
-    assert p["tdm_calls"] == 6 * 3 + 3 and p["qt_calls"] == 6 * 6 + 3 * 6
+    # the 24 QT-sampled sequences are built and scored once per decision, as the planner does
+    assert p["context_tokens_per_rollout"] == 21 and p["rollouts"] == 6 * 512 + 24
+    assert p["tdm_calls"] == 6 * 3 + 3 and p["qt_calls"] == 6 * 6 + (3 + 1) * 6
     # REFERENCE.md estimates: ~0.6 TFLOP per decision with the cache, ~1.1 without; update ~2
     assert 0.5e12 < p["flops"] < 0.7e12 and 1.0e12 < p["flops_without_cache"] < 1.3e12
     assert 1.6e12 < d["update_flops"] < 2.2e12
@@ -310,7 +311,7 @@ def test_describe_command(capsys):
     assert out["tdm_params"] == 5_711_897 and out["tokens_per_step"] == 7
     assert out["total_params"] == out["tdm_params"] + out["qt_params"]
     assert 5.5e6 < out["tdm_params"] < 5.8e6 and 0.6e6 < out["qt_params"] < 0.7e6
-    assert out["planning"]["sequential_calls"] == 75 and out["update_flops"] > 0
+    assert out["planning"]["sequential_calls"] == 81 and out["update_flops"] > 0
     assert describe.main(["--task", "reacher-easy", "--set", "planner.horizon=5"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["planning"]["horizon"] == 5 and out["planning"]["context_tokens_per_rollout"] == 15

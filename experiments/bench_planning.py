@@ -1,0 +1,194 @@
+"""Planning throughput: full decisions (paper Algorithm 2) against the number of agents.
+
+    python -m experiments.bench_planning --task walker-walk --batch 1,8,64,256 \
+        [--precision float32,bfloat16] [--kv-cache on,off] [--horizons 3,9] \
+        [--set section.key=value ...] [--preset tiny] [--json out.json] [--plot out.png]
+
+A batch of B independent agents (each with its own parameters, observation, warm start and key,
+as seeds are in training) makes `--decisions` consecutive decisions inside one jitted
+`lax.scan`, after a warm-up call; the median over `--repeats` timed calls gives ms per decision
+(wall time of one batched decision), decisions/s (B agents / that time) and achieved TFLOP/s
+against the analytic count of `qttdm_jax.flops` (matrix products only). Compile time is timed
+apart. The plot shows decisions/s against batch, one line per (horizon, precision, cache).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from qttdm_jax import agent, flops, planner, qt, tdm
+from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS, make_config, override
+
+# Observation and action sizes of the tasks (checked against the simulators in tests).
+from experiments.describe import TASK_SIZES
+from experiments.gpuprofile import device_profile
+
+
+def _params(config, tdm_spec, qt_spec, batch: int):
+    """Stacked parameters of `batch` agents, perturbed so that no weight is exactly zero."""
+    def one(key):
+        k1, k2, k3 = jax.random.split(key, 3)
+        p = {"tdm": tdm.init(tdm_spec, k1), "qt": qt.init(qt_spec, k2)}
+        leaves, tree = jax.tree.flatten(p)
+        keys = jax.random.split(k3, len(leaves))
+        return jax.tree.unflatten(tree, [x + 0.02 * jax.random.normal(k, x.shape, x.dtype)
+                                         for x, k in zip(leaves, keys)])
+    return jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(0), batch))
+
+
+def bench_one(config, batch: int, decisions: int, repeats: int, profile: bool = False) -> dict:
+    M, N = TASK_SIZES[config.task]
+    tdm_spec, qt_spec = agent.make_specs(config, M, N)
+    models = agent.make_models(config, tdm_spec, qt_spec)
+    params = _params(config, tdm_spec, qt_spec, batch)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (batch, M))
+    keys = jax.random.split(jax.random.PRNGKey(2), batch)
+
+    def run(params, obs, key):
+        ps = planner.init_state(config, N)
+
+        def one(ps, j):
+            a, ps, _ = planner.act(config, models, params, ps, obs, jax.random.fold_in(key, j), True)
+            return ps, a
+        return jax.lax.scan(one, ps, jnp.arange(decisions))[1]
+
+    fn = jax.jit(jax.vmap(run))
+    t0 = time.perf_counter()
+    compiled = fn.lower(params, obs, keys).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(params, obs, keys))  # warm-up
+    times = []
+    for r in range(repeats):
+        k = jax.random.split(jax.random.PRNGKey(3 + r), batch)
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(params, obs, k))
+        times.append(time.perf_counter() - t0)
+    t = float(np.median(times)) / decisions
+    uses_qt = config.agent.kind == "qt-tdm"
+    if config.agent.kind == "qt":
+        per_decision = flops.qt_greedy(qt_spec)
+    else:
+        per_decision = flops.planning(config.planner, tdm_spec, qt_spec if uses_qt else None)["flops"]
+    row = {"batch": batch, "horizon": config.planner.horizon,
+            "precision": config.agent.compute_dtype, "kv_cache": config.planner.use_kv_cache,
+            "ms_per_decision": 1e3 * t, "decisions_per_s": batch / t,
+            "tflops": batch * per_decision / t / 1e12, "compile_s": compile_s,
+            "flops_per_decision": per_decision}
+    if profile:
+        prof = device_profile(compiled, params, obs, keys)
+        if prof:
+            row.update(kernels_per_decision=prof["kernels"] / decisions,
+                       gpu_busy_ms_per_decision=prof["busy_ms"] / decisions,
+                       mean_kernel_us=prof["mean_kernel_us"],
+                       gpu_busy_fraction=prof["busy_ms"] / prof["wall_ms"])
+    return row
+
+
+def plot(results: list[dict], path: str, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    keyf = lambda r: (r["horizon"], r["precision"], r["kv_cache"])  # noqa: E731
+    for (h, pr, kv), rows in itertools.groupby(sorted(results, key=keyf), key=keyf):
+        rows = sorted(rows, key=lambda r: r["batch"])
+        ax.plot([r["batch"] for r in rows], [r["decisions_per_s"] for r in rows], marker="o",
+                label=f"H={h}, {pr}" + ("" if kv else ", no cache"))
+    ax.set_xscale("log", base=2)
+    ax.set_yscale("log")
+    ax.set_xlabel("agents planning at once (batch)")
+    ax.set_ylabel("decisions / s")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+COLUMNS = ("batch", "horizon", "precision", "kv_cache", "ms_per_decision", "decisions_per_s",
+           "tflops", "compile_s")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.bench_planning",
+                                description=__doc__.split("\n")[0])
+    p.add_argument("--task", default="walker-walk", choices=TASKS)
+    p.add_argument("--agent", default="qt-tdm", choices=AGENTS)
+    p.add_argument("--batch", default="1,8,64,256", help="comma-separated agent counts")
+    p.add_argument("--precision", default="float32", help="float32 and/or bfloat16, comma-separated")
+    p.add_argument("--kv-cache", default="on", help="on and/or off, comma-separated")
+    p.add_argument("--horizons", default=None, help="comma-separated horizons (default: config's)")
+    p.add_argument("--preset", default="paper", choices=tuple(SIZE_PRESETS))
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    p.add_argument("--decisions", type=int, default=10, help="decisions per timed call")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--profile", action="store_true",
+                   help="also trace one call: kernels and GPU-busy time per decision")
+    p.add_argument("--unroll", action="store_true",
+                   help="unroll the planner's iterations (default: lax.fori_loop)")
+    p.add_argument("--json", help="write the results here")
+    p.add_argument("--plot", help="write decisions/s against batch here (png/pdf/svg)")
+    args = p.parse_args(argv)
+    try:
+        batches = [int(b) for b in args.batch.split(",")]
+        if min(batches) < 1:
+            raise ValueError(f"invalid --batch={args.batch}: accepted values are integers >= 1")
+        cache_opts = {"on": True, "off": False}
+        caches = []
+        for c in args.kv_cache.split(","):
+            if c not in cache_opts:
+                raise ValueError(f"invalid --kv-cache={c!r}: accepted values are on, off")
+            caches.append(cache_opts[c])
+        base = make_config(args.task, args.agent, args.preset, args.set)
+        horizons = ([int(h) for h in args.horizons.split(",")] if args.horizons
+                    else [base.planner.horizon])
+        configs = []
+        for h, pr, kv in itertools.product(horizons, args.precision.split(","), caches):
+            c = override(base, ("planner.horizon", h))
+            c = override(c, ("agent.compute_dtype", pr))
+            c = override(c, ("planner.use_kv_cache", kv))
+            tdm.check_horizon(tdm.TDMSpec.from_config(c, *TASK_SIZES[c.task]), h)
+            configs.append(c)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.unroll:
+        planner._UNROLL_ITERATIONS = True
+    results = []
+    for c in configs:
+        for b in batches:
+            results.append(bench_one(c, b, args.decisions, args.repeats, args.profile))
+            results[-1]["unrolled"] = args.unroll
+            print(json.dumps(results[-1]), file=sys.stderr, flush=True)
+    device = jax.devices()[0].device_kind
+    print(f"device: {device}; task {args.task}, agent {args.agent}, preset {args.preset}")
+    cols = COLUMNS + tuple(k for k in ("kernels_per_decision", "gpu_busy_ms_per_decision",
+                                       "gpu_busy_fraction") if any(k in r for r in results))
+    print(" | ".join(cols))
+    for r in results:
+        print(" | ".join(f"{r[k]:.4g}" if isinstance(r.get(k), float) else str(r.get(k, "-"))
+                         for k in cols))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"device": device, "precision": args.precision, "task": args.task,
+                       "agent": args.agent, "preset": args.preset,
+                       "config": configs[0].to_dict(), "overrides": args.set,
+                       "results": results}, f, indent=2)
+    if args.plot:
+        plot(results, args.plot, f"{args.task} / {args.agent} on {device}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

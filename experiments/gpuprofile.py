@@ -1,0 +1,53 @@
+"""What limits a jitted call on the GPU, read off a device trace rather than guessed.
+
+`device_profile(fn, *args)` runs `fn(*args)` once under `jax.profiler.trace` and sums the device
+timeline: the number of kernels (and copies) and the time the GPU was busy with at least one of
+them. Busy time far below the call's wall time means the call waits on launches and the host
+(latency-bound); busy time close to it means the kernels themselves are the cost, and their FLOP
+rate against the chip's says whether arithmetic or memory bounds them.
+"""
+
+from __future__ import annotations
+
+import glob
+import tempfile
+import time
+
+import jax
+
+
+def device_profile(fn, *args) -> dict:
+    """{"wall_ms", "kernels", "busy_ms", "kernel_ms_sum", "mean_kernel_us"}; empty off-GPU."""
+    jax.block_until_ready(fn(*args))  # compiled and warm
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            wall = time.perf_counter() - t0
+        files = glob.glob(f"{d}/**/*.xplane.pb", recursive=True)
+        if not files:
+            return {}
+        data = jax.profiler.ProfileData.from_file(files[-1])
+        spans = []
+        for plane in data.planes:
+            if not plane.name.startswith("/device:GPU"):
+                continue
+            for line in plane.lines:
+                if not line.name.startswith("Stream"):
+                    continue
+                for e in line.events:
+                    spans.append((e.start_ns, e.start_ns + e.duration_ns))
+    if not spans:
+        return {}
+    spans.sort()
+    busy, cur_s, cur_e = 0.0, *spans[0]
+    for s, e in spans[1:]:
+        if s > cur_e:
+            busy += cur_e - cur_s
+            cur_s, cur_e = s, e
+        else:
+            cur_e = max(cur_e, e)
+    busy += cur_e - cur_s
+    total = sum(e - s for s, e in spans)
+    return {"wall_ms": 1e3 * wall, "kernels": len(spans), "busy_ms": busy / 1e6,
+            "kernel_ms_sum": total / 1e6, "mean_kernel_us": total / 1e3 / len(spans)}
