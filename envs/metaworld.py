@@ -19,7 +19,9 @@ Env's host pool; see `envs/metaworld_host.py` for how lanes are allocated, seede
 bits seed the lane's goal sampler: same key, same episode), recycled (the pool never exceeds
 `max_lanes` simulators; programs sharing one Env get disjoint lanes) and validated (a copied,
 replayed or stale State raises a `MetaWorldError` naming the task and the lane, as does any
-exception inside MetaWorld). Every host call is `io_callback(..., ordered=True)`, so XLA never drops,
+exception inside MetaWorld). Every host call is an ordered IO callback (io_callback's own
+ordered effect, lowered without io_callback's per-argument jax.Array conversion, see "the ordered
+host call" below; `io_callback(..., ordered=True)` itself is the fallback), so XLA never drops,
 duplicates or reorders it, wrapped in `jax.custom_batching.custom_vmap`: under `jax.vmap` the rule
 stacks the lanes and calls the op again on the stacked arrays, so one decision of a whole batch is
 ONE host call, also under nested vmaps (seeds x envs), `lax.scan` and `jax.jit`. The ops accept any
@@ -51,7 +53,10 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.custom_batching import custom_vmap
+from jax.extend.core import Primitive
+from jax.interpreters import mlir
 
 try:  # the public path if a later JAX promotes it; jax 0.10 has it only here
     from jax import io_callback  # type: ignore[attr-defined]
@@ -81,6 +86,91 @@ TASKS = {
 _CONTROL_TIMESTEP = 0.0125
 
 
+# ---- the ordered host call ---------------------------------------------------------------------
+# `io_callback` converts every argument into a jax.Array on the CPU device before calling Python
+# (about 65 us for one tiny array here, more with cold caches after a MetaWorld step: measured
+# +350 us per decision against +70 us without it). `_host_p` is the same ordered host call
+# without that conversion: a primitive carrying io_callback's own ordered-IO effect (read off a
+# traced io_callback, so scan/cond/jit thread its token exactly as for io_callback), lowered with
+# `jax.interpreters.mlir.emit_python_callback`, the function io_callback itself lowers to. The
+# callback gets and returns numpy arrays. A self-test at first use falls back to io_callback if
+# this JAX version lowers it differently.
+
+
+def _ordered_io_effect():
+    spec = jax.ShapeDtypeStruct((), jnp.int32)
+    jaxpr = jax.make_jaxpr(lambda: io_callback(lambda: np.zeros((), np.int32), spec,
+                                               ordered=True))()
+    (effect,) = jaxpr.effects
+    return effect
+
+
+_EFFECT = _ordered_io_effect()
+_host_p = Primitive("metaworld_host_call")
+
+
+def _host_abstract_eval(aval, *, fn, out_shape, out_dtype):
+    del fn
+    return aval.update(shape=out_shape, dtype=out_dtype, weak_type=False), {_EFFECT}
+
+
+def _host_impl(arg, *, fn, out_shape, out_dtype):
+    # Outside jit there is nothing to order against: call the host directly.
+    del out_shape, out_dtype
+    return jnp.asarray(fn(np.asarray(arg)))
+
+
+def _host_lowering(ctx, arg, *, fn, out_shape, out_dtype):
+    del out_shape, out_dtype
+    token = ctx.tokens_in.get(_EFFECT)
+    results, token, _ = mlir.emit_python_callback(
+        ctx, lambda flat: (fn(flat),), token, [arg], ctx.avals_in, ctx.avals_out,
+        has_side_effect=True, returns_token=True)
+    ctx.set_tokens_out(ctx.tokens_in.update_tokens(mlir.TokenSet({_EFFECT: token})))
+    return results
+
+
+_host_p.def_impl(_host_impl)
+_host_p.def_effectful_abstract_eval(_host_abstract_eval)
+mlir.register_lowering(_host_p, _host_lowering)
+_FAST: list[bool] = []  # [whether _host_p passed its self-test], decided at first use
+
+
+def _fast_host_call_works() -> bool:
+    if not _FAST:
+        seen = []
+
+        def echo(x):
+            seen.append(int(x[0, 0]))
+            return x + 1
+
+        def body(c, x):
+            return c, _host_p.bind(x, fn=echo, out_shape=(1, 1), out_dtype=np.dtype(np.int32))
+
+        try:
+            # Run now even if called while some function is being traced.
+            with jax.ensure_compile_time_eval():
+                out = jax.jit(lambda xs: jax.lax.scan(body, 0, xs)[1])(
+                    jnp.arange(3, dtype=jnp.int32).reshape(3, 1, 1))
+                ok = seen == [0, 1, 2] and np.asarray(out).ravel().tolist() == [1, 2, 3]
+        except Exception:  # an API this JAX version changed: io_callback still works
+            ok = False
+        _FAST.append(ok)
+    return _FAST[0]
+
+
+def host_call_kind() -> str:
+    """"primitive" (the fast ordered host call) or "io_callback" (the fallback)."""
+    return "primitive" if _fast_host_call_works() else "io_callback"
+
+
+def _host_call(callback: Callable, spec: jax.ShapeDtypeStruct, arg: jax.Array) -> jax.Array:
+    """callback(numpy [B, W]) -> numpy `spec`, called once, in program order, never dropped."""
+    if _fast_host_call_works():
+        return _host_p.bind(arg, fn=callback, out_shape=spec.shape, out_dtype=np.dtype(spec.dtype))
+    return io_callback(callback, spec, arg, ordered=True)
+
+
 def _host_op(callback: Callable, in_width: int, out_width: int, out_dtype,
              skip: Callable | None = None) -> Callable:
     """A jittable, vmappable, ordered host call over lanes: `op(packed [..., in_width] int32)
@@ -98,7 +188,7 @@ def _host_op(callback: Callable, in_width: int, out_width: int, out_dtype,
         spec = jax.ShapeDtypeStruct((flat.shape[0], out_width), out_dtype)
 
         def call():
-            return io_callback(callback, spec, flat, ordered=True)
+            return _host_call(callback, spec, flat)
 
         if skip is None:
             out = call()
@@ -149,6 +239,7 @@ class MetaWorldEnv(BaseEnv):
         self.name = f"mw-{task}"
         self.episode_env_steps = episode_env_steps
         self.reward_scale = float(reward_scale)
+        _fast_host_call_works()  # decide the host-call path here, outside any trace
         self.pool = LanePool(task, max_path_length=episode_env_steps, max_lanes=max_lanes,
                              workers=workers, parallel=parallel)
         self.episode_length = episode_env_steps

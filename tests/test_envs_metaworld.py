@@ -142,6 +142,28 @@ def test_one_ordered_host_call_per_decision_matches_plain_loop(monkeypatch):
             assert float(succ[lane, t]) == s
 
 
+def test_fast_host_call_and_io_callback_fallback_agree(monkeypatch):
+    import envs.metaworld as mw
+
+    assert mw.host_call_kind() == "primitive"  # the fast path works on this JAX
+    keys = jax.random.split(jax.random.key(21), 2)
+    actions = jax.random.uniform(jax.random.key(22), (2, 3, 4), minval=-1.0, maxval=1.0)
+    out = {}
+    for kind in ("primitive", "io_callback"):
+        if kind == "io_callback":
+            monkeypatch.setattr(mw, "_FAST", [False])
+        assert mw.host_call_kind() == kind
+        env = envs.make("mw-door-unlock", episode_env_steps=10)
+        calls = record_steps(monkeypatch, env)
+        s = jax.jit(jax.vmap(env.reset))(keys)
+        _, (obs, rew, _, _) = jax.jit(jax.vmap(rollout, in_axes=(None, 0, 0)),
+                                      static_argnums=0)(env, s, actions)
+        out[kind] = (np.asarray(obs), np.asarray(rew))
+        assert [c[0].shape for c in calls] == [(2,)] * 3
+    np.testing.assert_array_equal(out["primitive"][0], out["io_callback"][0])
+    np.testing.assert_array_equal(out["primitive"][1], out["io_callback"][1])
+
+
 def test_nested_vmap_and_unbatched_are_single_calls(monkeypatch):
     env = envs.make("mw-reach-wall", episode_env_steps=20)
     calls = record_steps(monkeypatch, env)
