@@ -20,15 +20,19 @@ lane twice in a batch), replayed (t behind the host), kept after its lane was re
 (gen mismatch), or never came from a reset (gen 0) raises a `MetaWorldError` naming the task, the
 lane and what went wrong, instead of silently stepping someone else's episode.
 
-Allocation: `reset` hands out fresh lanes in this order: lanes never handed out, lanes whose episode
-is over (t reached `max_path_length`, so MetaWorld itself would refuse another step; AutoReset
-resets such a lane in place within the same jitted step, before any other call can see it), new
-lanes while fewer than `max_lanes` exist, and finally the least recently used lanes. Two jitted
+Allocation: `reset` hands out lanes in this order: lanes left unusable by a failure, lanes whose
+episode is over (t reached `max_path_length`, so MetaWorld itself would refuse another step;
+AutoReset resets such a lane in place within the same jitted step, before any other call can see
+it), new lanes while fewer than `max_lanes` exist, and finally the least recently used lanes. Two jitted
 programs sharing one Env (training with 8 lanes, evaluation with 10) therefore get disjoint lanes,
 an evaluation that resets every time reuses the previous evaluation's finished lanes, and the pool
 never grows beyond `max_lanes` simulators (about 15 MB each, created on first use). Only when more
 than `max_lanes` lanes are in use at once does recycling take a live lane; its holder then gets the
 stale-receipt error rather than corrupted data.
+
+Failures: a host call that fails (MetaWorld raised for some lane, a receipt was invalid, a worker
+process died) raises, so the jitted caller gets no State back; every lane of that batch is then
+marked as needing a reset (and says why if stepped again), and a later `reset` takes them first.
 
 Parallelism: lanes are spread over `workers` shards. Shard 0 lives in the calling process and is
 stepped by the callback's own thread; with `parallel="thread"` the other shards are stepped by
