@@ -253,8 +253,8 @@ class MetaWorldEnv(BaseEnv):
 
     def _step_op(self, repeat: int) -> Callable:
         if repeat not in self._step_ops:
-            self._step_ops[repeat] = _host_op(functools.partial(host.packed_step, self.pool, repeat),
-                                              host.STEP_IN, host.STEP_OUT, jnp.float32)
+            callback = functools.partial(host.packed_step, self.pool, repeat)
+            self._step_ops[repeat] = _host_op(callback, host.STEP_IN, host.STEP_OUT, jnp.float32)
         return self._step_ops[repeat]
 
     def close(self) -> None:

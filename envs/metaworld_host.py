@@ -23,10 +23,10 @@ lane and what went wrong, instead of silently stepping someone else's episode.
 Allocation: `reset` hands out lanes in this order: lanes left unusable by a failure, lanes whose
 episode is over (t reached `max_path_length`, so MetaWorld itself would refuse another step;
 AutoReset resets such a lane in place within the same jitted step, before any other call can see
-it), new lanes while fewer than `max_lanes` exist, and finally the least recently used lanes. Two jitted
-programs sharing one Env (training with 8 lanes, evaluation with 10) therefore get disjoint lanes,
-an evaluation that resets every time reuses the previous evaluation's finished lanes, and the pool
-never grows beyond `max_lanes` simulators (about 15 MB each, created on first use). Only when more
+it), new lanes while fewer than `max_lanes` exist, and finally the least recently used lanes. Two
+jitted programs sharing one Env (training with 8 lanes, evaluation with 10) therefore get disjoint
+lanes, an evaluation that resets every time reuses the previous evaluation's finished lanes, and
+the pool never grows beyond `max_lanes` simulators (about 15 MB each, created on first use). Only when more
 than `max_lanes` lanes are in use at once does recycling take a live lane; its holder then gets the
 stale-receipt error rather than corrupted data.
 
@@ -72,7 +72,7 @@ def make_simulator(task: str, max_path_length: int):
     # seed=0 makes the constructor's own reset leave the global numpy RNG untouched.
     env = cls(seed=0)
     env._freeze_rand_vec = False
-    env.seeded_rand_vec = True  # draw goals from env.np_random (re-seeded per episode), not np.random
+    env.seeded_rand_vec = True  # goals from env.np_random (re-seeded per episode), not np.random
     env.max_path_length = max_path_length
     return env
 

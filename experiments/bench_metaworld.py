@@ -1,10 +1,11 @@
 """MetaWorld env steps/s: our host-callback env stepped from jitted code vs plain Python loops.
 
-    python -m experiments.bench_metaworld --task mw-hammer --batch 1,4,16 [--steps N] [--json out.json]
+    python -m experiments.bench_metaworld --task mw-hammer --batch 1,4,16 [--steps N] [--json F]
 
 For each batch size B it times, on this machine and in the same process:
-- `gym`: a plain gymnasium loop over B `gymnasium.make("Meta-World/MT1", env_name=<task>-v3, seed=i)`
-  envs, `env.step(a)` for every env and env step (what a PyTorch agent does);
+- `gym`: a plain gymnasium loop over B envs
+  `gymnasium.make("Meta-World/MT1", env_name=<task>-v3, seed=i)`, `env.step(a)` for every env and
+  env step (what a PyTorch agent does);
 - `raw`: the same loop over B bare `<task>-v3-goal-observable` simulators (no gymnasium wrappers,
   the simulator our lanes run) started in the same episodes as our lanes: the same physics work,
   the cost floor of stepping MetaWorld from Python;
