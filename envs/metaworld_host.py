@@ -26,9 +26,9 @@ AutoReset resets such a lane in place within the same jitted step, before any ot
 it), new lanes while fewer than `max_lanes` exist, and finally the least recently used lanes. Two
 jitted programs sharing one Env (training with 8 lanes, evaluation with 10) therefore get disjoint
 lanes, an evaluation that resets every time reuses the previous evaluation's finished lanes, and
-the pool never grows beyond `max_lanes` simulators (about 15 MB each, created on first use). Only when more
-than `max_lanes` lanes are in use at once does recycling take a live lane; its holder then gets the
-stale-receipt error rather than corrupted data.
+the pool never grows beyond `max_lanes` simulators (about 15 MB each, created on first use). Only
+when more than `max_lanes` lanes are in use at once does recycling take a live lane; its holder
+then gets the stale-receipt error rather than corrupted data.
 
 Failures: a host call that fails (MetaWorld raised for some lane, a receipt was invalid, a worker
 process died) raises, so the jitted caller gets no State back; every lane of that batch is then
