@@ -39,6 +39,10 @@ stepped by the callback's own thread; with `parallel="thread"` the other shards 
 threads of this process (MuJoCo's `mj_step` releases the GIL, MetaWorld's Python reward code does
 not), with `parallel="process"` by spawned worker processes that own their simulators (results come
 back through pipes). A batch is split by shard and every shard's part runs at the same time.
+Measured on the 2-core development machine, which other jobs kept busy (load average 1.5 to 7):
+neither kind beat one shard in wall time at batch 16 (processes did move half the CPU to the
+worker, so they need a free core to pay off); `workers=1` is the default, try
+`workers=<cores>, parallel="process"` on a host with idle cores (see experiments/bench_metaworld.py).
 """
 
 from __future__ import annotations
