@@ -41,8 +41,8 @@ not), with `parallel="process"` by spawned worker processes that own their simul
 back through pipes). A batch is split by shard and every shard's part runs at the same time.
 Measured on the 2-core development machine, which other jobs kept busy (load average 1.5 to 7):
 neither kind beat one shard in wall time at batch 16 (processes did move half the CPU to the
-worker, so they need a free core to pay off); `workers=1` is the default, try
-`workers=<cores>, parallel="process"` on a host with idle cores (see experiments/bench_metaworld.py).
+worker, so they need a free core to pay off); `workers=1` is the default; try
+`workers=<cores>, parallel="process"` on a host with idle cores (experiments/bench_metaworld.py).
 """
 
 from __future__ import annotations
