@@ -82,11 +82,14 @@ def test_non_finite_action_is_flagged_and_ends_the_episode(fx, bad):
 
 
 def test_action_repeat_is_repeated_single_steps_with_summed_reward(fx):
-    # A state with the finger on the target, so that the reward is not 0 in every substep.
-    finger = fx.s0.data.geom_xpos[fx.base._finger, :2]
-    qvel = jnp.array([8.0, -10.0], jnp.float32)
+    # The arm straight along x (finger at (0.24, 0)) swinging at 10 rad/s, i.e. 2.4 m/s along
+    # +y, past a target at (0.24, 0.05): the finger is within 6 cm of it for about the first two
+    # of the four control steps, so the summed reward is neither 0 nor 4.
+    qpos, qvel = jnp.zeros(2, jnp.float32), jnp.array([10.0, 0.0], jnp.float32)
+    target = jnp.array([0.24, 0.05], jnp.float32)
     start = _compile(lambda q, v, t: fx.base.state_from_physics(q, v, target=t),
-                     fx.s0.data.qpos, qvel, finger)(fx.s0.data.qpos, qvel, finger + 0.03)
+                     qpos, qvel, target)(qpos, qvel, target)
+    np.testing.assert_allclose(np.asarray(start.obs[2:4]), [0.0, 0.05], atol=1e-6)
     s, total, rewards = start, 0.0, []
     for _ in range(REPEAT):
         s = fx.base_step(s, fx.a)

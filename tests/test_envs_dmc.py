@@ -10,12 +10,16 @@ reset from them (`reset_with`) and compare with dm_control's reset. Our own samp
 (`sample_init`) is checked against the same ranges, and our resets' observation statistics
 against dm_control's.
 
-Tolerance: MJX computes in float32 (eps 1.2e-7). Positions and orientations are O(1) and
-velocities up to O(10), and a control step is up to 10 physics steps through a contact solver,
-so rounding differences of ~1e-6 relative grow by the stiff contact dynamics. We allow
-atol = rtol = 1e-3 (about 100x the largest error measured on these samples, which is ~1e-5 on
-positions and ~1e-4 on velocities); a lagging observation, a wrong sub-step count or a wrong
-reward term is off by 1e-2 or more.
+Tolerance: MJX computes in float32 (eps 1.2e-7). Positions and orientations are O(1),
+velocities reach O(30) in these samples, and a control step is up to 10 physics steps through a
+contact solver, so rounding differences grow with the stiff contact dynamics. Measured on these
+samples (worst |ours - dm_control|): walker 1.8e-3 on a velocity of magnitude ~30 (1.2e-4
+relative to max(1, |ref|)); cheetah 8e-5; reacher 1.4e-6; rewards <= 1e-6; cheetah's 200-step
+reset 3.6e-4. We allow |err| <= tol + tol |ref| with tol 1e-3 for walker and cheetah (8x the worst
+relative error) and 1e-4 for the contact-free reacher, and 1e-4 on rewards. For scale, what
+dm_control itself observes when the trailing mj_step1 is left out (observations one sub-step
+behind) differs by at least 8e-3 (walker) and 1.3e-3 (reacher) in every state tried, and by up
+to 9e-3 in cheetah's reward (its observation is qpos/qvel, which do not lag).
 
 Compile time dominates these tests on CPU, so every function is compiled once per task (module
 cache) and with LLVM's optimisation level at 0 (`FAST_COMPILE`, XLA's own passes unchanged):
@@ -35,16 +39,16 @@ from dm_control.rl.control import flatten_observation
 
 import envs
 
-OBS_ATOL = OBS_RTOL = 1e-3
+OBS_TOL = {"walker-walk": 1e-3, "cheetah-run": 1e-3, "reacher-easy": 1e-4}  # atol = rtol
+REWARD_ATOL = 1e-4
 FAST_COMPILE = {"xla_backend_optimization_level": 0}
-REWARD_ATOL = 1e-3
 
 SPECS = {
     # name: (domain, task, obs size, action size, paper action repeat, parity states, resets)
-    # Cheetah's reset is 200 physics steps, so the default test makes few of them (a slow test
-    # makes many).
+    # Cheetah's reset is 200 physics steps: by default 16 of dm_control's are replayed (which
+    # with the draws' test pins the reset distribution down); the statistics test is slow.
     "walker-walk": ("walker", "walk", 24, 6, 2, 48, 1000),
-    "cheetah-run": ("cheetah", "run", 17, 6, 4, 48, 32),
+    "cheetah-run": ("cheetah", "run", 17, 6, 4, 48, 16),
     "reacher-easy": ("reacher", "easy", 6, 2, 4, 64, 1000),
 }
 NAMES = list(SPECS)
@@ -158,8 +162,8 @@ class Case:
         return np.array(low), np.array(high)
 
     @functools.cache
-    def resets(self, n: int) -> dict:
-        """n dm_control resets, the same n replayed by us from their draws, and n of our own."""
+    def resets(self, n: int, n_ours: int) -> dict:
+        """n dm_control resets, the same n replayed by us from their draws, n_ours of our own."""
         dm = suite.load(self.domain, self.task, task_kwargs={"random": 11})
         rs = np.random.RandomState(11)
         low, high = self.draw_ranges()
@@ -167,7 +171,7 @@ class Case:
         for _ in range(n):
             dm_draws.append(rs.uniform(low, high))  # what initialize_episode is about to draw
             dm_obs.append(_flat(dm.reset().observation))
-        keys = jax.random.split(jax.random.key(3), n)
+        keys = jax.random.split(jax.random.key(3), n_ours)
         ours = jax.jit(jax.vmap(self.base.sample_init))(keys)
         draws = jnp.concatenate([jnp.asarray(np.array(dm_draws), jnp.float32), ours])
         states = _compile(jax.vmap(self.base.reset_with), draws)(draws)
@@ -222,7 +226,8 @@ def test_observation_of_a_set_state_matches(cases, name):
 def test_one_control_step_matches_dm_control(cases, name):
     c = cases(name)
     obs, reward = np.asarray(c.stepped.obs), np.asarray(c.stepped.reward)
-    np.testing.assert_allclose(obs, c.samples["obs1"], rtol=OBS_RTOL, atol=OBS_ATOL)
+    tol = OBS_TOL[name]
+    np.testing.assert_allclose(obs, c.samples["obs1"], rtol=tol, atol=tol)
     if name == "reacher-easy":
         # A step function of the distance: compare exactly away from the 6 cm boundary.
         dist = np.linalg.norm(c.samples["obs1"][:, 2:4], axis=1)
@@ -278,11 +283,12 @@ def _ks_statistic(a: np.ndarray, b: np.ndarray) -> float:
 @pytest.mark.parametrize("name", NAMES)
 def test_reset_replays_dm_control_from_its_draws(cases, name):
     c = cases(name)
-    r = c.resets(SPECS[name][6])
+    n = SPECS[name][6]
+    r = c.resets(n, 0 if name == "cheetah-run" else n)
     # Cheetah's reset runs 200 physics steps (the first with dm_control's stale position stage,
     # see envs/dmc/common.py), so float32 rounding has time to grow (measured ~1e-4).
-    np.testing.assert_allclose(np.asarray(r["replayed"].obs), r["dm_obs"], rtol=OBS_RTOL,
-                               atol=OBS_ATOL)
+    tol = OBS_TOL[name]
+    np.testing.assert_allclose(np.asarray(r["replayed"].obs), r["dm_obs"], rtol=tol, atol=tol)
     for part in ("replayed", "ours"):
         assert not np.asarray(r[part].done).any()
         np.testing.assert_array_equal(np.asarray(r[part].reward), 0.0)
@@ -307,7 +313,7 @@ def test_sampled_draws_follow_dm_control_ranges(cases, name):
 
 
 def _check_initial_statistics(c: Case, n: int) -> None:
-    r = c.resets(n)
+    r = c.resets(n, n)
     ours, ref = np.asarray(r["ours"].obs, np.float64), r["dm_obs"]
     assert np.isfinite(ours).all() and ours.shape == (n, c.obs_size)
     m1, m2, s1, s2 = ours.mean(0), ref.mean(0), ours.std(0), ref.std(0)
@@ -326,19 +332,16 @@ def _check_initial_statistics(c: Case, n: int) -> None:
     assert max(ks) < crit, (int(np.argmax(ks)), max(ks), crit)
 
 
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("name", [
+    "walker-walk", "reacher-easy", pytest.param("cheetah-run", marks=pytest.mark.slow)])
 def test_initial_state_statistics_match_dm_control(cases, name):
-    _check_initial_statistics(cases(name), SPECS[name][6])
-
-
-@pytest.mark.slow
-def test_cheetah_initial_statistics_many_resets(cases):
-    _check_initial_statistics(cases("cheetah-run"), 600)
+    _check_initial_statistics(cases(name), 1000 if name != "cheetah-run" else 500)
 
 
 def test_reacher_target_distribution(cases):
     c = cases("reacher-easy")
-    target = np.asarray(c.resets(SPECS["reacher-easy"][6])["ours"].data.geom_xpos[:, c.base._target, :2], np.float64)
+    n = SPECS["reacher-easy"][6]
+    target = np.asarray(c.resets(n, n)["ours"].data.geom_xpos[:, c.base._target, :2], np.float64)
     radius = np.linalg.norm(target, axis=1)
     angle = np.arctan2(target[:, 0], target[:, 1]) % (2 * np.pi)  # x = r sin a, y = r cos a
     assert radius.min() >= 0.05 - 1e-6 and radius.max() <= 0.20 + 1e-6

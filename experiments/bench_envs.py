@@ -1,0 +1,145 @@
+"""Environment throughput: decisions/s and env steps/s of `jit(vmap(step))` in a `lax.scan`.
+
+    python -m experiments.bench_envs --task walker-walk --batch 1,64,1024,4096 [--steps N]
+        [--repeats R] [--autoreset] [--json out.json]
+    python -m experiments.bench_envs --all-dmc --batch 1,64
+
+For each task and batch B: B environments are reset (jit(vmap(reset))), then one jitted program
+runs `--steps` decisions as a `lax.scan` whose body is `vmap(step)` with uniform random actions
+in [-1, 1]^N drawn inside the program (so no host transfer is timed). The program is compiled
+ahead of time (`compile_s`, tracing included), run once as warm-up, then timed `--repeats` times
+around a blocking call; the best run gives decisions/s = B * steps / seconds, and env steps/s =
+decisions/s * action_repeat. Episodes are not reset unless `--autoreset` wraps the env in
+`envs.core.AutoReset` (after the episode limit the simulation just goes on, which costs the same).
+
+Works for any name in `envs.names()` on any JAX backend; the device is `jax.devices()[0]`.
+JSON: {"device", "task", "results": [{"batch", "decisions_per_s", "env_steps_per_s",
+"compile_s", ...}]} for one task, a list of such objects for several.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+
+import envs
+from envs.core import AutoReset
+
+
+def _device_name() -> str:
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', d.platform)}"
+
+
+def bench_task(task: str, batches: list[int], steps: int, repeats: int, autoreset: bool,
+               seed: int = 0) -> dict:
+    env = envs.make(task)
+    if autoreset:
+        env = AutoReset(env)
+    n = env.action_size
+
+    def rollout(states, key):
+        def body(s, t):
+            a = jax.random.uniform(jax.random.fold_in(key, t), (s.obs.shape[0], n), jnp.float32,
+                                   -1.0, 1.0)
+            s = jax.vmap(env.step)(s, a)
+            return s, s.reward
+
+        states, rewards = jax.lax.scan(body, states, jnp.arange(steps))
+        return states, rewards.sum()
+
+    results = []
+    for batch in batches:
+        keys = jax.random.split(jax.random.key(seed), batch)
+        t0 = time.perf_counter()
+        reset = jax.jit(jax.vmap(env.reset)).lower(keys).compile()
+        reset_compile_s = time.perf_counter() - t0
+        states = jax.block_until_ready(reset(keys))
+        key = jax.random.key(seed + 1)
+        t0 = time.perf_counter()
+        run = jax.jit(rollout).lower(states, key).compile()
+        compile_s = time.perf_counter() - t0
+        states, total = jax.block_until_ready(run(states, key))  # warm-up
+        best = float("inf")
+        for r in range(repeats):
+            k = jax.random.fold_in(key, r + 1)
+            t0 = time.perf_counter()
+            states, total = jax.block_until_ready(run(states, k))
+            best = min(best, time.perf_counter() - t0)
+        dps = batch * steps / best
+        results.append({
+            "batch": batch, "steps": steps, "run_s": best, "decisions_per_s": dps,
+            "env_steps_per_s": dps * env.action_repeat, "compile_s": compile_s,
+            "reset_compile_s": reset_compile_s, "finite": bool(jnp.isfinite(total)),
+        })
+    return {"device": _device_name(), "task": task, "action_repeat": env.action_repeat,
+            "autoreset": autoreset, "results": results}
+
+
+def _table(report: dict) -> str:
+    head = (f"{report['task']}  (action repeat {report['action_repeat']}, "
+            f"{'autoreset, ' if report['autoreset'] else ''}device {report['device']})")
+    lines = [head, f"{'batch':>7} {'decisions/s':>13} {'env steps/s':>13} {'compile s':>10} "
+             f"{'run s':>8}"]
+    for r in report["results"]:
+        lines.append(f"{r['batch']:>7} {r['decisions_per_s']:>13.1f} {r['env_steps_per_s']:>13.1f}"
+                     f" {r['compile_s']:>10.1f} {r['run_s']:>8.3f}"
+                     + ("" if r["finite"] else "  (non-finite rewards!)"))
+    return "\n".join(lines)
+
+
+def _batches(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        values = []
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"invalid --batch {text!r}: accepted values are "
+                                         "comma-separated integers >= 1, e.g. 1,64,1024")
+    return values
+
+
+def _positive(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"invalid value {text!r}: accepted values are integers "
+                                         ">= 1")
+    return v
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--task", choices=envs.names())
+    which.add_argument("--all-dmc", action="store_true",
+                       help="walker-walk, cheetah-run and reacher-easy in turn")
+    p.add_argument("--batch", type=_batches, default=[1, 64], help="comma-separated batch sizes")
+    p.add_argument("--steps", type=_positive, default=100, help="decisions per timed scan")
+    p.add_argument("--repeats", type=_positive, default=2, help="timed runs; the best is kept")
+    p.add_argument("--autoreset", action="store_true", help="wrap the env in AutoReset")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", help="write the results here")
+    args = p.parse_args(argv)
+
+    tasks = ["walker-walk", "cheetah-run", "reacher-easy"] if args.all_dmc else [args.task]
+    reports = []
+    for task in tasks:
+        report = bench_task(task, args.batch, args.steps, args.repeats, args.autoreset, args.seed)
+        print(_table(report), flush=True)
+        reports.append(report)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(reports[0] if len(reports) == 1 else reports, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
