@@ -55,9 +55,7 @@ class Env:
 
     observation_size: int
     action_size: int
-    # Annotations only: a class-level value here would shadow the wrappers' attribute forwarding
-    # (`Wrapper.__getattr__` runs only for names not found on the class).
-    action_repeat: int
+    action_repeat: int = 1
     episode_length: int
 
     def reset(self, key: jax.Array) -> State:
@@ -75,7 +73,6 @@ class BaseEnv(Env):
     """One control step of a simulator; wrap it with `wrap` to get the paper's protocol."""
 
     name: str = "base"
-    action_repeat: int = 1  # a base env is one control step; ActionRepeat sets the real value
     control_timestep: float  # seconds of simulated time per control step
 
 
@@ -92,6 +89,11 @@ class Wrapper(Env):
     def unwrapped(self) -> Env:
         return self.env.unwrapped
 
+    @property
+    def action_repeat(self) -> int:
+        # `Env.action_repeat` is a class attribute, so `__getattr__` would never pass it through.
+        return self.env.action_repeat
+
     def reset(self, key: jax.Array) -> State:
         return self.env.reset(key)
 
@@ -107,10 +109,23 @@ class ActionGuard(Wrapper):
     """
 
     def step(self, state: State, action: jax.Array) -> State:
+        return self._guarded(state, action, self.env.step)
+
+    def __getattr__(self, name: str) -> Any:
+        # ActionRepeat sits outside the guard: a fused `step_repeat` of the task must be guarded
+        # too, or clipping and the non-finite check would be skipped on that path.
+        if name == "step_repeat":
+            fused = getattr(self.env, "step_repeat")  # AttributeError when the task has none
+            return lambda state, action, repeat: self._guarded(
+                state, action, lambda s, a: fused(s, a, repeat))
+        return super().__getattr__(name)
+
+    @staticmethod
+    def _guarded(state: State, action: jax.Array, inner) -> State:
         action = jnp.asarray(action, jnp.float32)
         bad = ~jnp.all(jnp.isfinite(action))
         safe = jnp.where(bad, 0.0, jnp.clip(jnp.nan_to_num(action), -1.0, 1.0))
-        nxt = self.env.step(state, safe)
+        nxt = inner(state, safe)
         info = dict(nxt.info, invalid_action=nxt.info["invalid_action"] | bad)
         return nxt.replace(done=nxt.done | bad, info=info)
 
@@ -126,7 +141,11 @@ class ActionRepeat(Wrapper):
         super().__init__(env)
         if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
             raise ValueError(f"invalid action_repeat={repeat!r}: accepted values are integers >= 1")
-        self.action_repeat = repeat
+        self._repeat = repeat
+
+    @property
+    def action_repeat(self) -> int:
+        return self._repeat
 
     def step(self, state: State, action: jax.Array) -> State:
         if self.action_repeat == 1:
