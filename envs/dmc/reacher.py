@@ -46,7 +46,8 @@ class ReacherEasy(common.DMCEnv):
         mj_model.geom_size[self._target, 0] = target_size
         super().__init__(mj_model)
         self.target_size = target_size
-        self._radii = float(mj_model.geom_size[self._target, 0] + mj_model.geom_size[self._finger, 0])
+        self._radii = float(mj_model.geom_size[self._target, 0]
+                            + mj_model.geom_size[self._finger, 0])
         self._target_z = float(mj_model.geom_pos[self._target, 2])
         # dm_control's draws: the joints (randomize_limited_and_rotational_joints), then the
         # target's angle and radius.
