@@ -13,8 +13,9 @@ MJX runs the three models with MuJoCo's settings unchanged (checked against dm_c
 model in the tests): Euler integrator (with implicit joint damping), Newton solver with 100
 iterations, tolerance 1e-8 and 50 line-search iterations, pyramidal friction cones, Jacobian
 "auto" (dense below 60 dofs in both); contacts are capsule-plane (walker), capsule-plane and
-capsule-capsule (cheetah) or disabled (reacher's XML), all implemented by MJX. The only difference is float32 arithmetic;
-its measured effect on one control step is below 1.2e-4 relative (see tests/test_envs_dmc.py).
+capsule-capsule (cheetah) or disabled (reacher's XML), all implemented by MJX. The only
+difference is float32 arithmetic; its measured effect on one control step is below 1.2e-4
+relative (see tests/test_envs_dmc.py).
 """
 
 from __future__ import annotations
