@@ -115,7 +115,8 @@ class Runner:
             return 0
 
         mesh = sharding.seed_mesh(len(self.seeds))
-        states = sharding.shard_seeds(states, mesh)
+        if mesh.devices.size > 1:  # one device: leave placement alone (same program as a test's)
+            states = sharding.shard_seeds(states, mesh)
         run_fn = jax.jit(jax.vmap(trainer.run, in_axes=(0, None, None)), static_argnums=2)
         chunk = min(args.chunk, s.iterations - start)
 

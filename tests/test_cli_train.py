@@ -106,7 +106,8 @@ def test_sharded_over_two_devices_equals_unsharded(full_run, tmp_path):
     out = tmp_path / "sharded"
     code = ("import jax, sys; from experiments import train; assert jax.device_count() == 2; "
             f"sys.exit(train.main({args_for(out, '--seeds', '2')!r}))")
-    env = subprocess_env(XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    env = subprocess_env(XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
     res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True,
                          text=True, timeout=900)
     assert res.returncode == 0, res.stderr

@@ -1,8 +1,14 @@
-"""The training program: determinism, seed vmapping, schedule arithmetic, learning.
+"""The training program: determinism, seed lanes, the one-program `train(key)`, schedule.
 
-Runs a very small configuration of reacher-easy (the smallest task) so that each compile and run
-takes seconds on a CPU. Exact equality is asserted where the program must be bitwise
-reproducible (same seed, vmapped lanes, resume); the learning test compares with random actions.
+A very small configuration of reacher-easy (the smallest task) keeps each compile to about a
+minute on a CPU; the chunked program is the one `experiments.train` runs (2 seeds, one
+iteration per call), so the command-line tests reuse its compilation.
+
+Exact equality is asserted where the same compiled program runs (same seeds twice; a lane whose
+neighbours change). Between differently batched programs (one seed alone, the whole run in one
+scan) XLA may pick other matmul kernels: the numbers then agree to rounding, and RL amplifies a
+1-ulp difference once an argmax over bins flips, so those comparisons are exact only where no
+learned model acts (the random seed phase) and close (rtol 1e-3) for the first updates.
 """
 
 import jax
@@ -21,6 +27,8 @@ SMALL = [
     "planner.num_samples=16", "planner.num_qt_samples=2", "planner.iterations=2",
     "planner.num_elites=4", "agent.num_bins=16",
 ]
+ITERATIONS = 6
+SEED_PHASE = 2  # iterations of random actions (80 decisions / 40)
 
 
 @pytest.fixture(scope="module")
@@ -31,16 +39,33 @@ def trainer():
 
 
 @pytest.fixture(scope="module")
-def run_vmapped(trainer):
-    return jax.jit(jax.vmap(trainer.train))
+def chunked(trainer):
+    """Run seeds with the command line's program: one jitted, vmapped iteration per call."""
+    step = jax.jit(jax.vmap(trainer.run, in_axes=(0, None, None)), static_argnums=2)
+    init = jax.jit(jax.vmap(trainer.init))
+
+    def run(seeds):
+        state = init(train_lib.seed_keys(seeds))
+        parts = []
+        for i in range(ITERATIONS):
+            state, m = step(state, jnp.int32(i), 1)
+            parts.append(jax.device_get(m))
+        return state, {k: np.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
+
+    return run
+
+
+@pytest.fixture(scope="module")
+def runs(chunked):
+    return {"01": chunked([0, 1]), "01 again": chunked([0, 1]), "07": chunked([0, 7])}
 
 
 def test_schedule_arithmetic(trainer):
     s = trainer.schedule
     # 960 env steps / (40 decisions * 4 repeat) = 6 iterations; 2 random (80 decisions), updates
     # from the second iteration (80 decisions collected) on: 5 iterations x 40 updates.
-    assert (s.episode_length, s.iterations, s.updates_per_iteration) == (40, 6, 40)
-    assert s.total_updates == 5 * 40 and s.buffer_episodes == 6
+    assert (s.episode_length, s.iterations, s.updates_per_iteration) == (40, ITERATIONS, 40)
+    assert s.total_updates == 5 * 40 and s.buffer_episodes == ITERATIONS
 
 
 def test_budget_inside_seed_phase_is_rejected():
@@ -50,41 +75,50 @@ def test_budget_inside_seed_phase_is_rejected():
         train_lib.make_schedule(config, env)
 
 
-def test_same_seed_same_run_vmap_lanes_equal_single_runs(trainer, run_vmapped):
-    keys = train_lib.seed_keys([0, 1, 2])
-    _, m = run_vmapped(keys)
-    _, again = run_vmapped(keys)
-    jax.tree.map(np.testing.assert_array_equal, m, again)
-    for lane in (0, 2):
-        _, single = run_vmapped(keys[lane:lane + 1])
-        for k in ("episode_return", "tdm_loss", "qt_loss", "eval_return_mean"):
-            np.testing.assert_array_equal(np.asarray(m[k][lane]), np.asarray(single[k][0]), err_msg=k)
+def test_same_seeds_same_run_and_lanes_are_independent(runs):
+    (_, m), (_, again), (_, other) = runs["01"], runs["01 again"], runs["07"]
+    for k in m:
+        np.testing.assert_array_equal(m[k], again[k], err_msg=k)
+        # seed 0's lane is bitwise the same whatever runs beside it
+        np.testing.assert_array_equal(m[k][0], other[k][0], err_msg=k)
     assert not np.array_equal(m["episode_return"][0], m["episode_return"][1])
+    assert not np.array_equal(m["tdm_loss"][0, SEED_PHASE:], m["tdm_loss"][1, SEED_PHASE:])
 
 
-def test_metrics_shape_and_phases(trainer, run_vmapped):
-    _, m = run_vmapped(train_lib.seed_keys([3]))
-    it = np.asarray(m["iteration"][0])
-    np.testing.assert_array_equal(it, np.arange(6))
-    env_step = np.asarray(m["env_step"][0])
-    np.testing.assert_array_equal(env_step, 160 * (np.arange(6) + 1))
-    tdm_loss = np.asarray(m["tdm_loss"][0])
-    assert np.isnan(tdm_loss[0]) and np.all(np.isfinite(tdm_loss[1:]))  # updates from iteration 1
-    evaluated = np.asarray(m["evaluated"][0])
-    np.testing.assert_array_equal(evaluated, [False, False, True, False, False, True])
-    assert np.all(np.asarray(m["skipped"][0]) == 0)
+def test_metrics_follow_the_schedule(runs):
+    _, m = runs["01"]
+    np.testing.assert_array_equal(m["iteration"][0], np.arange(ITERATIONS))
+    np.testing.assert_array_equal(m["env_step"][0], 160 * (np.arange(ITERATIONS) + 1))
+    assert m["episode_return"].shape == (2, ITERATIONS, 1)  # [seeds, iterations, envs per seed]
+    tdm_loss = m["tdm_loss"][0]
+    # updates start once the seed phase's 80 decisions are stored: after iteration 1's episode
+    assert np.isnan(tdm_loss[0]) and np.all(np.isfinite(tdm_loss[1:]))
+    np.testing.assert_array_equal(m["evaluated"][0], [False, False, True, False, False, True])
+    assert np.all(m["skipped"] == 0) and np.all(np.isfinite(m["qt_loss"][:, 1:]))
+    evals = m["eval_return_mean"][0]
+    assert np.all(np.isnan(evals[~m["evaluated"][0]])) and np.all(np.isfinite(evals[m["evaluated"][0]]))
 
 
-def test_chunked_run_equals_whole_run(trainer):
-    keys = train_lib.seed_keys([5])
-    whole_state, whole = jax.jit(jax.vmap(trainer.train))(keys)
-    run = jax.jit(jax.vmap(trainer.run, in_axes=(0, None, None)), static_argnums=2)
-    state = jax.jit(jax.vmap(trainer.init))(keys)
-    parts = []
-    for start in range(0, 6, 2):
-        state, m = run(state, jnp.int32(start), 2)
-        parts.append(m)
-    chunked = jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *parts)
-    for k in whole:
-        np.testing.assert_array_equal(np.asarray(whole[k]), chunked[k], err_msg=k)
-    jax.tree.map(np.testing.assert_array_equal, whole_state.learner.params, state.learner.params)
+def _agree(reference, m, lane):
+    """Exact in the seed phase, close for the first updates (see the module docstring)."""
+    np.testing.assert_array_equal(reference["episode_return"][lane, :SEED_PHASE],
+                                  m["episode_return"][:SEED_PHASE])
+    for k in ("tdm_loss", "qt_loss", "state_loss", "reward_loss"):
+        np.testing.assert_allclose(m[k][1], reference[k][lane, 1], rtol=1e-3, err_msg=k)
+
+
+def test_train_is_one_program_that_vmaps_over_seeds(trainer, runs):
+    _, reference = runs["01"]
+    keys = train_lib.seed_keys([0, 1])
+    state, m = jax.jit(jax.vmap(trainer.train))(keys)
+    assert m["episode_return"].shape == (2, ITERATIONS, 1)
+    assert np.all(np.asarray(state.iteration) == ITERATIONS)
+    m = jax.device_get(m)
+    for lane in (0, 1):
+        _agree(reference, {k: v[lane] for k, v in m.items()}, lane)
+
+
+def test_a_single_unbatched_run_matches_its_lane(trainer, runs):
+    _, reference = runs["01"]
+    _, m = jax.jit(trainer.train)(train_lib.seed_keys([1])[0])
+    _agree(reference, jax.device_get(m), 1)
