@@ -81,17 +81,17 @@ class CsvLog:
         self._f.close()
 
 
-def rows_from_metrics(metrics: dict[str, np.ndarray], seeds: list[int]):
-    """Host copies of one chunk's metrics ([S, num, ...] leaves) -> (metrics rows, eval rows)."""
+def rows_from_metrics(metrics: dict[str, np.ndarray], seeds: list[int]) -> list[dict[str, Any]]:
+    """Host copies of one chunk's iteration metrics ([S, num, ...] leaves) -> metrics.csv rows."""
     S, num = metrics["iteration"].shape[:2]
-    rows, evals = [], []
+    E = metrics["episode_return"].shape[-1]
+    rows = []
     for si in range(S):
         for j in range(num):
-            it = int(metrics["iteration"][si, j])
-            E = metrics["episode_return"].shape[-1]
             for e in range(E):
                 rows.append(dict(
-                    seed=seeds[si], iteration=it, env=e, env_step=int(metrics["env_step"][si, j]),
+                    seed=seeds[si], iteration=int(metrics["iteration"][si, j]), env=e,
+                    env_step=int(metrics["env_step"][si, j]),
                     episode_return=float(metrics["episode_return"][si, j, e]),
                     success=float(metrics["success"][si, j, e]),
                     tdm_loss=float(metrics["tdm_loss"][si, j]),
@@ -102,14 +102,16 @@ def rows_from_metrics(metrics: dict[str, np.ndarray], seeds: list[int]):
                     qt_grad_norm=float(metrics["qt_grad_norm"][si, j]),
                     skipped_updates=int(metrics["skipped"][si, j]),
                 ))
-            if bool(metrics["evaluated"][si, j]):
-                evals.append(dict(
-                    seed=seeds[si], iteration=it, env_step=int(metrics["env_step"][si, j]),
-                    return_mean=float(metrics["eval_return_mean"][si, j]),
-                    return_std=float(metrics["eval_return_std"][si, j]),
-                    success_rate=float(metrics["eval_success"][si, j]),
-                ))
-    return rows, evals
+    return rows
+
+
+def rows_from_eval(ev: dict[str, np.ndarray], seeds: list[int]) -> list[dict[str, Any]]:
+    """Host copies of one evaluation's metrics ([S] leaves) -> eval.csv rows."""
+    return [dict(seed=seeds[si], iteration=int(ev["iteration"][si]),
+                 env_step=int(ev["env_step"][si]),
+                 return_mean=float(ev["eval_return_mean"][si]),
+                 return_std=float(ev["eval_return_std"][si]),
+                 success_rate=float(ev["eval_success"][si])) for si in range(len(seeds))]
 
 
 class TensorBoard:

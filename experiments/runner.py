@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.runlog import (EVAL_COLUMNS, METRICS_COLUMNS, CsvLog, TensorBoard,
-                                rows_from_metrics, write_json_atomic)
+                                rows_from_eval, rows_from_metrics, write_json_atomic)
 from qttdm_jax import checkpoint, replay, sharding
 from qttdm_jax import train as train_lib
 from qttdm_jax.config import ExperimentConfig
@@ -118,7 +118,14 @@ class Runner:
         if mesh.devices.size > 1:  # one device: leave placement alone (same program as a test's)
             states = sharding.shard_seeds(states, mesh)
         run_fn = jax.jit(jax.vmap(trainer.run, in_axes=(0, None, None)), static_argnums=2)
-        chunk = min(args.chunk, s.iterations - start)
+        eval_fn = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None)))
+        evals_at = set(s.eval_iterations)
+
+        def chunk_at(it: int) -> int:  # chunks end at evaluation points
+            nxt = min(e for e in s.eval_iterations if e >= it)
+            return min(args.chunk, nxt - it + 1)
+
+        chunk = chunk_at(start)
 
         metrics_log = CsvLog(self.out / "metrics.csv", METRICS_COLUMNS)
         eval_log = CsvLog(self.out / "eval.csv", EVAL_COLUMNS)
@@ -133,6 +140,7 @@ class Runner:
                   f"{s.updates_per_iteration} updates each; starting at iteration {start}")
         t0 = time.perf_counter()
         compiled = {chunk: run_fn.lower(states, jnp.int32(start), chunk).compile()}
+        eval_compiled = eval_fn.lower(states, jnp.int32(start)).compile()
         self._say(f"compiled in {time.perf_counter() - t0:.1f} s")
 
         progress = None
@@ -147,12 +155,16 @@ class Runner:
         with _Stop() as stop:
             try:
                 while it < s.iterations:
-                    n = min(chunk, s.iterations - it)
+                    n = chunk_at(it)
                     if n not in compiled:
                         compiled[n] = run_fn.lower(states, jnp.int32(it), n).compile()
                     states, m = compiled[n](states, jnp.int32(it))
                     m = jax.device_get(m)
-                    rows, evals = rows_from_metrics(m, self.seeds)
+                    rows = rows_from_metrics(m, self.seeds)
+                    evals = []
+                    if it + n - 1 in evals_at:
+                        evals = rows_from_eval(jax.device_get(eval_compiled(states, jnp.int32(it + n - 1))),
+                                               self.seeds)
                     metrics_log.append(rows)
                     eval_log.append(evals)
                     metrics_log.flush()

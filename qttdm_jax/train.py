@@ -1,16 +1,18 @@
 """The whole experiment as one pure function (paper Algorithm 1), in the purejaxrl style.
 
-`make_train(config, env)` returns a `Trainer`; `trainer.train(key)` runs every iteration of a run
-(collect one episode per env, store it, then one update per decision collected, and evaluate
-every `eval_every` env steps) and `jax.jit(jax.vmap(trainer.train))(keys)` runs many seeds at once.
-For progress, checkpoints and logs, a host loop calls `trainer.run(state, start, num)` on chunks of
-iterations instead; both use the same iteration function, so a run's numbers do not depend on how
-it is chunked. Randomness is `fold_in(run key, iteration)`, so a resumed run is exact.
+`make_train(config, env)` returns a `Trainer`; `trainer.train(key)` runs a whole run (each
+iteration collects one episode per env, stores it and makes one update per decision collected;
+every `eval_every` env steps, deterministic evaluation episodes), and
+`jax.jit(jax.vmap(trainer.train))(keys)` runs many seeds at once. For progress, checkpoints and
+logs, a host loop calls `trainer.run(state, start, num)` on chunks of iterations and
+`trainer.evaluate(state, i)` at the evaluation points instead: the same computation. Randomness
+is `fold_in(run key, iteration)`, so a resumed run (same chunks) is exact.
 
-Branches that depend on the iteration index (random seed phase, whether to update, whether to
-evaluate) use `lax.cond` on that index. The index is shared by all seeds (it is not vmapped), so
-under `vmap` the conds stay conds: the seed phase never pays for planning, and MetaWorld's host
-simulator is only stepped by the branch that runs.
+Branches that depend on the iteration index (the random seed phase, whether to update) use
+`lax.cond` on that index. The index is shared by all seeds (it is not vmapped), so under `vmap`
+the conds stay conds and the seed phase never pays for planning. The simulator step sits outside
+every cond: JAX cannot vmap a cond around MetaWorld's host calls, so evaluations are placed at
+static iterations instead.
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ class Schedule:
     updates_per_iteration: int
     total_updates: int
     buffer_episodes: int
+    eval_iterations: tuple[int, ...]  # evaluate after these iterations (0-based)
 
     @property
     def env_steps_per_iteration(self) -> int:
@@ -73,7 +76,12 @@ def make_schedule(config: ExperimentConfig, env: Env) -> Schedule:
     updates = max(1, round(t.updates_per_step * T * E))
     update_iterations = iterations - max(random_iterations - 1, 0)
     capacity = t.buffer_episodes or iterations * E
-    return Schedule(T, E, repeat, iterations, updates, updates * update_iterations, capacity)
+    # after the iteration whose env steps cross a multiple of eval_every, and after the last
+    evals = tuple(i for i in range(iterations)
+                  if (i + 1) * per_iteration // t.eval_every > i * per_iteration // t.eval_every
+                  or i == iterations - 1)
+    return Schedule(T, E, repeat, iterations, updates, updates * update_iterations, capacity,
+                    evals)
 
 
 class Trainer:
@@ -143,7 +151,7 @@ class Trainer:
     def _iteration(self, state: RunState, i: jax.Array):
         cfg, s = self.config, self.schedule
         k = jax.random.fold_in(state.key, i)
-        k_collect, k_update, k_eval = jax.random.split(k, 3)
+        k_collect, k_update = jax.random.split(k)
         params = state.learner.params
         decisions_before = i * s.episode_length * s.envs
 
@@ -168,33 +176,30 @@ class Trainer:
         learner, upd = jax.lax.cond(decisions_after >= cfg.train.seed_steps, do_updates, no_updates,
                                     state.learner)
 
-        steps_before = i * s.env_steps_per_iteration
-        steps_after = steps_before + s.env_steps_per_iteration
-        every = cfg.train.eval_every
-        evaluate = (steps_after // every > steps_before // every) | (i == s.iterations - 1)
-
-        def do_eval():
-            _, _, r, sc = self._collect(learner.params, k_eval, cfg.train.eval_episodes, False)
-            ret = jnp.sum(r, axis=-1)
-            return dict(eval_return_mean=jnp.mean(ret), eval_return_std=jnp.std(ret),
-                        eval_success=jnp.mean(sc))
-
-        def no_eval():
-            nan = jnp.full((), jnp.nan, jnp.float32)
-            return dict(eval_return_mean=nan, eval_return_std=nan, eval_success=nan)
-
-        ev = jax.lax.cond(evaluate, do_eval, no_eval)
         metrics = dict(
             iteration=i,
-            env_step=steps_after,
+            env_step=(i + 1) * s.env_steps_per_iteration,
             episode_return=jnp.sum(rew, axis=-1),  # [E]
             success=succ,  # [E]
-            evaluated=evaluate,
             skipped_consecutive=learner.skipped,
             **upd,
-            **ev,
         )
         return state.replace(learner=learner, buffer=buffer, iteration=i + 1), metrics
+
+    def evaluate(self, state: RunState, i: jax.Array) -> dict[str, jax.Array]:
+        """`eval_episodes` deterministic episodes with the current parameters, after iteration i.
+
+        Returns eval_return_mean, eval_return_std, eval_success (mean of the last step's
+        success), iteration and env_step.
+        """
+        cfg, s = self.config, self.schedule
+        k_eval = jax.random.fold_in(jax.random.fold_in(state.key, i), _EVAL_STREAM)
+        _, _, r, sc = self._collect(state.learner.params, k_eval, cfg.train.eval_episodes, False)
+        ret = jnp.sum(r, axis=-1)
+        return dict(iteration=jnp.asarray(i, jnp.int32),
+                    env_step=(jnp.asarray(i, jnp.int32) + 1) * s.env_steps_per_iteration,
+                    eval_return_mean=jnp.mean(ret), eval_return_std=jnp.std(ret),
+                    eval_success=jnp.mean(sc))
 
     # -- drivers -----------------------------------------------------------------------------
     def run(self, state: RunState, start: jax.Array, num: int):
@@ -203,8 +208,45 @@ class Trainer:
         return jax.lax.scan(self._iteration, state, idx)
 
     def train(self, key: jax.Array):
-        """The whole run from a raw key: (final state, per-iteration metrics)."""
-        return self.run(self.init(key), 0, self.schedule.iterations)
+        """The whole run from a raw key, as one program: (final state, iteration metrics
+        stacked [iterations], evaluation metrics stacked [evaluations]).
+
+        Evaluations sit at static iterations (`schedule.eval_iterations`), so the program is a
+        scan over equal evaluation periods (then the evaluation) rather than a cond inside
+        every iteration: a cond around MetaWorld's host calls could not be vmapped over seeds.
+        """
+        state = self.init(key)
+        metrics, evals = [], []
+        start = 0
+        for length, count in _periods(self.schedule.eval_iterations):
+            def period(state, p, start=start, length=length):
+                first = start + p * length
+                state, m = self.run(state, first, length)
+                return state, (m, self.evaluate(state, first + length - 1))
+
+            state, (m, ev) = jax.lax.scan(period, state, jnp.arange(count, dtype=jnp.int32))
+            metrics.append(jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), m))
+            evals.append(ev)
+            start += length * count
+        cat = lambda *xs: jnp.concatenate(xs)  # noqa: E731
+        return state, jax.tree.map(cat, *metrics), jax.tree.map(cat, *evals)
+
+
+_EVAL_STREAM = 0x5EED  # separates evaluation randomness from the iteration's own
+
+
+def _periods(eval_iterations: tuple[int, ...]) -> list[tuple[int, int]]:
+    """Runs of equal evaluation periods: [(iterations per period, periods), ...]."""
+    out: list[list[int]] = []
+    prev = -1
+    for e in eval_iterations:
+        length = e - prev
+        if out and out[-1][0] == length:
+            out[-1][1] += 1
+        else:
+            out.append([length, 1])
+        prev = e
+    return [(a, b) for a, b in out]
 
 
 def make_train(config: ExperimentConfig, env: Env) -> Trainer:

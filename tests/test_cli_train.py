@@ -71,6 +71,7 @@ def test_existing_run_is_never_overwritten(full_run, capsys):
     assert (full_run / "metrics.csv").read_text() == before
 
 
+@pytest.mark.slow
 def test_resume_of_finished_run_extends_it_exactly(full_run, tmp_path):
     """Resuming a finished run with a larger budget equals running the larger budget at once."""
     import shutil
@@ -102,20 +103,28 @@ def test_interrupt_and_resume_equals_uninterrupted(full_run, tmp_path):
     assert read_csv(out / "eval.csv") == read_csv(full_run / "eval.csv")
 
 
+@pytest.mark.slow
 def test_sharded_over_two_devices_equals_unsharded(full_run, tmp_path):
+    """4 seeds sharded over 2 devices (2 a device) give exactly the rows of unsharded 2-seed
+    runs: each device runs the same per-lane program on its own seeds, no data crosses."""
     out = tmp_path / "sharded"
     code = ("import jax, sys; from experiments import train; assert jax.device_count() == 2; "
-            f"sys.exit(train.main({args_for(out, '--seeds', '2')!r}))")
+            f"sys.exit(train.main({args_for(out, '--seeds', '4')!r}))")
     flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     env = subprocess_env(XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
     res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True,
-                         text=True, timeout=900)
+                         text=True, timeout=1200)
     assert res.returncode == 0, res.stderr
-    assert "2 device(s)" in res.stderr
-    assert read_csv(out / "metrics.csv") == read_csv(full_run / "metrics.csv")
+    assert "4 seed(s) on 2 device(s)" in res.stderr
+    other = tmp_path / "seeds23"
+    assert cli.main(args_for(other, "--seeds", "2", "--seed-offset", "2")) == 0
+    sharded = read_csv(out / "metrics.csv")
+    unsharded = read_csv(full_run / "metrics.csv") + read_csv(other / "metrics.csv")
+    key = lambda r: (int(r["seed"]), int(r["iteration"]))  # noqa: E731
+    assert sorted(sharded, key=key) == sorted(unsharded, key=key)
 
 
-@pytest.mark.parametrize("agent", ["tdm", "qt"])
+@pytest.mark.parametrize("agent", [pytest.param("tdm", marks=pytest.mark.slow), "qt"])
 def test_ablations_run_end_to_end(agent, tmp_path):
     out = tmp_path / agent
     assert cli.main(args_for(out, agent=agent, steps=640)) == 0

@@ -42,15 +42,21 @@ def trainer():
 def chunked(trainer):
     """Run seeds with the command line's program: one jitted, vmapped iteration per call."""
     step = jax.jit(jax.vmap(trainer.run, in_axes=(0, None, None)), static_argnums=2)
+    evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None)))
     init = jax.jit(jax.vmap(trainer.init))
 
     def run(seeds):
         state = init(train_lib.seed_keys(seeds))
-        parts = []
+        parts, evals = [], []
         for i in range(ITERATIONS):
             state, m = step(state, jnp.int32(i), 1)
             parts.append(jax.device_get(m))
-        return state, {k: np.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
+            if i in trainer.schedule.eval_iterations:
+                evals.append(jax.device_get(evaluate(state, jnp.int32(i))))
+        m = {k: np.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
+        m.update({k: np.stack([e[k] for e in evals], axis=1) for k in evals[0]
+                  if k.startswith("eval_")})
+        return state, m
 
     return run
 
@@ -66,6 +72,7 @@ def test_schedule_arithmetic(trainer):
     # from the second iteration (80 decisions collected) on: 5 iterations x 40 updates.
     assert (s.episode_length, s.iterations, s.updates_per_iteration) == (40, ITERATIONS, 40)
     assert s.total_updates == 5 * 40 and s.buffer_episodes == ITERATIONS
+    assert s.eval_iterations == (2, 5)  # after 480 and 960 env steps
 
 
 def test_budget_inside_seed_phase_is_rejected():
@@ -93,10 +100,10 @@ def test_metrics_follow_the_schedule(runs):
     tdm_loss = m["tdm_loss"][0]
     # updates start once the seed phase's 80 decisions are stored: after iteration 1's episode
     assert np.isnan(tdm_loss[0]) and np.all(np.isfinite(tdm_loss[1:]))
-    np.testing.assert_array_equal(m["evaluated"][0], [False, False, True, False, False, True])
     assert np.all(m["skipped"] == 0) and np.all(np.isfinite(m["qt_loss"][:, 1:]))
-    evals = m["eval_return_mean"][0]
-    assert np.all(np.isnan(evals[~m["evaluated"][0]])) and np.all(np.isfinite(evals[m["evaluated"][0]]))
+    assert m["eval_return_mean"].shape == (2, 2) and np.all(np.isfinite(m["eval_success"]))
+    # reacher's reward is 0 or 1 per env step: 40 decisions x 4 steps bound an episode's return
+    assert np.all((m["eval_return_mean"] >= 0) & (m["eval_return_mean"] <= 160))
 
 
 def _agree(reference, m, lane):
@@ -110,15 +117,17 @@ def _agree(reference, m, lane):
 def test_train_is_one_program_that_vmaps_over_seeds(trainer, runs):
     _, reference = runs["01"]
     keys = train_lib.seed_keys([0, 1])
-    state, m = jax.jit(jax.vmap(trainer.train))(keys)
-    assert m["episode_return"].shape == (2, ITERATIONS, 1)
+    state, m, ev = jax.jit(jax.vmap(trainer.train))(keys)
+    assert m["episode_return"].shape == (2, ITERATIONS, 1) and ev["eval_return_mean"].shape == (2, 2)
+    np.testing.assert_array_equal(np.asarray(ev["iteration"][0]), [2, 5])
     assert np.all(np.asarray(state.iteration) == ITERATIONS)
     m = jax.device_get(m)
     for lane in (0, 1):
         _agree(reference, {k: v[lane] for k, v in m.items()}, lane)
 
 
+@pytest.mark.slow
 def test_a_single_unbatched_run_matches_its_lane(trainer, runs):
     _, reference = runs["01"]
-    _, m = jax.jit(trainer.train)(train_lib.seed_keys([1])[0])
+    _, m, _ = jax.jit(trainer.train)(train_lib.seed_keys([1])[0])
     _agree(reference, jax.device_get(m), 1)
