@@ -20,7 +20,6 @@ JSON: {"device", "task", "results": [{"batch", "decisions_per_s", "env_steps_per
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 
@@ -29,6 +28,7 @@ import jax.numpy as jnp
 
 import envs
 from envs.core import AutoReset
+from experiments.runlog import write_json_atomic
 
 
 def _device_name() -> str:
@@ -136,8 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         print(_table(report), flush=True)
         reports.append(report)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(reports[0] if len(reports) == 1 else reports, f, indent=2)
+        write_json_atomic(args.json, reports[0] if len(reports) == 1 else reports)
     return 0
 
 

@@ -20,13 +20,14 @@ that a load change on the machine hits every path alike, and the best time is re
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
 import warnings
 
 import numpy as np
+
+from experiments.runlog import write_json_atomic
 
 
 def _keys(rep: int, batch: int):
@@ -169,8 +170,7 @@ def main(argv=None) -> None:
     print("env steps/s per path; (x) relative to the plain gymnasium loop; "
           f"load average {meta['load_avg_1min']:.1f} on {meta['cpu_count']} CPUs")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"meta": meta, "results": results}, f, indent=2)
+        write_json_atomic(args.json, {"meta": meta, "results": results})
 
 
 if __name__ == "__main__":

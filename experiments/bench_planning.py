@@ -30,6 +30,7 @@ from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS, make_config, override
 # Observation and action sizes of the tasks (checked against the simulators in tests).
 from experiments.describe import TASK_SIZES
 from experiments.gpuprofile import device_profile
+from experiments.runlog import format_table, write_json_atomic
 
 
 def _params(config, tdm_spec, qt_spec, batch: int):
@@ -175,16 +176,12 @@ def main(argv=None) -> int:
     print(f"device: {device}; task {args.task}, agent {args.agent}, preset {args.preset}")
     cols = COLUMNS + tuple(k for k in ("kernels_per_decision", "gpu_busy_ms_per_decision",
                                        "gpu_busy_fraction") if any(k in r for r in results))
-    print(" | ".join(cols))
-    for r in results:
-        print(" | ".join(f"{r[k]:.4g}" if isinstance(r.get(k), float) else str(r.get(k, "-"))
-                         for k in cols))
+    print(format_table(results, cols))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"device": device, "precision": args.precision, "task": args.task,
-                       "agent": args.agent, "preset": args.preset,
-                       "config": configs[0].to_dict(), "overrides": args.set,
-                       "results": results}, f, indent=2)
+        write_json_atomic(args.json, {"device": device, "precision": args.precision,
+                                      "task": args.task, "agent": args.agent,
+                                      "preset": args.preset, "config": configs[0].to_dict(),
+                                      "overrides": args.set, "results": results})
     if args.plot:
         plot(results, args.plot, f"{args.task} / {args.agent} on {device}")
     return 0

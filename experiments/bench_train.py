@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from experiments.runlog import format_table, write_json_atomic
 from qttdm_jax import flops, planner, replay
 from qttdm_jax import train as train_lib
 from qttdm_jax.config import SIZE_PRESETS, TASKS, make_config
@@ -155,14 +156,11 @@ def main(argv=None) -> int:
             print(json.dumps(results[-1]), file=sys.stderr, flush=True)
     device = jax.devices()[0].device_kind
     print(f"device: {device}; task {args.task}, agent {args.agent}, preset {args.preset}")
-    print(" | ".join(COLUMNS))
-    for r in results:
-        print(" | ".join(f"{r[c]:.4g}" if isinstance(r.get(c), float) else str(r.get(c, "-"))
-                         for c in COLUMNS))
+    print(format_table(results, COLUMNS))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"device": device, "task": args.task, "agent": args.agent,
-                       "preset": args.preset, "overrides": args.set, "results": results}, f, indent=2)
+        write_json_atomic(args.json, {"device": device, "task": args.task, "agent": args.agent,
+                                      "preset": args.preset, "overrides": args.set,
+                                      "results": results})
     return 0
 
 

@@ -22,13 +22,25 @@ METRICS_COLUMNS = ("seed", "iteration", "env", "env_step", "episode_return", "su
 EVAL_COLUMNS = ("seed", "iteration", "env_step", "return_mean", "return_std", "success_rate")
 
 
-def write_json_atomic(path: Path, obj: Any) -> None:
+def write_json_atomic(path: Path | str, obj: Any) -> None:
+    """Write `obj` as JSON so that `path` holds either its old content or the whole new one."""
+    path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w") as f:
         json.dump(obj, f, indent=2, sort_keys=True)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def format_table(rows: list[dict[str, Any]], columns: Iterable[str]) -> str:
+    """A ` | `-separated table of `columns` (floats to 4 significant digits, "-" where absent)."""
+    columns = tuple(columns)
+    lines = [" | ".join(columns)]
+    for r in rows:
+        lines.append(" | ".join(f"{r[c]:.4g}" if isinstance(r.get(c), float) else str(r.get(c, "-"))
+                                for c in columns))
+    return "\n".join(lines)
 
 
 def _fmt(v: Any) -> str:

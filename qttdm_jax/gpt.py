@@ -55,6 +55,18 @@ def _bad(name, value, accepted):
     raise ValueError(f"invalid {name}={value!r}: accepted values are {accepted}")
 
 
+def check_model_sizes(spec) -> None:
+    """A model spec's obs_size, action_size (integers > 0) and num_bins (>= 2), named in the
+    error as `<SpecClass>.<field>`."""
+    owner = type(spec).__name__
+    for n in ("obs_size", "action_size", "num_bins"):
+        v = getattr(spec, n)
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            _bad(f"{owner}.{n}", v, "integers > 0")
+    if spec.num_bins < 2:
+        _bad(f"{owner}.num_bins", spec.num_bins, "integers >= 2")
+
+
 @dataclass(frozen=True)
 class GPTSpec:
     """Static shape and behaviour of a GPT (hashable: a static argument of `jax.jit`).

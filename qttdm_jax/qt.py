@@ -34,12 +34,7 @@ class QTSpec:
     attention: str = "einsum"
 
     def __post_init__(self):
-        for n in ("obs_size", "action_size", "num_bins"):
-            v = getattr(self, n)
-            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-                gpt._bad(f"QTSpec.{n}", v, "integers > 0")
-        if self.num_bins < 2:
-            gpt._bad("QTSpec.num_bins", self.num_bins, "integers >= 2")
+        gpt.check_model_sizes(self)
         if not 0.0 < self.discount <= 1.0:
             gpt._bad("QTSpec.discount", self.discount, "numbers in (0, 1]")
         self.gpt_spec  # validates dtype and attention

@@ -42,12 +42,7 @@ class TDMSpec:
     attention: str = "einsum"
 
     def __post_init__(self):
-        for n in ("obs_size", "action_size", "num_bins"):
-            v = getattr(self, n)
-            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-                gpt._bad(f"TDMSpec.{n}", v, "integers > 0")
-        if self.num_bins < 2:
-            gpt._bad("TDMSpec.num_bins", self.num_bins, "integers >= 2")
+        gpt.check_model_sizes(self)
         self.gpt_spec  # validates dtype and attention
 
     @classmethod

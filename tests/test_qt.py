@@ -11,6 +11,7 @@ import pytest
 
 from qttdm_jax import qt
 from qttdm_jax.config import QTConfig, make_config
+from random_params import random_params as _random_params
 
 CFG = QTConfig(n_layer=1, n_head=2, d_model=16, embd_pdrop=0.0, attn_pdrop=0.0, resid_pdrop=0.0)
 SPEC = qt.QTSpec(CFG, obs_size=3, action_size=3, num_bins=5, discount=0.9)
@@ -22,11 +23,7 @@ loss = jax.jit(qt.loss, static_argnums=0)
 
 
 def random_params(spec, seed=0, scale=0.5):
-    """Every parameter N(0, scale^2) (numpy, no compiled RNG): zero init would hide wiring."""
-    rng = np.random.default_rng(seed)
-    shapes = jax.eval_shape(lambda k: qt.init(spec, k), jax.random.key(0))
-    return jax.tree.map(lambda s: (scale * rng.standard_normal(s.shape)).astype(np.float32),
-                        shapes)
+    return _random_params(qt.init, spec, seed, scale)
 
 
 def batch_for(spec, B, n, seed=0):

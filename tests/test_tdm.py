@@ -17,6 +17,7 @@ import pytest
 from experiments import describe
 from qttdm_jax import flops, tdm
 from qttdm_jax.config import TDMConfig, make_config
+from random_params import random_params as _random_params
 
 CFG = TDMConfig(n_layer=1, n_head=2, d_model=16, context_steps=4, head_hidden=16, head_layers=2,
                 embd_pdrop=0.0, attn_pdrop=0.0, resid_pdrop=0.0, head_pdrop=0.0)
@@ -28,11 +29,7 @@ loss = jax.jit(tdm.loss, static_argnums=0)
 
 
 def random_params(spec, seed=0, scale=0.3):
-    """Every parameter N(0, scale^2) (numpy, no compiled RNG): zero init would hide wiring."""
-    rng = np.random.default_rng(seed)
-    shapes = jax.eval_shape(lambda k: tdm.init(spec, k), jax.random.key(0))
-    return jax.tree.map(lambda s: (scale * rng.standard_normal(s.shape)).astype(np.float32),
-                        shapes)
+    return _random_params(tdm.init, spec, seed, scale)
 
 
 def data(spec, B, T, seed=0):

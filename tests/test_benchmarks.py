@@ -1,0 +1,31 @@
+"""The benchmark command lines in their CPU smoke form: they run and write what the issues ask
+for (the figures themselves belong in BENCHMARKS.md, never in an assertion)."""
+
+import json
+
+from experiments import bench_planning, bench_train
+
+
+def test_bench_planning_writes_its_json_and_plot(tmp_path):
+    out, fig = tmp_path / "p.json", tmp_path / "p.png"
+    assert bench_planning.main(["--task", "reacher-easy", "--preset", "tiny", "--batch", "1,2",
+                                "--decisions", "1", "--repeats", "1", "--json", str(out),
+                                "--plot", str(fig)]) == 0
+    report = json.loads(out.read_text())
+    assert {"device", "precision", "config", "results"} <= set(report)
+    assert [r["batch"] for r in report["results"]] == [1, 2]
+    for r in report["results"]:
+        assert r["ms_per_decision"] > 0 and r["compile_s"] > 0
+        # decisions/s counts every agent of the batch
+        assert abs(r["decisions_per_s"] * r["ms_per_decision"] / 1e3 - r["batch"]) < 1e-6 * r["batch"]
+        assert r["tflops"] > 0
+    assert fig.stat().st_size > 0
+
+
+def test_bench_train_reports_updates_and_decisions(tmp_path):
+    out = tmp_path / "t.json"
+    assert bench_train.main(["--task", "reacher-easy", "--preset", "tiny", "--seeds", "1",
+                             "--precision", "float32", "--updates", "1", "--decisions", "1",
+                             "--repeats", "1", "--json", str(out)]) == 0
+    (r,) = json.loads(out.read_text())["results"]
+    assert r["seeds"] == 1 and r["ms_per_update"] > 0 and r["ms_per_decision"] > 0
