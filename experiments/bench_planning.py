@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qttdm_jax import agent, flops, planner, qt, tdm
+from qttdm_jax import agent, flops, normalizer, planner, qt, tdm
 from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS, make_config, override
 
 # Observation and action sizes of the tasks (checked against the simulators in tests).
@@ -40,8 +40,11 @@ def _params(config, tdm_spec, qt_spec, batch: int):
         p = {"tdm": tdm.init(tdm_spec, k1), "qt": qt.init(qt_spec, k2)}
         leaves, tree = jax.tree.flatten(p)
         keys = jax.random.split(k3, len(leaves))
-        return jax.tree.unflatten(tree, [x + 0.02 * jax.random.normal(k, x.shape, x.dtype)
-                                         for x, k in zip(leaves, keys)])
+        p = jax.tree.unflatten(tree, [x + 0.02 * jax.random.normal(k, x.shape, x.dtype)
+                                      for x, k in zip(leaves, keys)])
+        # statistics of one unit-Gaussian batch, so that agent.obs_norm does real work
+        obs = jax.random.normal(k3, (64, tdm_spec.obs_size))
+        return dict(p, obs_norm=normalizer.update(normalizer.init(tdm_spec.obs_size), obs))
     return jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(0), batch))
 
 

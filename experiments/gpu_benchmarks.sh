@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU figures of BENCHMARKS.md in one command (about 5 minutes of one H100/H200 from cold, start included).
+# The GPU figures of BENCHMARKS.md in one command (at most about 7 minutes of one H100/H200, start excluded).
 # Each step writes its JSON/PNG/log under $OUT (default ./bench-out) as it finishes, so a run cut
 # short still returns what it measured.   bash experiments/gpu_benchmarks.sh [full]
 # `full` adds float32 planning at every batch, batch 8, horizon 9 and the no-cache variant.
@@ -16,11 +16,11 @@ step() {  # name, time limit (s), command...
 }
 python -c "import jax; print(jax.__version__, jax.devices())"
 P="python -m experiments.bench_planning --task walker-walk --decisions 10 --repeats 5 --profile"
-step planning_bf16 90 $P --batch 1,64,256 --precision bfloat16 --json "$OUT/planning_bf16.json" --plot "$OUT/planning_bf16.png"
-step planning_f32 40 $P --batch 1,64 --precision float32 --json "$OUT/planning_f32.json"
-step train 70 python -m experiments.bench_train --task walker-walk --seeds 1,8 --precision bfloat16 \
+step planning_bf16 150 $P --batch 1,64,256 --precision bfloat16 --json "$OUT/planning_bf16.json" --plot "$OUT/planning_bf16.png"
+step planning_f32 70 $P --batch 1,64 --precision float32 --json "$OUT/planning_f32.json"
+step train 150 python -m experiments.bench_train --task walker-walk --seeds 1,8 --precision bfloat16 \
   --updates 20 --decisions 10 --json "$OUT/train.json"
-step envs 30 python -m experiments.bench_envs --task walker-walk --batch 1,1024,4096 --steps 50 --json "$OUT/envs.json"
+step envs 60 python -m experiments.bench_envs --task walker-walk --batch 1,1024,4096 --steps 50 --json "$OUT/envs.json"
 if [[ $full == full ]]; then
   step planning_more 240 $P --batch 8,64,256 --precision float32,bfloat16 --horizons 3,9 --json "$OUT/planning_more.json"
   step planning_nocache 90 $P --batch 1,64 --precision bfloat16 --kv-cache off --json "$OUT/planning_nocache.json"

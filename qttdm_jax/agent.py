@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from qttdm_jax import planner, qt, tdm
+from qttdm_jax import normalizer, planner, qt, tdm
 from qttdm_jax.config import ExperimentConfig
 
 
@@ -14,7 +14,7 @@ def make_specs(config: ExperimentConfig, obs_size: int, action_size: int):
 
 def make_models(config: ExperimentConfig, tdm_spec, qt_spec) -> planner.Models:
     """The planner sees the TDM and the QT only through these functions of `params`
-    (`{"tdm": ..., "qt": ...}`)."""
+    (`{"tdm": ..., "qt": ..., "obs_norm": ...}`)."""
     use_cache = config.planner.use_kv_cache
 
     def rollout(params, obs0, action_bins):
@@ -29,5 +29,9 @@ def make_models(config: ExperimentConfig, tdm_spec, qt_spec) -> planner.Models:
     def greedy(params, obs, key, random_prob):
         return qt.greedy(qt_spec, params["qt"], obs, key=key, random_prob=random_prob)
 
+    def normalize(params, obs):
+        return normalizer.normalize(params["obs_norm"], obs)
+
     return planner.Models(rollout=rollout, rollout_init=rollout_init, rollout_step=rollout_step,
-                          greedy=greedy, num_bins=config.agent.num_bins)
+                          greedy=greedy, num_bins=config.agent.num_bins,
+                          normalize=normalize if config.agent.obs_norm else None)

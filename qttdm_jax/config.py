@@ -71,9 +71,16 @@ class AgentConfig:
     num_bins: int = 256  # K: bins per action dimension
     discount: float = 0.98  # gamma
     compute_dtype: str = "float32"  # matmul/activation dtype; parameters stay float32
+    # Beyond the paper: TDM and QT see running-mean/std normalised observations and the TDM
+    # predicts the normalised next state (qttdm_jax/normalizer.py). Off in the paper preset (the
+    # authors' models see raw observations); on in `tiny`, whose small TDM cannot learn rewards
+    # from raw DMC observations.
+    obs_norm: bool = False
 
     def __post_init__(self):
         _choice("agent", "kind", self.kind, AGENTS)
+        if not isinstance(self.obs_norm, bool):
+            _fail("agent.obs_norm", self.obs_norm, "true or false")
         _positive("agent", self, "num_bins")
         if self.num_bins < 2:
             _fail("agent.num_bins", self.num_bins, "integers >= 2")
@@ -305,7 +312,7 @@ SIZE_PRESETS: dict[str, dict[str, Any]] = {
         "tdm.n_layer": 1, "tdm.n_head": 2, "tdm.d_model": 32, "tdm.context_steps": 4,
         "tdm.head_hidden": 64, "tdm.head_layers": 2, "tdm.batch_size": 32, "tdm.lr": 1e-3,
         "qt.n_layer": 1, "qt.n_head": 2, "qt.d_model": 32, "qt.batch_size": 32, "qt.lr": 1e-3,
-        "agent.num_bins": 32,
+        "agent.num_bins": 32, "agent.obs_norm": True,
         "planner.num_samples": 64, "planner.num_qt_samples": 4, "planner.iterations": 2,
         "planner.num_elites": 8,
         "train.seed_steps": 500, "train.eval_every": 5_000, "train.eval_episodes": 2,

@@ -65,6 +65,8 @@ class Models:
     greedy(params, obs [B, M], key, random_prob: float) -> (bins [B, N] int32, value [B])
         `value` is the QT's terminal value of the last action dimension (eq. 10).
     num_bins: K, bins per action dimension.
+    normalize(params, obs [M]) -> obs [M]: what the models see of a real observation (None: the
+        observation itself). Applied once per decision; imagined states stay in model space.
 
     Callables a kind does not use may be None: "tdm" needs only `rollout`; "qt" only `greedy`;
     "qt-tdm" all four (the rollout_init/rollout_step pair only when J_QT > 0). The bundle is a
@@ -76,6 +78,7 @@ class Models:
     rollout_init: Callable[..., Any] | None = None
     rollout_step: Callable[..., Any] | None = None
     greedy: Callable[..., Any] | None = None
+    normalize: Callable[..., Any] | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -356,6 +359,8 @@ def act(cfg: ExperimentConfig, models: Models, params: Any, pstate: PlannerState
     QT-sampled); for "qt": `value` (the QT's terminal value at obs).
     """
     _validate(cfg, models, pstate, obs, explore)
+    if models.normalize is not None:
+        obs = models.normalize(params, obs)
     if cfg.agent.kind == "qt":
         return _greedy_act(cfg, models, params, pstate, obs, key, explore)
     return _plan(cfg, models, params, pstate, obs, key, explore)

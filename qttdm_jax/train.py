@@ -28,7 +28,8 @@ from flax import struct
 from envs.core import Env
 from qttdm_jax import agent, bins, planner, replay
 from qttdm_jax.config import ExperimentConfig
-from qttdm_jax.update import Learner, METRIC_NAMES, fill_metrics, init_learner, update_step
+from qttdm_jax.update import (Learner, METRIC_NAMES, fill_metrics, init_learner, observe,
+                              update_step)
 
 
 @struct.dataclass
@@ -158,6 +159,7 @@ class Trainer:
         obs, acts, rew, succ = self._collect(params, k_collect, s.envs, True,
                                              decisions_before < cfg.train.seed_steps)
         buffer = replay.add_batch(state.buffer, obs, acts, rew)
+        learner = observe(state.learner, obs)
 
         def do_updates(learner):
             def one(learner, j):
@@ -174,7 +176,7 @@ class Trainer:
 
         decisions_after = decisions_before + s.episode_length * s.envs
         learner, upd = jax.lax.cond(decisions_after >= cfg.train.seed_steps, do_updates, no_updates,
-                                    state.learner)
+                                    learner)
 
         metrics = dict(
             iteration=i,

@@ -15,13 +15,14 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from qttdm_jax import qt, replay, tdm
+from qttdm_jax import normalizer, qt, replay, tdm
 from qttdm_jax.config import ExperimentConfig
 
 
 @struct.dataclass
 class Learner:
-    """Everything an update changes. `params = {"tdm": ..., "qt": ...}`."""
+    """Everything an update changes. `params = {"tdm": ..., "qt": ..., "obs_norm": ObsStats}`;
+    the statistics are not trained: `observe` merges each new episode into them."""
 
     params: dict[str, Any]
     target_qt: Any
@@ -61,7 +62,8 @@ def uses_qt(config: ExperimentConfig) -> bool:
 def init_learner(config: ExperimentConfig, tdm_spec, qt_spec, key: jax.Array,
                  total_updates: int) -> Learner:
     k_tdm, k_qt = jax.random.split(key)
-    params = {"tdm": tdm.init(tdm_spec, k_tdm), "qt": qt.init(qt_spec, k_qt)}
+    params = {"tdm": tdm.init(tdm_spec, k_tdm), "qt": qt.init(qt_spec, k_qt),
+              "obs_norm": normalizer.init(tdm_spec.obs_size)}
     tdm_opt, qt_opt = optimizers(config, total_updates)
     zero = jnp.zeros((), jnp.int32)
     return Learner(
@@ -73,6 +75,19 @@ def init_learner(config: ExperimentConfig, tdm_spec, qt_spec, key: jax.Array,
         skipped=zero,
         skipped_total=zero,
     )
+
+
+def observe(learner: Learner, obs: jax.Array) -> Learner:
+    """Merge newly collected observations `[..., M]` into the running statistics."""
+    stats = normalizer.update(learner.params["obs_norm"], obs)
+    return learner.replace(params=dict(learner.params, obs_norm=stats))
+
+
+def model_inputs(config: ExperimentConfig, stats, batch: dict, keys: tuple[str, ...]) -> dict:
+    """`batch` with the observation entries `keys` normalised when `agent.obs_norm` is on."""
+    if not config.agent.obs_norm:
+        return batch
+    return dict(batch, **{k: normalizer.normalize(stats, batch[k]) for k in keys})
 
 
 def _all_finite(*trees) -> jax.Array:
@@ -98,6 +113,7 @@ def update_step(config: ExperimentConfig, tdm_spec, qt_spec, total_updates: int,
     if uses_tdm(config):
         seg = replay.sample_segments(buffer, k_seg, config.tdm.batch_size, config.tdm.context_steps,
                                      config.train.replay_sampling)
+        seg = model_inputs(config, params["obs_norm"], seg, ("obs",))
         (loss, aux), grads = jax.value_and_grad(
             lambda p: tdm.loss(tdm_spec, p, seg, k_tdm), has_aux=True)(params["tdm"])
         upd, new_opt_tdm = tdm_opt.update(grads, learner.opt_tdm, params["tdm"])
@@ -109,6 +125,7 @@ def update_step(config: ExperimentConfig, tdm_spec, qt_spec, total_updates: int,
     if uses_qt(config):
         batch = replay.sample_nstep(buffer, k_nstep, config.qt.batch_size, config.qt.n_step,
                                     config.agent.discount, config.train.replay_sampling)
+        batch = model_inputs(config, params["obs_norm"], batch, ("obs", "next_obs"))
         (loss, _), grads = jax.value_and_grad(
             lambda p: qt.loss(qt_spec, p, learner.target_qt, batch, k_qt), has_aux=True)(params["qt"])
         upd, new_opt_qt = qt_opt.update(grads, learner.opt_qt, params["qt"])
@@ -119,7 +136,8 @@ def update_step(config: ExperimentConfig, tdm_spec, qt_spec, total_updates: int,
     def keep_if_finite(new, old):
         return jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)
 
-    new_params = keep_if_finite({"tdm": new_tdm, "qt": new_qt}, params)
+    new_params = dict(params, **keep_if_finite({"tdm": new_tdm, "qt": new_qt},
+                                               {"tdm": params["tdm"], "qt": params["qt"]}))
     updates = learner.updates + 1
     target = learner.target_qt
     if uses_qt(config):

@@ -514,3 +514,29 @@ def test_bad_input_raises_clear_value_error(case, words):
         P.act(cfg, m, make_params(), ps, obs, jax.random.key(0), explore)
     for w in words:
         assert w in str(err.value), (w, str(err.value))
+
+
+def _halve_and_shift(p, obs):
+    return (obs - 0.5) * 2.0
+
+
+@pytest.mark.parametrize("kind", ["qt", "qt-tdm"])
+def test_normalize_is_what_the_models_see_of_the_observation(kind):
+    """With `Models.normalize`, a decision equals the one made without it on the normalised
+    observation (imagined states are not normalised again)."""
+    k = 32
+    cfg = SMALL_QTTDM if kind == "qt-tdm" else config("qt", k)
+    plain = models_for(k)
+    normed = dataclasses.replace(plain, normalize=_halve_and_shift)
+    rng = np.random.default_rng(8)
+    p = make_params(target=rng.uniform(-1, 1, (H, N)), pol_bias=rng.uniform(-0.5, 0.5, N),
+                    pol_gain=0.3, goal=np.ones(N), vw=0.5, state_cost=0.1)
+    obs = rng.uniform(-1, 1, N).astype(np.float32)
+    ps = P.init_state(cfg, N)
+    key = jax.random.key(3)
+    a, s, _ = P.act(cfg, normed, p, ps, jnp.asarray(obs), key, False)
+    b, t, _ = P.act(cfg, plain, p, ps, jnp.asarray((obs - 0.5) * 2.0), key, False)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(s.mean, t.mean)
+    c, _, _ = P.act(cfg, plain, p, ps, jnp.asarray(obs), key, False)
+    assert kind == "qt-tdm" or not np.array_equal(a, c)  # the greedy QT here depends on obs

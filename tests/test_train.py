@@ -131,3 +131,18 @@ def test_a_single_unbatched_run_matches_its_lane(trainer, runs):
     _, reference = runs["01"]
     _, m, _ = jax.jit(trainer.train)(train_lib.seed_keys([1])[0])
     _agree(reference, jax.device_get(m), 1)
+
+
+def test_observation_statistics_cover_every_stored_observation(runs, trainer):
+    """The tiny preset normalises observations: its running statistics after the run equal
+    numpy's mean and std over all observations in the replay buffer."""
+    assert trainer.config.agent.obs_norm
+    state, _ = runs["01"]
+    for lane in range(2):
+        obs = np.asarray(state.buffer.obs[lane], np.float64)  # [capacity, T+1, M], all filled
+        stats = jax.tree.map(lambda x: np.asarray(x[lane]), state.learner.params["obs_norm"])
+        ref = obs.reshape(-1, obs.shape[-1])
+        assert stats.count == ref.shape[0] == ITERATIONS * (trainer.schedule.episode_length + 1)
+        np.testing.assert_allclose(stats.mean, ref.mean(0), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(np.sqrt(stats.m2 / stats.count), ref.std(0), rtol=1e-3,
+                                   atol=1e-5)

@@ -1,0 +1,55 @@
+"""One learning step: its losses are eq. 8 and eq. 9 on the sampled batches, with the
+observations that `agent.obs_norm` normalises by numpy's mean and std of the stored data."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from qttdm_jax import agent, qt, replay, tdm
+from qttdm_jax.config import make_config
+from qttdm_jax.update import init_learner, observe, update_step
+
+M, N, T, EPISODES = 6, 2, 12, 5
+
+
+def _buffer_and_obs(rng, config):
+    buf = replay.init(EPISODES, T, M, N, num_bins=config.agent.num_bins)
+    # Offsets and scales far from 0 and 1, so that normalising changes the losses a lot.
+    obs = (rng.normal(size=(EPISODES, T + 1, M)) * [1, 10, 0.1, 3, 30, 1] + [5, -20, 0, 1, 100, 0])
+    acts = rng.integers(0, config.agent.num_bins, (EPISODES, T, N))
+    rew = rng.uniform(0, 1, (EPISODES, T))
+    return replay.add_batch(buf, jnp.asarray(obs, jnp.float32), jnp.asarray(acts),
+                            jnp.asarray(rew, jnp.float32)), obs
+
+
+@pytest.mark.parametrize("obs_norm", [True, False])
+def test_losses_are_the_models_losses_on_normalised_batches(obs_norm):
+    config = make_config("reacher-easy", "qt-tdm", "tiny",
+                         [("agent.obs_norm", obs_norm), "tdm.batch_size=16", "qt.batch_size=16"])
+    tdm_spec, qt_spec = agent.make_specs(config, M, N)
+    buffer, obs = _buffer_and_obs(np.random.default_rng(0), config)
+    learner = init_learner(config, tdm_spec, qt_spec, jax.random.key(1), 100)
+    learner = observe(learner, jnp.asarray(obs, jnp.float32))
+    key = jax.random.key(2)
+    new, metrics = jax.jit(lambda l, b, k: update_step(config, tdm_spec, qt_spec, 100, l, b, k))(
+        learner, buffer, key)
+
+    flat = obs.reshape(-1, M)
+    mean, std = flat.mean(0), flat.std(0)
+    norm = (lambda x: (np.asarray(x) - mean) / std) if obs_norm else (lambda x: np.asarray(x))
+    k_seg, k_tdm, k_nstep, k_qt = jax.random.split(key, 4)
+    seg = replay.sample_segments(buffer, k_seg, 16, config.tdm.context_steps, "uniform")
+    seg = dict(seg, obs=jnp.asarray(norm(seg["obs"]), jnp.float32))
+    ref_tdm, _ = tdm.loss(tdm_spec, learner.params["tdm"], seg, k_tdm)
+    nstep = replay.sample_nstep(buffer, k_nstep, 16, config.qt.n_step, config.agent.discount,
+                                "uniform")
+    nstep = dict(nstep, obs=jnp.asarray(norm(nstep["obs"]), jnp.float32),
+                 next_obs=jnp.asarray(norm(nstep["next_obs"]), jnp.float32))
+    ref_qt, _ = qt.loss(qt_spec, learner.params["qt"], learner.target_qt, nstep, k_qt)
+    np.testing.assert_allclose(metrics["tdm_loss"], ref_tdm, rtol=2e-4)
+    np.testing.assert_allclose(metrics["qt_loss"], ref_qt, rtol=2e-4)
+    assert metrics["skipped"] == 0
+    # the statistics are not trained; the models are
+    jax.tree.map(np.testing.assert_array_equal, new.params["obs_norm"], learner.params["obs_norm"])
+    assert not np.array_equal(new.params["tdm"]["obs_emb"]["w"], learner.params["tdm"]["obs_emb"]["w"])
