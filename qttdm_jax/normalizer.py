@@ -5,8 +5,8 @@ observations, whose velocity dimensions span two orders of magnitude more than t
 learns a next-state head that dominates its trunk and a reward head that stays at the mean.
 Normalised inputs (and a normalised next-state target) fix that; see `agent.obs_norm`.
 
-The statistics cover every observation stored so far (all of the buffer's episodes, before any
-overwrite), merged one batch at a time with the parallel form of Welford's update (Chan, Golub
+The statistics cover every observation collected so far (those a full buffer has since
+overwritten included), merged one batch at a time with the parallel form of Welford's update (Chan, Golub
 and LeVeque 1979), which stays accurate in float32 over a whole run where sums of squares would
 not.
 """
