@@ -37,8 +37,8 @@ def _device_name() -> str:
 
 
 def bench_task(task: str, batches: list[int], steps: int, repeats: int, autoreset: bool,
-               seed: int = 0) -> dict:
-    env = envs.make(task)
+               seed: int = 0, ls_iterations: int | None = None) -> dict:
+    env = envs.make(task, **({} if ls_iterations is None else {"ls_iterations": ls_iterations}))
     if autoreset:
         env = AutoReset(env)
     n = env.action_size
@@ -78,11 +78,12 @@ def bench_task(task: str, batches: list[int], steps: int, repeats: int, autorese
             "reset_compile_s": reset_compile_s, "finite": bool(jnp.isfinite(total)),
         })
     return {"device": _device_name(), "task": task, "action_repeat": env.action_repeat,
-            "autoreset": autoreset, "results": results}
+            "autoreset": autoreset, "ls_iterations": ls_iterations, "results": results}
 
 
 def _table(report: dict) -> str:
     head = (f"{report['task']}  (action repeat {report['action_repeat']}, "
+            f"line search {report.get('ls_iterations') or 'model'}, "
             f"{'autoreset, ' if report['autoreset'] else ''}device {report['device']})")
     lines = [head, f"{'batch':>7} {'decisions/s':>13} {'env steps/s':>13} {'compile s':>10} "
              f"{'run s':>8}"]
@@ -126,15 +127,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=_positive, default=2, help="timed runs; the best is kept")
     p.add_argument("--autoreset", action="store_true", help="wrap the env in AutoReset")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ls-iterations", default="",
+                   help="comma-separated solver line-search caps to compare (default: the model's)")
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
 
     tasks = ["walker-walk", "cheetah-run", "reacher-easy"] if args.all_dmc else [args.task]
     reports = []
+    caps = [None] if not args.ls_iterations else [_positive(v) for v in args.ls_iterations.split(",")]
     for task in tasks:
-        report = bench_task(task, args.batch, args.steps, args.repeats, args.autoreset, args.seed)
-        print(_table(report), flush=True)
-        reports.append(report)
+        for cap in caps:
+            report = bench_task(task, args.batch, args.steps, args.repeats, args.autoreset,
+                                args.seed, cap)
+            print(_table(report), flush=True)
+            reports.append(report)
     if args.json:
         write_json_atomic(args.json, reports[0] if len(reports) == 1 else reports)
     return 0

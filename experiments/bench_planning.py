@@ -92,7 +92,8 @@ def bench_one(config, batch: int, decisions: int, repeats: int, profile: bool = 
             row.update(kernels_per_decision=prof["kernels"] / decisions,
                        gpu_busy_ms_per_decision=prof["busy_ms"] / decisions,
                        mean_kernel_us=prof["mean_kernel_us"],
-                       gpu_busy_fraction=prof["busy_ms"] / prof["wall_ms"])
+                       gpu_busy_fraction=prof["busy_ms"] / prof["wall_ms"],
+                       top_kernels=prof["top_kernels"])
     return row
 
 

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from experiments.gpuprofile import device_profile
 from experiments.runlog import format_table, write_json_atomic
 from qttdm_jax import flops, planner, replay
 from qttdm_jax import train as train_lib
@@ -61,7 +62,8 @@ def _random_buffer(trainer, key, episodes: int):
     return buf
 
 
-def bench(config, num_seeds: int, updates: int, decisions: int, loop: int, repeats: int):
+def bench(config, num_seeds: int, updates: int, decisions: int, loop: int, repeats: int,
+          profile: bool = False):
     env = envs.make(config.task, **config.env.overrides())
     trainer = train_lib.make_train(config, env)
     keys = train_lib.seed_keys(range(num_seeds))
@@ -82,6 +84,12 @@ def bench(config, num_seeds: int, updates: int, decisions: int, loop: int, repea
     row.update(update_compile_s=first - t, ms_per_update=1e3 * t / updates,
                updates_per_s=num_seeds * updates / t,
                update_tflops=num_seeds * updates * _update_flops(config, trainer) / t / 1e12)
+    if profile:
+        prof = device_profile(f_upd, states.learner, buffers, keys)
+        if prof:
+            row.update(update_kernels=prof["kernels"] / updates,
+                       update_gpu_busy_fraction=prof["busy_ms"] / prof["wall_ms"],
+                       update_top_kernels=prof["top_kernels"])
 
     obs = jax.vmap(lambda k: env.reset(k).obs)(keys)
 
@@ -139,6 +147,8 @@ def main(argv=None) -> int:
     p.add_argument("--decisions", type=int, default=20)
     p.add_argument("--loop", type=int, default=0, help="training iterations to time (0: skip)")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--profile", action="store_true",
+                   help="also trace one update call: kernels, GPU-busy fraction, top kernels")
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
     try:
@@ -152,7 +162,8 @@ def main(argv=None) -> int:
     results = []
     for pr in precisions:
         for n in seeds:
-            results.append(bench(configs[pr], n, args.updates, args.decisions, args.loop, args.repeats))
+            results.append(bench(configs[pr], n, args.updates, args.decisions, args.loop, args.repeats,
+                                 args.profile))
             print(json.dumps(results[-1]), file=sys.stderr, flush=True)
     device = jax.devices()[0].device_kind
     print(f"device: {device}; task {args.task}, agent {args.agent}, preset {args.preset}")

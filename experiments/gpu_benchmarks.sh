@@ -18,9 +18,10 @@ python -c "import jax; print(jax.__version__, jax.devices())"
 P="python -m experiments.bench_planning --task walker-walk --decisions 10 --repeats 5 --profile"
 step planning_bf16 150 $P --batch 1,64,256 --precision bfloat16 --json "$OUT/planning_bf16.json" --plot "$OUT/planning_bf16.png"
 step train 150 python -m experiments.bench_train --task walker-walk --seeds 1,8 --precision bfloat16 \
-  --updates 20 --decisions 10 --json "$OUT/train.json"
+  --updates 20 --decisions 10 --profile --json "$OUT/train.json"
 step planning_f32 70 $P --batch 1,64 --precision float32 --json "$OUT/planning_f32.json"
-step envs 60 python -m experiments.bench_envs --task walker-walk --batch 1,1024,4096 --steps 50 --json "$OUT/envs.json"
+step envs 120 python -m experiments.bench_envs --task walker-walk --batch 1,1024,4096 --steps 50 \
+  --ls-iterations 50,8 --json "$OUT/envs.json"
 if [[ $full == full ]]; then
   step planning_more 240 $P --batch 8,64,256 --precision float32,bfloat16 --horizons 3,9 --json "$OUT/planning_more.json"
   step planning_nocache 90 $P --batch 1,64 --precision bfloat16 --kv-cache off --json "$OUT/planning_nocache.json"

@@ -17,7 +17,7 @@ import jax
 
 
 def device_profile(fn, *args) -> dict:
-    """{"wall_ms", "kernels", "busy_ms", "kernel_ms_sum", "mean_kernel_us"}; empty off-GPU."""
+    """{"wall_ms", "kernels", "busy_ms", "kernel_ms_sum", "mean_kernel_us", "top_kernels"}; empty off-GPU."""
     jax.block_until_ready(fn(*args))  # compiled and warm
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d):
@@ -28,7 +28,7 @@ def device_profile(fn, *args) -> dict:
         if not files:
             return {}
         data = jax.profiler.ProfileData.from_file(files[-1])
-        spans = []
+        spans, by_name = [], {}
         for plane in data.planes:
             if not plane.name.startswith("/device:GPU"):
                 continue
@@ -37,6 +37,8 @@ def device_profile(fn, *args) -> dict:
                     continue
                 for e in line.events:
                     spans.append((e.start_ns, e.start_ns + e.duration_ns))
+                    n, t = by_name.get(e.name, (0, 0.0))
+                    by_name[e.name] = (n + 1, t + e.duration_ns)
     if not spans:
         return {}
     spans.sort()
@@ -50,4 +52,6 @@ def device_profile(fn, *args) -> dict:
     busy += cur_e - cur_s
     total = sum(e - s for s, e in spans)
     return {"wall_ms": 1e3 * wall, "kernels": len(spans), "busy_ms": busy / 1e6,
-            "kernel_ms_sum": total / 1e6, "mean_kernel_us": total / 1e3 / len(spans)}
+            "kernel_ms_sum": total / 1e6, "mean_kernel_us": total / 1e3 / len(spans),
+            "top_kernels": [{"name": k[:120], "count": n, "ms": t / 1e6}
+                            for k, (n, t) in sorted(by_name.items(), key=lambda kv: -kv[1][1])[:20]]}

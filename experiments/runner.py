@@ -151,7 +151,7 @@ class Runner:
                             initial=start * s.env_steps_per_iteration, unit="step",
                             unit_scale=True, dynamic_ncols=True, file=sys.stderr)
         it, done_steps, t_run = start, 0, time.perf_counter()
-        last_ckpt = start
+        last_ckpt, last_line = start, time.perf_counter()
         with _Stop() as stop:
             try:
                 while it < s.iterations:
@@ -182,6 +182,15 @@ class Runner:
                             post["eval"] = f"{np.mean([e['return_mean'] for e in evals]):.1f}"
                         progress.set_postfix(post)
                         progress.update(n * s.env_steps_per_iteration)
+                    elif evals or time.perf_counter() - last_line > 30 or it >= s.iterations:
+                        # --no-progress (logs, detached runs): a plain line instead of a bar
+                        last_line = time.perf_counter()
+                        line = (f"iteration {it}/{s.iterations}: {it * s.env_steps_per_iteration} "
+                                f"env steps, {done_steps / (last_line - t_run):.0f} env steps/s, "
+                                f"return {np.nanmean(m['episode_return'][:, -1]):.1f}")
+                        if evals:
+                            line += ", eval " + " ".join(f"{e['return_mean']:.1f}" for e in evals)
+                        self._say(line)
                     bad = np.asarray(m["skipped_consecutive"])[:, -1]
                     if np.any(bad >= cfg.train.max_skipped_updates):
                         seed = self.seeds[int(np.argmax(bad))]

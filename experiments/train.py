@@ -44,7 +44,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--no-tensorboard", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize()")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    # orbax refuses relative paths; every later use of the run directory sees this absolute one
+    args.out = str(Path(args.out).expanduser().absolute())
+    return args
 
 
 def _resolve_config(args) -> tuple[ExperimentConfig, list[int], ExperimentConfig | None]:

@@ -198,9 +198,10 @@ class EnvConfig:
 
     action_repeat: int | None = None
     episode_env_steps: int | None = None  # env steps per episode (1000 DMC, 200 MetaWorld)
+    ls_iterations: int | None = None  # DMC solver line-search cap (None: the model's 50)
 
     def __post_init__(self):
-        for n in ("action_repeat", "episode_env_steps"):
+        for n in ("action_repeat", "episode_env_steps", "ls_iterations"):
             v = getattr(self, n)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v <= 0):
                 _fail(f"env.{n}", v, "integers > 0 or None")

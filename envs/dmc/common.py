@@ -147,6 +147,15 @@ class DMCEnv(BaseEnv):
         self.action_size = int(mj_model.nu)
         self.control_timestep = float(mj_model.opt.timestep) * self.n_sub_steps
 
+    def set_line_search(self, iterations: int) -> None:
+        """Cap the Newton solver's line search at `iterations` (the XML's own is 50).
+
+        MJX runs its line search as a fixed-length loop that `vmap` turns into selects, so every
+        lane pays for every iteration; MuJoCo C stops early. Fewer iterations are a speed option.
+        """
+        self.mj_model.opt.ls_iterations = iterations
+        self.mjx_model = put_model(self.mj_model)
+
     # -- task hooks ------------------------------------------------------------------------
     def _initial_data(self, draws: jax.Array) -> mjx.Data:
         raise NotImplementedError
@@ -227,11 +236,12 @@ def make_task(name: str, base_factory: Callable[[], DMCEnv], default_action_repe
               overrides: dict[str, Any]):
     """Validate `overrides`, build the base env and wrap it with the paper's protocol.
 
-    Accepted keys: `action_repeat` (default `default_action_repeat`) and `episode_env_steps`
-    (default 1000, dm_control's time limit in control steps); None keeps the default.
+    Accepted keys: `action_repeat` (default `default_action_repeat`), `episode_env_steps`
+    (default 1000, dm_control's time limit in control steps) and `ls_iterations` (the solver's
+    line-search cap, default the model's 50); None keeps the default.
     The episode is `episode_env_steps // action_repeat` decisions.
     """
-    accepted = ("action_repeat", "episode_env_steps")
+    accepted = ("action_repeat", "episode_env_steps", "ls_iterations")
     unknown = sorted(set(overrides) - set(accepted))
     if unknown:
         raise ValueError(f"unknown override(s) {', '.join(map(repr, unknown))} for {name}: "
@@ -248,4 +258,11 @@ def make_task(name: str, base_factory: Callable[[], DMCEnv], default_action_repe
         raise ValueError(f"episode_env_steps={env_steps} is not a multiple of "
                          f"action_repeat={action_repeat} for {name}: an episode must be a whole "
                          "number of decisions")
-    return wrap(base_factory(), action_repeat, env_steps // action_repeat)
+    base = base_factory()
+    ls = overrides.get("ls_iterations")
+    if ls is not None:
+        if isinstance(ls, bool) or not isinstance(ls, int) or ls < 1:
+            raise ValueError(f"invalid ls_iterations={ls!r} for {name}: accepted values are "
+                             "integers >= 1 (None keeps the model's own)")
+        base.set_line_search(ls)
+    return wrap(base, action_repeat, env_steps // action_repeat)

@@ -1,0 +1,87 @@
+#!/usr/bin/env bash
+# One GPU lease used whole: the benchmark set, then the paper-size walker-walk run, in one
+# detached driver that outlives the device tool's calls; each call only starts or polls it.
+#
+#   bash experiments/gpu_lease.sh start [BENCH_ARG]   # unpack .gpu-site.tar.gz, start the driver
+#   bash experiments/gpu_lease.sh poll [SECONDS]      # wait (default 540 s, or until the driver
+#                                                     # ends), then copy logs and results to $OUT
+#   bash experiments/gpu_lease.sh stop                # SIGINT the run (it checkpoints), end the driver
+#
+# First call of a lease:  bash experiments/gpu_lease.sh start && bash experiments/gpu_lease.sh poll 500
+# Every next call, at once after the last returns:  bash experiments/gpu_lease.sh poll 540
+# (carry .gpu-site.tar.gz, built by ../shared/gpu/make_gpu_site.sh). BENCH_ARG is passed to
+# gpu_benchmarks.sh ("full" for the long set, "none" to skip the benchmarks). The run's command
+# is LEASE_TRAIN_ARGS (default: the paper preset, qt-tdm, 3 seeds, 500K env steps).
+# What comes back: $OUT/summary.txt (also printed) and $OUT/lease.tar.gz (benchmark JSONs and
+# logs, the run's config.json, metrics.csv, eval.csv and log).
+set -uo pipefail
+cmd=${1:-poll}
+L=/tmp/qttdm-lease
+OUT=${OUT:-$L/out}
+mkdir -p "$L" "$OUT"
+export PYTHONUNBUFFERED=1 MUJOCO_GL=disable
+if [[ -d /tmp/site && -z ${LEASE_NO_SITE:-} ]]; then export PYTHONPATH=/tmp/site:$PWD; fi
+
+summary() {
+  {
+    echo "== $(date +%T) driver: $(cat $L/phase 2>/dev/null || echo none)"
+    nvidia-smi --query-gpu=name,utilization.gpu,memory.used --format=csv,noheader 2>/dev/null
+    for f in "$L"/bench/*.log; do
+      [[ -f $f ]] || continue
+      echo "-- $(basename "$f")"
+      grep -v -E "^(W|I|E)[0-9]{4}|warp|GLFW|warn|^ *$" "$f" | grep -v '^{' | tail -14
+    done
+    if [[ -f $L/run.log ]]; then
+      echo "-- run.log"; grep -v -E "warp|GLFW|warn" "$L/run.log" | tail -8
+    fi
+    if [[ -f $L/run/eval.csv ]]; then echo "-- eval.csv"; cat "$L/run/eval.csv"; fi
+  } > "$OUT/summary.txt" 2>&1
+  cat "$OUT/summary.txt"
+  tar czf "$OUT/lease.tar.gz" -C "$L" --exclude=run/checkpoints --exclude=run/tb --exclude=out \
+    $(cd "$L" && ls -d bench run run.log phase 2>/dev/null) 2>/dev/null
+}
+
+case $cmd in
+start)
+  if [[ -f $L/driver.pid ]] && kill -0 "$(cat $L/driver.pid)" 2>/dev/null; then
+    echo "driver already running (pid $(cat $L/driver.pid))"; exit 0
+  fi
+  if [[ -z ${LEASE_NO_SITE:-} ]]; then  # LEASE_NO_SITE=1: use the installed packages (a CPU check)
+    mkdir -p /tmp/site && tar xzf .gpu-site.tar.gz -C /tmp/site || exit 1
+    export PYTHONPATH=/tmp/site:$PWD
+  fi
+  python -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"
+  bench=${2:-}
+  train_args=${LEASE_TRAIN_ARGS:---task walker-walk --agent qt-tdm --seeds 3 --env-steps 500000}
+  cat > "$L/driver.sh" <<EOF
+cd "$PWD"
+if [[ "$bench" != none ]]; then
+  echo bench > $L/phase
+  OUT=$L/bench bash experiments/gpu_benchmarks.sh $bench > $L/bench.log 2>&1
+fi
+echo run > $L/phase
+python -m experiments.train $train_args --out $L/run --no-progress --no-tensorboard --force > $L/run.log 2>&1
+echo "done rc=\$?" > $L/phase
+EOF
+  setsid nohup bash "$L/driver.sh" > /dev/null 2>&1 < /dev/null &
+  echo $! > "$L/driver.pid"
+  echo "driver started (pid $(cat $L/driver.pid)): benchmarks '${bench:-default}', then train $train_args"
+  ;;
+poll)
+  limit=${2:-540}
+  t0=$SECONDS
+  while (( SECONDS - t0 < limit )); do
+    phase=$(cat $L/phase 2>/dev/null)
+    [[ $phase == done* ]] && break
+    sleep 10
+  done
+  summary
+  ;;
+stop)
+  pkill -INT -f "experiments.train" && sleep 60
+  pkill -f "driver.sh"; summary
+  ;;
+*)
+  echo "usage: bash experiments/gpu_lease.sh start [full|none] | poll [SECONDS] | stop" >&2; exit 2
+  ;;
+esac
