@@ -176,6 +176,12 @@ class PlannerConfig:
     qt_random_prob: float = 0.1  # per-dimension random bins in the QT-sampled sequences
     explore_prob: float = 0.1  # per-dimension random bins on executed training actions
     use_kv_cache: bool = True  # chunked KV cache in rollouts (False: full recompute)
+    # Epsilon-greedy training actions (the authors' Q-Transformer baseline): the whole executed
+    # action is uniformly random with probability epsilon, which falls linearly from
+    # epsilon_start to epsilon_end over the first epsilon_decay fraction of the budget.
+    epsilon_start: float = 0.0
+    epsilon_end: float = 0.0
+    epsilon_decay: float = 0.5
 
     def __post_init__(self):
         _positive("planner", self, "horizon", "num_samples", "iterations", "num_elites")
@@ -190,6 +196,10 @@ class PlannerConfig:
         if self.min_std > self.max_std:
             _fail("planner.min_std", self.min_std, f"numbers <= planner.max_std={self.max_std}")
         _prob("planner", self, "qt_random_prob", "explore_prob")
+        for n in ("epsilon_start", "epsilon_end", "epsilon_decay"):
+            v = getattr(self, n)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
+                _fail(f"planner.{n}", v, "numbers in [0, 1]")
 
 
 @dataclass(frozen=True)
@@ -199,12 +209,17 @@ class EnvConfig:
     action_repeat: int | None = None
     episode_env_steps: int | None = None  # env steps per episode (1000 DMC, 200 MetaWorld)
     ls_iterations: int | None = None  # DMC solver line-search cap (None: the model's 50)
+    reward_scale: float | None = None  # MetaWorld reward multiplier (authors' code: 0.5)
 
     def __post_init__(self):
         for n in ("action_repeat", "episode_env_steps", "ls_iterations"):
             v = getattr(self, n)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v <= 0):
                 _fail(f"env.{n}", v, "integers > 0 or None")
+        v = self.reward_scale
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0
+                              or v == float("inf")):
+            _fail("env.reward_scale", v, "finite numbers > 0 or None")
 
     def overrides(self) -> dict[str, int]:
         return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
@@ -296,14 +311,25 @@ _SECTIONS: dict[str, type] = {
     "train": TrainConfig,
 }
 
-# Per-task differences from the defaults (paper Tables 1 and 4, REFERENCE.md).
-_DMC = {"train.env_steps": 500_000}
-_MW = {"train.env_steps": 1_000_000, "qt.lr_decay": True, "qt.target_update_every": 10}
+# Per-task differences from the defaults: paper Tables 1 and 4, and where the paper is silent
+# the authors' code (return-weighted replay in their buffer.py, MetaWorld rewards x0.5 in their
+# envs/meta_env.py).
+_DMC = {"train.env_steps": 500_000, "train.replay_sampling": "return"}
+_MW = {"train.env_steps": 1_000_000, "train.replay_sampling": "return", "qt.lr_decay": True,
+       "qt.target_update_every": 10, "env.reward_scale": 0.5}
 TASK_PRESETS: dict[str, dict[str, Any]] = {
     "walker-walk": dict(_DMC),
     "cheetah-run": dict(_DMC),
     "reacher-easy": {**_DMC, "qt.mc_lower_bound": True},
     **{t: dict(_MW) for t in METAWORLD_TASKS},
+}
+
+# Per-agent differences: the model-free baseline acts as the authors' Q-Transformer does
+# (epsilon-greedy from 1.0 to 0.01 over the first half of training).
+AGENT_PRESETS: dict[str, dict[str, Any]] = {
+    "qt-tdm": {},
+    "tdm": {},
+    "qt": {"planner.epsilon_start": 1.0, "planner.epsilon_end": 0.01, "planner.epsilon_decay": 0.5},
 }
 
 # Size presets: "paper" is the default; "tiny" trains on a CPU in minutes.
@@ -396,7 +422,8 @@ def make_config(
     _choice("config", "agent", agent, AGENTS)
     _choice("config", "preset", preset, SIZE_PRESETS)
     config = ExperimentConfig(task=task, agent=AgentConfig(kind=agent))
-    for item in list(TASK_PRESETS[task].items()) + list(SIZE_PRESETS[preset].items()):
+    for item in (list(TASK_PRESETS[task].items()) + list(AGENT_PRESETS[agent].items())
+                 + list(SIZE_PRESETS[preset].items())):
         config = override(config, item)
     for item in overrides:
         config = override(config, item)

@@ -118,6 +118,26 @@ def random_action(key: jax.Array, action_size: int, num_bins: int) -> jax.Array:
     return jax.random.randint(key, (action_size,), 0, num_bins, dtype=jnp.int32)
 
 
+def epsilon(cfg: ExperimentConfig, decision: jax.Array, total_decisions: int) -> jax.Array:
+    """The epsilon-greedy rate at training decision `decision` (0-based, of `total_decisions`).
+
+    Falls linearly from planner.epsilon_start to planner.epsilon_end over the first
+    planner.epsilon_decay fraction of the run, then stays at epsilon_end. Returns [] float32.
+    """
+    p = cfg.planner
+    span = max(p.epsilon_decay * total_decisions, 1.0)
+    frac = jnp.minimum(jnp.asarray(decision, jnp.float32) / span, 1.0)
+    return jnp.float32(p.epsilon_start) + frac * jnp.float32(p.epsilon_end - p.epsilon_start)
+
+
+def epsilon_greedy(key: jax.Array, action_bins: jax.Array, eps: jax.Array,
+                   num_bins: int) -> jax.Array:
+    """`action_bins` [N], or with probability `eps` a whole uniform random action instead."""
+    k_coin, k_action = jax.random.split(key)
+    coin = jax.random.uniform(k_coin) < eps
+    return jnp.where(coin, random_action(k_action, action_bins.shape[-1], num_bins), action_bins)
+
+
 # ---------------------------------------------------------------------------------------------
 # Pieces of a decision, each a small pure function.
 

@@ -110,10 +110,11 @@ class Trainer:
         )
 
     # -- acting ------------------------------------------------------------------------------
-    def _episode(self, params, key: jax.Array, explore: bool, random_phase=False):
+    def _episode(self, params, key: jax.Array, explore: bool, random_phase=False, decision0=0):
         """One episode of one env: uniform random bins while `random_phase` (the seed phase; a
         traced bool shared by all seeds), else planning with exploration (`explore`, training)
-        or without (evaluation).
+        or without (evaluation). In training, `planner.epsilon_*` makes the executed action
+        uniformly random with the rate of the run's decision `decision0 + t`.
 
         The choice is a `lax.cond` per decision around the action only, so the episode holds one
         copy of the simulator step and the seed phase never runs the planner.
@@ -124,29 +125,37 @@ class Trainer:
         s0 = env.reset(k_reset)
         p0 = planner.init_state(cfg, self.action_size)
 
-        def plan(ps, obs, kt):
-            a, ps, _ = planner.act(cfg, self.models, params, ps, obs, kt, explore)
+        use_eps = explore and (cfg.planner.epsilon_start > 0 or cfg.planner.epsilon_end > 0)
+        total = self.schedule.iterations * self.schedule.episode_length
+
+        def plan(ps, obs, kt, t):
+            k_act, k_eps = jax.random.split(kt)
+            a, ps, _ = planner.act(cfg, self.models, params, ps, obs, k_act if use_eps else kt,
+                                   explore)
+            if use_eps:
+                a = planner.epsilon_greedy(k_eps, a, planner.epsilon(cfg, decision0 + t, total), K)
             return a, ps
 
-        def uniform(ps, obs, kt):
+        def uniform(ps, obs, kt, t):
             return planner.random_action(kt, self.action_size, K), ps
 
         def step(carry, t):
             es, ps = carry
             kt = jax.random.fold_in(k_steps, t)
             if random_phase is False:
-                a, ps = plan(ps, es.obs, kt)
+                a, ps = plan(ps, es.obs, kt, t)
             else:
-                a, ps = jax.lax.cond(random_phase, uniform, plan, ps, es.obs, kt)
+                a, ps = jax.lax.cond(random_phase, uniform, plan, ps, es.obs, kt, t)
             nxt = env.step(es, bins.from_bins(a, K))
             return (nxt, ps), (nxt.obs, a, nxt.reward, nxt.info["success"])
 
         _, (obs, acts, rew, succ) = jax.lax.scan(step, (s0, p0), jnp.arange(self.schedule.episode_length))
         return jnp.concatenate([s0.obs[None], obs]), acts, rew, succ[-1]
 
-    def _collect(self, params, key: jax.Array, count: int, explore: bool, random_phase=False):
+    def _collect(self, params, key: jax.Array, count: int, explore: bool, random_phase=False,
+                 decision0=0):
         keys = jax.random.split(key, count)
-        return jax.vmap(lambda k: self._episode(params, k, explore, random_phase))(keys)
+        return jax.vmap(lambda k: self._episode(params, k, explore, random_phase, decision0))(keys)
 
     # -- one iteration -----------------------------------------------------------------------
     def _iteration(self, state: RunState, i: jax.Array):
@@ -157,7 +166,8 @@ class Trainer:
         decisions_before = i * s.episode_length * s.envs
 
         obs, acts, rew, succ = self._collect(params, k_collect, s.envs, True,
-                                             decisions_before < cfg.train.seed_steps)
+                                             decisions_before < cfg.train.seed_steps,
+                                             i * s.episode_length)
         buffer = replay.add_batch(state.buffer, obs, acts, rew)
         learner = observe(state.learner, obs)
 

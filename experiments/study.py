@@ -1,0 +1,214 @@
+"""A learning study on a CPU: each task (and agent) trained through `experiments.train`, next to
+uniformly random actions on the same environment, summarised as one table and one figure.
+
+    python -m experiments.study --tasks all --agents qt-tdm --preset tiny --seeds 2 --out runs/study
+    python -m experiments.study --tasks walker-walk,cheetah-run --agents tdm,qt --out runs/study
+    python -m experiments.study --out runs/study --report RESULTS-table.md --figure fig.png
+
+Each (task, agent) is one `python -m experiments.train` subprocess, exactly the command a user
+types, into `OUT/<task>/<agent>/` (its log in `train.log`, its wall-clock and CPU seconds in
+`study.json`); a run that already finished is kept, so an interrupted study continues where it
+stopped. The random reference of a task (`OUT/<task>/random.json`) is `--random-episodes`
+episodes of uniform random actions in [-1, 1]^N through the same env and wrappers. `--report`
+and `--figure` summarise every run found under OUT (nothing is trained if only those are given
+with `--tasks none`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS
+
+# Env steps per task that fit about 10-15 minutes of the `tiny` preset with 2 seeds on 2 cores
+# (BENCHMARKS.md has the measured times): a decision costs the same everywhere, so tasks with
+# less action repeat (walker: 2) get fewer env steps.
+BUDGETS = {"walker-walk": 30_000, "cheetah-run": 50_000, "reacher-easy": 50_000,
+           **{t: 50_000 for t in TASKS if t.startswith("mw-")}}
+# Evaluation for the study: more episodes than `tiny`'s 2, so that a sparse task can be judged.
+EVAL = ["train.eval_every=5000", "train.eval_episodes=6"]
+
+
+def random_reference(task: str, episodes: int, seed: int = 0, **env_overrides) -> dict:
+    """Returns and last-step successes of `episodes` episodes of uniform random actions.
+
+    The env is `envs.make(task, **env_overrides)` with its wrappers (action repeat, episode
+    limit), run as one jitted, vmapped `lax.scan`: the simulator alone, no agent code.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    import envs
+
+    env = envs.make(task, **env_overrides)
+
+    def episode(key):
+        k_reset, k_act = jax.random.split(key)
+
+        def step(state, k):
+            a = jax.random.uniform(k, (env.action_size,), minval=-1.0, maxval=1.0)
+            state = env.step(state, a)
+            return state, (state.reward, state.info["success"])
+
+        _, (rewards, success) = jax.lax.scan(step, env.reset(k_reset),
+                                             jax.random.split(k_act, env.episode_length))
+        return jnp.sum(rewards), success[-1]
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+    ret, succ = jax.jit(jax.vmap(episode))(keys)
+    return {"task": task, "episodes": episodes, "returns": np.asarray(ret).tolist(),
+            "successes": np.asarray(succ).tolist(), "env": env_overrides}
+
+
+def _run_done(run: Path) -> bool:
+    info = run / "study.json"
+    return info.is_file() and json.loads(info.read_text()).get("rc") == 0
+
+
+def train_one(out: Path, task: str, agent: str, preset: str, seeds: int, env_steps: int,
+              extra: list[str]) -> dict:
+    """One `experiments.train` subprocess; returns its study.json record."""
+    run = out / task / agent
+    if _run_done(run):
+        return json.loads((run / "study.json").read_text())
+    cmd = [sys.executable, "-m", "experiments.train", "--task", task, "--agent", agent,
+           "--preset", preset, "--seeds", str(seeds), "--env-steps", str(env_steps),
+           "--out", str(run / "run"), "--force", "--no-progress", "--no-tensorboard"]
+    for item in EVAL + extra:
+        cmd += ["--set", item]
+    run.mkdir(parents=True, exist_ok=True)
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    with open(run / "train.log", "w") as log:
+        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT).returncode
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    record = {"task": task, "agent": agent, "preset": preset, "seeds": seeds,
+              "env_steps": env_steps, "rc": rc, "wall_s": wall, "cpu_s": cpu,
+              "load_avg_end": os.getloadavg()[0], "command": " ".join(cmd[1:])}
+    tmp = run / "study.json.tmp"
+    tmp.write_text(json.dumps(record, indent=2))
+    tmp.replace(run / "study.json")
+    return record
+
+
+def _final_evals(run_dir: Path) -> tuple[int, list[dict]]:
+    with open(run_dir / "eval.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return 0, []
+    last = max(int(r["env_step"]) for r in rows)
+    return last, sorted((r for r in rows if int(r["env_step"]) == last), key=lambda r: int(r["seed"]))
+
+
+def report(out: Path) -> str:
+    """The markdown table of every finished run under `out`."""
+    lines = ["| task | agent | env steps | final eval return per seed | success per seed | "
+             "random return (mean +- std) | random success | beats random | wall-clock (CPU) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for task in TASKS:
+        ref_path = out / task / "random.json"
+        ref = json.loads(ref_path.read_text()) if ref_path.is_file() else None
+        for agent in AGENTS:
+            run = out / task / agent
+            if not _run_done(run):
+                continue
+            rec = json.loads((run / "study.json").read_text())
+            step, rows = _final_evals(run / "run")
+            rets = [float(r["return_mean"]) for r in rows]
+            succ = [float(r["success_rate"]) for r in rows]
+            mw = task.startswith("mw-")
+            if ref is not None:
+                rr, rs = np.array(ref["returns"]), np.array(ref["successes"])
+                rand = f"{rr.mean():.1f} +- {rr.std():.1f}"
+                rand_s = f"{100 * rs.mean():.0f}%" if mw else "-"
+                # a seed beats random when its evaluation mean is above random's mean + 2 std
+                beats = sum(x > rr.mean() + 2 * rr.std() for x in rets)
+                verdict = f"{beats}/{len(rets)} seeds"
+                if mw:
+                    verdict += f"; success {sum(s > rs.mean() for s in succ)}/{len(succ)}"
+            else:
+                rand, rand_s, verdict = "?", "?", "?"
+            lines.append(
+                f"| {task} | {agent} | {step} | {' / '.join(f'{x:.1f}' for x in rets)} | "
+                f"{' / '.join(f'{100 * s:.0f}%' for s in succ) if mw else '-'} | {rand} | "
+                f"{rand_s} | {verdict} | {rec['wall_s'] / 60:.1f} min ({rec['cpu_s'] / 60:.0f} "
+                f"CPU-min) |")
+    return "\n".join(lines) + "\n"
+
+
+def _names(text: str, valid: tuple[str, ...], flag: str) -> list[str]:
+    if text == "all":
+        return list(valid)
+    if text == "none":
+        return []
+    names = [t for t in text.split(",") if t]
+    bad = [t for t in names if t not in valid]
+    if bad:
+        raise ValueError(f"invalid {flag} {', '.join(bad)}: accepted values are all, none or "
+                         f"comma-separated names from {', '.join(valid)}")
+    return names
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.study", description=__doc__.split("\n")[0])
+    p.add_argument("--tasks", default="all", help="all, none, or comma-separated task names")
+    p.add_argument("--agents", default="qt-tdm", help="comma-separated agents (qt-tdm, tdm, qt)")
+    p.add_argument("--preset", default="tiny", choices=tuple(SIZE_PRESETS))
+    p.add_argument("--seeds", type=int, default=2)
+    p.add_argument("--env-steps", type=int, help="budget for every task (default: BUDGETS)")
+    p.add_argument("--random-episodes", type=int, default=16)
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    p.add_argument("--out", type=Path, required=True, help="study directory")
+    p.add_argument("--report", type=Path, help="write the markdown table here")
+    p.add_argument("--figure", type=Path, help="write the learning curves here (experiments.plot)")
+    args = p.parse_args(argv)
+    try:
+        tasks = _names(args.tasks, TASKS, "--tasks")
+        agents = _names(args.agents, AGENTS, "--agents")
+        if args.seeds < 1 or args.random_episodes < 1:
+            raise ValueError("invalid --seeds/--random-episodes: accepted values are integers >= 1")
+        if args.env_steps is not None and args.env_steps < 1:
+            raise ValueError(f"invalid --env-steps={args.env_steps}: accepted values are integers >= 1")
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out = args.out.expanduser().absolute()
+    for task in tasks:
+        ref_path = out / task / "random.json"
+        if not ref_path.is_file():
+            from qttdm_jax.config import make_config
+
+            env_overrides = make_config(task, preset=args.preset, overrides=args.set).env.overrides()
+            ref = random_reference(task, args.random_episodes, **env_overrides)
+            ref_path.parent.mkdir(parents=True, exist_ok=True)
+            ref_path.write_text(json.dumps(ref))
+        for agent in agents:
+            rec = train_one(out, task, agent, args.preset, args.seeds,
+                            args.env_steps or BUDGETS[task], args.set)
+            print(f"{task} / {agent}: rc {rec['rc']}, {rec['wall_s'] / 60:.1f} min", flush=True)
+    table = report(out)
+    print(table)
+    if args.report:
+        args.report.write_text(table)
+    if args.figure:
+        from experiments.plot import plot
+
+        runs = [d / "run" for d in sorted(out.glob("*/*")) if _run_done(d)]
+        plot(runs, args.figure)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
