@@ -26,6 +26,7 @@ import jax.numpy as jnp
 from flax import struct
 from jax import lax
 
+from qttdm_jax.bins import from_bins, to_bins
 from qttdm_jax.config import ExperimentConfig
 
 KINDS = ("qt-tdm", "tdm", "qt")
@@ -79,21 +80,6 @@ class Models:
     rollout_step: Callable[..., Any] | None = None
     greedy: Callable[..., Any] | None = None
     normalize: Callable[..., Any] | None = None
-
-
-# ---------------------------------------------------------------------------------------------
-# Bins (the same mapping as ARCHITECTURE.md's bins.py: bin b stands for -1 + 2 b / (K - 1)).
-
-
-def _to_bins(x: jax.Array, num_bins: int) -> jax.Array:
-    """Nearest bin of x in [-1, 1] (clipped first): [...] float -> [...] int32."""
-    x = jnp.clip(x, -1.0, 1.0)
-    return jnp.clip(jnp.round((x + 1.0) * (0.5 * (num_bins - 1))), 0, num_bins - 1).astype(jnp.int32)
-
-
-def _from_bins(b: jax.Array, num_bins: int) -> jax.Array:
-    """Continuous value of bins: [...] int -> [...] float32 in [-1, 1]."""
-    return b.astype(jnp.float32) * (2.0 / (num_bins - 1)) - 1.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -151,7 +137,7 @@ def sample_sequences(key: jax.Array, mean: jax.Array, std: jax.Array, num_sample
     # Drawn flat and reshaped: the same distribution, and XLA:CPU compiles the flat threefry
     # about 4x faster than a rank-3 one (2.8 s vs 0.6 s here; the tests compile it many times).
     eps = jax.random.normal(key, (num_samples * mean.size,), jnp.float32)
-    return _to_bins(mean + std * eps.reshape((num_samples,) + mean.shape), num_bins)
+    return to_bins(mean + std * eps.reshape((num_samples,) + mean.shape), num_bins)
 
 
 def discounted_return(reward: jax.Array, terminal_value: jax.Array | None,
@@ -322,7 +308,7 @@ def _plan(cfg: ExperimentConfig, models: Models, params, pstate: PlannerState, o
             f = jnp.concatenate([f, qt_f], axis=0)
         f = jnp.where(jnp.isfinite(f), f, _WORST_SCORE)
         mean, std, idx, log_w = update_distribution(
-            _from_bins(bins, num_bins), f, p.num_elites, p.temperature, p.min_std, p.max_std)
+            from_bins(bins, num_bins), f, p.num_elites, p.temperature, p.min_std, p.max_std)
         first = bins[idx, 0]
         qt_frac = jnp.mean((idx >= p.num_samples).astype(jnp.float32))
         return mean, std, first, f[idx], log_w, qt_frac

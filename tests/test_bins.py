@@ -30,6 +30,16 @@ def test_nearest_bin_matches_numpy_reference(k):
     np.testing.assert_array_equal(np.asarray(jax.vmap(lambda r: to_bins(r, k))(x)), ref)
 
 
+def test_jitted_mapping_and_clipping():
+    for k in (2, 5, 256):
+        f = jax.jit(lambda b, k=k: (from_bins(b, k), to_bins(from_bins(b, k), k)))
+        x, back = f(jnp.arange(k))
+        np.testing.assert_allclose(x, -1 + 2 * np.arange(k) / (k - 1), atol=1e-6)
+        np.testing.assert_array_equal(back, np.arange(k))
+    x = np.array([-3.0, -1.0, -0.01, 0.0, 0.49, 1.0, 7.0], np.float32)
+    np.testing.assert_array_equal(jax.jit(to_bins, static_argnums=1)(x, 5), [0, 0, 2, 2, 3, 4, 4])
+
+
 def test_edges_and_out_of_range():
     k = 11
     x = jnp.array([-1.0, 1.0, -1.0001, 1.0001, -7.0, 7.0, -jnp.inf, jnp.inf, 0.0, 0.1, 0.09])

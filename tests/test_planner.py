@@ -134,16 +134,6 @@ def keys(n, seed=0):
 # Small pure pieces.
 
 
-def test_bins_mapping_matches_architecture():
-    for k in (2, 5, 256):
-        f = jax.jit(lambda b, k=k: (P._from_bins(b, k), P._to_bins(P._from_bins(b, k), k)))
-        x, back = f(jnp.arange(k))
-        np.testing.assert_allclose(x, -1 + 2 * np.arange(k) / (k - 1), atol=1e-6)
-        np.testing.assert_array_equal(back, np.arange(k))
-    x = np.array([-3.0, -1.0, -0.01, 0.0, 0.49, 1.0, 7.0], np.float32)
-    np.testing.assert_array_equal(jax.jit(P._to_bins, static_argnums=1)(x, 5), [0, 0, 2, 2, 3, 4, 4])
-
-
 def test_discounted_return_hand_computed():
     r = jnp.array([[1.0, 2.0, 3.0], [0.0, 0.0, -1.0]])
     v = jnp.array([10.0, 4.0])
