@@ -39,11 +39,12 @@ def test_losses_are_the_models_losses_on_normalised_batches(obs_norm):
     mean, std = flat.mean(0), flat.std(0)
     norm = (lambda x: (np.asarray(x) - mean) / std) if obs_norm else (lambda x: np.asarray(x))
     k_seg, k_tdm, k_nstep, k_qt = jax.random.split(key, 4)
-    seg = replay.sample_segments(buffer, k_seg, 16, config.tdm.context_steps, "uniform")
+    seg = replay.sample_segments(buffer, k_seg, 16, config.tdm.context_steps,
+                                 config.train.replay_sampling)
     seg = dict(seg, obs=jnp.asarray(norm(seg["obs"]), jnp.float32))
     ref_tdm, _ = tdm.loss(tdm_spec, learner.params["tdm"], seg, k_tdm)
     nstep = replay.sample_nstep(buffer, k_nstep, 16, config.qt.n_step, config.agent.discount,
-                                "uniform")
+                                config.train.replay_sampling)
     nstep = dict(nstep, obs=jnp.asarray(norm(nstep["obs"]), jnp.float32),
                  next_obs=jnp.asarray(norm(nstep["next_obs"]), jnp.float32))
     ref_qt, _ = qt.loss(qt_spec, learner.params["qt"], learner.target_qt, nstep, k_qt)
