@@ -76,11 +76,11 @@ def bench_one(config, batch: int, decisions: int, repeats: int, profile: bool = 
         jax.block_until_ready(compiled(params, obs, k))
         times.append(time.perf_counter() - t0)
     t = float(np.median(times)) / decisions
-    uses_qt = config.agent.kind == "qt-tdm"
-    if config.agent.kind == "qt":
+    if not config.agent.plans:
         per_decision = flops.qt_greedy(qt_spec)
     else:
-        per_decision = flops.planning(config.planner, tdm_spec, qt_spec if uses_qt else None)["flops"]
+        value = qt_spec if config.agent.terminal_value else None
+        per_decision = flops.planning(config.planner, tdm_spec, value)["flops"]
     row = {"batch": batch, "horizon": config.planner.horizon,
             "precision": config.agent.compute_dtype, "kv_cache": config.planner.use_kv_cache,
             "ms_per_decision": 1e3 * t, "decisions_per_s": batch / t,

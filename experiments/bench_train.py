@@ -119,10 +119,8 @@ def bench(config, num_seeds: int, updates: int, decisions: int, loop: int, repea
 
 
 def _update_flops(config, trainer) -> int:
-    from qttdm_jax.update import uses_qt, uses_tdm
-
-    return flops.update(trainer.tdm_spec if uses_tdm(config) else None,
-                        trainer.qt_spec if uses_qt(config) else None)["flops"]
+    return flops.update(trainer.tdm_spec if config.agent.uses_tdm else None,
+                        trainer.qt_spec if config.agent.uses_qt else None)["flops"]
 
 
 def _fill(target: replay.Buffer, source: replay.Buffer) -> replay.Buffer:

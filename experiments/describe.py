@@ -40,7 +40,7 @@ def describe(task: str, agent: str = "qt-tdm", preset: str = "paper", overrides=
         raise ValueError(f"unknown task {task!r}: accepted values are {', '.join(TASKS)}")
     cfg = make_config(task, agent=agent, preset=preset, overrides=list(overrides))
     M, N = TASK_SIZES[task]
-    uses_tdm, uses_qt = cfg.agent.kind in ("qt-tdm", "tdm"), cfg.agent.kind in ("qt-tdm", "qt")
+    uses_tdm, uses_qt = cfg.agent.uses_tdm, cfg.agent.uses_qt
     tdm_spec = tdm.TDMSpec.from_config(cfg, M, N)
     qt_spec = qt.QTSpec.from_config(cfg, M, N)
     tdm_params = count_params(tdm.init, tdm_spec) if uses_tdm else 0
@@ -55,14 +55,14 @@ def describe(task: str, agent: str = "qt-tdm", preset: str = "paper", overrides=
         "tdm_training_tokens": cfg.tdm.context_steps * tdm_spec.tokens_per_step,
         "qt_tokens": N,
     }
-    if uses_tdm:
+    if cfg.agent.plans:
         tdm.check_horizon(tdm_spec, p.horizon)
-        cost = flops.planning(p, tdm_spec, qt_spec if uses_qt else None)
-        other = flops.planning(p, tdm_spec, qt_spec if uses_qt else None,
-                               use_cache=not p.use_kv_cache)
+        value = qt_spec if cfg.agent.terminal_value else None
+        cost = flops.planning(p, tdm_spec, value)
+        other = flops.planning(p, tdm_spec, value, use_cache=not p.use_kv_cache)
         out["planning"] = {
             "horizon": p.horizon, "samples": p.num_samples,
-            "qt_samples": p.num_qt_samples if uses_qt else 0, "iterations": p.iterations,
+            "qt_samples": p.num_qt_samples if value is not None else 0, "iterations": p.iterations,
             "rollouts": cost["rollouts"],
             "context_tokens_per_rollout": p.horizon * tdm_spec.tokens_per_step,
             "kv_cache": p.use_kv_cache,

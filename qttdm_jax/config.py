@@ -16,7 +16,10 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Iterable
 
-AGENTS = ("qt-tdm", "tdm", "qt")
+# agent.kind -> (uses the TDM: trains it and plans with it, uses the QT): the paper's agent and
+# its two modules alone, the ablations of Sec. IV-A (Baselines).
+AGENT_KINDS = {"qt-tdm": (True, True), "tdm": (True, False), "qt": (False, True)}
+AGENTS = tuple(AGENT_KINDS)
 DTYPES = ("float32", "bfloat16")
 SAMPLING = ("uniform", "return")
 
@@ -87,6 +90,26 @@ class AgentConfig:
         if not 0.0 < self.discount <= 1.0:
             _fail("agent.discount", self.discount, "numbers in (0, 1]")
         _choice("agent", "compute_dtype", self.compute_dtype, DTYPES)
+
+    @property
+    def uses_tdm(self) -> bool:
+        """Trains the TDM and plans with it (MPPI); "qt" does neither."""
+        return AGENT_KINDS[self.kind][0]
+
+    @property
+    def uses_qt(self) -> bool:
+        """Trains the QT; "tdm" does not."""
+        return AGENT_KINDS[self.kind][1]
+
+    @property
+    def plans(self) -> bool:
+        """Acts by planning through the TDM; otherwise greedily with the QT (model-free)."""
+        return self.uses_tdm
+
+    @property
+    def terminal_value(self) -> bool:
+        """Plans with the QT's terminal value (eq. 10) and QT-sampled sequences: "qt-tdm"."""
+        return self.uses_tdm and self.uses_qt
 
 
 @dataclass(frozen=True)

@@ -29,8 +29,6 @@ from jax import lax
 from qttdm_jax.bins import from_bins, to_bins
 from qttdm_jax.config import ExperimentConfig
 
-KINDS = ("qt-tdm", "tdm", "qt")
-
 # The I planning iterations run as a `lax.fori_loop`, not an unrolled Python loop. Each iteration
 # needs the previous one's mean and std, so unrolling leaves XLA nothing to overlap, while it copies
 # the rollout (every TDM and QT call) I times into the program. On CPU at paper sizes (J=512+24,
@@ -154,14 +152,10 @@ def discounted_return(reward: jax.Array, terminal_value: jax.Array | None,
     return f
 
 
-def _use_value(cfg: ExperimentConfig) -> bool:
-    return cfg.agent.kind == "qt-tdm"
-
-
 def _terminal_value(cfg, models, params, final_obs, key):
     """V(s_H) [B] for "qt-tdm" (the QT's value at its own greedy prefix, no random bins); None
     for "tdm"."""
-    if not _use_value(cfg):
+    if not cfg.agent.terminal_value:
         return None
     _, value = models.greedy(params, final_obs, key, 0.0)
     return value
@@ -249,38 +243,34 @@ def _check_shape(name: str, x: jax.Array, shape: tuple[int, ...]) -> None:
 
 def _validate(cfg: ExperimentConfig, models: Models, pstate: PlannerState, obs: jax.Array,
               explore: Any) -> None:
-    kind = cfg.agent.kind
-    if kind not in KINDS:
-        raise ValueError(f"invalid agent.kind={kind!r}: accepted values are one of "
-                         f"{', '.join(KINDS)}")
+    agent, p = cfg.agent, cfg.planner
     if not isinstance(models, Models):
         raise ValueError(f"models must be a planner.Models bundle, got {type(models).__name__}")
-    if models.num_bins != cfg.agent.num_bins:
+    if models.num_bins != agent.num_bins:
         raise ValueError(f"models.num_bins={models.num_bins!r} does not match "
-                         f"agent.num_bins={cfg.agent.num_bins!r}: accepted values are equal ones")
+                         f"agent.num_bins={agent.num_bins!r}: accepted values are equal ones")
     if not isinstance(explore, bool):
         raise ValueError(f"invalid explore={explore!r}: accepted values are True or False "
                          "(a Python bool, static)")
     if obs.ndim != 1:
         raise ValueError(f"obs has shape {tuple(obs.shape)}: expected [M] (one agent; "
                          "jax.vmap over agents)")
-    needed = {"qt": ("greedy",), "tdm": ("rollout",), "qt-tdm": ("rollout", "greedy")}[kind]
-    if kind == "qt-tdm" and cfg.planner.num_qt_samples > 0:
+    needed = (("rollout",) if agent.plans else ()) + (("greedy",) if agent.uses_qt else ())
+    if agent.terminal_value and p.num_qt_samples > 0:
         needed += ("rollout_init", "rollout_step")
     for name in needed:
         if getattr(models, name) is None:
-            raise ValueError(f"models.{name} is None but agent.kind={kind!r} needs it: accepted "
-                             "values are callables")
-    if kind == "qt":
+            raise ValueError(f"models.{name} is None but agent.kind={agent.kind!r} needs it: "
+                             "accepted values are callables")
+    if not agent.plans:
         return
-    h = cfg.planner.horizon
-    if pstate.mean.ndim != 2 or pstate.mean.shape[0] != h:
+    if pstate.mean.ndim != 2 or pstate.mean.shape[0] != p.horizon:
         raise ValueError(f"pstate.mean has shape {tuple(pstate.mean.shape)}: expected "
-                         f"[planner.horizon={h}, N] (build it with init_state(cfg, N))")
-    candidates = cfg.planner.num_samples + (cfg.planner.num_qt_samples if kind == "qt-tdm" else 0)
-    if cfg.planner.num_elites > candidates:
-        raise ValueError(f"invalid planner.num_elites={cfg.planner.num_elites}: accepted values "
-                         f"are integers <= {candidates}, the sequences agent.kind={kind!r} "
+                         f"[planner.horizon={p.horizon}, N] (build it with init_state(cfg, N))")
+    candidates = p.num_samples + (p.num_qt_samples if agent.terminal_value else 0)
+    if p.num_elites > candidates:
+        raise ValueError(f"invalid planner.num_elites={p.num_elites}: accepted values "
+                         f"are integers <= {candidates}, the sequences agent.kind={agent.kind!r} "
                          "scores per iteration")
 
 
@@ -292,7 +282,7 @@ def _plan(cfg: ExperimentConfig, models: Models, params, pstate: PlannerState, o
           explore: bool):
     p, num_bins = cfg.planner, cfg.agent.num_bins
     k_iter, k_qt, k_pick, k_explore = jax.random.split(key, 4)
-    use_qt = cfg.agent.kind == "qt-tdm" and p.num_qt_samples > 0
+    use_qt = cfg.agent.terminal_value and p.num_qt_samples > 0
     if use_qt:
         qt_bins, qt_f = qt_sequences(cfg, models, params, obs, k_qt,
                                      p.qt_random_prob if explore else 0.0)
@@ -367,6 +357,6 @@ def act(cfg: ExperimentConfig, models: Models, params: Any, pstate: PlannerState
     _validate(cfg, models, pstate, obs, explore)
     if models.normalize is not None:
         obs = models.normalize(params, obs)
-    if cfg.agent.kind == "qt":
+    if not cfg.agent.plans:
         return _greedy_act(cfg, models, params, pstate, obs, key, explore)
     return _plan(cfg, models, params, pstate, obs, key, explore)

@@ -51,14 +51,6 @@ def optimizers(config: ExperimentConfig, total_updates: int):
     return tdm_opt, qt_opt
 
 
-def uses_tdm(config: ExperimentConfig) -> bool:
-    return config.agent.kind in ("qt-tdm", "tdm")
-
-
-def uses_qt(config: ExperimentConfig) -> bool:
-    return config.agent.kind in ("qt-tdm", "qt")
-
-
 def init_learner(config: ExperimentConfig, tdm_spec, qt_spec, key: jax.Array,
                  total_updates: int) -> Learner:
     k_tdm, k_qt = jax.random.split(key)
@@ -110,7 +102,7 @@ def update_step(config: ExperimentConfig, tdm_spec, qt_spec, total_updates: int,
     new_qt, new_opt_qt = params["qt"], learner.opt_qt
     finite = jnp.ones((), jnp.bool_)
 
-    if uses_tdm(config):
+    if config.agent.uses_tdm:
         seg = replay.sample_segments(buffer, k_seg, config.tdm.batch_size, config.tdm.context_steps,
                                      config.train.replay_sampling)
         seg = model_inputs(config, params["obs_norm"], seg, ("obs",))
@@ -122,7 +114,7 @@ def update_step(config: ExperimentConfig, tdm_spec, qt_spec, total_updates: int,
         metrics.update(tdm_loss=loss, tdm_grad_norm=optax.global_norm(grads),
                        state_loss=aux["state_mse"], reward_loss=aux["reward_nll"])
 
-    if uses_qt(config):
+    if config.agent.uses_qt:
         batch = replay.sample_nstep(buffer, k_nstep, config.qt.batch_size, config.qt.n_step,
                                     config.agent.discount, config.train.replay_sampling)
         batch = model_inputs(config, params["obs_norm"], batch, ("obs", "next_obs"))
@@ -140,7 +132,7 @@ def update_step(config: ExperimentConfig, tdm_spec, qt_spec, total_updates: int,
                                                {"tdm": params["tdm"], "qt": params["qt"]}))
     updates = learner.updates + 1
     target = learner.target_qt
-    if uses_qt(config):
+    if config.agent.uses_qt:
         do_ema = finite & (updates % config.qt.target_update_every == 0)
         ema = qt.ema(target, new_params["qt"], config.qt.ema_tau)
         target = jax.tree.map(lambda e, t: jnp.where(do_ema, e, t), ema, target)

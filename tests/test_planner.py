@@ -459,18 +459,10 @@ def test_non_finite_returns_are_never_chosen():
 # Input validation.
 
 
-def _bad_kind_config():
-    cfg = config("qt-tdm")
-    agent = dataclasses.replace(cfg.agent)
-    object.__setattr__(agent, "kind", "ppo")  # bypasses AgentConfig's own check on purpose
-    return dataclasses.replace(cfg, agent=agent)
-
-
 @pytest.mark.parametrize(
     "case, words",
     [
         ("num_bins", ["models.num_bins=16", "agent.num_bins=32"]),
-        ("kind", ["agent.kind='ppo'", "qt-tdm"]),
         ("horizon", ["pstate.mean", "planner.horizon=3"]),
         ("elites", ["planner.num_elites=32", "integers <= 16"]),
         ("greedy", ["models.greedy", "qt-tdm"]),
@@ -484,8 +476,6 @@ def test_bad_input_raises_clear_value_error(case, words):
         jnp.zeros(N), False
     if case == "num_bins":
         m = models_for(16)
-    elif case == "kind":
-        cfg = _bad_kind_config()
     elif case == "horizon":
         ps = P.init_state(config(horizon=4), N)
     elif case == "elites":
