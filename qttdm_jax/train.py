@@ -28,8 +28,7 @@ from flax import struct
 from envs.core import Env
 from qttdm_jax import agent, bins, planner, replay
 from qttdm_jax.config import ExperimentConfig
-from qttdm_jax.update import (Learner, METRIC_NAMES, fill_metrics, init_learner, observe,
-                              update_step)
+from qttdm_jax.update import Learner, init_learner, iteration_metrics, observe, update_step
 
 
 @struct.dataclass
@@ -176,13 +175,10 @@ class Trainer:
                 return update_step(cfg, self.tdm_spec, self.qt_spec, s.total_updates, learner,
                                    buffer, jax.random.fold_in(k_update, j))
             learner, m = jax.lax.scan(one, learner, jnp.arange(s.updates_per_iteration))
-            m = fill_metrics(m)
-            means = {k: jnp.mean(v) for k, v in m.items() if k != "skipped"}
-            return learner, dict(means, skipped=jnp.sum(m["skipped"]))
+            return learner, iteration_metrics(m)
 
         def no_updates(learner):
-            nan = jnp.full((), jnp.nan, jnp.float32)
-            return learner, dict({k: nan for k in METRIC_NAMES}, skipped=jnp.zeros((), jnp.float32))
+            return learner, iteration_metrics(None)
 
         decisions_after = decisions_before + s.episode_length * s.envs
         learner, upd = jax.lax.cond(decisions_after >= cfg.train.seed_steps, do_updates, no_updates,

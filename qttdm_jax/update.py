@@ -150,10 +150,22 @@ def update_step(config: ExperimentConfig, tdm_spec, qt_spec, total_updates: int,
     return learner, metrics
 
 
-METRIC_NAMES = ("tdm_loss", "state_loss", "reward_loss", "qt_loss", "tdm_grad_norm",
-                "qt_grad_norm", "skipped")
+# The metrics of an update, each with its column in the run's logs (metrics.csv, TensorBoard).
+# A training iteration reports the mean over its updates, or for a count the sum (an integer
+# column); a model the agent does not train reports NaN.
+METRIC_COLUMNS = {"tdm_loss": "tdm_loss", "state_loss": "state_loss", "reward_loss": "reward_loss",
+                  "qt_loss": "qt_loss", "tdm_grad_norm": "tdm_grad_norm",
+                  "qt_grad_norm": "qt_grad_norm", "skipped": "skipped_updates"}
+METRIC_NAMES = tuple(METRIC_COLUMNS)
+COUNTS = ("skipped",)
 
 
-def fill_metrics(metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
-    """Give every metric name a value (NaN for a model this agent does not train)."""
-    return {k: metrics.get(k, jnp.full((), jnp.nan, jnp.float32)) for k in METRIC_NAMES}
+def iteration_metrics(metrics: dict[str, jax.Array] | None) -> dict[str, jax.Array]:
+    """One iteration's metrics from those of its updates (stacked [U]; None: it made none)."""
+    def one(k):
+        v = (metrics or {}).get(k)
+        if v is None:
+            return jnp.full((), 0.0 if k in COUNTS else jnp.nan, jnp.float32)
+        return jnp.sum(v) if k in COUNTS else jnp.mean(v)
+
+    return {k: one(k) for k in METRIC_NAMES}
