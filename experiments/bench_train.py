@@ -30,7 +30,6 @@ from experiments.runlog import format_table, write_json_atomic
 from qttdm_jax import flops, planner, replay
 from qttdm_jax import train as train_lib
 from qttdm_jax.config import SIZE_PRESETS, TASKS, make_config
-from qttdm_jax.update import update_step
 
 
 def _block(x):
@@ -75,8 +74,7 @@ def bench(config, num_seeds: int, updates: int, decisions: int, loop: int, repea
 
     def many_updates(learner, buf, key):
         def one(l, j):
-            return update_step(config, trainer.tdm_spec, trainer.qt_spec, s.total_updates, l, buf,
-                               jax.random.fold_in(key, j))
+            return trainer.learner_fns.update(l, buf, jax.random.fold_in(key, j))
         return jax.lax.scan(one, learner, jnp.arange(updates))
 
     f_upd = jax.jit(jax.vmap(many_updates))
@@ -102,7 +100,7 @@ def bench(config, num_seeds: int, updates: int, decisions: int, loop: int, repea
         return jax.lax.scan(one, ps, jnp.arange(decisions))
 
     f_act = jax.jit(jax.vmap(many_decisions))
-    first, t = _timed(f_act, states.learner.params, obs, keys, repeats=repeats)
+    first, t = _timed(f_act, states.learner.acting_params, obs, keys, repeats=repeats)
     row.update(decision_compile_s=first - t, ms_per_decision=1e3 * t / decisions,
                decisions_per_s=num_seeds * decisions / t)
 

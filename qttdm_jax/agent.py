@@ -14,7 +14,7 @@ def make_specs(config: ExperimentConfig, obs_size: int, action_size: int):
 
 def make_models(config: ExperimentConfig, tdm_spec, qt_spec) -> planner.Models:
     """The planner sees the TDM and the QT only through these functions of `params`
-    (`{"tdm": ..., "qt": ..., "obs_norm": ...}`)."""
+    (`{"tdm": ..., "qt": ..., "obs_norm": ...}`: `update.Learner.acting_params`)."""
     use_cache = config.planner.use_kv_cache
 
     def rollout(params, obs0, action_bins):

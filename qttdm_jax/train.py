@@ -28,7 +28,7 @@ from flax import struct
 from envs.core import Env
 from qttdm_jax import agent, bins, planner, replay
 from qttdm_jax.config import ExperimentConfig
-from qttdm_jax.update import Learner, init_learner, iteration_metrics, observe, update_step
+from qttdm_jax.update import Learner, iteration_metrics, make_learner, observe
 
 
 @struct.dataclass
@@ -94,6 +94,8 @@ class Trainer:
         self.obs_size, self.action_size = env.observation_size, env.action_size
         self.tdm_spec, self.qt_spec = agent.make_specs(config, self.obs_size, self.action_size)
         self.models = agent.make_models(config, self.tdm_spec, self.qt_spec)
+        self.learner_fns = make_learner(config, self.tdm_spec, self.qt_spec,
+                                        self.schedule.total_updates)
 
     # -- state -------------------------------------------------------------------------------
     def init(self, key: jax.Array) -> RunState:
@@ -101,7 +103,7 @@ class Trainer:
         k_learner, k_run = jax.random.split(key)
         s = self.schedule
         return RunState(
-            learner=init_learner(self.config, self.tdm_spec, self.qt_spec, k_learner, s.total_updates),
+            learner=self.learner_fns.init(k_learner),
             buffer=replay.init(s.buffer_episodes, s.episode_length, self.obs_size, self.action_size,
                                num_bins=self.config.agent.num_bins),
             key=k_run,
@@ -161,7 +163,7 @@ class Trainer:
         cfg, s = self.config, self.schedule
         k = jax.random.fold_in(state.key, i)
         k_collect, k_update = jax.random.split(k)
-        params = state.learner.params
+        params = state.learner.acting_params
         decisions_before = i * s.episode_length * s.envs
 
         obs, acts, rew, succ = self._collect(params, k_collect, s.envs, True,
@@ -172,8 +174,7 @@ class Trainer:
 
         def do_updates(learner):
             def one(learner, j):
-                return update_step(cfg, self.tdm_spec, self.qt_spec, s.total_updates, learner,
-                                   buffer, jax.random.fold_in(k_update, j))
+                return self.learner_fns.update(learner, buffer, jax.random.fold_in(k_update, j))
             learner, m = jax.lax.scan(one, learner, jnp.arange(s.updates_per_iteration))
             return learner, iteration_metrics(m)
 
@@ -202,7 +203,7 @@ class Trainer:
         """
         cfg, s = self.config, self.schedule
         k_eval = jax.random.fold_in(jax.random.fold_in(state.key, i), _EVAL_STREAM)
-        _, _, r, sc = self._collect(state.learner.params, k_eval, cfg.train.eval_episodes, False)
+        _, _, r, sc = self._collect(state.learner.acting_params, k_eval, cfg.train.eval_episodes, False)
         ret = jnp.sum(r, axis=-1)
         return dict(iteration=jnp.asarray(i, jnp.int32),
                     env_step=(jnp.asarray(i, jnp.int32) + 1) * s.env_steps_per_iteration,

@@ -1,4 +1,4 @@
-"""One learning step of the agent (paper Algorithm 1, inner loop): TDM, then QT, then EMA target.
+"""The learning step of the agent (paper Algorithm 1, inner loop): TDM, then QT, then EMA target.
 
 The optimisers follow paper Table 4: Adam(0.9, 0.99, eps 1e-5) with L2 weight decay added to the
 gradient (torch's Adam semantics), global-norm clipping, and for MetaWorld a QT learning rate that
@@ -8,7 +8,7 @@ decays linearly to 0 over the run. A step whose losses or gradients are not fini
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -21,58 +21,55 @@ from qttdm_jax.config import ExperimentConfig
 
 @struct.dataclass
 class Learner:
-    """Everything an update changes. `params = {"tdm": ..., "qt": ..., "obs_norm": ObsStats}`;
-    the statistics are not trained: `observe` merges each new episode into them."""
+    """Everything an update changes. `params = {"tdm": ..., "qt": ...}` and `opt_state` (the same
+    keys) are trained; `obs_stats` (`agent.obs_norm`'s statistics) are not: `observe` merges each
+    new episode into them."""
 
     params: dict[str, Any]
+    opt_state: dict[str, Any]
     target_qt: Any
-    opt_tdm: Any
-    opt_qt: Any
+    obs_stats: normalizer.ObsStats
     updates: jax.Array  # [] int32, updates applied or skipped so far
     skipped: jax.Array  # [] int32, consecutive non-finite updates
     skipped_total: jax.Array  # [] int32
 
+    @property
+    def acting_params(self) -> dict[str, Any]:
+        """What the planner's `Models` see: `{"tdm", "qt", "obs_norm"}`."""
+        return dict(self.params, obs_norm=self.obs_stats)
 
-def _adam(lr, b1, b2, eps, weight_decay, clip) -> optax.GradientTransformation:
+
+class LearnerFns(NamedTuple):
+    init: Callable[[jax.Array], Learner]
+    update: Callable[[Learner, replay.Buffer, jax.Array], tuple[Learner, dict[str, jax.Array]]]
+
+
+def _adam(lr, c) -> optax.GradientTransformation:
+    """Paper Table 4's optimiser from a `tdm` or `qt` config section (`lr` may be a schedule)."""
     return optax.chain(
-        optax.clip_by_global_norm(clip),
-        optax.add_decayed_weights(weight_decay),
-        optax.scale_by_adam(b1=b1, b2=b2, eps=eps),
+        optax.clip_by_global_norm(c.grad_clip),
+        optax.add_decayed_weights(c.weight_decay),
+        optax.scale_by_adam(b1=c.adam_b1, b2=c.adam_b2, eps=c.adam_eps),
         optax.scale_by_learning_rate(lr),
     )
 
 
-def optimizers(config: ExperimentConfig, total_updates: int):
-    """(tdm optimiser, qt optimiser) from paper Table 4."""
-    t, q = config.tdm, config.qt
-    tdm_opt = _adam(t.lr, t.adam_b1, t.adam_b2, t.adam_eps, t.weight_decay, t.grad_clip)
-    qt_lr = optax.linear_schedule(q.lr, 0.0, max(int(total_updates), 1)) if q.lr_decay else q.lr
-    qt_opt = _adam(qt_lr, q.adam_b1, q.adam_b2, q.adam_eps, q.weight_decay, q.grad_clip)
-    return tdm_opt, qt_opt
+def gradient_step(loss_fn, optimizer: optax.GradientTransformation):
+    """`step(params, opt_state, *args) -> (loss, aux, grads, params, opt_state)`: one optimiser
+    step on `loss_fn(params, *args) -> (loss, aux)` (as brax's `training/gradients.py`)."""
+    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
 
+    def step(params, opt_state, *args):
+        (loss, aux), grads = grad_fn(params, *args)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return loss, aux, grads, optax.apply_updates(params, updates), opt_state
 
-def init_learner(config: ExperimentConfig, tdm_spec, qt_spec, key: jax.Array,
-                 total_updates: int) -> Learner:
-    k_tdm, k_qt = jax.random.split(key)
-    params = {"tdm": tdm.init(tdm_spec, k_tdm), "qt": qt.init(qt_spec, k_qt),
-              "obs_norm": normalizer.init(tdm_spec.obs_size)}
-    tdm_opt, qt_opt = optimizers(config, total_updates)
-    zero = jnp.zeros((), jnp.int32)
-    return Learner(
-        params=params,
-        target_qt=jax.tree.map(jnp.copy, params["qt"]),
-        opt_tdm=tdm_opt.init(params["tdm"]),
-        opt_qt=qt_opt.init(params["qt"]),
-        updates=zero,
-        skipped=zero,
-        skipped_total=zero,
-    )
+    return step
 
 
 def observe(learner: Learner, obs: jax.Array) -> Learner:
     """Merge newly collected observations `[..., M]` into the running statistics."""
-    stats = normalizer.update(learner.params["obs_norm"], obs)
-    return learner.replace(params=dict(learner.params, obs_norm=stats))
+    return learner.replace(obs_stats=normalizer.update(learner.obs_stats, obs))
 
 
 def model_inputs(config: ExperimentConfig, stats, batch: dict, keys: tuple[str, ...]) -> dict:
@@ -87,67 +84,75 @@ def _all_finite(*trees) -> jax.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
 
 
-def update_step(config: ExperimentConfig, tdm_spec, qt_spec, total_updates: int,
-                learner: Learner, buffer: replay.Buffer, key: jax.Array):
-    """One update: sample, TDM step (eq. 8), QT step (eq. 9), EMA target every k updates.
+def make_learner(config: ExperimentConfig, tdm_spec, qt_spec, total_updates: int) -> LearnerFns:
+    """The learner of a run with `total_updates` updates: `init(key) -> Learner` and
+    `update(learner, buffer, key) -> (learner, metrics)`, pure and jit/vmap-safe.
 
-    Returns (learner, metrics) with scalar metrics: tdm_loss, state_loss, reward_loss, qt_loss,
-    tdm_grad_norm, qt_grad_norm, skipped (1.0 when this update was not applied).
+    One update samples the TDM segments and the QT n-step tuples, takes a TDM step (eq. 8) and a
+    QT step (eq. 9), each for the models the agent trains, and every `qt.target_update_every`
+    updates moves the EMA target. `metrics`: scalars named in `METRIC_NAMES`, those of a model the
+    agent does not train left out.
     """
-    tdm_opt, qt_opt = optimizers(config, total_updates)
-    k_seg, k_tdm, k_nstep, k_qt = jax.random.split(key, 4)
-    params = learner.params
-    metrics: dict[str, jax.Array] = {}
-    new_tdm, new_opt_tdm = params["tdm"], learner.opt_tdm
-    new_qt, new_opt_qt = params["qt"], learner.opt_qt
-    finite = jnp.ones((), jnp.bool_)
+    t, q, agent, sampling = config.tdm, config.qt, config.agent, config.train.replay_sampling
+    qt_lr = optax.linear_schedule(q.lr, 0.0, max(int(total_updates), 1)) if q.lr_decay else q.lr
+    optimizers = {"tdm": _adam(t.lr, t), "qt": _adam(qt_lr, q)}
+    steps = {"tdm": gradient_step(lambda p, *a: tdm.loss(tdm_spec, p, *a), optimizers["tdm"]),
+             "qt": gradient_step(lambda p, *a: qt.loss(qt_spec, p, *a), optimizers["qt"])}
 
-    if config.agent.uses_tdm:
-        seg = replay.sample_segments(buffer, k_seg, config.tdm.batch_size, config.tdm.context_steps,
-                                     config.train.replay_sampling)
-        seg = model_inputs(config, params["obs_norm"], seg, ("obs",))
-        (loss, aux), grads = jax.value_and_grad(
-            lambda p: tdm.loss(tdm_spec, p, seg, k_tdm), has_aux=True)(params["tdm"])
-        upd, new_opt_tdm = tdm_opt.update(grads, learner.opt_tdm, params["tdm"])
-        new_tdm = optax.apply_updates(params["tdm"], upd)
-        finite &= _all_finite(loss, grads)
-        metrics.update(tdm_loss=loss, tdm_grad_norm=optax.global_norm(grads),
-                       state_loss=aux["state_mse"], reward_loss=aux["reward_nll"])
+    def init(key: jax.Array) -> Learner:
+        k_tdm, k_qt = jax.random.split(key)
+        params = {"tdm": tdm.init(tdm_spec, k_tdm), "qt": qt.init(qt_spec, k_qt)}
+        zero = jnp.zeros((), jnp.int32)
+        return Learner(params=params,
+                       opt_state={k: optimizers[k].init(v) for k, v in params.items()},
+                       target_qt=jax.tree.map(jnp.copy, params["qt"]),
+                       obs_stats=normalizer.init(tdm_spec.obs_size),
+                       updates=zero, skipped=zero, skipped_total=zero)
 
-    if config.agent.uses_qt:
-        batch = replay.sample_nstep(buffer, k_nstep, config.qt.batch_size, config.qt.n_step,
-                                    config.agent.discount, config.train.replay_sampling)
-        batch = model_inputs(config, params["obs_norm"], batch, ("obs", "next_obs"))
-        (loss, _), grads = jax.value_and_grad(
-            lambda p: qt.loss(qt_spec, p, learner.target_qt, batch, k_qt), has_aux=True)(params["qt"])
-        upd, new_opt_qt = qt_opt.update(grads, learner.opt_qt, params["qt"])
-        new_qt = optax.apply_updates(params["qt"], upd)
-        finite &= _all_finite(loss, grads)
-        metrics.update(qt_loss=loss, qt_grad_norm=optax.global_norm(grads))
+    def update(learner: Learner, buffer: replay.Buffer, key: jax.Array):
+        k_seg, k_tdm, k_nstep, k_qt = jax.random.split(key, 4)
+        args = {}
+        if agent.uses_tdm:
+            seg = replay.sample_segments(buffer, k_seg, t.batch_size, t.context_steps, sampling)
+            args["tdm"] = (model_inputs(config, learner.obs_stats, seg, ("obs",)), k_tdm)
+        if agent.uses_qt:
+            batch = replay.sample_nstep(buffer, k_nstep, q.batch_size, q.n_step, agent.discount,
+                                        sampling)
+            batch = model_inputs(config, learner.obs_stats, batch, ("obs", "next_obs"))
+            args["qt"] = (learner.target_qt, batch, k_qt)
+        params, opt_state = dict(learner.params), dict(learner.opt_state)
+        finite, metrics = jnp.ones((), jnp.bool_), {}
+        for name, a in args.items():
+            loss, aux, grads, params[name], opt_state[name] = steps[name](
+                params[name], opt_state[name], *a)
+            finite &= _all_finite(loss, grads)
+            metrics.update({f"{name}_loss": loss, f"{name}_grad_norm": optax.global_norm(grads)})
+            if name == "tdm":
+                metrics.update(state_loss=aux["state_mse"], reward_loss=aux["reward_nll"])
 
-    def keep_if_finite(new, old):
-        return jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)
+        def keep_if_finite(new, old):
+            return jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)
 
-    new_params = dict(params, **keep_if_finite({"tdm": new_tdm, "qt": new_qt},
-                                               {"tdm": params["tdm"], "qt": params["qt"]}))
-    updates = learner.updates + 1
-    target = learner.target_qt
-    if config.agent.uses_qt:
-        do_ema = finite & (updates % config.qt.target_update_every == 0)
-        ema = qt.ema(target, new_params["qt"], config.qt.ema_tau)
-        target = jax.tree.map(lambda e, t: jnp.where(do_ema, e, t), ema, target)
-    skipped = (~finite).astype(jnp.int32)
-    learner = learner.replace(
-        params=new_params,
-        target_qt=target,
-        opt_tdm=keep_if_finite(new_opt_tdm, learner.opt_tdm),
-        opt_qt=keep_if_finite(new_opt_qt, learner.opt_qt),
-        updates=updates,
-        skipped=jnp.where(finite, 0, learner.skipped + 1),
-        skipped_total=learner.skipped_total + skipped,
-    )
-    metrics["skipped"] = skipped.astype(jnp.float32)
-    return learner, metrics
+        params = keep_if_finite(params, learner.params)
+        updates = learner.updates + 1
+        target = learner.target_qt
+        if agent.uses_qt:
+            do_ema = finite & (updates % q.target_update_every == 0)
+            ema = qt.ema(target, params["qt"], q.ema_tau)
+            target = jax.tree.map(lambda e, o: jnp.where(do_ema, e, o), ema, target)
+        skipped = (~finite).astype(jnp.int32)
+        learner = learner.replace(
+            params=params,
+            opt_state=keep_if_finite(opt_state, learner.opt_state),
+            target_qt=target,
+            updates=updates,
+            skipped=jnp.where(finite, 0, learner.skipped + 1),
+            skipped_total=learner.skipped_total + skipped,
+        )
+        metrics["skipped"] = skipped.astype(jnp.float32)
+        return learner, metrics
+
+    return LearnerFns(init, update)
 
 
 # The metrics of an update, each with its column in the run's logs (metrics.csv, TensorBoard).

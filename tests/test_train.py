@@ -140,7 +140,7 @@ def test_observation_statistics_cover_every_stored_observation(runs, trainer):
     state, _ = runs["01"]
     for lane in range(2):
         obs = np.asarray(state.buffer.obs[lane], np.float64)  # [capacity, T+1, M], all filled
-        stats = jax.tree.map(lambda x: np.asarray(x[lane]), state.learner.params["obs_norm"])
+        stats = jax.tree.map(lambda x: np.asarray(x[lane]), state.learner.obs_stats)
         ref = obs.reshape(-1, obs.shape[-1])
         assert stats.count == ref.shape[0] == ITERATIONS * (trainer.schedule.episode_length + 1)
         np.testing.assert_allclose(stats.mean, ref.mean(0), rtol=1e-4, atol=1e-5)

@@ -8,7 +8,7 @@ import pytest
 
 from qttdm_jax import agent, qt, replay, tdm
 from qttdm_jax.config import make_config
-from qttdm_jax.update import init_learner, observe, update_step
+from qttdm_jax.update import make_learner, observe
 
 M, N, T, EPISODES = 6, 2, 12, 5
 
@@ -29,11 +29,10 @@ def test_losses_are_the_models_losses_on_normalised_batches(obs_norm):
                          [("agent.obs_norm", obs_norm), "tdm.batch_size=16", "qt.batch_size=16"])
     tdm_spec, qt_spec = agent.make_specs(config, M, N)
     buffer, obs = _buffer_and_obs(np.random.default_rng(0), config)
-    learner = init_learner(config, tdm_spec, qt_spec, jax.random.key(1), 100)
-    learner = observe(learner, jnp.asarray(obs, jnp.float32))
+    fns = make_learner(config, tdm_spec, qt_spec, 100)
+    learner = observe(fns.init(jax.random.key(1)), jnp.asarray(obs, jnp.float32))
     key = jax.random.key(2)
-    new, metrics = jax.jit(lambda l, b, k: update_step(config, tdm_spec, qt_spec, 100, l, b, k))(
-        learner, buffer, key)
+    new, metrics = jax.jit(fns.update)(learner, buffer, key)
 
     flat = obs.reshape(-1, M)
     mean, std = flat.mean(0), flat.std(0)
@@ -52,5 +51,5 @@ def test_losses_are_the_models_losses_on_normalised_batches(obs_norm):
     np.testing.assert_allclose(metrics["qt_loss"], ref_qt, rtol=2e-4)
     assert metrics["skipped"] == 0
     # the statistics are not trained; the models are
-    jax.tree.map(np.testing.assert_array_equal, new.params["obs_norm"], learner.params["obs_norm"])
+    jax.tree.map(np.testing.assert_array_equal, new.obs_stats, learner.obs_stats)
     assert not np.array_equal(new.params["tdm"]["obs_emb"]["w"], learner.params["tdm"]["obs_emb"]["w"])
