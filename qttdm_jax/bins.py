@@ -21,12 +21,6 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def _check_num_bins(num_bins) -> int:
-    if isinstance(num_bins, bool) or not isinstance(num_bins, (int, np.integer)) or num_bins < 2:
-        raise ValueError(f"invalid num_bins={num_bins!r}: accepted values are integers >= 2")
-    return int(num_bins)
-
-
 def _concrete(x) -> np.ndarray | None:
     """`x` as a numpy array when it is a concrete value, None when it is a tracer."""
     if isinstance(x, jax.core.Tracer):
@@ -40,7 +34,7 @@ def to_bins(x, num_bins: int) -> jax.Array:
     Halfway values round to the even bin (`jnp.round`). See the module docstring for values
     outside [-1, 1] and NaN.
     """
-    k = _check_num_bins(num_bins)
+    k = num_bins
     xc = _concrete(x)
     if xc is not None and np.issubdtype(xc.dtype, np.floating) and np.isnan(xc).any():
         raise ValueError(f"to_bins: x contains NaN at {int(np.isnan(xc).sum())} of {xc.size} "
@@ -53,7 +47,7 @@ def to_bins(x, num_bins: int) -> jax.Array:
 
 def from_bins(b, num_bins: int) -> jax.Array:
     """Value of each bin. `b: [..., N]` int -> `float32 [..., N]`, `-1 + 2 b / (K - 1)`."""
-    k = _check_num_bins(num_bins)
+    k = num_bins
     bc = _concrete(b)
     if bc is not None and bc.size and (bc.min() < 0 or bc.max() > k - 1):
         raise ValueError(f"from_bins: b has values in [{bc.min()}, {bc.max()}]: accepted values "

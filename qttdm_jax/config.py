@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import types
-import typing
 from dataclasses import dataclass, field
 from typing import Any, Iterable
+
+from qttdm_jax import checks
 
 # agent.kind -> (uses the TDM: trains it and plans with it, uses the QT): the paper's agent and
 # its two modules alone, the ablations of Sec. IV-A (Baselines).
@@ -35,37 +35,6 @@ METAWORLD_TASKS = (
 TASKS = DMC_TASKS + METAWORLD_TASKS
 
 
-def _fail(field_name: str, value: Any, accepted: str) -> None:
-    raise ValueError(f"invalid {field_name}={value!r}: accepted values are {accepted}")
-
-
-def _positive(section: str, obj: Any, *names: str) -> None:
-    for n in names:
-        v = getattr(obj, n)
-        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-            _fail(f"{section}.{n}", v, "integers > 0")
-
-
-def _nonneg(section: str, obj: Any, *names: str) -> None:
-    for n in names:
-        v = getattr(obj, n)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
-            _fail(f"{section}.{n}", v, "numbers >= 0")
-
-
-def _prob(section: str, obj: Any, *names: str) -> None:
-    for n in names:
-        v = getattr(obj, n)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v < 1.0:
-            _fail(f"{section}.{n}", v, "numbers in [0, 1)")
-
-
-def _choice(section: str, name: str, value: Any, choices: Iterable[str]) -> None:
-    choices = tuple(choices)
-    if value not in choices:
-        _fail(f"{section}.{name}", value, "one of " + ", ".join(choices))
-
-
 @dataclass(frozen=True)
 class AgentConfig:
     """What is shared by the TDM, the QT and the planner."""
@@ -81,15 +50,9 @@ class AgentConfig:
     obs_norm: bool = False
 
     def __post_init__(self):
-        _choice("agent", "kind", self.kind, AGENTS)
-        if not isinstance(self.obs_norm, bool):
-            _fail("agent.obs_norm", self.obs_norm, "true or false")
-        _positive("agent", self, "num_bins")
-        if self.num_bins < 2:
-            _fail("agent.num_bins", self.num_bins, "integers >= 2")
-        if not 0.0 < self.discount <= 1.0:
-            _fail("agent.discount", self.discount, "numbers in (0, 1]")
-        _choice("agent", "compute_dtype", self.compute_dtype, DTYPES)
+        checks.section(self, "agent", {"kind": AGENTS, "compute_dtype": DTYPES},
+                       fraction="discount")
+        checks.require(self.num_bins >= 2, "agent.num_bins", self.num_bins, "integers >= 2")
 
     @property
     def uses_tdm(self) -> bool:
@@ -137,14 +100,12 @@ class TDMConfig:
     batch_size: int = 512
 
     def __post_init__(self):
-        _positive("tdm", self, "n_layer", "n_head", "d_model", "context_steps", "head_hidden",
-                  "head_layers", "batch_size")
-        if self.d_model % self.n_head:
-            _fail("tdm.n_head", self.n_head, f"divisors of tdm.d_model={self.d_model}")
-        _prob("tdm", self, "embd_pdrop", "attn_pdrop", "resid_pdrop", "head_pdrop")
-        _nonneg("tdm", self, "state_coef", "reward_coef", "weight_decay", "adam_eps")
-        _positive_float("tdm", self, "lr", "grad_clip")
-        _prob("tdm", self, "adam_b1", "adam_b2")
+        checks.section(self, "tdm", positive="n_layer n_head d_model context_steps head_hidden "
+                       "head_layers batch_size lr grad_clip",
+                       prob="embd_pdrop attn_pdrop resid_pdrop head_pdrop adam_b1 adam_b2",
+                       nonneg="state_coef reward_coef weight_decay adam_eps")
+        checks.require(self.d_model % self.n_head == 0, "tdm.n_head", self.n_head,
+                       f"divisors of tdm.d_model={self.d_model}")
 
 
 @dataclass(frozen=True)
@@ -172,15 +133,11 @@ class QTConfig:
     conservative_weight: float = 0.0  # Q-Transformer's push of non-taken bins to 0 (off online)
 
     def __post_init__(self):
-        _positive("qt", self, "n_layer", "n_head", "d_model", "batch_size", "target_update_every",
-                  "n_step")
-        if self.d_model % self.n_head:
-            _fail("qt.n_head", self.n_head, f"divisors of qt.d_model={self.d_model}")
-        _prob("qt", self, "embd_pdrop", "attn_pdrop", "resid_pdrop", "adam_b1", "adam_b2")
-        _nonneg("qt", self, "weight_decay", "adam_eps", "conservative_weight")
-        _positive_float("qt", self, "lr", "grad_clip")
-        if not 0.0 < self.ema_tau <= 1.0:
-            _fail("qt.ema_tau", self.ema_tau, "numbers in (0, 1]")
+        checks.section(self, "qt", positive="n_layer n_head d_model batch_size target_update_every "
+                       "n_step lr grad_clip", prob="embd_pdrop attn_pdrop resid_pdrop adam_b1 adam_b2",
+                       nonneg="weight_decay adam_eps conservative_weight", fraction="ema_tau")
+        checks.require(self.d_model % self.n_head == 0, "qt.n_head", self.n_head,
+                       f"divisors of qt.d_model={self.d_model}")
 
 
 @dataclass(frozen=True)
@@ -207,22 +164,15 @@ class PlannerConfig:
     epsilon_decay: float = 0.5
 
     def __post_init__(self):
-        _positive("planner", self, "horizon", "num_samples", "iterations", "num_elites")
-        _nonneg("planner", self, "num_qt_samples")
-        if isinstance(self.num_qt_samples, bool) or not isinstance(self.num_qt_samples, int):
-            _fail("planner.num_qt_samples", self.num_qt_samples, "integers >= 0")
-        if self.num_elites > self.num_samples + self.num_qt_samples:
-            _fail("planner.num_elites", self.num_elites,
-                  f"integers <= num_samples + num_qt_samples = "
-                  f"{self.num_samples + self.num_qt_samples}")
-        _positive_float("planner", self, "temperature", "init_std", "min_std", "max_std")
-        if self.min_std > self.max_std:
-            _fail("planner.min_std", self.min_std, f"numbers <= planner.max_std={self.max_std}")
-        _prob("planner", self, "qt_random_prob", "explore_prob")
-        for n in ("epsilon_start", "epsilon_end", "epsilon_decay"):
-            v = getattr(self, n)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
-                _fail(f"planner.{n}", v, "numbers in [0, 1]")
+        checks.section(self, "planner", positive="horizon num_samples iterations num_elites "
+                       "temperature init_std min_std max_std", nonneg="num_qt_samples",
+                       prob="qt_random_prob explore_prob",
+                       unit="epsilon_start epsilon_end epsilon_decay")
+        candidates = self.num_samples + self.num_qt_samples
+        checks.require(self.num_elites <= candidates, "planner.num_elites", self.num_elites,
+                       f"integers <= num_samples + num_qt_samples = {candidates}")
+        checks.require(self.min_std <= self.max_std, "planner.min_std", self.min_std,
+                       f"numbers <= planner.max_std={self.max_std}")
 
 
 @dataclass(frozen=True)
@@ -235,14 +185,8 @@ class EnvConfig:
     reward_scale: float | None = None  # MetaWorld reward multiplier (authors' code: 0.5)
 
     def __post_init__(self):
-        for n in ("action_repeat", "episode_env_steps", "ls_iterations"):
-            v = getattr(self, n)
-            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v <= 0):
-                _fail(f"env.{n}", v, "integers > 0 or None")
-        v = self.reward_scale
-        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0
-                              or v == float("inf")):
-            _fail("env.reward_scale", v, "finite numbers > 0 or None")
+        checks.section(self, "env", positive="action_repeat episode_env_steps ls_iterations",
+                       finite_positive="reward_scale")
 
     def overrides(self) -> dict[str, int]:
         return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
@@ -264,15 +208,10 @@ class TrainConfig:
     max_skipped_updates: int = 5  # consecutive non-finite updates that stop the run
 
     def __post_init__(self):
-        _positive("train", self, "env_steps", "eval_every", "eval_episodes", "envs_per_seed",
-                  "max_skipped_updates")
-        _nonneg("train", self, "seed_steps", "buffer_episodes", "checkpoint_every")
-        for n in ("seed_steps", "buffer_episodes", "checkpoint_every"):
-            v = getattr(self, n)
-            if isinstance(v, bool) or not isinstance(v, int):
-                _fail(f"train.{n}", v, "integers >= 0")
-        _positive_float("train", self, "updates_per_step")
-        _choice("train", "replay_sampling", self.replay_sampling, SAMPLING)
+        checks.section(self, "train", {"replay_sampling": SAMPLING},
+                       positive="env_steps eval_every eval_episodes envs_per_seed "
+                       "max_skipped_updates updates_per_step",
+                       nonneg="seed_steps buffer_episodes checkpoint_every")
 
 
 @dataclass(frozen=True)
@@ -286,7 +225,7 @@ class ExperimentConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
 
     def __post_init__(self):
-        _choice("config", "task", self.task, TASKS)
+        checks.choice("config.task", self.task, TASKS)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -316,13 +255,6 @@ class ExperimentConfig:
                                      f"accepted keys are {', '.join(sorted(known))}")
                 kwargs[f.name] = sub(**d[f.name])
         return cls(**kwargs)
-
-
-def _positive_float(section: str, obj: Any, *names: str) -> None:
-    for n in names:
-        v = getattr(obj, n)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
-            _fail(f"{section}.{n}", v, "numbers > 0")
 
 
 _SECTIONS: dict[str, type] = {
@@ -373,13 +305,9 @@ SIZE_PRESETS: dict[str, dict[str, Any]] = {
 
 def _parse_value(key: str, raw: str, tp: Any) -> Any:
     """Parse `raw` as the annotated type `tp` of field `key` (int, float, bool, str, or X | None)."""
-    if isinstance(tp, str):
-        tp = eval(tp, vars(typing) | {"types": types})  # annotations are strings under __future__
-    args = typing.get_args(tp)
-    if type(None) in args:
-        if raw.lower() in ("none", "null"):
-            return None
-        (tp,) = [a for a in args if a is not type(None)]
+    tp, optional = checks.optional_type(tp)
+    if optional and raw.lower() in ("none", "null"):
+        return None
     try:
         if tp is bool:
             low = raw.lower()
@@ -397,7 +325,7 @@ def _parse_value(key: str, raw: str, tp: Any) -> Any:
             return float(raw)
         return str(raw)
     except ValueError:
-        accepted = {bool: "true or false", int: "integers", float: "numbers"}.get(tp, "strings")
+        accepted = checks.TYPES[tp][1]
         raise ValueError(f"invalid value {raw!r} for {key}: accepted values are {accepted}") from None
 
 
@@ -430,7 +358,7 @@ def override(config: ExperimentConfig, assignment: str | tuple[str, Any]) -> Exp
         raise ValueError(f"unknown config key {key!r}: accepted keys in {section!r} are "
                          f"{', '.join(sorted(fields))}")
     if parse:
-        value = _parse_value(key, value, fields[name].type)
+        value = _parse_value(key, value, checks.type_hints(type(sub))[name])
     return dataclasses.replace(config, **{section: dataclasses.replace(sub, **{name: value})})
 
 
@@ -441,9 +369,9 @@ def make_config(
     overrides: Iterable[str | tuple[str, Any]] = (),
 ) -> ExperimentConfig:
     """The paper's configuration for `task`, then the size preset, then user overrides."""
-    _choice("config", "task", task, TASKS)
-    _choice("config", "agent", agent, AGENTS)
-    _choice("config", "preset", preset, SIZE_PRESETS)
+    checks.choice("config.task", task, TASKS)
+    checks.choice("config.agent", agent, AGENTS)
+    checks.choice("config.preset", preset, SIZE_PRESETS)
     config = ExperimentConfig(task=task, agent=AgentConfig(kind=agent))
     for item in (list(TASK_PRESETS[task].items()) + list(AGENT_PRESETS[agent].items())
                  + list(SIZE_PRESETS[preset].items())):

@@ -45,26 +45,10 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-ATTENTION = ("einsum", "xla", "cudnn")
-DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+from qttdm_jax import checks
+
 LN_EPS = 1e-5  # torch.nn.LayerNorm's default, as in the authors' model
 INIT_STD = 0.02  # paper's code: Linear and Embedding weights N(0, 0.02)
-
-
-def _bad(name, value, accepted):
-    raise ValueError(f"invalid {name}={value!r}: accepted values are {accepted}")
-
-
-def check_model_sizes(spec) -> None:
-    """A model spec's obs_size, action_size (integers > 0) and num_bins (>= 2), named in the
-    error as `<SpecClass>.<field>`."""
-    owner = type(spec).__name__
-    for n in ("obs_size", "action_size", "num_bins"):
-        v = getattr(spec, n)
-        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-            _bad(f"{owner}.{n}", v, "integers > 0")
-    if spec.num_bins < 2:
-        _bad(f"{owner}.num_bins", spec.num_bins, "integers >= 2")
 
 
 @dataclass(frozen=True)
@@ -87,29 +71,13 @@ class GPTSpec:
     attention: str = "einsum"
     scan_layers: bool = False
 
-    def __post_init__(self):
-        for n in ("n_layer", "n_head", "d_model", "max_len"):
-            v = getattr(self, n)
-            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-                _bad(f"GPTSpec.{n}", v, "integers > 0")
-        if self.d_model % self.n_head:
-            _bad("GPTSpec.n_head", self.n_head, f"divisors of d_model={self.d_model}")
-        for n in ("embd_pdrop", "attn_pdrop", "resid_pdrop"):
-            v = getattr(self, n)
-            if not 0.0 <= v < 1.0:
-                _bad(f"GPTSpec.{n}", v, "numbers in [0, 1)")
-        if self.dtype not in DTYPES:
-            _bad("GPTSpec.dtype", self.dtype, ", ".join(DTYPES))
-        if self.attention not in ATTENTION:
-            _bad("GPTSpec.attention", self.attention, ", ".join(ATTENTION))
-
     @property
     def head_dim(self) -> int:
         return self.d_model // self.n_head
 
     @property
     def compute_dtype(self):
-        return DTYPES[self.dtype]
+        return jnp.dtype(self.dtype)
 
 
 class Cache(NamedTuple):
@@ -192,8 +160,8 @@ def init(spec: GPTSpec, key) -> dict:
 def init_cache(spec: GPTSpec, batch: int, max_len: int | None = None) -> Cache:
     """An empty cache of `max_len` slots (default `spec.max_len`) for `batch` sequences."""
     max_len = spec.max_len if max_len is None else max_len
-    if isinstance(max_len, bool) or not isinstance(max_len, int) or not 0 < max_len <= spec.max_len:
-        _bad("max_len", max_len, f"integers in [1, spec.max_len={spec.max_len}]")
+    checks.require(checks.is_int(max_len) and 0 < max_len <= spec.max_len, "max_len", max_len,
+                   f"integers in [1, spec.max_len={spec.max_len}]")
     shape = (spec.n_layer, batch, max_len, spec.n_head, spec.head_dim)
     z = jnp.zeros(shape, spec.compute_dtype)
     return Cache(k=z, v=z, length=0)
@@ -348,9 +316,9 @@ def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=Non
     """
     B, T, D = x.shape
     if D != spec.d_model:
-        _bad("x.shape[-1]", D, f"d_model={spec.d_model}")
+        checks.fail("x.shape[-1]", D, f"d_model={spec.d_model}")
     if T > spec.max_len:
-        _bad("x.shape[1]", T, f"lengths <= max_len={spec.max_len}")
+        checks.fail("x.shape[1]", T, f"lengths <= max_len={spec.max_len}")
     needs_key = train and max(spec.embd_pdrop, spec.attn_pdrop, spec.resid_pdrop) > 0
     if needs_key and key is None:
         raise ValueError("apply(train=True) with dropout needs a PRNG key: pass key=...")
@@ -363,9 +331,9 @@ def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=Non
     else:
         S = cache.k.shape[2]
         if cache.k.shape[1] != B:
-            _bad("cache batch", cache.k.shape[1], f"the chunk's batch {B}")
+            checks.fail("cache batch", cache.k.shape[1], f"the chunk's batch {B}")
         if T > S:
-            _bad("x.shape[1]", T, f"lengths <= the cache's {S} slots")
+            checks.fail("x.shape[1]", T, f"lengths <= the cache's {S} slots")
         if not isinstance(cache.length, jax.core.Tracer) and int(cache.length) + T > S:
             raise ValueError(f"cache overflow: {int(cache.length)} cached + {T} new tokens > "
                              f"{S} slots")

@@ -86,8 +86,6 @@ class Models:
 
 def init_state(cfg: ExperimentConfig, action_size: int) -> PlannerState:
     """A fresh agent: mean [H, N] zeros (mu^0 = 0, Algorithm 2)."""
-    if isinstance(action_size, bool) or not isinstance(action_size, int) or action_size <= 0:
-        raise ValueError(f"invalid action_size={action_size!r}: accepted values are integers > 0")
     return PlannerState(mean=jnp.zeros((cfg.planner.horizon, action_size), jnp.float32))
 
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from qttdm_jax import gpt
+from qttdm_jax import checks, gpt
 from qttdm_jax.config import QTConfig
 
 
@@ -32,12 +32,6 @@ class QTSpec:
     discount: float
     dtype: str = "float32"
     attention: str = "einsum"
-
-    def __post_init__(self):
-        gpt.check_model_sizes(self)
-        if not 0.0 < self.discount <= 1.0:
-            gpt._bad("QTSpec.discount", self.discount, "numbers in (0, 1]")
-        self.gpt_spec  # validates dtype and attention
 
     @classmethod
     def from_config(cls, cfg, obs_size: int, action_size: int, attention: str = "einsum"):
@@ -82,7 +76,7 @@ def _heads(spec: QTSpec, p, h):
 
 def _state_token(spec: QTSpec, params, obs):
     if obs.shape[-1] != spec.obs_size:
-        gpt._bad("obs.shape[-1]", obs.shape[-1], f"obs_size={spec.obs_size}")
+        checks.fail("obs.shape[-1]", obs.shape[-1], f"obs_size={spec.obs_size}")
     return gpt.dense(params["obs_emb"], obs, spec.gpt_spec.compute_dtype, jnp.float32)
 
 
@@ -103,7 +97,8 @@ def q_values(spec: QTSpec, params, obs, action_bins, *, key=None, train=False):
     `[2, B, N, K]`, where `[:, :, i]` is Q(s, a^{1:i}, .) over the bins of dimension i+1 (only
     `a^{1:N-1}` are read)."""
     if action_bins.shape[-1] != spec.action_size:
-        gpt._bad("action_bins.shape[-1]", action_bins.shape[-1], f"action_size={spec.action_size}")
+        checks.fail("action_bins.shape[-1]", action_bins.shape[-1],
+                    f"action_size={spec.action_size}")
     c = spec.cfg
     if train and key is None and max(c.embd_pdrop, c.attn_pdrop, c.resid_pdrop) > 0:
         raise ValueError("q_values(train=True) with dropout needs a PRNG key: pass key=...")
@@ -118,7 +113,7 @@ def _random_prob(random_prob, key):
         return random_prob
     p = float(random_prob)
     if not 0.0 <= p <= 1.0:
-        gpt._bad("random_prob", random_prob, "numbers in [0, 1]")
+        checks.fail("random_prob", random_prob, "numbers in [0, 1]")
     if p == 0.0:
         return None
     if key is None:
@@ -178,9 +173,9 @@ def _check_batch(spec: QTSpec, batch):
             raise ValueError(f"QT batch lacks {k!r}: accepted keys are obs, action_bins, rewards, "
                              "discount, next_obs, mc_return")
         if batch[k].shape != shape:
-            gpt._bad(f"batch[{k!r}].shape", batch[k].shape, str(shape))
+            checks.fail(f"batch[{k!r}].shape", batch[k].shape, str(shape))
     if batch["rewards"].ndim != 2 or batch["rewards"].shape[0] != B:
-        gpt._bad("batch['rewards'].shape", batch["rewards"].shape, f"({B}, n)")
+        checks.fail("batch['rewards'].shape", batch["rewards"].shape, f"({B}, n)")
 
 
 def td_targets(spec: QTSpec, target_params, batch):

@@ -41,8 +41,6 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from qttdm_jax.config import SAMPLING
-
 __all__ = [
     "Buffer",
     "init",
@@ -80,11 +78,6 @@ class Buffer:
         return self.reward.shape[-1]
 
 
-def _check_positive_int(name: str, value) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-        raise ValueError(f"invalid {name}={value!r}: accepted values are integers > 0")
-
-
 def init(capacity: int, episode_length: int, obs_size: int, action_size: int,
          num_bins: int | None = None) -> Buffer:
     """An empty buffer for `capacity` episodes of `episode_length` decisions.
@@ -92,12 +85,6 @@ def init(capacity: int, episode_length: int, obs_size: int, action_size: int,
     `num_bins` (optional): the number of action bins K; with K <= 256 the bins are stored as
     uint8 (4x less memory), otherwise (or when not given) as int32.
     """
-    _check_positive_int("capacity", capacity)
-    _check_positive_int("episode_length", episode_length)
-    _check_positive_int("obs_size", obs_size)
-    _check_positive_int("action_size", action_size)
-    if num_bins is not None:
-        _check_positive_int("num_bins", num_bins)
     bins_dtype = jnp.uint8 if num_bins is not None and num_bins <= 256 else jnp.int32
     c, t = capacity, episode_length
     return Buffer(
@@ -160,7 +147,6 @@ def grow(buffer: Buffer, capacity: int) -> Buffer:
     budget). Episodes keep their order of arrival; when none was overwritten yet they also keep
     their slots, so sampling draws exactly what it would have drawn from the original buffer."""
     old = buffer.capacity
-    _check_positive_int("capacity", capacity)
     if capacity < old:
         raise ValueError(f"invalid capacity={capacity}: accepted values are >= the current "
                          f"capacity {old}")
@@ -187,12 +173,6 @@ def can_sample(buffer: Buffer) -> jax.Array:
     return buffer.count > 0
 
 
-def _check_weighting(weighting: str) -> None:
-    if weighting not in SAMPLING:
-        raise ValueError(
-            f"invalid weighting={weighting!r}: accepted values are one of {', '.join(SAMPLING)}")
-
-
 def _check_not_empty_if_concrete(buffer: Buffer) -> None:
     # Only an eager call can raise; under jit/vmap the count is a tracer and the contract holds.
     try:
@@ -209,7 +189,6 @@ def episode_probs(buffer: Buffer, weighting: str = "uniform") -> jax.Array:
     See the module docstring for the exact "return" rule; never NaN, sums to 1 whenever the
     buffer is not empty (all zeros when it is).
     """
-    _check_weighting(weighting)
     stored = jnp.arange(buffer.capacity) < size(buffer)
     uniform = stored.astype(jnp.float32) / jnp.maximum(size(buffer), 1).astype(jnp.float32)
     if weighting == "uniform":
@@ -243,9 +222,6 @@ def segment_indices(buffer: Buffer, key, batch: int, length: int,
     middle, falling linearly to 1/(T-L+1) at t = 0 and t = T-1 (the edges are seen less often,
     but every transition is seen).
     """
-    _check_positive_int("batch", batch)
-    _check_positive_int("length", length)
-    _check_weighting(weighting)
     t = buffer.episode_length
     if length > t:
         raise ValueError(f"invalid length={length}: accepted values are integers in [1, {t}] "
@@ -283,8 +259,6 @@ def nstep_indices(buffer: Buffer, key, batch: int,
     """Draw `batch` transitions: (episode [B] int32, t [B] int32), t uniform over all T
     transitions of the episode (t = T-1 included: it bootstraps from s_T, episodes only
     truncate)."""
-    _check_positive_int("batch", batch)
-    _check_weighting(weighting)
     k_ep, k_t = jax.random.split(key)
     episode = _draw_episodes(buffer, k_ep, batch, weighting)
     t = jax.random.randint(k_t, (batch,), 0, buffer.episode_length, jnp.int32)
@@ -302,9 +276,6 @@ def gather_nstep(buffer: Buffer, episode, t, n: int, discount) -> dict[str, jax.
       mc_return [B] = sum_{k=0}^{T-1-t} gamma^k r_{t+k} (return-to-go to the episode end; the
       Monte-Carlo lower bound of the sparse tasks).
     """
-    _check_positive_int("n", n)
-    if isinstance(discount, (int, float)) and not 0.0 <= discount <= 1.0:
-        raise ValueError(f"invalid discount={discount!r}: accepted values are numbers in [0, 1]")
     big_t = buffer.episode_length
     gamma = jnp.asarray(discount, jnp.float32)
     rows = buffer.reward[episode]  # [B, T]

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from qttdm_jax import gpt
+from qttdm_jax import checks, gpt
 from qttdm_jax.config import TDMConfig
 
 LEAKY_SLOPE = 0.01  # torch.nn.LeakyReLU's default, as in the authors' heads
@@ -40,10 +40,6 @@ class TDMSpec:
     num_bins: int
     dtype: str = "float32"
     attention: str = "einsum"
-
-    def __post_init__(self):
-        gpt.check_model_sizes(self)
-        self.gpt_spec  # validates dtype and attention
 
     @classmethod
     def from_config(cls, cfg, obs_size: int, action_size: int, attention: str = "einsum"):
@@ -96,7 +92,7 @@ def init(spec: TDMSpec, key) -> dict:
 
 def _check_last(name, arr, size, what):
     if arr.shape[-1] != size:
-        gpt._bad(f"{name}.shape[-1]", arr.shape[-1], f"{what}={size}")
+        checks.fail(f"{name}.shape[-1]", arr.shape[-1], f"{what}={size}")
 
 
 def state_tokens(spec: TDMSpec, params, obs):
@@ -166,9 +162,9 @@ def forward(spec: TDMSpec, params, obs, action_bins, *, key=None, train=False):
     _need_key(spec, key, train)
     B, T = action_bins.shape[:2]
     if obs.shape[:2] != (B, T):
-        gpt._bad("obs.shape[:2]", obs.shape[:2], f"action_bins.shape[:2]={(B, T)}")
+        checks.fail("obs.shape[:2]", obs.shape[:2], f"action_bins.shape[:2]={(B, T)}")
     if T > spec.cfg.context_steps:
-        gpt._bad("T (steps)", T, f"at most tdm.context_steps={spec.cfg.context_steps}")
+        checks.fail("T (steps)", T, f"at most tdm.context_steps={spec.cfg.context_steps}")
     k_gpt, k_head = jax.random.split(key) if key is not None else (None, None)
     y, _ = gpt.apply(spec.gpt_spec, params["gpt"], tokens(spec, params, obs, action_bins),
                      key=k_gpt, train=train)
@@ -188,9 +184,9 @@ def loss(spec: TDMSpec, params, batch, key=None):
     obs, bins, reward = batch["obs"], batch["action_bins"], batch["reward"]
     L = bins.shape[1]
     if obs.shape[1] != L + 1:
-        gpt._bad("batch['obs'].shape[1]", obs.shape[1], f"action_bins steps + 1 = {L + 1}")
+        checks.fail("batch['obs'].shape[1]", obs.shape[1], f"action_bins steps + 1 = {L + 1}")
     if reward.shape != bins.shape[:2]:
-        gpt._bad("batch['reward'].shape", reward.shape, f"{bins.shape[:2]}")
+        checks.fail("batch['reward'].shape", reward.shape, f"{bins.shape[:2]}")
     pred_obs, pred_r = forward(spec, params, obs[:, :-1], bins, key=key, train=key is not None)
     state_mse = jnp.mean(jnp.square(pred_obs - obs[:, 1:]))
     sq_r = jnp.square(pred_r - reward)
@@ -204,8 +200,7 @@ def loss(spec: TDMSpec, params, batch, key=None):
 
 def check_horizon(spec: TDMSpec, horizon):
     """ValueError unless 1 <= horizon <= context_steps (the positions a rollout needs)."""
-    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon <= 0:
-        gpt._bad("horizon", horizon, "integers > 0")
+    checks.require(checks.is_int(horizon) and horizon > 0, "horizon", horizon, "integers > 0")
     if horizon > spec.cfg.context_steps:
         n = spec.tokens_per_step
         raise ValueError(f"invalid horizon={horizon}: a rollout needs horizon*(N+1)="

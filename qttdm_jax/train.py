@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs.core import Env
-from qttdm_jax import agent, bins, planner, replay
+from qttdm_jax import agent, bins, checks, planner, replay
 from qttdm_jax.config import ExperimentConfig
 from qttdm_jax.update import Learner, iteration_metrics, make_learner, observe
 
@@ -90,6 +90,9 @@ class Trainer:
     def __init__(self, config: ExperimentConfig, env: Env):
         self.config = config
         self.env = env
+        for n in ("observation_size", "action_size"):
+            v = getattr(env, n)
+            checks.require(checks.is_int(v) and v > 0, f"env.{n}", v, "integers > 0")
         self.schedule = make_schedule(config, env)
         self.obs_size, self.action_size = env.observation_size, env.action_size
         self.tdm_spec, self.qt_spec = agent.make_specs(config, self.obs_size, self.action_size)

@@ -58,9 +58,6 @@ def test_nan_eager_raises_and_traced_maps_to_middle():
 
 
 def test_invalid_arguments():
-    for bad in (1, 0, 2.0, True, None):
-        with pytest.raises(ValueError, match="num_bins"):
-            to_bins(jnp.zeros(3), bad)
     with pytest.raises(ValueError, match=r"\[0, 4\]"):
         from_bins(np.array([0, 5]), 5)
     with pytest.raises(ValueError, match=r"\[0, 4\]"):

@@ -150,10 +150,6 @@ def test_cache_validation():
         gpt.apply(SPEC, params, np.zeros((3, 1, 16)), cache=cache)
     with pytest.raises(ValueError, match="d_model"):
         gpt.apply(SPEC, params, np.zeros((2, 3, 8)))
-    with pytest.raises(ValueError, match="GPTSpec.n_head"):
-        gpt.GPTSpec(2, 3, 16, 4)
-    with pytest.raises(ValueError, match="GPTSpec.attention"):
-        gpt.GPTSpec(2, 2, 16, 4, attention="flash")
 
 
 def test_dropout_needs_key_and_is_random_only_in_training():

@@ -207,8 +207,6 @@ def test_init_and_reset_state():
     np.testing.assert_array_equal(r.mean[0], 0.0)
     np.testing.assert_array_equal(r.mean[1], 1.0)
     np.testing.assert_array_equal(P.reset_state(P.PlannerState(mean=jnp.ones((5, 4)))).mean, 0.0)
-    with pytest.raises(ValueError, match="action_size"):
-        P.init_state(cfg, 0)
 
 
 # ---------------------------------------------------------------------------------------------

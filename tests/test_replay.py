@@ -60,15 +60,6 @@ def filled(num_episodes, capacity=C, seed=0, num_bins=K):
 
 # ----------------------------------------------------------------------------- init / add
 
-@pytest.mark.parametrize("field", ["capacity", "episode_length", "obs_size", "action_size"])
-@pytest.mark.parametrize("bad", [0, -1, 2.0, True])
-def test_init_rejects_bad_sizes(field, bad):
-    args = dict(capacity=2, episode_length=3, obs_size=4, action_size=5)
-    args[field] = bad
-    with pytest.raises(ValueError, match=field):
-        replay.init(**args)
-
-
 def test_init_layout_and_bins_dtype():
     b = replay.init(5, 6, 7, 8, num_bins=256)
     assert b.obs.shape == (5, 7, 7) and b.obs.dtype == jnp.float32
@@ -172,18 +163,10 @@ def test_gather_segments_edges():
     np.testing.assert_array_equal(np.asarray(out["reward"][1, -1]), ref.slots[1][2][T - 1])
 
 
-def test_segment_length_and_weighting_validation():
+def test_segments_longer_than_an_episode_are_rejected():
     buf, _ = filled(1)
     with pytest.raises(ValueError, match="length"):
         replay.sample_segments(buf, jax.random.key(0), 4, T + 1)
-    with pytest.raises(ValueError, match="length"):
-        replay.sample_segments(buf, jax.random.key(0), 4, 0)
-    with pytest.raises(ValueError, match="weighting"):
-        replay.sample_segments(buf, jax.random.key(0), 4, 2, "prioritized")
-    with pytest.raises(ValueError, match="batch"):
-        replay.sample_nstep(buf, jax.random.key(0), 0, 3, 0.9)
-    with pytest.raises(ValueError, match="discount"):
-        replay.sample_nstep(buf, jax.random.key(0), 4, 3, 1.5)
 
 
 def assert_uniform_counts(counts, total):

@@ -162,8 +162,6 @@ def test_horizon_and_shape_validation():
     with pytest.raises(ValueError, match="key"):
         tdm.forward(tdm.TDMSpec(TDMConfig(n_layer=1, n_head=2, d_model=16, context_steps=4), 3, 2, 5),
                     params, obs[:, :2], bins[:, :2], train=True)
-    with pytest.raises(ValueError, match="compute_dtype|dtype"):
-        tdm.TDMSpec(CFG, 3, 2, 5, dtype="float16")
 
 
 # ----------------------------------------------------------------------------- jit / vmap

@@ -11,6 +11,8 @@ scan) XLA may pick other matmul kernels: the numbers then agree to rounding, and
 learned model acts (the random seed phase) and close (rtol 1e-3) for the first updates.
 """
 
+import types
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -80,6 +82,14 @@ def test_budget_inside_seed_phase_is_rejected():
     env = envs.make(config.task, **config.env.overrides())
     with pytest.raises(ValueError, match="train.env_steps"):
         train_lib.make_schedule(config, env)
+
+
+def test_bad_env_sizes_are_rejected():
+    config = make_config("reacher-easy", "qt-tdm", "tiny", SMALL)
+    env = types.SimpleNamespace(observation_size=6, action_size=0, episode_length=40,
+                                action_repeat=4)
+    with pytest.raises(ValueError, match="action_size"):
+        train_lib.make_train(config, env)
 
 
 def test_same_seeds_same_run_and_lanes_are_independent(runs):

@@ -1,0 +1,85 @@
+"""Checks of values where they enter (the config, `make_train`), all failing with one message:
+`invalid <name>=<value>: accepted values are <what>`. Code behind these entry points trusts its
+arguments and checks only shapes, at trace time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import typing
+from typing import Any, Iterable, NoReturn
+
+# Named ranges for `section`: a test, and the accepted values with {} standing for the type's name.
+RANGES = {
+    "positive": (lambda v: v > 0, "{} > 0"),
+    "nonneg": (lambda v: v >= 0, "{} >= 0"),
+    "prob": (lambda v: 0 <= v < 1, "{} in [0, 1)"),
+    "unit": (lambda v: 0 <= v <= 1, "{} in [0, 1]"),
+    "fraction": (lambda v: 0 < v <= 1, "{} in (0, 1]"),
+    "finite_positive": (lambda v: 0 < v < math.inf, "finite {} > 0"),
+}
+TYPES = {  # annotation -> (test, name of its values)
+    bool: (lambda v: isinstance(v, bool), "true or false"),
+    int: (lambda v: is_int(v), "integers"),
+    float: (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool), "numbers"),
+    str: (lambda v: isinstance(v, str), "strings"),
+}
+
+
+def fail(name: str, value: Any, accepted: str) -> NoReturn:
+    raise ValueError(f"invalid {name}={value!r}: accepted values are {accepted}")
+
+
+def require(ok: bool, name: str, value: Any, accepted: str) -> None:
+    if not ok:
+        fail(name, value, accepted)
+
+
+def is_int(v: Any) -> bool:
+    """A Python int that is not a bool."""
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def choice(name: str, value: Any, choices: Iterable[str]) -> None:
+    choices = tuple(choices)
+    require(value in choices, name, value, "one of " + ", ".join(choices))
+
+
+@functools.cache
+def type_hints(cls: type) -> dict[str, Any]:
+    """The resolved field annotations of a class (strings under `from __future__ import
+    annotations`)."""
+    return typing.get_type_hints(cls)
+
+
+def optional_type(tp: Any) -> tuple[Any, bool]:
+    """(X, True) for an annotation `X | None`, (tp, False) otherwise."""
+    args = typing.get_args(tp)
+    if type(None) not in args:
+        return tp, False
+    (inner,) = [a for a in args if a is not type(None)]
+    return inner, True
+
+
+def section(obj: Any, prefix: str, choices: dict[str, Iterable[str]] | None = None,
+            **ranges: str) -> None:
+    """Check every field of the dataclass `obj` against its annotation (int, float, bool, str or
+    X | None), `choices` (field -> accepted strings) and `ranges` (a name of `RANGES` -> the
+    space-separated fields in it); errors name the field as `<prefix>.<field>`."""
+    choices = choices or {}
+    in_range = {n: RANGES[r] for r, names in ranges.items() for n in names.split()}
+    hints = type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        name, v = f"{prefix}.{f.name}", getattr(obj, f.name)
+        if f.name in choices:
+            choice(name, v, choices[f.name])
+            continue
+        tp, optional = optional_type(hints[f.name])
+        if optional and v is None:
+            continue
+        is_type, noun = TYPES[tp]
+        test, accepted = in_range.get(f.name, (None, "{}"))
+        ok = is_type(v) and (test is None or test(v))
+        require(ok, name, v, accepted.format(noun) + (" or None" if optional else ""))
