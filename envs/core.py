@@ -23,10 +23,18 @@ class State:
     data:      the simulator state: `mjx.Data` for MJX tasks, host lane handles for MetaWorld.
     obs:       [M] float32 observation of the post-step state.
     reward:    [] float32, summed over the action repeat.
-    done:      [] bool, the episode is over (time limit or invalid action).
+    done:      [] bool, the episode is over (time limit, invalid action or physics error).
     truncated: [] bool, it ended by the time limit, so the value of `obs` may be bootstrapped.
-    info:      dict with at least `success` ([] float32), `invalid_action` ([] bool) and
+    info:      dict with at least
+               `success` ([] float32),
+               `invalid_action` ([] bool): this decision's action had a non-finite component
+                 (the simulator got zeros instead; the episode ends, not truncated),
+               `physics_error` ([] bool): this decision's physics became non-finite (NaN/inf
+                 state); the episode ends, not truncated, `reward` is 0 and `obs` the last
+                 finite observation, so that nothing non-finite leaves the env,
                `steps` ([] int32, decisions taken in this episode).
+               The two flags (`STEP_FLAGS`) describe the step that returned them only: the
+               next step clears them, in every episode.
     """
 
     data: Any
@@ -37,12 +45,41 @@ class State:
     info: dict[str, Any] = struct.field(default_factory=dict)
 
 
+# Per-step flags of `State.info`: each step's values describe that step only.
+STEP_FLAGS = ("invalid_action", "physics_error")
+
+
 def initial_info() -> dict[str, jax.Array]:
     return {
         "success": jnp.zeros((), jnp.float32),
         "invalid_action": jnp.zeros((), jnp.bool_),
+        "physics_error": jnp.zeros((), jnp.bool_),
         "steps": jnp.zeros((), jnp.int32),
     }
+
+
+def _cleared_flags(info: dict[str, Any]) -> dict[str, Any]:
+    return dict(info, **{k: jnp.zeros((), jnp.bool_) for k in STEP_FLAGS})
+
+
+def physics_guard(before: State, after: State, physics_ok: jax.Array) -> State:
+    """`after`, the result of one step from `before`, made safe if the step went non-finite.
+
+    When `physics_ok` ([] bool, the task's check of its simulator state) is false, or `after`'s
+    observation or reward is not finite, the episode ends (`done`, not truncated),
+    `info["physics_error"]` is set, reward and success are 0 and the observation is the last
+    finite one (`before.obs`, zeros where that is not finite either). Otherwise `after` is
+    returned with `physics_error` false.
+    """
+    bad = ~(jnp.asarray(physics_ok, jnp.bool_) & jnp.all(jnp.isfinite(after.obs))
+            & jnp.isfinite(after.reward))
+    last = jnp.where(jnp.isfinite(before.obs), before.obs, 0.0).astype(after.obs.dtype)
+    zero = jnp.zeros((), jnp.float32)
+    info = dict(after.info, physics_error=bad,
+                success=jnp.where(bad, zero, after.info["success"]))
+    return after.replace(obs=jnp.where(bad, last, after.obs),
+                         reward=jnp.where(bad, zero, after.reward).astype(after.reward.dtype),
+                         done=after.done | bad, truncated=after.truncated & ~bad, info=info)
 
 
 class Env:
@@ -106,6 +143,8 @@ class ActionGuard(Wrapper):
 
     A NaN or infinite component is not silently turned into a number: the physics gets a zero
     action instead, `info["invalid_action"]` is set and the episode ends (`done`, not truncated).
+    The per-step flags (`STEP_FLAGS`) of the incoming State are cleared before the task steps, so
+    they can only describe this step, whatever the task copies from the State it was given.
     """
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -125,7 +164,7 @@ class ActionGuard(Wrapper):
         action = jnp.asarray(action, jnp.float32)
         bad = ~jnp.all(jnp.isfinite(action))
         safe = jnp.where(bad, 0.0, jnp.clip(jnp.nan_to_num(action), -1.0, 1.0))
-        nxt = inner(state, safe)
+        nxt = inner(state.replace(info=_cleared_flags(state.info)), safe)
         info = dict(nxt.info, invalid_action=nxt.info["invalid_action"] | bad)
         return nxt.replace(done=nxt.done | bad, info=info)
 
@@ -133,8 +172,10 @@ class ActionGuard(Wrapper):
 class ActionRepeat(Wrapper):
     """Repeats each action `repeat` control steps, summing rewards; success is the last step's.
 
-    A task may fuse the repeat into one simulator call by defining
-    `step_repeat(state, action, repeat)` (MetaWorld does, so that one decision is one host call).
+    A control step that ends the episode ends the decision's episode (`done` and the per-step
+    flags are or-ed over the repeat; the remaining control steps still run). A task may fuse the
+    repeat into one simulator call by defining `step_repeat(state, action, repeat)` (MetaWorld
+    does, so that one decision is one host call).
     """
 
     def __init__(self, env: Env, repeat: int):
@@ -155,18 +196,24 @@ class ActionRepeat(Wrapper):
             return fused(state, action, self.action_repeat)
 
         def body(carry, _):
-            s, total = carry
+            s, total, ended, flags = carry
             s = self.env.step(s, action)
-            return (s, total + s.reward), None
+            flags = {k: flags[k] | s.info[k] for k in STEP_FLAGS}
+            return (s, total + s.reward, ended | s.done, flags), None
 
-        (state, total), _ = jax.lax.scan(
-            body, (state, jnp.zeros((), jnp.float32)), None, length=self.action_repeat
-        )
-        return state.replace(reward=total)
+        no = jnp.zeros((), jnp.bool_)
+        init = (state, jnp.zeros((), jnp.float32), no, {k: no for k in STEP_FLAGS})
+        (state, total, ended, flags), _ = jax.lax.scan(body, init, None,
+                                                        length=self.action_repeat)
+        return state.replace(reward=total, done=ended, info=dict(state.info, **flags))
 
 
 class EpisodeLimit(Wrapper):
-    """Ends the episode after `episode_length` decisions (truncation, never termination)."""
+    """Ends the episode after `episode_length` decisions (truncation, never termination).
+
+    A decision that ends the episode by itself (invalid action, physics error) at the limit
+    stays a termination.
+    """
 
     def __init__(self, env: Env, episode_length: int):
         super().__init__(env)
@@ -185,7 +232,7 @@ class EpisodeLimit(Wrapper):
         limit = steps >= self.episode_length
         return nxt.replace(
             done=nxt.done | limit,
-            truncated=(nxt.truncated | limit) & ~nxt.info["invalid_action"],
+            truncated=nxt.truncated | (limit & ~nxt.done),
             info=dict(nxt.info, steps=steps),
         )
 
@@ -194,8 +241,9 @@ class AutoReset(Wrapper):
     """Starts a new episode after `done`, keeping the last observation for bootstrapping.
 
     The step that ends an episode returns the *new* episode's first observation in `obs` and the
-    final observation of the old one in `info["final_obs"]` (with its `reward`, `done` and
-    `truncated`). Reset keys are `fold_in(reset key, episode index)`, so runs are reproducible.
+    final observation of the old one in `info["final_obs"]` (with its `reward`, `done`,
+    `truncated` and per-step flags; the next step clears the flags, for any inner env). Reset keys
+    are `fold_in(reset key, episode index)`, so runs are reproducible.
     """
 
     def reset(self, key: jax.Array) -> State:
@@ -206,7 +254,8 @@ class AutoReset(Wrapper):
 
     def step(self, state: State, action: jax.Array) -> State:
         keep = {k: state.info[k] for k in ("final_obs", "episode", "reset_key")}
-        inner = state.replace(info={k: v for k, v in state.info.items() if k not in keep})
+        inner = state.replace(info=_cleared_flags(
+            {k: v for k, v in state.info.items() if k not in keep}))
         nxt = self.env.step(inner, action)
         episode = keep["episode"] + nxt.done.astype(jnp.int32)
         key = jax.random.fold_in(keep["reset_key"], episode)

@@ -1,67 +1,36 @@
 """Host side of the MetaWorld tasks: a bounded pool of real MetaWorld simulators ("lanes").
 
-Nothing here imports JAX: this module runs inside JAX host callbacks (where calling JAX would
-deadlock) and inside worker processes. `envs/metaworld.py` is the jittable face of it.
-
-Lanes and receipts
-------------------
-A lane is one MetaWorld environment object (`<task>-v3-goal-observable`, the variant the paper's
-authors use, with `_freeze_rand_vec = False` so every reset draws a new goal and object placement
-from `_random_reset_space`, as MetaWorld does outside its fixed-task benchmarks). The random vector
-comes from the lane's own `np_random`, which is re-created at every reset from the two uint32 seed
-words that the caller derives from its JAX key: the same key gives the same episode, in any lane,
-whatever the lane ran before (MuJoCo's `mj_resetData` clears the physics; MetaWorld recomputes the
-task's bookkeeping at reset).
-
-The jitted side never holds a simulator, only a receipt `(lane, gen, t)`: the lane index, the lane's
-generation (bumped at every reset of that lane, never 0 once handed out) and the env steps taken in
-the episode. Every call checks the receipt against the pool, so a State that was copied (the same
-lane twice in a batch), replayed (t behind the host), kept after its lane was reset or recycled
-(gen mismatch), or never came from a reset (gen 0) raises a `MetaWorldError` naming the task, the
-lane and what went wrong, instead of silently stepping someone else's episode.
-
-Allocation: `reset` hands out lanes in this order: lanes left unusable by a failure, lanes whose
-episode is over (t reached `max_path_length`, so MetaWorld itself would refuse another step;
-AutoReset resets such a lane in place within the same jitted step, before any other call can see
-it), new lanes while fewer than `max_lanes` exist, and finally the least recently used lanes. Two
-jitted programs sharing one Env (training with 8 lanes, evaluation with 10) therefore get disjoint
-lanes, an evaluation that resets every time reuses the previous evaluation's finished lanes, and
-the pool never grows beyond `max_lanes` simulators (about 15 MB each, created on first use). Only
-when more than `max_lanes` lanes are in use at once does recycling take a live lane; its holder
-then gets the stale-receipt error rather than corrupted data.
-
-Failures: a host call that fails (MetaWorld raised for some lane, a receipt was invalid, a worker
-process died) raises, so the jitted caller gets no State back; every lane of that batch is then
-marked as needing a reset (and says why if stepped again), and a later `reset` takes them first.
-
-Parallelism: lanes are spread over `workers` shards. Shard 0 lives in the calling process and is
-stepped by the callback's own thread; with `parallel="thread"` the other shards are stepped by
-threads of this process (MuJoCo's `mj_step` releases the GIL, MetaWorld's Python reward code does
-not), with `parallel="process"` by spawned worker processes that own their simulators (results come
-back through pipes). A batch is split by shard and every shard's part runs at the same time.
-Measured on the 2-core development machine, which other jobs kept busy (load average 1.5 to 7):
-neither kind beat one shard in wall time at batch 16 (processes did move half the CPU to the
-worker, so they need a free core to pay off); `workers=1` is the default; try
-`workers=<cores>, parallel="process"` on a host with idle cores (experiments/bench_metaworld.py).
+A lane is one `<task>-v3-goal-observable` simulator whose goal and object placement are re-drawn
+at every reset from two uint32 seed words (the same words give the same episode, in any lane).
+Jitted code never holds a simulator, only a receipt `(lane, gen, t)`: the lane, its generation
+(bumped at every reset, never 0 once handed out) and the env steps taken in the episode. Every
+call validates the receipts, so a State that was copied, replayed, kept after its lane was reset
+or recycled, or never came from a reset raises a `MetaWorldError` naming the task and the lane
+instead of stepping someone else's episode; a simulator exception raises one too and leaves
+every lane of that batch needing a reset. The pool never holds more than `max_lanes`
+simulators. Nothing here may call JAX: this code runs inside host callbacks, where calling JAX
+deadlocks, and inside worker processes (`envs/metaworld_shards.py`).
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
-import multiprocessing
 import threading
-import traceback
-import weakref
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
+import mujoco
 import numpy as np
+
+from envs.metaworld_shards import PARALLEL_KINDS, ShardError, Shards, describe
 
 OBS_SIZE = 39
 ACTION_SIZE = 4
 _MAX_GEN = 2**31 - 1
-PARALLEL_KINDS = ("thread", "process")
+# MuJoCo C resets a simulation whose state went bad (NaN, inf or beyond 1e10) and counts a warning.
+_BAD_STATE = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+              mujoco.mjtWarning.mjWARN_BADQACC)
 
 
 class MetaWorldError(RuntimeError):
@@ -87,12 +56,13 @@ def seed_simulator(env, seed_words) -> None:
     env.np_random = np.random.Generator(np.random.PCG64(np.random.SeedSequence(words)))
 
 
-def _describe(exc: BaseException) -> str:
-    return f"{type(exc).__name__}: {exc}\n{''.join(traceback.format_exception(exc)).rstrip()}"
+def _bad_state_count(env) -> int:
+    return sum(int(env.data.warning[w].number) for w in _BAD_STATE)
 
 
-class _Shard:
-    """Simulators of some lanes, in the process where it lives. Errors are returned, not raised."""
+class _Simulators:
+    """The simulators of some lanes, in the process where it lives. Errors are returned, not
+    raised (as (row, text) pairs), so that the pool can name the lane."""
 
     def __init__(self, task: str, max_path_length: int):
         self.task = task
@@ -115,7 +85,7 @@ class _Shard:
                 o, _ = env.reset()
                 obs[i] = o
             except Exception as exc:  # reported with the lane by the pool
-                errors.append((i, _describe(exc)))
+                errors.append((i, describe(exc)))
         return obs, errors
 
     def step(self, lanes, actions, repeat):
@@ -123,10 +93,12 @@ class _Shard:
         obs = np.zeros((n, OBS_SIZE), np.float32)
         reward = np.zeros((n,), np.float32)
         success = np.zeros((n,), np.float32)
+        diverged = np.zeros((n,), np.float32)
         errors = []
         for i, lane in enumerate(lanes):
             try:
                 env = self.envs[int(lane)]
+                bad, time = _bad_state_count(env), float(env.data.time)
                 total = 0.0
                 for _ in range(repeat):
                     o, r, _, _, info = env.step(actions[i])
@@ -134,117 +106,14 @@ class _Shard:
                 obs[i] = o
                 reward[i] = total
                 success[i] = float(info["success"])
+                # MuJoCo's own reset of a diverged state: a new warning, or time went back.
+                diverged[i] = _bad_state_count(env) != bad or float(env.data.time) < time
             except Exception as exc:
-                errors.append((i, _describe(exc)))
-        return (obs, reward, success), errors
-
-    def run(self, op: str, args: tuple):
-        return getattr(self, op)(*args)
-
-
-def _worker_main(conn, task: str, max_path_length: int) -> None:
-    shard = _Shard(task, max_path_length)
-    while True:
-        try:
-            msg = conn.recv()
-        except EOFError:
-            return
-        if msg is None:
-            return
-        op, args = msg
-        try:
-            conn.send(("ok", shard.run(op, args)))
-        except Exception as exc:  # a bug outside the per-lane guard; keep serving
-            conn.send(("fatal", _describe(exc)))
-
-
-class _ProcessShard:
-    """Lanes simulated in a spawned worker process, started when its first lane is used."""
-
-    def __init__(self, task: str, max_path_length: int, index: int):
-        self.task = task
-        self.max_path_length = max_path_length
-        self.index = index
-        self.proc = None
-        self._sent = False
-
-    def _ensure_started(self) -> None:
-        if self.proc is None:
-            ctx = multiprocessing.get_context("spawn")  # fork after JAX started threads can hang
-            self.conn, child = ctx.Pipe()
-            self.proc = ctx.Process(target=_worker_main,
-                                    args=(child, self.task, self.max_path_length),
-                                    name=f"metaworld-{self.task}-worker{self.index}", daemon=True)
-            self.proc.start()
-            child.close()
-
-    def _died(self) -> MetaWorldError:
-        self.proc.join(timeout=1)
-        return MetaWorldError(f"mw-{self.task}: worker process {self.index} died (exit code "
-                              f"{self.proc.exitcode}); its lanes are lost and must be reset")
-
-    def submit(self, op: str, args: tuple) -> None:
-        self._ensure_started()
-        try:
-            self.conn.send((op, args))
-            self._sent = True
-        except (BrokenPipeError, EOFError, OSError):
-            self._sent = False
-
-    def result(self):
-        if not self._sent:
-            raise self._died()
-        self._sent = False
-        try:
-            while not self.conn.poll(1.0):
-                if not self.proc.is_alive():
-                    raise self._died()
-            status, payload = self.conn.recv()
-        except (BrokenPipeError, EOFError, OSError):
-            raise self._died() from None
-        if status != "ok":
-            raise MetaWorldError(f"mw-{self.task}: worker process {self.index} failed: {payload}")
-        return payload
-
-    @property
-    def alive(self) -> bool:
-        return self.proc is None or self.proc.is_alive()
+                errors.append((i, describe(exc)))
+        return (obs, reward, success, diverged), errors
 
     def close(self) -> None:
-        if self.proc is None:
-            return
-        try:
-            self.conn.send(None)
-        except (BrokenPipeError, OSError):
-            pass
-        self.proc.join(timeout=5)
-        if self.proc.is_alive():
-            self.proc.kill()
-        self.conn.close()
-
-
-class _LocalShard:
-    """A shard in this process; with an executor its work runs on a thread of that executor."""
-
-    def __init__(self, task: str, max_path_length: int, executor: ThreadPoolExecutor | None):
-        self.shard = _Shard(task, max_path_length)
-        self.executor = executor
-        self._pending = None
-
-    def submit(self, op: str, args: tuple) -> None:
-        if self.executor is None:
-            self._pending = (op, args)
-        else:
-            self._pending = self.executor.submit(self.shard.run, op, args)
-
-    def result(self):
-        pending, self._pending = self._pending, None
-        if self.executor is None:
-            return self.shard.run(*pending)
-        return pending.result()
-
-    def close(self) -> None:
-        self.shard.envs.clear()
+        self.envs.clear()
 
 
 @dataclass
@@ -262,24 +131,24 @@ def _row(rows, i: int) -> int:
     return i if isinstance(rows, slice) else int(rows[i])
 
 
-def _close_shards(shards, executor) -> None:
-    for s in shards:
-        s.close()
-    if executor is not None:
-        executor.shutdown(wait=False)
-
-
 class LanePool:
     """The lanes of one Env object. All arrays are batched over lanes: `[B]`, `[B, 2]`, `[B, 39]`.
 
     task: MetaWorld task name without version ("hammer"); max_path_length: env steps per episode
     (MetaWorld raises when a lane is stepped past it); max_lanes: most simulators alive at once;
     workers: shards stepped in parallel (1: all in the calling thread); parallel: "thread" or
-    "process", how shards other than the first run.
+    "process", how shards other than the first run (`envs/metaworld_shards.py`).
+
+    A host call that fails (MetaWorld raised for some lane, a receipt was invalid, a worker
+    process died) raises, so the jitted caller gets no State back; every lane of that batch is
+    then marked as needing a reset (and says why if stepped again), and `reset` takes them first.
     """
 
     def __init__(self, task: str, max_path_length: int, max_lanes: int = 128, workers: int = 1,
                  parallel: str = "thread"):
+        if parallel not in PARALLEL_KINDS:
+            raise ValueError(f"invalid parallel={parallel!r}: accepted values are "
+                             f"{', '.join(PARALLEL_KINDS)}")
         self.task = task
         self.name = f"mw-{task}"
         self.max_path_length = max_path_length
@@ -289,74 +158,46 @@ class LanePool:
         self._lock = threading.Lock()
         self._clock = itertools.count(1)
         self._lanes: list[_Lane] = []
-        self._executor: ThreadPoolExecutor | None = None
-        self._shards: list[Any] | None = None  # started on first use
+        self._shards: Shards | None = None  # started on first use
         self.last_error: MetaWorldError | None = None
-        self.host_calls = 0
 
     # ---- shards -------------------------------------------------------------------------------
-    def _start(self) -> list[Any]:
+    def _start(self) -> Shards:
         if self._shards is None:
-            shards: list[Any] = [_LocalShard(self.task, self.max_path_length, None)]
-            if self.parallel == "thread" and self.workers > 1:
-                self._executor = ThreadPoolExecutor(self.workers - 1,
-                                                    thread_name_prefix=f"{self.name}-lanes")
-                shards += [_LocalShard(self.task, self.max_path_length, self._executor)
-                           for _ in range(self.workers - 1)]
-            elif self.parallel == "process":
-                shards += [_ProcessShard(self.task, self.max_path_length, k)
-                           for k in range(1, self.workers)]
-            self._shards = shards
-            self._finalizer = weakref.finalize(self, _close_shards, shards, self._executor)
+            factory = functools.partial(_Simulators, self.task, self.max_path_length)
+            self._shards = Shards(factory, self.workers, self.parallel, self.name)
         return self._shards
 
     def close(self) -> None:
         """Stops worker processes and frees every simulator; the pool restarts empty if used."""
         with self._lock:
             if self._shards is not None:
-                self._finalizer()
+                self._shards.close()
                 self._shards = None
-                self._executor = None
             self._lanes = []
 
     def _run(self, op: str, index: np.ndarray, shard_args) -> list:
         """Runs `op` on lanes `index`, every shard's part at once -> [(rows, result)] per shard.
 
-        `shard_args(lanes, rows)` builds one shard's arguments from its lanes and their rows
-        (rows=None: all of them).
+        `shard_args(lanes, rows)` builds one shard's arguments from its lanes and their rows.
         """
         shards = self._start()
         if len(shards) == 1:
-            return [(slice(None), shards[0].shard.run(op, shard_args(index, slice(None))))]
+            return [(slice(None), getattr(shards.local, op)(*shard_args(index, slice(None))))]
         owner = np.array([self._lanes[i].shard for i in index], np.int64)
         groups = [(k, np.nonzero(owner == k)[0]) for k in range(len(shards))]
         groups = [(k, rows) for k, rows in groups if rows.size]
-        for k, rows in groups:
-            shards[k].submit(op, shard_args(index[rows], rows))
-        # Shard 0 runs in this thread on `result()`, overlapping with the others; wait last on them.
-        # Every result is collected even after a failure, so no pipe is left with a stale answer.
-        groups.sort(key=lambda g: g[0] != 0)
-        results, failure = [], None
-        for k, rows in groups:
-            try:
-                results.append((rows, shards[k].result()))
-            except MetaWorldError as exc:
-                failure = failure or exc
-        if failure is not None:
-            self._replace_dead_workers()
-            self.last_error = failure
-            raise failure
-        return results
-
-    def _replace_dead_workers(self) -> None:
-        for k, shard in enumerate(self._shards or []):
-            if isinstance(shard, _ProcessShard) and not shard.alive:
+        try:
+            results = shards.run(op, [(k, shard_args(index[rows], rows)) for k, rows in groups])
+        except ShardError as exc:
+            for k in shards.replace_dead():
                 for lane in self._lanes:
                     if lane.shard == k:
                         lane.alive = False
                         lane.failure = f"its worker process {k} died"
-                shard.close()
-                self._shards[k] = _ProcessShard(self.task, self.max_path_length, k)
+            self.last_error = MetaWorldError(f"{self.name}: {exc}")
+            raise self.last_error from None
+        return [(rows, result) for (_, rows), result in zip(groups, results)]
 
     # ---- receipts -----------------------------------------------------------------------------
     def _fail(self, msg: str):
@@ -427,6 +268,11 @@ class LanePool:
 
     # ---- allocation ---------------------------------------------------------------------------
     def _allocate(self, n: int) -> np.ndarray:
+        """Lanes for a reset of `n`: failed lanes first, then lanes whose episode is over (t at
+        `max_path_length`; AutoReset resets such a lane in place within the same jitted step), new
+        lanes while fewer than `max_lanes` exist, and last the least recently used live lanes
+        (their holders then get the stale-receipt error). So two programs sharing one Env get
+        disjoint lanes, and repeated evaluations reuse the previous one's finished lanes."""
         if n > self.max_lanes:
             self._fail(f"reset of {n} lanes exceeds max_lanes={self.max_lanes}: raise the "
                        "max_lanes override")
@@ -484,7 +330,6 @@ class LanePool:
     def reset(self, seeds):
         """seeds [B, 2] uint32 -> (lanes [B] int32, gens [B] int32, obs [B, 39] float32)."""
         with self._lock:
-            self.host_calls += 1
             seeds = np.array(seeds, np.uint32).reshape(-1, 2)
             lanes = self._allocate(len(seeds))
             obs, gens = self._reset_lanes(lanes, seeds, "reset")
@@ -494,25 +339,26 @@ class LanePool:
         """Steps each lane `repeat` env steps with its action [B, 4]; ts [B]: the State's env steps.
 
         Returns obs [B, 39] float32 after the last step, reward [B] float32 summed over the
-        repeat, success [B] float32 of the last step.
+        repeat, success [B] float32 of the last step, diverged [B] float32 (1: MuJoCo found the
+        state bad during the decision and reset the simulation by itself).
         """
         with self._lock:
-            self.host_calls += 1
             lanes = self._check(lanes, gens, ts, "step")
             actions = np.array(actions, np.float32).reshape(-1, ACTION_SIZE)
             n = len(lanes)
             obs = np.zeros((n, OBS_SIZE), np.float32)
             reward = np.zeros((n,), np.float32)
             success = np.zeros((n,), np.float32)
+            diverged = np.zeros((n,), np.float32)
             args = lambda idx, rows: (idx, actions[rows], repeat)  # noqa: E731
-            for rows, ((o, r, s), _) in self._execute("step", lanes, args, "step"):
-                obs[rows], reward[rows], success[rows] = o, r, s
+            for rows, ((o, r, s, d), _) in self._execute("step", lanes, args, "step"):
+                obs[rows], reward[rows], success[rows], diverged[rows] = o, r, s, d
             stamp = next(self._clock)
             for i in lanes.tolist():
                 rec = self._lanes[i]
                 rec.t += repeat
                 rec.last_use = stamp
-            return obs, reward, success
+            return obs, reward, success, diverged
 
     def masked_reset(self, lanes, gens, done, seeds):
         """Starts a new episode in the lanes where `done` [B] bool; the others are untouched.
@@ -520,7 +366,6 @@ class LanePool:
         Returns obs [B, 39] float32 (zeros where not done) and the lanes' gens [B] int32.
         """
         with self._lock:
-            self.host_calls += 1
             done = np.asarray(done, bool).reshape(-1)
             lanes = np.asarray(lanes, np.int64).reshape(-1)
             gens_out = np.array(gens, np.int32).reshape(-1)
@@ -543,15 +388,15 @@ class LanePool:
 
 
 # ---- the packed layout of the host calls ------------------------------------------------------
-# Each host call takes ONE int32 array and returns ONE array: io_callback pays per argument (about
-# 50 us each on CPU), so lanes, receipts, actions and seeds travel together, floats bit-cast.
+# Each host call takes ONE int32 array and returns ONE array (a host call pays per argument), so
+# lanes, receipts, actions and seeds travel together, floats bit-cast.
 # step:         in  [B, 7]  int32: lane, gen, t, action (4 x float32 bits)
-#               out [B, 41] float32: obs (39), reward, success
+#               out [B, 42] float32: obs (39), reward, success, diverged
 # reset:        in  [B, 2]  int32: seed words (uint32 bits)
 #               out [B, 41] int32: lane, gen, obs (39 x float32 bits)
 # masked_reset: in  [B, 5]  int32: lane, gen, done, seed words
 #               out [B, 40] int32: gen, obs (39 x float32 bits)
-STEP_IN, STEP_OUT = 3 + ACTION_SIZE, OBS_SIZE + 2
+STEP_IN, STEP_OUT = 3 + ACTION_SIZE, OBS_SIZE + 3
 RESET_IN, RESET_OUT = 2, 2 + OBS_SIZE
 MASKED_IN, MASKED_OUT = 5, 1 + OBS_SIZE
 
@@ -559,8 +404,9 @@ MASKED_IN, MASKED_OUT = 5, 1 + OBS_SIZE
 def packed_step(pool: LanePool, repeat: int, packed) -> np.ndarray:
     packed = np.asarray(packed)
     actions = np.ascontiguousarray(packed[:, 3:]).view(np.float32)
-    obs, reward, success = pool.step(packed[:, 0], packed[:, 1], packed[:, 2], actions, repeat)
-    return np.concatenate([obs, reward[:, None], success[:, None]], axis=1)
+    obs, reward, success, diverged = pool.step(packed[:, 0], packed[:, 1], packed[:, 2], actions,
+                                               repeat)
+    return np.concatenate([obs, reward[:, None], success[:, None], diverged[:, None]], axis=1)
 
 
 def packed_reset(pool: LanePool, packed) -> np.ndarray:

@@ -152,6 +152,50 @@ def test_auto_reset_keeps_final_obs_and_starts_a_fresh_episode(fx):
     assert not bool(s.done) and int(s.info["steps"]) == 1
 
 
+def _diverged(state):
+    """`state` with NaN velocities in its physics (what a blown-up simulation leaves)."""
+    return state.replace(data=state.data.replace(qvel=jnp.full_like(state.data.qvel, jnp.nan)))
+
+
+def test_physics_error_ends_the_episode_with_finite_outputs(fx):
+    assert not bool(fx.step(fx.s0, fx.a).info["physics_error"])
+    bad = fx.step(_diverged(fx.s0), fx.a)  # four control steps, all from non-finite physics
+    assert bool(bad.done) and not bool(bad.truncated) and bool(bad.info["physics_error"])
+    assert not bool(bad.info["invalid_action"]) and int(bad.info["steps"]) == 1
+    assert float(bad.reward) == 0.0  # summed over the repeat: 0 at every control step
+    np.testing.assert_array_equal(np.asarray(bad.obs), np.asarray(fx.s0.obs))  # last finite obs
+    again = fx.step(bad, fx.a)  # the state stays broken until a reset, and says so
+    assert bool(again.info["physics_error"]) and _finite((again.obs, again.reward))
+    # At the episode limit it is still a termination, not a truncation.
+    s = fx.step(fx.step(fx.s0, fx.a), fx.a)
+    s = fx.step(_diverged(s), fx.a)
+    assert int(s.info["steps"]) == DECISIONS
+    assert bool(s.done) and not bool(s.truncated) and bool(s.info["physics_error"])
+    # A plain reset starts a healthy episode.
+    fresh = fx.step(fx.reset(fx.key), fx.a)
+    assert not bool(fresh.info["physics_error"]) and not bool(fresh.done)
+
+
+@pytest.mark.parametrize("fault", ["physics", "action"])
+def test_auto_reset_after_a_termination_starts_a_healthy_episode(fx, fault):
+    auto, s, step = fx.auto
+    nan_action = jnp.array([np.nan, 0.0], jnp.float32)
+    s1 = step(_diverged(s), fx.a) if fault == "physics" else step(s, nan_action)
+    flag = "physics_error" if fault == "physics" else "invalid_action"
+    assert bool(s1.done) and not bool(s1.truncated) and bool(s1.info[flag])
+    assert int(s1.info["episode"]) == 1 and int(s1.info["steps"]) == 0
+    assert _finite((s1.obs, s1.reward, s1.info["final_obs"]))
+    fresh = fx.reset(jax.random.fold_in(fx.key, 1))
+    np.testing.assert_array_equal(np.asarray(s1.obs), np.asarray(fresh.obs))
+    # The new episode: flags clear at its first step, and it ends by the time limit.
+    for t in range(1, DECISIONS + 1):
+        s1, fresh = step(s1, fx.a), fx.step(fresh, fx.a)
+        assert not bool(s1.info["physics_error"]) and not bool(s1.info["invalid_action"])
+        assert bool(s1.done) == (t == DECISIONS) and bool(s1.truncated) == (t == DECISIONS)
+        np.testing.assert_allclose(np.asarray(s1.info["final_obs"]), np.asarray(fresh.obs),
+                                   atol=1e-6)
+
+
 def test_registry_names_and_errors():
     assert envs.names() == ("walker-walk", "cheetah-run", "reacher-easy", "mw-drawer-open",
                             "mw-plate-slide", "mw-reach-wall", "mw-hammer", "mw-door-unlock",

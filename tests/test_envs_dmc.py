@@ -113,17 +113,26 @@ class Case:
         return self.base.state_from_physics(qpos, qvel, time=time, qacc_warmstart=warm, **kw)
 
     @functools.cached_property
-    def _parity(self):
-        """Our states set from the samples' physics and one vmapped base step from them."""
+    def parity_args(self) -> list[jax.Array]:
+        """The samples as the arguments of `set_and_step`: qpos, qvel, time, warm, target, action."""
         s = self.samples
-        args = [jnp.asarray(s[k], jnp.float32) for k in ("qpos", "qvel", "time", "warm", "target",
+        return [jnp.asarray(s[k], jnp.float32) for k in ("qpos", "qvel", "time", "warm", "target",
                                                           "action")]
+
+    @functools.cached_property
+    def set_and_step(self):
+        """Compiled: states set from [n] physics states, and one vmapped base step from them."""
 
         def both(qpos, qvel, time, warm, target, action):
             states = jax.vmap(self._from_physics)(qpos, qvel, time, warm, target)
             return states, jax.vmap(self.base.step)(states, action)
 
-        return _compile(both, *args)(*args)
+        return _compile(both, *self.parity_args)
+
+    @functools.cached_property
+    def _parity(self):
+        """Our states set from the samples' physics and one vmapped base step from them."""
+        return self.set_and_step(*self.parity_args)
 
     @property
     def states(self):
@@ -270,6 +279,34 @@ def test_vmap_equals_per_state_steps(cases, name):
         np.testing.assert_allclose(float(one.reward), float(c.stepped.reward[i]), atol=1e-5)
         np.testing.assert_allclose(np.asarray(one.data.qpos), np.asarray(c.stepped.data.qpos[i]),
                                    rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_diverged_physics_ends_the_episode_with_finite_outputs(cases, name):
+    c = cases(name)
+    assert not np.asarray(c.stepped.info["physics_error"]).any()  # the parity samples are healthy
+    # Lane 0 flies off (qvel 1e30: the first control step overflows), lane 1 starts at NaN
+    # positions (its observation before the step is partly NaN too); the rest are the samples.
+    qpos, qvel, *rest = c.parity_args
+    qvel = qvel.at[0].set(1e30)
+    qpos = qpos.at[1].set(jnp.nan)
+    before, after = c.set_and_step(qpos, qvel, *rest)
+    obs, reward = np.asarray(after.obs), np.asarray(after.reward)
+    assert np.isfinite(obs).all() and np.isfinite(reward).all()
+    for lane in (0, 1):
+        assert not np.isfinite(np.asarray(after.data.qvel[lane])).all()  # it did diverge
+        assert bool(after.done[lane]) and not bool(after.truncated[lane])
+        assert bool(after.info["physics_error"][lane])
+        assert not bool(after.info["invalid_action"][lane])
+        assert reward[lane] == 0.0 and float(after.info["success"][lane]) == 0.0
+        # The last finite observation (the one before the step), zeros where it was not finite.
+        prev = np.asarray(before.obs[lane])
+        np.testing.assert_array_equal(obs[lane], np.where(np.isfinite(prev), prev, 0.0))
+    assert not np.isfinite(np.asarray(before.obs[1])).all()
+    # The other lanes are the healthy samples' steps.
+    assert not np.asarray(after.info["physics_error"][2:]).any()
+    assert not np.asarray(after.done[2:]).any()
+    np.testing.assert_allclose(obs[2:], np.asarray(c.stepped.obs[2:]), rtol=1e-6, atol=1e-6)
 
 
 def _ks_statistic(a: np.ndarray, b: np.ndarray) -> float:

@@ -1,5 +1,7 @@
 """MetaWorld through the host callback: call counts and order, lanes, references, errors.
 
+(The ordered host call itself, without MetaWorld, is tested in test_host_call.py.)
+
 References: a plain MetaWorld loop on `<task>-v3-goal-observable` (the same simulator, driven
 directly from numpy, seeded per the documented recipe: the reset key's `jax.random.bits(key, (2,),
 uint32)` as a numpy SeedSequence), MetaWorld's own scripted policies, and hand-checked counts.
@@ -140,28 +142,6 @@ def test_one_ordered_host_call_per_decision_matches_plain_loop(monkeypatch):
             np.testing.assert_array_equal(np.asarray(obs[lane, t]), o.astype(np.float32))
             np.testing.assert_allclose(float(rew[lane, t]), r, rtol=1e-6)
             assert float(succ[lane, t]) == s
-
-
-def test_fast_host_call_and_io_callback_fallback_agree(monkeypatch):
-    import envs.metaworld as mw
-
-    assert mw.host_call_kind() == "primitive"  # the fast path works on this JAX
-    keys = jax.random.split(jax.random.key(21), 2)
-    actions = jax.random.uniform(jax.random.key(22), (2, 3, 4), minval=-1.0, maxval=1.0)
-    out = {}
-    for kind in ("primitive", "io_callback"):
-        if kind == "io_callback":
-            monkeypatch.setattr(mw, "_FAST", [False])
-        assert mw.host_call_kind() == kind
-        env = envs.make("mw-door-unlock", episode_env_steps=10)
-        calls = record_steps(monkeypatch, env)
-        s = jax.jit(jax.vmap(env.reset))(keys)
-        _, (obs, rew, _, _) = jax.jit(jax.vmap(rollout, in_axes=(None, 0, 0)),
-                                      static_argnums=0)(env, s, actions)
-        out[kind] = (np.asarray(obs), np.asarray(rew))
-        assert [c[0].shape for c in calls] == [(2,)] * 3
-    np.testing.assert_array_equal(out["primitive"][0], out["io_callback"][0])
-    np.testing.assert_array_equal(out["primitive"][1], out["io_callback"][1])
 
 
 def test_nested_vmap_and_unbatched_are_single_calls(monkeypatch):
@@ -316,6 +296,88 @@ def test_auto_reset_resets_only_done_lanes():
     ref.reset(keys[0])
     o, _, _ = ref.decision(np.zeros(4), 2)
     np.testing.assert_array_equal(np.asarray(s1.info["final_obs"][0]), o.astype(np.float32))
+
+
+def test_invalid_action_flags_only_its_step_and_the_next_episode_truncates():
+    # 10 decisions per episode; lane 0 plays NaN at decision 3, lane 1 never does.
+    env = AutoReset(envs.make("mw-reach-wall", episode_env_steps=20))
+    clean = AutoReset(envs.make("mw-reach-wall", episode_env_steps=20))  # own pool, same keys
+    keys = jax.random.split(jax.random.key(23), 2)
+    actions = np.asarray(jax.random.uniform(jax.random.key(24), (2, 22, 4), minval=-1.0,
+                                            maxval=1.0))
+    nan_actions = actions.copy()
+    nan_actions[0, 3, 1] = np.nan
+
+    def run(e, acts):
+        def body(s, a):
+            s = e.step(s, a)
+            return s, (s.obs, s.reward, s.done, s.truncated, s.info["invalid_action"],
+                       s.info["steps"], s.info["final_obs"], s.info["physics_error"])
+        s = jax.jit(jax.vmap(e.reset))(keys)
+        return jax.jit(jax.vmap(lambda s, a: jax.lax.scan(body, s, a)))(s, jnp.asarray(acts))[1]
+
+    obs, rew, done, trunc, invalid, steps, final, phys = map(np.asarray, run(env, nan_actions))
+    assert not phys.any()
+    # Hand-computed schedule: lane 0 ends at decision 3 (terminated by the NaN), its next
+    # episode runs decisions 4..13 and ends at the limit, the one after ends at 23 (not reached);
+    # lane 1 ends at decisions 9 and 19, truncated both times.
+    ends = {0: {3: False, 13: True}, 1: {9: True, 19: True}}  # decision -> truncated
+    for lane in (0, 1):
+        for t in range(22):
+            end = t in ends[lane]
+            assert bool(done[lane, t]) == end, (lane, t)
+            assert bool(trunc[lane, t]) == (end and ends[lane][t]), (lane, t)
+            assert bool(invalid[lane, t]) == (lane == 0 and t == 3), (lane, t)
+    assert steps[0, 3] == 0 and steps[0, 4] == 1 and steps[0, 12] == 9 and steps[0, 13] == 0
+    # The new episode of lane 0 is the one seeded by fold_in(reset key, 1) ...
+    ref = Reference("reach-wall", 20)
+    np.testing.assert_array_equal(obs[0, 3], ref.reset(jax.random.fold_in(keys[0], 1))
+                                  .astype(np.float32))
+    for t in range(4, 14):
+        o, r, _ = ref.decision(actions[0, t], 2)
+        got = final[0, t] if t == 13 else obs[0, t]
+        np.testing.assert_array_equal(got, o.astype(np.float32))
+        np.testing.assert_allclose(rew[0, t], r, rtol=1e-6)
+    # ... and lane 1 is the same as in a run where lane 0 never played NaN.
+    c_obs, c_rew, c_done, c_trunc, c_invalid, _, _, _ = map(np.asarray, run(clean, actions))
+    np.testing.assert_array_equal(obs[1], c_obs[1])
+    np.testing.assert_array_equal(rew[1], c_rew[1])
+    np.testing.assert_array_equal(done[1], c_done[1])
+    np.testing.assert_array_equal(trunc[1], c_trunc[1])
+    assert not c_invalid.any()
+
+
+def test_mujoco_divergence_is_a_physics_error_and_the_next_episode_is_healthy():
+    # MuJoCo C resets a simulation whose velocity passes 1e10 (with a warning) and MetaWorld
+    # then returns finite, healthy-looking observations: the host must report it.
+    env = AutoReset(envs.make("mw-reach-wall", episode_env_steps=20))
+    pool = env.unwrapped.pool
+    keys = jax.random.split(jax.random.key(25), 2)
+    act = jnp.array([[0.2, -0.1, 0.3, 0.0], [0.5, 0.5, -0.5, 1.0]])
+    step = jax.jit(jax.vmap(env.step))
+    s0 = jax.jit(jax.vmap(env.reset))(keys)
+    s1 = step(s0, act)
+    assert not np.asarray(s1.info["physics_error"]).any()
+    pool._start().local.envs[int(s1.data["lane"][0])].data.qvel[:] = 1e11  # blow lane 0 up
+    s2 = step(s1, act)
+    assert s2.info["physics_error"].tolist() == [True, False]
+    assert s2.done.tolist() == [True, False] and s2.truncated.tolist() == [False, False]
+    assert not np.asarray(s2.info["invalid_action"]).any()
+    assert float(s2.reward[0]) == 0.0 and float(s2.info["success"][0]) == 0.0
+    np.testing.assert_array_equal(np.asarray(s2.info["final_obs"][0]), np.asarray(s1.obs[0]))
+    ref = Reference("reach-wall", 20)  # lane 0 starts the episode of fold_in(key, 1)
+    np.testing.assert_array_equal(np.asarray(s2.obs[0]),
+                                  ref.reset(jax.random.fold_in(keys[0], 1)).astype(np.float32))
+    ref1 = Reference("reach-wall", 20)  # lane 1 goes on as a plain loop does
+    ref1.reset(keys[1])
+    for a in (act[1], act[1]):
+        o, r, _ = ref1.decision(a, 2)
+    np.testing.assert_array_equal(np.asarray(s2.obs[1]), o.astype(np.float32))
+    s3 = step(s2, act)
+    assert not np.asarray(s3.info["physics_error"]).any() and not np.asarray(s3.done).any()
+    o, r, _ = ref.decision(act[0], 2)
+    np.testing.assert_array_equal(np.asarray(s3.obs[0]), o.astype(np.float32))
+    np.testing.assert_allclose(float(s3.reward[0]), r, rtol=1e-6)
 
 
 def test_invalid_action_is_flagged_and_out_of_range_actions_are_clipped():

@@ -5,11 +5,12 @@ control step is one physics step. Observation [17]: position = qpos[1:] [8] (the
 root position is left out), velocity = qvel [9]. Reward: tolerance(subtree linear velocity x of
 the torso, (10, inf), margin 10, linear, value_at_margin 0).
 Initial state: the limited joints (the six leg hinges) U(range), then 200 physics steps with
-zero controls, then time reset to 0. Never terminates; success is 0.
+zero controls, then time reset to 0. The task never ends an episode itself (only a physics
+error does, see `common.DMCEnv.step`); success is 0.
 
 A reset costs 200 physics steps (50 decisions at action repeat 4). Under `jax.vmap`,
 `envs.core.AutoReset` evaluates the reset on every decision (a batched `lax.cond` runs both
-branches), which makes cheetah about 50x slower; since DMC episodes all have the same length,
+branches), so every decision pays for a reset; since DMC episodes all have the same length,
 reset the whole batch at episode boundaries instead.
 """
 

@@ -28,7 +28,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs.core import BaseEnv, State, initial_info, wrap
+from envs.core import BaseEnv, State, initial_info, physics_guard, wrap
 
 
 def load_model(domain_module: Any) -> mujoco.MjModel:
@@ -197,16 +197,25 @@ class DMCEnv(BaseEnv):
     def step(self, state: State, action: jax.Array) -> State:
         """One control step (`n_sub_steps` physics steps) with `action` [N] as the controls.
 
-        Reads the physics only from `state.data`; never terminates. `info["steps"]` is left to
-        the episode-limit wrapper.
+        Reads the physics only from `state.data`. Ends the episode only when the physics goes
+        non-finite (`envs.core.physics_guard`: `info["physics_error"]`, reward 0, the last
+        finite observation; `data` keeps the non-finite state, so stepping it again is flagged
+        again until a reset). `info["steps"]` is left to the episode-limit wrapper.
         """
         data = self._advance(state.data, action)
         reward = self._reward(data)
         nxt = self._state(data, reward, self._success(data, reward))
         # Keep the caller's info entries (the wrappers' counters) so that the structure is
         # unchanged through lax.scan; this step's own entries are fresh.
-        return nxt.replace(info=dict(state.info, success=nxt.info["success"],
-                                     invalid_action=nxt.info["invalid_action"]))
+        nxt = nxt.replace(info=dict(state.info, **{k: nxt.info[k] for k in
+                                                   ("success", "invalid_action", "physics_error")}))
+        return physics_guard(state, nxt, self._physics_finite(data))
+
+    @staticmethod
+    def _physics_finite(data: mjx.Data) -> jax.Array:
+        """Whether the MuJoCo state (qpos, qvel, act) is finite: [] bool."""
+        return (jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+                & jnp.all(jnp.isfinite(data.act)))
 
     def _physics_data(self, qpos: Any, qvel: Any, time: float, qacc_warmstart: Any,
                       act: Any) -> mjx.Data:

@@ -8,7 +8,8 @@ Reward: (3 standing + upright) / 4 * (5 move + 1) / 6 with
   standing = tolerance(torso z, (1.2, inf), margin 0.6), upright = (1 + torso xmat zz) / 2,
   move = tolerance(subtree linear velocity x, (1, inf), margin 0.5, linear, value_at_margin 0.5).
 Initial state: `randomize_limited_and_rotational_joints` (rooty U(-pi, pi), the six leg hinges
-U(range), the root slides unchanged), zero velocity. Never terminates; success is 0.
+U(range), the root slides unchanged), zero velocity. Never terminates (except on a physics error,
+see `common.DMCEnv.step`); success is 0.
 """
 
 from __future__ import annotations

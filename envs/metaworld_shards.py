@@ -1,0 +1,209 @@
+"""Parallel shards for the MetaWorld lane pool: the same object, run on several threads/processes.
+
+`Shards(factory, workers, parallel, name)` holds `workers` objects built by `factory()` (the pool's
+per-shard simulators); `run(op, jobs)` calls `getattr(obj, op)(*args)` on every listed shard at
+once and returns their results. Shard 0 lives in the calling process and runs in the caller's
+thread; with `parallel="thread"` the others run on threads of this process (MuJoCo's `mj_step`
+releases the GIL, MetaWorld's Python reward code does not), with `parallel="process"` in spawned
+worker processes that own their objects (`factory` must be picklable; results come back through
+pipes). A worker that died or failed outside the object's own error handling raises
+`ShardError`, after every other shard's result has been collected (no pipe keeps a stale
+answer); `replace_dead()` then starts fresh workers. Nothing here imports JAX.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import traceback
+import weakref
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Callable
+
+PARALLEL_KINDS = ("thread", "process")
+
+
+class ShardError(RuntimeError):
+    """A worker process died or its shard failed outside the shard object's own error handling."""
+
+
+def describe(exc: BaseException) -> str:
+    """An exception with its traceback, as text (exceptions cross process boundaries as text)."""
+    return f"{type(exc).__name__}: {exc}\n{''.join(traceback.format_exception(exc)).rstrip()}"
+
+
+def _worker_main(conn, factory: Callable[[], Any]) -> None:
+    obj = factory()
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:
+            return
+        if msg is None:
+            return
+        op, args = msg
+        try:
+            conn.send(("ok", getattr(obj, op)(*args)))
+        except Exception as exc:  # a bug outside the object's own guards; keep serving
+            conn.send(("fatal", describe(exc)))
+
+
+class _ProcessShard:
+    """An object in a spawned worker process, started when it is first used."""
+
+    def __init__(self, factory: Callable[[], Any], index: int, name: str):
+        self.factory = factory
+        self.index = index
+        self.name = name
+        self.proc = None
+        self._sent = False
+
+    def _ensure_started(self) -> None:
+        if self.proc is None:
+            ctx = multiprocessing.get_context("spawn")  # fork after JAX started threads can hang
+            self.conn, child = ctx.Pipe()
+            self.proc = ctx.Process(target=_worker_main, args=(child, self.factory),
+                                    name=f"{self.name}-worker{self.index}", daemon=True)
+            self.proc.start()
+            child.close()
+
+    def _died(self) -> ShardError:
+        self.proc.join(timeout=1)
+        return ShardError(f"worker process {self.index} died (exit code {self.proc.exitcode}); "
+                          "its lanes are lost and must be reset")
+
+    def submit(self, op: str, args: tuple) -> None:
+        self._ensure_started()
+        try:
+            self.conn.send((op, args))
+            self._sent = True
+        except (BrokenPipeError, EOFError, OSError):
+            self._sent = False
+
+    def result(self):
+        if not self._sent:
+            raise self._died()
+        self._sent = False
+        try:
+            while not self.conn.poll(1.0):
+                if not self.proc.is_alive():
+                    raise self._died()
+            status, payload = self.conn.recv()
+        except (BrokenPipeError, EOFError, OSError):
+            raise self._died() from None
+        if status != "ok":
+            raise ShardError(f"worker process {self.index} failed: {payload}")
+        return payload
+
+    @property
+    def alive(self) -> bool:
+        return self.proc is None or self.proc.is_alive()
+
+    def close(self) -> None:
+        if self.proc is None:
+            return
+        try:
+            self.conn.send(None)
+        except (BrokenPipeError, OSError):
+            pass
+        self.proc.join(timeout=5)
+        if self.proc.is_alive():
+            self.proc.kill()
+        self.conn.close()
+
+
+class _LocalShard:
+    """An object in this process; with an executor its work runs on a thread of that executor."""
+
+    def __init__(self, obj: Any, executor: ThreadPoolExecutor | None):
+        self.obj = obj
+        self.executor = executor
+        self._pending = None
+
+    def submit(self, op: str, args: tuple) -> None:
+        if self.executor is None:
+            self._pending = (op, args)
+        else:
+            self._pending = self.executor.submit(lambda: getattr(self.obj, op)(*args))
+
+    def result(self):
+        pending, self._pending = self._pending, None
+        if self.executor is None:
+            op, args = pending
+            return getattr(self.obj, op)(*args)
+        return pending.result()
+
+    alive = True
+
+    def close(self) -> None:
+        close = getattr(self.obj, "close", None)
+        if close is not None:
+            close()
+
+
+def _close_all(shards: list, executor: ThreadPoolExecutor | None) -> None:
+    for s in shards:
+        s.close()
+    if executor is not None:
+        executor.shutdown(wait=False)
+
+
+class Shards:
+    """`workers` objects from `factory`, shard 0 in this thread (see the module docstring)."""
+
+    def __init__(self, factory: Callable[[], Any], workers: int, parallel: str, name: str):
+        if parallel not in PARALLEL_KINDS:
+            raise ValueError(f"invalid parallel={parallel!r}: accepted values are "
+                             f"{', '.join(PARALLEL_KINDS)}")
+        self.factory = factory
+        self.name = name
+        self._executor = None
+        shards: list[Any] = [_LocalShard(factory(), None)]
+        if parallel == "thread" and workers > 1:
+            self._executor = ThreadPoolExecutor(workers - 1, thread_name_prefix=f"{name}-lanes")
+            shards += [_LocalShard(factory(), self._executor) for _ in range(workers - 1)]
+        elif parallel == "process":
+            shards += [_ProcessShard(factory, k, name) for k in range(1, workers)]
+        self._shards = shards
+        self._finalizer = weakref.finalize(self, _close_all, shards, self._executor)
+
+    def __len__(self) -> int:
+        return len(self._shards)
+
+    def __getitem__(self, k: int):
+        return self._shards[k]
+
+    @property
+    def local(self) -> Any:
+        """Shard 0's object (it lives in this process)."""
+        return self._shards[0].obj
+
+    def run(self, op: str, jobs: list[tuple[int, tuple]]) -> list:
+        """jobs [(shard, args)], each shard at most once -> [result] in the order of `jobs`.
+
+        Every shard's part runs at the same time; shard 0 runs in this thread, overlapping with
+        the others. Raises the first `ShardError` once all results are collected.
+        """
+        for k, args in jobs:
+            self._shards[k].submit(op, args)
+        results: dict[int, Any] = {}
+        failure = None
+        for k, _ in sorted(jobs, key=lambda job: job[0] != 0):  # shard 0 first: it runs now
+            try:
+                results[k] = self._shards[k].result()
+            except ShardError as exc:
+                failure = failure or exc
+        if failure is not None:
+            raise failure
+        return [results[k] for k, _ in jobs]
+
+    def replace_dead(self) -> list[int]:
+        """Replaces the worker processes that died by new ones -> the indices replaced."""
+        dead = [k for k, s in enumerate(self._shards) if not s.alive]
+        for k in dead:
+            self._shards[k].close()
+            self._shards[k] = _ProcessShard(self.factory, k, self.name)
+        return dead
+
+    def close(self) -> None:
+        """Stops the worker processes and threads and closes every object."""
+        self._finalizer()
