@@ -126,13 +126,39 @@ def rows_from_eval(ev: dict[str, np.ndarray], seeds: list[int]) -> list[dict[str
                  success_rate=float(ev["eval_success"][si])) for si in range(len(seeds))]
 
 
+def _number(text: str) -> float | int:
+    if text == "":
+        return math.nan
+    f = float(text)
+    return int(f) if f.is_integer() and "." not in text and "e" not in text else f
+
+
 class TensorBoard:
     """One event directory per seed under `<out>/tb/seed_<s>`."""
 
     def __init__(self, out: Path, seeds: list[int]):
+        self.out, self.seeds = Path(out), list(seeds)
+        self._open()
+
+    def _open(self) -> None:
         from tensorboardX import SummaryWriter
 
-        self.writers = {s: SummaryWriter(str(Path(out) / "tb" / f"seed_{s}")) for s in seeds}
+        self.writers = {s: SummaryWriter(str(self.out / "tb" / f"seed_{s}")) for s in self.seeds}
+
+    def rebuild(self, metrics_csv: Path, eval_csv: Path) -> None:
+        """Replace the event files by the points of the CSVs (after a resume cut them back), so
+        that each (tag, step) is written once."""
+        for s, w in self.writers.items():
+            w.close()
+            for f in (self.out / "tb" / f"seed_{s}").glob("events.out.tfevents.*"):
+                f.unlink()
+        self._open()
+
+        def read(path):
+            with open(path, newline="") as f:
+                return [{k: _number(v) for k, v in r.items()} for r in csv.DictReader(f)]
+        self.write(read(metrics_csv), read(eval_csv))
+        self.flush()
 
     def write(self, rows: list[dict[str, Any]], evals: list[dict[str, Any]]) -> None:
         for r in rows:

@@ -5,21 +5,27 @@
 
 Everything that can be checked is checked before anything compiles: the task, agent and
 `--set section.key=value` overrides, the budget against the random seed phase, the output
-directory. The seeds run as one vmapped program, sharded over the local devices. Checkpoints are
-written every `train.checkpoint_every` episodes, at the end, and on SIGINT/SIGTERM;
-`--resume` continues a run (also past its old budget, given a larger --env-steps) and ends with
-exactly the logs of an uninterrupted run.
+directory, and on `--resume` that the flags agree with the saved run. The seeds run as one
+vmapped program, sharded over the local devices. Checkpoints are written every
+`train.checkpoint_every` episodes, at the end, and on SIGINT/SIGTERM; `--resume` continues a run
+(also past its old budget, given a larger --env-steps) and ends with exactly the logs of an
+uninterrupted run. Compiled programs are kept in a persistent cache (see `--no-compile-cache`).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
-from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS, ExperimentConfig, make_config, override
+from qttdm_jax.config import (AGENTS, SIZE_PRESETS, TASKS, ExperimentConfig, make_config,
+                              override)
+
+CACHE_ENV = "QTTDM_COMPILE_CACHE"
 
 
 class UsageError(ValueError):
@@ -31,9 +37,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--task", choices=TASKS, help="one of the paper's nine tasks")
     p.add_argument("--agent", choices=AGENTS, help="qt-tdm (default), tdm or qt")
     p.add_argument("--seeds", type=int, help="number of seeds (0 .. seeds-1 + --seed-offset); default 1")
-    p.add_argument("--seed-offset", type=int, default=None)
+    p.add_argument("--seed-offset", type=int, default=None, help="first seed (default 0)")
     p.add_argument("--env-steps", type=int, help="budget in env steps (default: the paper's)")
-    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--out", help="run directory")
     p.add_argument("--preset", choices=tuple(SIZE_PRESETS), help="paper (default) or tiny")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config field; repeatable")
@@ -42,62 +48,114 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--force", action="store_true", help="delete an existing --out and start afresh")
     p.add_argument("--no-tensorboard", action="store_true")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="plain log lines instead of a bar")
+    p.add_argument("--no-compile-cache", action="store_true",
+                   help=f"do not use the persistent compilation cache (${CACHE_ENV} or "
+                        "~/.cache/qttdm-jax/xla)")
     p.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize()")
+    p.add_argument("--list-tasks", action="store_true",
+                   help="print the tasks with their sizes and exit")
     args = p.parse_args(argv)
-    # orbax refuses relative paths; every later use of the run directory sees this absolute one
-    args.out = str(Path(args.out).expanduser().absolute())
+    if not args.list_tasks and args.out is None:
+        p.error("the following arguments are required: --out")
     return args
 
 
-def _resolve_config(args) -> tuple[ExperimentConfig, list[int], ExperimentConfig | None]:
-    """(config, seeds, saved config): from the flags, or on --resume from the saved run."""
+@dataclass(frozen=True)
+class Plan:
+    config: ExperimentConfig
+    seeds: list[int]
+    saved: ExperimentConfig | None  # the run being resumed, as saved
+    command: dict  # preset and --set entries, kept in config.json for the next --resume
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def _resume_plan(args, out: Path, extra: list[str]) -> Plan:
+    path = out / "config.json"
+    if not path.is_file():
+        raise UsageError(f"nothing to resume: {path} does not exist")
+    try:
+        saved_json = json.loads(path.read_text())
+        saved = ExperimentConfig.from_dict(saved_json["config"])
+        seeds = [int(s) for s in saved_json["seeds"]]
+    except (OSError, KeyError, TypeError, ValueError) as e:
+        raise UsageError(f"cannot resume from {path}: it is not a run's config ({e})") from None
+    for flag, given, have in (("--task", args.task, saved.task),
+                              ("--agent", args.agent, saved.agent.kind),
+                              ("--seeds", args.seeds, len(seeds)),
+                              ("--seed-offset", args.seed_offset, seeds[0])):
+        if given is not None and given != have:
+            raise UsageError(f"{flag}={given} differs from the run being resumed ({have}); "
+                             "only --env-steps may change (upwards)")
+    # The flags, applied as at the start, must rebuild the saved config (the budget aside).
+    if args.preset is not None:
+        given = make_config(saved.task, saved.agent.kind, args.preset, list(args.set) + extra)
+    else:
+        given = saved
+        for item in list(args.set) + extra:
+            given = override(given, item)
+    old, new = _flat(saved.to_dict()), _flat(given.to_dict())
+    for key in old:
+        if key != "train.env_steps" and old[key] != new[key]:
+            raise UsageError(f"{key} is {old[key]!r} in the run being resumed but {new[key]!r} "
+                             "from the given --preset/--set/--envs-per-seed; a resumed run keeps "
+                             "its config (only --env-steps may grow)")
+    config = saved
+    if args.env_steps is not None:
+        if args.env_steps < saved.train.env_steps:
+            raise UsageError(f"--env-steps={args.env_steps} is smaller than the run's budget "
+                             f"({saved.train.env_steps}): a resumed run can only be extended")
+        config = override(saved, ("train.env_steps", args.env_steps))
+    from qttdm_jax import checkpoint
+
+    if checkpoint.latest_step(out / "checkpoints") is None:
+        raise UsageError(f"nothing to resume: no checkpoint in {out / 'checkpoints'} (the run "
+                         "stopped before its first one; start it again with --force)")
+    return Plan(config, seeds, saved, saved_json.get("command", {}))
+
+
+def resolve(args) -> Plan:
+    """The run's config and seeds: from the flags, or on --resume from the saved run."""
     out = Path(args.out)
     extra = []
-    if args.env_steps is not None:
-        extra.append(f"train.env_steps={args.env_steps}")
     if args.envs_per_seed is not None:
         extra.append(f"train.envs_per_seed={args.envs_per_seed}")
     if args.chunk < 1:
         raise UsageError(f"invalid --chunk={args.chunk}: accepted values are integers >= 1")
+    if args.seed_offset is not None and args.seed_offset < 0:
+        raise UsageError(f"invalid --seed-offset={args.seed_offset}: accepted values are "
+                         "integers >= 0")
+    if args.seeds is not None and args.seeds < 1:
+        raise UsageError(f"invalid --seeds={args.seeds}: accepted values are integers >= 1")
     if args.resume:
         if args.force:
             raise UsageError("--resume and --force exclude each other: choose one")
-        path = out / "config.json"
-        if not path.is_file():
-            raise UsageError(f"nothing to resume: {path} does not exist")
-        try:
-            saved = json.loads(path.read_text())
-            config = ExperimentConfig.from_dict(saved["config"])
-            seeds = [int(s) for s in saved["seeds"]]
-        except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
-            raise UsageError(f"cannot resume from {path}: it is not a run's config ({e})") from None
-        for flag, value, have in (("--task", args.task, config.task),
-                                  ("--agent", args.agent, config.agent.kind)):
-            if value is not None and value != have:
-                raise UsageError(f"{flag}={value} differs from the run being resumed ({have})")
-        if args.seeds is not None and args.seeds != len(seeds):
-            raise UsageError(f"--seeds={args.seeds} differs from the run being resumed ({len(seeds)})")
-        if args.set or args.preset or args.envs_per_seed is not None:
-            raise UsageError("--set, --preset and --envs-per-seed cannot change a run being resumed; "
-                             "only --env-steps may grow")
-        resumed = config
-        for item in extra:
-            config = override(config, item)
-        return config, seeds, resumed
+        return _resume_plan(args, out, extra)
     if args.task is None:
         raise UsageError("--task is required: accepted values are " + ", ".join(TASKS))
-    seeds_n = 1 if args.seeds is None else args.seeds
-    if seeds_n < 1:
-        raise UsageError(f"invalid --seeds={seeds_n}: accepted values are integers >= 1")
-    offset = args.seed_offset or 0
-    config = make_config(args.task, args.agent or "qt-tdm", args.preset or "paper",
-                         overrides=list(args.set) + extra)
-    return config, list(range(offset, offset + seeds_n)), None
+    if args.env_steps is not None:
+        extra.append(f"train.env_steps={args.env_steps}")
+    offset, n = args.seed_offset or 0, args.seeds or 1
+    preset = args.preset or "paper"
+    config = make_config(args.task, args.agent or "qt-tdm", preset, list(args.set) + extra)
+    return Plan(config, list(range(offset, offset + n)), None,
+                {"preset": preset, "set": list(args.set)})
 
 
-def _prepare_out(args) -> Path:
+def prepare_out(args) -> Path:
+    """The run directory, checked writable; an existing run is deleted only with --force."""
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} is a file, not a directory: give a directory path")
     if not args.resume and out.exists() and any(out.iterdir()):
         if not args.force:
             raise UsageError(f"{out} already holds a run: use --resume to continue it or --force "
@@ -113,26 +171,99 @@ def _prepare_out(args) -> Path:
     return out
 
 
+def compile_cache(enabled: bool) -> str | None:
+    """Turn JAX's persistent compilation cache on (unless disabled); returns its directory."""
+    if not enabled:
+        return None
+    import jax
+
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    path = (os.environ.get(CACHE_ENV) or os.environ.get("JAX_COMPILATION_CACHE_DIR")
+            or os.path.join(base, "qttdm-jax", "xla"))
+    jax.config.update("jax_compilation_cache_dir", path)
+    if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return path
+
+
+class CacheHits:
+    """Counts JAX's persistent-cache hits and misses (jax.monitoring events) while it lives."""
+
+    def __init__(self):
+        import jax
+
+        self.hits = self.misses = 0
+        self._on = True
+
+        def listen(event, **kwargs):
+            if self._on and event == "/jax/compilation_cache/cache_hits":
+                self.hits += 1
+            elif self._on and event == "/jax/compilation_cache/cache_misses":
+                self.misses += 1
+        jax.monitoring.register_event_listener(listen)
+
+    def summary(self) -> str:
+        if self.hits and not self.misses:
+            return "from the compilation cache"
+        if self.hits:
+            return f"partly from the compilation cache ({self.hits} hit(s), {self.misses} miss(es))"
+        return "compiled afresh (now cached)"
+
+
+def list_tasks() -> int:
+    import envs
+
+    print(f"{'task':<22} {'obs':>4} {'act':>4} {'repeat':>7} {'decisions/episode':>18}")
+    for name in TASKS:
+        env = envs.make(name)
+        print(f"{name:<22} {env.observation_size:>4} {env.action_size:>4} "
+              f"{env.action_repeat:>7} {env.episode_length:>18}")
+    return 0
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if args.list_tasks:
+        return list_tasks()
+    # orbax refuses relative paths; every later use of the run directory sees this absolute one
+    args.out = str(Path(args.out).expanduser().absolute())
     try:
-        config, seeds, resumed = _resolve_config(args)
+        plan = resolve(args)
         import envs  # after the flags are checked: importing the simulators takes seconds
+        from qttdm_jax.train import make_train
 
-        env = envs.make(config.task, **config.env.overrides())
-        from qttdm_jax.train import make_schedule
-
-        schedule = make_schedule(config, env)  # budget errors before the run directory is touched
-        out = _prepare_out(args)
+        env = envs.make(plan.config.task, **plan.config.env.overrides())
+        trainer = make_train(plan.config, env)  # budget errors before --out is touched
+        saved_trainer = None if plan.saved is None else make_train(plan.saved, env)
+        out = prepare_out(args)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    from experiments.runner import Runner
-    from qttdm_jax.checkpoint import CheckpointError
+    import jax
 
+    from experiments.runner import restore_run, run_training
+    from qttdm_jax import checkpoint
+    from qttdm_jax.train import seed_keys
+
+    cache = compile_cache(not args.no_compile_cache)
+    hits = CacheHits()
+    if args.distributed:
+        jax.distributed.initialize()
     try:
-        return Runner(args, config, seeds, env, schedule, out, resumed).run()
-    except (UsageError, CheckpointError) as e:
+        if plan.saved is not None:
+            states, start = restore_run(trainer, saved_trainer, plan.seeds, out / "checkpoints")
+        else:
+            states, start = jax.jit(jax.vmap(trainer.init))(seed_keys(plan.seeds)), 0
+
+        def say(msg):
+            if msg.startswith("compiled in") and cache:
+                msg += f", {hits.summary()} [{cache}]"
+            print(msg, file=sys.stderr, flush=True)
+
+        return run_training(trainer, plan.seeds, out, states, start, chunk=args.chunk,
+                            resume=plan.saved is not None, tensorboard=not args.no_tensorboard,
+                            progress=not args.no_progress, command=plan.command, say=say)
+    except checkpoint.CheckpointError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 

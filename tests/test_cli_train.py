@@ -190,6 +190,104 @@ def test_unwritable_out(tmp_path, capsys):
     assert code == 2 and "cannot write" in err
 
 
+def test_relative_out_checkpoints(tmp_path, monkeypatch):
+    """orbax refuses relative paths: the run directory is made absolute where it enters."""
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(args_for("runs/rel", steps=640, sets=SMALL + ["train.eval_every=640"])) == 0
+    assert sorted(p.name for p in (tmp_path / "runs/rel/checkpoints").iterdir()
+                  if p.name.isdigit()) == ["2", "4"]
+
+
+def test_resume_accepts_the_same_command_line(full_run, capsys):
+    argv = args_for(full_run, "--seeds", "2", "--resume")
+    assert cli.main(argv) == 0
+    assert "already complete" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("change, words", [
+    (["--set", "planner.horizon=2"], ["planner.horizon", "3", "2"]),
+    (["--preset", "paper", "--set", "planner.num_elites=4"], ["agent.obs_norm", "True", "False"]),
+    (["--envs-per-seed", "2"], ["train.envs_per_seed", "1", "2"]),
+    (["--seeds", "3"], ["--seeds=3", "(2)"]),
+    (["--seed-offset", "1"], ["--seed-offset=1", "(0)"]),
+    (["--task", "cheetah-run"], ["--task=cheetah-run", "reacher-easy"]),
+    (["--env-steps", "640"], ["--env-steps=640", "960"]),
+])
+def test_resume_refuses_a_real_change(full_run, capsys, change, words):
+    before = (full_run / "metrics.csv").read_text()
+    code, err = run_cli_error(args_for(full_run, "--seeds", "2", "--resume") + change, capsys)
+    assert code == 2 and err.startswith("error:") and "Traceback" not in err
+    assert all(w in err for w in words), err
+    assert (full_run / "metrics.csv").read_text() == before
+
+
+def test_clean_errors_touch_nothing(tmp_path, capsys):
+    # a run that stopped before its first checkpoint
+    started = tmp_path / "started"
+    started.mkdir()
+    (started / "config.json").write_text(json.dumps(
+        {"config": cli.make_config("reacher-easy", preset="tiny").to_dict(), "seeds": [0]}))
+    code, err = run_cli_error(["--out", str(started), "--resume"], capsys)
+    assert code == 2 and "no checkpoint" in err and "Traceback" not in err
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    code, err = run_cli_error(args_for(blocker), capsys)
+    assert code == 2 and "is a file" in err and blocker.read_text() == "x"
+    code, err = run_cli_error(args_for(tmp_path / "neg", "--seed-offset", "-3"), capsys)
+    assert code == 2 and "--seed-offset" in err and not (tmp_path / "neg").exists()
+
+
+def test_resume_falls_back_past_a_truncated_checkpoint(full_run, tmp_path):
+    import shutil
+
+    broken = tmp_path / "truncated"
+    shutil.copytree(full_run, broken)
+    newest = max(int(p.name) for p in (broken / "checkpoints").iterdir() if p.name.isdigit())
+    data = max((f for f in (broken / "checkpoints" / str(newest)).rglob("*") if f.is_file()),
+               key=lambda f: f.stat().st_size)
+    data.write_bytes(data.read_bytes()[: data.stat().st_size // 3])
+    res = subprocess.run([sys.executable, "-m", "experiments.train", "--out", str(broken),
+                          "--resume", "--no-progress"], cwd=ROOT, env=subprocess_env(),
+                         capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert f"skipped checkpoint {newest}" in res.stderr and "resuming from checkpoint 4" in res.stderr
+    assert "Traceback" not in res.stderr and "Task exception" not in res.stderr, res.stderr[-3000:]
+    assert read_csv(broken / "metrics.csv") == read_csv(full_run / "metrics.csv")
+
+
+def tensorboard_points(run):
+    """(seed dir, tag, step) of every scalar in the run's event files (a TFRecord reader)."""
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    points = []
+    for f in sorted((run / "tb").rglob("events.out.tfevents.*")):
+        data, pos = f.read_bytes(), 0
+        while pos < len(data):
+            (n,) = struct.unpack("<Q", data[pos:pos + 8])
+            event = event_pb2.Event.FromString(data[pos + 12:pos + 12 + n])
+            pos += 12 + n + 4
+            for v in event.summary.value:
+                points.append((f.parent.name, v.tag, event.step))
+    return points
+
+
+def test_tensorboard_holds_each_point_once_after_resume(full_run, tmp_path):
+    """A run killed after logging an iteration but before its checkpoint re-runs that iteration
+    on resume; its TensorBoard points must not be doubled."""
+    import shutil
+
+    run = tmp_path / "killed"
+    shutil.copytree(full_run, run)
+    shutil.rmtree(run / "checkpoints" / "6")  # as if SIGKILLed between the logs and the save
+    assert cli.main(["--out", str(run), "--resume", "--no-progress"]) == 0
+    points = tensorboard_points(run)
+    assert len(points) == len(set(points)) and points
+    assert sorted(points) == sorted(tensorboard_points(full_run))
+    assert read_csv(run / "metrics.csv") == read_csv(full_run / "metrics.csv")
+
+
 def test_resume_without_run_and_corrupt_checkpoint(full_run, tmp_path, capsys):
     code, err = run_cli_error(["--out", str(tmp_path / "none"), "--resume"], capsys)
     assert code == 2 and "nothing to resume" in err
