@@ -1,1 +1,99 @@
-"""Command-line faces of qttdm-jax: training, benchmarks, description and plots."""
+"""Command-line faces of qttdm-jax: training, evaluation, benchmarks, description and plots.
+
+Importing this package (which `python -m experiments.<command>` does first) silences three
+start-up messages of the libraries below us that a user reads as errors but that are neither
+ours to fix nor a problem. Each filter matches one message exactly, at its source; nothing else
+(our own errors, JAX's warnings, other messages of the same libraries) is touched:
+
+- "Failed to import warp: No module named 'warp'" and "Failed to import mujoco_warp: No module
+  named 'warp'": printed to stdout by `mujoco/mjx/warp/__init__.py` when the optional NVIDIA Warp
+  backend is not installed (we run MJX's JAX implementation). Other failures to import an
+  installed warp still print.
+- absl's WARNING "compiler attribute 'settotalmass' is deprecated ...": MuJoCo compiling
+  dm_control's cheetah.xml, passed to absl logging by dm_control's MuJoCo warning callback
+  (`dm_control/mujoco/wrapper/core.py`). Other MuJoCo warnings still show.
+- GLFWError "(65550) b'X11: The DISPLAY environment variable is missing'": glfw's error callback
+  (`glfw/__init__.py`) when dm_control probes its default GLFW renderer on a headless machine;
+  dm_control then falls back to EGL/OSMesa by itself. Other GLFW errors still warn.
+
+Nothing is imported for this: the two import-time filters hook the imports of
+`mujoco.mjx.warp` and `absl.logging` and act when (and if) those modules are loaded.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.abc
+import importlib.machinery
+import io
+import logging
+import re
+import sys
+import warnings
+
+_WARP_MODULE = "mujoco.mjx.warp"
+_WARP_MISSING = re.compile(r"^Failed to import (warp|mujoco_warp): No module named 'warp'$")
+_SETTOTALMASS = "compiler attribute 'settotalmass' is deprecated"
+_GLFW_NO_DISPLAY = r"\(65550\) b'X11: The DISPLAY environment variable is missing'"
+
+
+class _AbslFilter(logging.Filter):
+    """Drops MuJoCo's deprecation warning for dm_control's `settotalmass` attribute."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (record.levelno == logging.WARNING
+                    and str(record.msg).startswith(_SETTOTALMASS))
+
+
+def _filter_absl() -> None:
+    logger = logging.getLogger("absl")  # absl.logging has made it an ABSLLogger by now
+    if not any(isinstance(f, _AbslFilter) for f in logger.filters):
+        logger.addFilter(_AbslFilter())
+
+
+def _run_warp_quietly(exec_module):
+    def run(module):
+        buf = io.StringIO()
+        try:
+            with contextlib.redirect_stdout(buf):
+                exec_module(module)
+        finally:
+            kept = [ln for ln in buf.getvalue().splitlines(keepends=True)
+                    if not _WARP_MISSING.match(ln.rstrip("\n"))]
+            sys.stdout.write("".join(kept))
+    return run
+
+
+def _after_absl(exec_module):
+    def run(module):
+        exec_module(module)
+        _filter_absl()
+    return run
+
+
+class _ImportHooks(importlib.abc.MetaPathFinder):
+    """Wraps the normal loading of two modules; finds nothing itself (every other import, and
+    these two when the path finder cannot find them, goes on as if it were not here)."""
+
+    _wrappers = {_WARP_MODULE: _run_warp_quietly, "absl.logging": _after_absl}
+
+    def find_spec(self, fullname, path, target=None):
+        wrap = self._wrappers.get(fullname)
+        if wrap is None:
+            return None
+        spec = importlib.machinery.PathFinder.find_spec(fullname, path, target)
+        if spec is None or spec.loader is None or not hasattr(spec.loader, "exec_module"):
+            return spec
+        spec.loader.exec_module = wrap(spec.loader.exec_module)  # this spec's loader only
+        return spec
+
+
+def _install() -> None:
+    warnings.filterwarnings("ignore", message=_GLFW_NO_DISPLAY, module=r"glfw\Z")
+    if "absl.logging" in sys.modules:
+        _filter_absl()
+    if not any(isinstance(f, _ImportHooks) for f in sys.meta_path):
+        sys.meta_path.insert(0, _ImportHooks())
+
+
+_install()

@@ -1,10 +1,17 @@
 """Learning curves in the style of the paper's Fig. 3 from one or more run directories.
 
     python -m experiments.plot runs/walker-qttdm runs/walker-tdm runs/hammer-qttdm --out fig.png
+    python -m experiments.plot runs/walker-qttdm --metric episode_return --out train.png
 
-One panel per task, one line per agent: the mean over seeds of the evaluation metric (episode
-return for DMC, success rate in % for MetaWorld) against env steps, with a band of one standard
-deviation over seeds. Runs of the same task and agent are pooled.
+One panel per task, one line per agent: the mean over seeds of a metric against env steps, with
+a band of one standard deviation over seeds. The default metric is the evaluation's (eval.csv):
+the episode return (`return_mean`) for DMC tasks, the success rate in % (`success_rate`) for
+MetaWorld. `--metric` picks another eval.csv column or a metrics.csv one (training episodes:
+`episode_return`, `success`, the losses; several envs per seed are averaged per env step).
+
+Runs of the same task and agent are pooled when all their seeds have the same env steps;
+otherwise each run is drawn on its own steps (and within a run, each seed, if its seeds differ).
+A curve of one point is drawn as a marker with an error bar. Nothing to plot is an error.
 """
 
 from __future__ import annotations
@@ -13,32 +20,89 @@ import argparse
 import csv
 import json
 import math
+import os
 import sys
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from experiments.runlog import EVAL_COLUMNS, METRICS_COLUMNS
 
-def load_run(path: Path):
-    """(task, agent, {seed: [(env_step, value)]}) of one run directory."""
-    cfg_path, eval_path = path / "config.json", path / "eval.csv"
-    if not cfg_path.is_file() or not eval_path.is_file():
-        raise ValueError(f"{path} is not a run directory: it needs config.json and eval.csv")
-    config = json.loads(cfg_path.read_text())["config"]
-    task, agent = config["task"], config["agent"]["kind"]
-    metric = "success_rate" if task.startswith("mw-") else "return_mean"
-    scale = 100.0 if metric == "success_rate" else 1.0
-    curves: dict[int, list[tuple[int, float]]] = defaultdict(list)
-    with open(eval_path, newline="") as f:
-        for row in csv.DictReader(f):
-            if row[metric] != "":
-                curves[int(row["seed"])].append((int(row["env_step"]), scale * float(row[metric])))
-    return task, agent, dict(curves)
+_KEYS = ("seed", "iteration", "env", "env_step")
+EVAL_METRICS = tuple(c for c in EVAL_COLUMNS if c not in _KEYS)
+TRAIN_METRICS = tuple(c for c in METRICS_COLUMNS if c not in _KEYS)
+METRICS = EVAL_METRICS + TRAIN_METRICS
+_PERCENT = ("success_rate", "success")
+_LABELS = {"return_mean": "episode return", "return_std": "std of the episode return",
+           "success_rate": "success (%)", "episode_return": "training episode return",
+           "success": "training success (%)"}
 
 
-def aggregate(curves: dict[int, list[tuple[int, float]]]):
-    """Mean and std over seeds at the env steps that every seed reached."""
+def default_metric(task: str) -> str:
+    return "success_rate" if task.startswith("mw-") else "return_mean"
+
+
+def check_metric(metric: str | None) -> None:
+    if metric is not None and metric not in METRICS:
+        raise ValueError(f"invalid --metric {metric!r}: accepted values are "
+                         f"{', '.join(METRICS)} (default: return_mean for DMC tasks, "
+                         "success_rate for MetaWorld)")
+
+
+@dataclass
+class Run:
+    path: Path
+    task: str
+    agent: str
+    metric: str
+    curves: dict[int, list[tuple[int, float]]]  # seed -> [(env_step, value)], steps ascending
+
+
+def load_run(path: Path, metric: str | None = None) -> Run:
+    """One run directory's curves of `metric` (None: the task's default)."""
+    path = Path(path)
+    cfg_path = path / "config.json"
+    if not cfg_path.is_file():
+        raise ValueError(f"{path} is not a run directory: it has no config.json")
+    try:
+        config = json.loads(cfg_path.read_text())["config"]
+        task, agent = config["task"], config["agent"]["kind"]
+    except (OSError, KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{cfg_path} is not a run's config ({type(e).__name__}: {e})") from None
+    metric = metric or default_metric(task)
+    check_metric(metric)
+    table = path / ("eval.csv" if metric in EVAL_METRICS else "metrics.csv")
+    if not table.is_file():
+        raise ValueError(f"{path} has no {table.name} (needed for --metric {metric})")
+    scale = 100.0 if metric in _PERCENT else 1.0
+    values: dict[int, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
+    try:
+        with open(table, newline="") as f:
+            reader = csv.DictReader(f)
+            if reader.fieldnames is None or metric not in reader.fieldnames:
+                raise ValueError(f"{table} has no {metric} column")
+            for n, row in enumerate(reader, start=2):
+                text = row.get(metric) or ""
+                if text == "":
+                    continue
+                try:
+                    v, seed, step = float(text), int(row["seed"]), int(row["env_step"])
+                except (KeyError, TypeError, ValueError):
+                    raise ValueError(f"{table}, line {n}: not a row of a run's log") from None
+                if math.isfinite(v):
+                    values[seed][step].append(scale * v)
+    except OSError as e:
+        raise ValueError(f"cannot read {table}: {e.strerror or e}") from None
+    # several envs per seed (metrics.csv): their mean per env step
+    curves = {seed: [(step, float(np.mean(vs))) for step, vs in sorted(by_step.items())]
+              for seed, by_step in values.items()}
+    return Run(path, task, agent, metric, curves)
+
+
+def aggregate(curves: dict):
+    """(steps, mean, std) over the seeds of `curves` at the env steps that every seed reached."""
     by_step: dict[int, list[float]] = defaultdict(list)
     for points in curves.values():
         for step, v in points:
@@ -50,53 +114,125 @@ def aggregate(curves: dict[int, list[tuple[int, float]]]):
     return np.array(steps), mean, std
 
 
-def plot(run_dirs: list[Path], out: Path) -> None:
+def _steps(points) -> tuple[int, ...]:
+    return tuple(s for s, _ in points)
+
+
+def group_curves(runs: list[Run]) -> list[tuple[str, dict]]:
+    """[(label, {seed key: points})] for the runs of one task and agent: pooled when every seed
+    of every run has the same steps, else one entry per run (per seed within a run whose seeds'
+    steps differ), so that no curve loses points to another's steps."""
+    agent = runs[0].agent
+    everything = {(str(r.path), s): pts for r in runs for s, pts in r.curves.items()}
+    if len({_steps(p) for p in everything.values()}) == 1:
+        return [(f"{agent} ({len(everything)} seeds)", everything)]
+    out = []
+    for r in runs:
+        if len({_steps(p) for p in r.curves.values()}) == 1:
+            out.append((f"{agent}: {r.path} ({len(r.curves)} seeds)", dict(r.curves)))
+        else:
+            out += [(f"{agent}: {r.path} seed {s}", {s: p}) for s, p in sorted(r.curves.items())]
+    return out
+
+
+def figure(run_dirs: list[Path], metric: str | None = None, say=None):
+    """The matplotlib Figure of the runs' curves. Raises ValueError when there is nothing to plot.
+
+    Runs without any value of the metric are left out (and named through `say`).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    groups: dict[str, dict[str, dict]] = defaultdict(lambda: defaultdict(dict))
+    check_metric(metric)
+    say = say or (lambda msg: print(msg, file=sys.stderr))
+    groups: dict[str, dict[str, list[Run]]] = defaultdict(lambda: defaultdict(list))
+    empty = []
     for d in run_dirs:
-        task, agent, curves = load_run(d)
-        pooled = groups[task][agent]
-        for seed, pts in curves.items():
-            pooled[(str(d), seed)] = pts
+        run = load_run(d, metric)
+        if run.curves:
+            groups[run.task][run.agent].append(run)
+        else:
+            empty.append(run)
+    if not groups:
+        names = ", ".join(f"{r.path} ({r.metric})" for r in empty)
+        raise ValueError(f"nothing to plot: no run has any value of its metric yet: {names}")
+    for r in empty:
+        say(f"warning: {r.path} has no {r.metric} values yet; left out")
     tasks = sorted(groups)
     cols = min(3, len(tasks))
     rows = math.ceil(len(tasks) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
     for ax, task in zip(axes.flat, tasks):
+        shown = set()
         for agent in sorted(groups[task]):
-            steps, mean, std = aggregate(groups[task][agent])
-            if len(steps) == 0:
-                continue
-            (line,) = ax.plot(steps, mean, label=f"{agent} ({len(groups[task][agent])} seeds)")
-            ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+            for label, curves in group_curves(groups[task][agent]):
+                steps, mean, std = aggregate(curves)
+                if len(steps) == 1:
+                    line = ax.errorbar(steps, mean, yerr=std, fmt="o", capsize=3,
+                                       label=label).lines[0]
+                else:
+                    (line,) = ax.plot(steps, mean, label=label)
+                    ax.fill_between(steps, mean - std, mean + std, color=line.get_color(),
+                                    alpha=0.2)
+                shown.add(groups[task][agent][0].metric)
         ax.set_title(task)
         ax.set_xlabel("env steps")
-        ax.set_ylabel("success (%)" if task.startswith("mw-") else "episode return")
+        ax.set_ylabel(" / ".join(_LABELS.get(m, m) for m in sorted(shown)))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     for ax in list(axes.flat)[len(tasks):]:
         ax.axis("off")
     fig.tight_layout()
+    return fig
+
+
+def save(fig, out: Path) -> None:
+    """Write `fig` to `out` (its folder created), atomically; OSError/ValueError on failure."""
+    fmt = out.suffix.lower().lstrip(".")
+    supported = fig.canvas.get_supported_filetypes()
+    if fmt not in supported:
+        raise ValueError(f"invalid --out {out}: accepted file types are "
+                         f"{', '.join('.' + k for k in sorted(supported))}")
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
+    tmp = out.with_name(f".{out.name}.tmp")
+    try:
+        fig.savefig(tmp, dpi=120, format=fmt)
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def plot(run_dirs: list[Path], out: Path, metric: str | None = None) -> None:
+    import matplotlib.pyplot as plt
+
+    fig = figure(run_dirs, metric)
+    try:
+        save(fig, Path(out))
+    finally:
+        plt.close(fig)
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.plot", description=__doc__.split("\n")[0])
     p.add_argument("runs", nargs="+", type=Path, help="run directories (from experiments.train)")
-    p.add_argument("--out", type=Path, required=True, help="image file (png, pdf, svg)")
+    p.add_argument("--out", type=Path, required=True, help="image file (png, pdf, svg, ...)")
+    p.add_argument("--metric", help=f"one of {', '.join(METRICS)} (default: return_mean for DMC, "
+                                    "success_rate for MetaWorld)")
     args = p.parse_args(argv)
+    out = args.out.expanduser()
     try:
-        plot(args.runs, args.out)
+        check_metric(args.metric)
+        plot(args.runs, out, args.metric)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(args.out)
+    except OSError as e:
+        print(f"error: cannot write --out {out}: {e.strerror or e}", file=sys.stderr)
+        return 2
+    print(out)
     return 0
 
 

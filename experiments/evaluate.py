@@ -1,0 +1,389 @@
+"""Watch a trained agent: deterministic evaluation episodes from a run's newest intact checkpoint.
+
+    python -m experiments.evaluate --out runs/walker [--episodes 10] [--seed 0] [--video walker.mp4]
+
+Loads the newest checkpoint of the run directory that verifies (damaged newer ones are skipped,
+and said so), rebuilds the agent from the run's saved config, and runs `--episodes` evaluation
+episodes (default: the config's `train.eval_episodes`) for every trained seed, in one vmapped
+program: `Trainer.evaluate`, the computation behind eval.csv. It prints one line per trained seed
+with the return's mean and standard deviation over the episodes (and the success rate on
+MetaWorld tasks).
+
+`--seed S` picks the evaluation randomness (initial states and the planner's samples). Seed 0,
+the default, is the run's own evaluation stream at the checkpoint's iteration: for a checkpoint
+taken at an evaluation point, with the config's episode count, it repeats eval.csv's row of that
+point. Any other S draws other episodes (the run key folded with S); the same S always gives the
+same numbers.
+
+`--video PATH` (.mp4, or .gif) also records the first of those episodes of the first trained seed,
+one frame per decision (the state after each decision), at the decision rate. DMC tasks render
+the MJX states of the episode (`mjx.get_data`); MetaWorld tasks replay the episode's actions
+from the same reset seed on a separate host simulator, which is deterministic, and render that.
+Rendering is headless: when MUJOCO_GL is unset, this command sets MUJOCO_GL=egl (before MuJoCo is
+imported). An .mp4 needs PyAV (`pip install -e ".[video]"`); a .gif needs only Pillow.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+VIDEO_SUFFIXES = (".mp4", ".gif")
+FRAME_HEIGHT, FRAME_WIDTH = 240, 320  # dm_control's default render size
+METAWORLD_CAMERA = "corner2"  # MetaWorld's corner cameras are rolled by 180 degrees: turned back
+
+
+class UsageError(ValueError):
+    """A problem with the command line or the run directory, found before anything compiles."""
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m experiments.evaluate",
+                                description=__doc__.split("\n")[0])
+    p.add_argument("--out", required=True, help="run directory (from experiments.train)")
+    p.add_argument("--episodes", type=int, help="episodes per trained seed (default: the run's "
+                                                 "train.eval_episodes)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="evaluation randomness (default 0: the run's own evaluation stream)")
+    p.add_argument("--video", help="also record the first episode of the first seed (.mp4 or .gif)")
+    p.add_argument("--no-compile-cache", action="store_true",
+                   help="do not use the persistent compilation cache")
+    return p.parse_args(argv)
+
+
+# ---- checks before anything heavy is imported -------------------------------------------------
+def read_run(out: Path):
+    """(config, seeds) of run directory `out`, or UsageError."""
+    import json
+
+    from qttdm_jax.config import ExperimentConfig
+
+    path = out / "config.json"
+    if not out.is_dir() or not path.is_file():
+        raise UsageError(f"{out} is not a run directory: it has no config.json (give the --out "
+                         "of an experiments.train run)")
+    try:
+        saved = json.loads(path.read_text())
+        config = ExperimentConfig.from_dict(saved["config"])
+        seeds = [int(s) for s in saved["seeds"]]
+    except (OSError, KeyError, TypeError, ValueError) as e:
+        raise UsageError(f"{path} is not a run's config ({type(e).__name__}: {e})") from None
+    if not seeds:
+        raise UsageError(f"{path} lists no seeds")
+    return config, seeds
+
+
+def check_video_path(video: Path) -> None:
+    """The video path has an accepted suffix, its writer is installed and its folder is writable
+    (created if missing)."""
+    if video.suffix.lower() not in VIDEO_SUFFIXES:
+        raise UsageError(f"invalid --video {video}: accepted file types are "
+                         f"{', '.join(VIDEO_SUFFIXES)}")
+    if video.is_dir():
+        raise UsageError(f"invalid --video {video}: it is a directory; give a file path")
+    if video.suffix.lower() == ".mp4":
+        try:
+            import av  # noqa: F401
+        except ImportError:
+            raise UsageError("--video .mp4 needs PyAV: pip install -e \".[video]\" (or give a "
+                             ".gif path)") from None
+    try:
+        video.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=video.parent, prefix=".write-test-"):
+            pass
+    except OSError as e:
+        raise UsageError(f"cannot write --video {video}: {e.strerror or e}") from None
+
+
+# ---- evaluation -------------------------------------------------------------------------------
+def _policy_params(state):
+    """What the planner reads from a RunState (as `Trainer.evaluate` passes it): the models'
+    parameters and, for agent.obs_norm, the observation statistics."""
+    return state.learner.acting_params
+
+
+def _eval_keys(states, seed: int):
+    """The run keys that `Trainer.evaluate` folds the evaluation stream from, for --seed."""
+    import jax
+
+    if seed == 0:
+        return states.key
+    return jax.vmap(lambda k: jax.random.fold_in(k, seed))(states.key)
+
+
+def _episode_key(trainer, run_key, iteration: int, episodes: int):
+    """The key of the first episode that `Trainer.evaluate(state, iteration)` runs."""
+    import jax
+
+    from qttdm_jax.train import _EVAL_STREAM
+
+    k_eval = jax.random.fold_in(jax.random.fold_in(run_key, iteration), _EVAL_STREAM)
+    return jax.random.split(k_eval, episodes)[0]
+
+
+def evaluate_states(trainer, states, iteration: int, seed: int = 0) -> dict:
+    """`Trainer.evaluate` of every seed of `states` ([S]-stacked) after iteration `iteration`,
+    with the evaluation randomness of `seed`; host numpy arrays [S]."""
+    import jax
+    import jax.numpy as jnp
+
+    states = states.replace(key=_eval_keys(states, seed))
+    fn = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None)))
+    return jax.device_get(fn(states, jnp.int32(iteration)))
+
+
+def record_episode(trainer, state, key):
+    """One deterministic evaluation episode of one seed's `state` from `key`, as `Trainer`
+    evaluates it (the same reset key, per-decision keys and planner call).
+
+    Returns host arrays: (data [T] of the env's states after each decision (None for host
+    simulators), actions [T, N] float32, obs [T, M], rewards [T], success [T]) and the reset key.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from qttdm_jax import bins, planner
+
+    cfg, env, K = trainer.config, trainer.env, trainer.config.agent.num_bins
+    host_sim = _is_metaworld(trainer)
+    params = _policy_params(state)
+
+    @jax.jit
+    def episode(params, key):
+        k_reset, k_steps = jax.random.split(key)
+        s0 = env.reset(k_reset)
+        p0 = planner.init_state(cfg, env.action_size)
+
+        def step(carry, t):
+            es, ps = carry
+            a, ps, _ = planner.act(cfg, trainer.models, params, ps, es.obs,
+                                   jax.random.fold_in(k_steps, t), False)
+            action = bins.from_bins(a, K)
+            nxt = env.step(es, action)
+            data = None if host_sim else nxt.data
+            return (nxt, ps), (data, action, nxt.obs, nxt.reward, nxt.info["success"])
+
+        _, out = jax.lax.scan(step, (s0, p0), jnp.arange(env.episode_length))
+        return out, k_reset
+
+    out, k_reset = episode(params, key)
+    data, actions, obs, rewards, success = out
+    host = jax.device_get((actions, obs, rewards, success))
+    return (data, *host), k_reset
+
+
+def _is_metaworld(trainer) -> bool:
+    return trainer.config.task.startswith("mw-")
+
+
+# ---- rendering --------------------------------------------------------------------------------
+def render_dmc(env, data) -> list:
+    """Frames [H, W, 3] uint8 of the MJX states `data` (stacked [T]) of a DMC task."""
+    import mujoco
+    from mujoco import mjx
+
+    model = env.unwrapped.mj_model
+    host = mjx.get_data(model, data)
+    host = host if isinstance(host, list) else [host]
+    camera = 0 if model.ncam > 0 else -1  # dm_control's tracking "side" / reacher's "fixed"
+    frames = []
+    renderer = mujoco.Renderer(model, FRAME_HEIGHT, FRAME_WIDTH)
+    try:
+        for d in host:
+            # drawn as the env holds it: MJX's position stage (kinematics, cameras, lights) is up
+            # to date after every step, and a port may keep episode state there (reacher's target
+            # in geom_xpos), which recomputing from the model (mj_forward) would lose
+            renderer.update_scene(d, camera=camera)
+            frames.append(renderer.render().copy())
+    finally:
+        renderer.close()
+    return frames
+
+
+def render_metaworld(env, reset_key, actions, obs, say) -> list:
+    """Frames of a MetaWorld episode, replayed on a fresh host simulator: the reset seed words
+    of `reset_key` (as the env's own reset draws them), then `actions` [T, N], each repeated
+    action_repeat env steps. Says so when the replay's observations drift from `obs` [T, M]."""
+    import jax
+    import mujoco
+    import numpy as np
+
+    from envs.metaworld_host import make_simulator, seed_simulator
+
+    base = env.unwrapped
+    sim = make_simulator(base.task, base.episode_env_steps)
+    seed_simulator(sim, np.asarray(jax.device_get(base._seeds(reset_key))))
+    sim.reset()
+    frames, drift = [], 0.0
+    renderer = mujoco.Renderer(sim.model, FRAME_HEIGHT, FRAME_WIDTH)
+    try:
+        for t, action in enumerate(np.asarray(actions, np.float32)):
+            for _ in range(env.action_repeat):
+                o, *_ = sim.step(np.clip(action, -1.0, 1.0))
+            drift = max(drift, float(np.max(np.abs(np.asarray(o, np.float32) - obs[t]))))
+            renderer.update_scene(sim.data, camera=METAWORLD_CAMERA)
+            frames.append(renderer.render()[::-1, ::-1].copy())
+    finally:
+        renderer.close()
+        sim.close()
+    if drift > 1e-4:
+        say(f"warning: the replayed episode drifted from the evaluated one (observations differ "
+            f"by up to {drift:.3g})")
+    return frames
+
+
+def write_video(path: Path, frames, fps: float) -> None:
+    """Frames [H, W, 3] uint8 as an H.264 .mp4 (PyAV) or a .gif (Pillow), written atomically."""
+    import numpy as np
+
+    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
+    try:
+        if path.suffix.lower() == ".gif":
+            from PIL import Image
+
+            images = [Image.fromarray(np.asarray(f)) for f in frames]
+            images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
+                           duration=max(20, round(1000 / fps)), loop=0)
+        else:
+            import av
+            from fractions import Fraction
+
+            with av.open(str(tmp), "w", format="mp4") as container:
+                stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1000))
+                stream.height, stream.width = np.asarray(frames[0]).shape[:2]
+                stream.pix_fmt = "yuv420p"
+                for f in frames:
+                    frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")
+                    container.mux(stream.encode(frame))
+                container.mux(stream.encode())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+# ---- the command ------------------------------------------------------------------------------
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    out = Path(args.out).expanduser().absolute()  # orbax refuses relative paths
+    video = None if args.video is None else Path(args.video).expanduser().absolute()
+    try:
+        if args.episodes is not None and args.episodes < 1:
+            raise UsageError(f"invalid --episodes={args.episodes}: accepted values are "
+                             "integers >= 1")
+        config, seeds = read_run(out)
+        if video is not None:
+            check_video_path(video)
+        from qttdm_jax import checkpoint
+
+        if checkpoint.latest_step(out / "checkpoints") is None:
+            raise UsageError(f"no checkpoint in {out / 'checkpoints'}: the run stopped before its "
+                             "first one")
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if video is not None and "MUJOCO_GL" not in os.environ:
+        os.environ["MUJOCO_GL"] = "egl"  # headless rendering; read once, when MuJoCo is imported
+    import envs
+
+    try:
+        env = envs.make(config.task, **config.env.overrides())
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    try:
+        return _evaluate(args, out, config, seeds, env, video)
+    finally:
+        close = getattr(env.unwrapped, "close", None)  # MetaWorld's simulators and workers
+        if close is not None:
+            close()
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
+    from experiments.runner import restore_run
+    from experiments.train import compile_cache
+    from qttdm_jax import checkpoint
+    from qttdm_jax.config import override
+    from qttdm_jax.train import make_train
+
+    compile_cache(not args.no_compile_cache)
+    episodes = args.episodes or config.train.eval_episodes
+    try:
+        saved_trainer = make_train(config, env)
+        trainer = saved_trainer
+        if episodes != config.train.eval_episodes:
+            trainer = make_train(override(config, ("train.eval_episodes", episodes)), env)
+
+        def say(msg: str) -> None:  # restore_run speaks of resuming: here nothing resumes
+            _say(msg.replace("resuming from checkpoint", "loaded checkpoint", 1))
+
+        states, iteration = restore_run(trainer, saved_trainer, seeds, out / "checkpoints", say)
+    except checkpoint.CheckpointError as e:
+        print(f"error: no intact checkpoint: {e}", file=sys.stderr)
+        return 2
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if iteration < 1:
+        print(f"error: the checkpoint in {out / 'checkpoints'} holds no finished iteration",
+              file=sys.stderr)
+        return 2
+    s = trainer.schedule
+    i = iteration - 1  # the last iteration done
+    mw = _is_metaworld(trainer)
+    print(f"{config.task} / {config.agent.kind}: {episodes} evaluation episode(s) per seed after "
+          f"{iteration} iteration(s) ({iteration * s.env_steps_per_iteration} env steps), "
+          f"evaluation seed {args.seed}")
+    ev = evaluate_states(trainer, states, i, args.seed)
+    for si, seed in enumerate(seeds):
+        line = (f"seed {seed}: return {float(ev['eval_return_mean'][si]):.3f} +- "
+                f"{float(ev['eval_return_std'][si]):.3f}")
+        if mw:
+            line += f", success {100 * float(ev['eval_success'][si]):.1f}%"
+        print(line, flush=True)
+    if video is None:
+        return 0
+    return _record(trainer, states, i, episodes, args.seed, seeds[0], video)
+
+
+def _record(trainer, states, i: int, episodes: int, seed: int, first_seed: int,
+            video: Path) -> int:
+    import jax
+
+    state0 = jax.tree.map(lambda x: x[0], states)
+    key = _episode_key(trainer, _eval_keys(states, seed)[0], i, episodes)
+    (data, actions, obs, rewards, success), k_reset = record_episode(trainer, state0, key)
+    env = trainer.env
+    try:
+        if _is_metaworld(trainer):
+            frames = render_metaworld(env, k_reset, actions, obs, _say)
+        else:
+            frames = render_dmc(env, data)
+    except Exception as e:  # no GL context (EGL/OSMesa missing), or the renderer failed
+        print(f"error: cannot render the episode ({type(e).__name__}: {e}); rendering needs a "
+              f"working MUJOCO_GL backend (egl or osmesa; now "
+              f"{os.environ.get('MUJOCO_GL', 'unset')!r})", file=sys.stderr)
+        return 2
+    fps = 1.0 / (env.unwrapped.control_timestep * env.action_repeat)
+    try:
+        write_video(video, frames, fps)
+    except OSError as e:
+        print(f"error: cannot write --video {video}: {e.strerror or e}", file=sys.stderr)
+        return 2
+    line = (f"video: seed {first_seed}, episode 0, return {float(rewards.sum()):.3f}, "
+            f"{len(frames)} frames (one per decision) at {fps:.3g} fps -> {video}")
+    if _is_metaworld(trainer):
+        line += f" (success at the end: {bool(success[-1] > 0)})"
+    print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,248 @@
+"""`python -m experiments.evaluate`: a trained run's checkpoint evaluated again, and recorded."""
+
+import csv
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments import evaluate
+from experiments import train as train_cli
+
+ROOT = Path(__file__).resolve().parents[1]
+# As tests/test_cli_train.py's SMALL: a cheetah-run run of a few minutes on 2 cores (6 episodes
+# of 40 decisions, evaluations after episodes 3 and 6, 2 episodes each, checkpoints every 2).
+# cheetah-run's dense reward makes the returns compared below non-zero.
+SMALL = [
+    "env.episode_env_steps=160", "train.seed_steps=80", "train.eval_every=480",
+    "train.eval_episodes=2", "train.checkpoint_every=2", "tdm.context_steps=4",
+    "tdm.batch_size=8", "qt.batch_size=8", "planner.num_samples=16", "planner.num_qt_samples=2",
+    "planner.iterations=2", "planner.num_elites=4", "agent.num_bins=16",
+]
+LINE = re.compile(r"^seed (\d+): return (\S+) \+- (\S+)$", re.M)
+
+
+def train_args(out, task="cheetah-run", steps=960):
+    a = ["--task", task, "--seeds", "1", "--env-steps", str(steps), "--preset", "tiny",
+         "--out", str(out), "--no-progress", "--no-tensorboard"]
+    for s in SMALL:
+        a += ["--set", s]
+    return a
+
+
+def subprocess_env(**extra):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+    env.pop("MUJOCO_GL", None)  # the command must choose EGL itself
+    env.update(extra)
+    return env
+
+
+def results(text):
+    """{seed: (mean, std)} of the command's output."""
+    return {int(s): (float(m), float(sd)) for s, m, sd in LINE.findall(text)}
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("evaluate") / "run"
+    assert train_cli.main(train_args(out)) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def evaluated(run):
+    """(stdout, stderr) of `evaluate --out run` run in-process from the run's parent folder
+    (a relative --out: made absolute for orbax)."""
+    import contextlib
+    import io
+
+    out, err, cwd = io.StringIO(), io.StringIO(), os.getcwd()
+    os.chdir(run.parent)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            code = evaluate.main(["--out", "run"])
+    finally:
+        os.chdir(cwd)
+    assert code == 0, err.getvalue()
+    return out.getvalue(), err.getvalue()
+
+
+def test_evaluation_repeats_the_runs_own_and_is_deterministic(run, evaluated, monkeypatch,
+                                                              capsys):
+    import jax
+    import jax.numpy as jnp
+
+    import envs
+    from experiments.runner import restore_run
+    from qttdm_jax.config import ExperimentConfig
+    from qttdm_jax.train import make_train
+
+    got = results(evaluated[0])
+    assert list(got) == [0] and all(np.isfinite(got[0])) and got[0][0] != 0
+    assert "checkpoint 6" in evaluated[1]
+
+    # Trainer.evaluate on the same checkpoint, with the run's own key (--seed 0)
+    config = ExperimentConfig.from_dict(json.loads((run / "config.json").read_text())["config"])
+    trainer = make_train(config, envs.make(config.task, **config.env.overrides()))
+    states, iteration = restore_run(trainer, trainer, [0], run / "checkpoints", say=lambda m: None)
+    ev = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None)))(states, jnp.int32(iteration - 1))
+    assert got[0][0] == pytest.approx(float(ev["eval_return_mean"][0]), abs=1e-3)
+    assert got[0][1] == pytest.approx(float(ev["eval_return_std"][0]), abs=1e-3)
+    # ... which is the run's last evaluation (the final checkpoint is an evaluation point)
+    with open(run / "eval.csv", newline="") as f:
+        last = list(csv.DictReader(f))[-1]
+    assert int(last["env_step"]) == 960
+    assert got[0][0] == pytest.approx(float(last["return_mean"]), abs=1e-3)
+
+    monkeypatch.chdir(run.parent)
+    assert evaluate.main(["--out", "run"]) == 0  # deterministic
+    assert results(capsys.readouterr().out) == got
+    assert evaluate.main(["--out", "run", "--seed", "3"]) == 0  # other episodes
+    other = results(capsys.readouterr().out)
+    assert all(np.isfinite(other[0])) and other[0] != got[0]
+
+
+def _error(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) >= 1 and err[-1].startswith("error: "), err
+    assert sum(line.startswith("error: ") for line in err) == 1
+    return err[-1]
+
+
+def test_clean_errors(run, tmp_path, capsys):
+    assert evaluate.main(["--out", str(tmp_path)]) == 2
+    assert "is not a run directory" in _error(capsys)
+    assert evaluate.main(["--out", str(tmp_path / "missing")]) == 2
+    assert "is not a run directory" in _error(capsys)
+    assert evaluate.main(["--out", str(run), "--episodes", "0"]) == 2
+    assert "invalid --episodes=0" in _error(capsys)
+    (tmp_path / "a-file").write_text("x")
+    assert evaluate.main(["--out", str(run), "--video", str(tmp_path / "a-file" / "v.mp4")]) == 2
+    assert "cannot write --video" in _error(capsys)
+    assert evaluate.main(["--out", str(run), "--video", str(tmp_path / "v.avi")]) == 2
+    assert "accepted file types are .mp4, .gif" in _error(capsys)
+
+    bare = tmp_path / "bare"  # a run that stopped before its first checkpoint
+    bare.mkdir()
+    shutil.copy(run / "config.json", bare / "config.json")
+    assert evaluate.main(["--out", str(bare)]) == 2
+    assert "no checkpoint" in _error(capsys)
+
+    damaged = tmp_path / "damaged"  # every checkpoint's array data (orbax's ocdbt "d/" files) zeroed
+    shutil.copytree(run, damaged)
+    hit = 0
+    for f in (damaged / "checkpoints").rglob("*"):
+        if f.is_file() and f.parent.name == "d" and f.stat().st_size > 0:
+            f.write_bytes(b"\0" * f.stat().st_size)
+            hit += 1
+    assert hit > 0
+    assert evaluate.main(["--out", str(damaged)]) == 2
+    assert "no intact checkpoint" in _error(capsys)
+
+
+def _has_pyav() -> bool:
+    try:
+        import av  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def read_frames(path: Path) -> np.ndarray:
+    """[F, H, W, 3] uint8 frames of an .mp4 (PyAV) or .gif (Pillow)."""
+    if path.suffix == ".gif":
+        from PIL import Image, ImageSequence
+
+        with Image.open(path) as im:
+            return np.stack([np.asarray(f.convert("RGB")) for f in ImageSequence.Iterator(im)])
+    import av
+
+    with av.open(str(path)) as c:
+        return np.stack([f.to_ndarray(format="rgb24") for f in c.decode(video=0)])
+
+
+@pytest.mark.parametrize("suffix", [".mp4", ".gif"])
+def test_write_video_round_trip(tmp_path, suffix):
+    if suffix == ".mp4" and not _has_pyav():
+        pytest.skip("PyAV (the [video] extra) writes .mp4; it is not installed")
+    frames = [np.full((48, 64, 3), 20 * i, np.uint8) for i in range(7)]
+    path = tmp_path / f"v{suffix}"
+    evaluate.write_video(path, frames, 25.0)
+    back = read_frames(path)
+    assert back.shape == (7, 48, 64, 3)
+    assert [int(np.round(b.mean() / 20)) for b in back] == list(range(7))
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary file left
+
+
+def _egl_unavailable() -> str | None:
+    probe = ("import mujoco\nm = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom "
+             "size=\"1\"/></worldbody></mujoco>')\nr = mujoco.Renderer(m, 16, 16)\n"
+             "r.update_scene(mujoco.MjData(m)); r.render(); r.close()\n")
+    p = subprocess.run([sys.executable, "-c", probe], env=subprocess_env(MUJOCO_GL="egl"),
+                       capture_output=True, text=True, timeout=300)
+    return None if p.returncode == 0 else (p.stderr.strip().splitlines() or ["?"])[-1]
+
+
+def test_video_of_the_first_episode(run, evaluated):
+    why = _egl_unavailable()
+    if why is not None:
+        pytest.skip(f"EGL rendering is unavailable here: {why}")
+    # .mp4 needs the [video] extra (PyAV); without it the same episode is checked as a .gif
+    name = "videos/episode.mp4" if _has_pyav() else "videos/episode.gif"
+    # as a user runs it: MUJOCO_GL unset (the command picks EGL before MuJoCo is imported)
+    p = subprocess.run([sys.executable, "-m", "experiments.evaluate", "--out", "run",
+                        "--video", name], cwd=run.parent, env=subprocess_env(),
+                       capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr
+    decisions = json.loads((run / "config.json").read_text())["env"]["episode_length"]
+    assert decisions == 40
+    assert f"{decisions} frames (one per decision)" in p.stdout
+
+    frames = read_frames(run.parent / name)
+    assert frames.shape == (decisions, evaluate.FRAME_HEIGHT, evaluate.FRAME_WIDTH, 3)
+    assert frames.mean() > 10  # not black
+    assert np.abs(frames.astype(np.int16) - frames[:1]).max() > 50  # the cheetah moves
+
+    # the numbers printed alongside are the in-process ones (same program, same checkpoint)
+    assert results(p.stdout) == results(evaluated[0])
+
+
+def test_metaworld_video_replays_the_episode_exactly(tmp_path):
+    """MetaWorld's frames come from a separate host simulator replaying the episode's actions
+    from the same reset seed: the replay must give the episode's own observations."""
+    why = _egl_unavailable()
+    if why is not None:
+        pytest.skip(f"EGL rendering is unavailable here: {why}")
+    code = "\n".join([
+        "import jax, jax.numpy as jnp, numpy as np, envs",
+        "from experiments import evaluate",
+        "env = envs.make('mw-reach-wall', episode_env_steps=20)",
+        "key = jax.random.PRNGKey(3)",
+        "@jax.jit",
+        "def episode(key):",
+        "    k_reset, k_act = jax.random.split(key)",
+        "    acts = jax.random.uniform(k_act, (env.episode_length, env.action_size), minval=-1, maxval=1)",
+        "    def step(s, a):",
+        "        s = env.step(s, a)",
+        "        return s, s.obs",
+        "    _, obs = jax.lax.scan(step, env.reset(k_reset), acts)",
+        "    return k_reset, acts, obs",
+        "k_reset, acts, obs = episode(key)",
+        "said = []",
+        "frames = evaluate.render_metaworld(env, k_reset, np.asarray(acts), np.asarray(obs), said.append)",
+        "assert said == [], said",
+        "assert len(frames) == env.episode_length == 10, len(frames)",
+        "f = np.stack(frames)",
+        "assert f.shape[1:] == (evaluate.FRAME_HEIGHT, evaluate.FRAME_WIDTH, 3) and f.mean() > 10",
+        "assert np.abs(f.astype(np.int16) - f[:1]).max() > 20  # the arm moves",
+        "print('ok')",
+    ])
+    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=subprocess_env(MUJOCO_GL="egl"),
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0 and p.stdout.strip().endswith("ok"), p.stderr

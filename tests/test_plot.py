@@ -1,0 +1,174 @@
+"""`python -m experiments.plot`: what is drawn, from hand-made run directories (no training)."""
+
+import csv
+import json
+import os
+
+import numpy as np
+import pytest
+
+from experiments import plot
+
+EVAL_HEADER = ["seed", "iteration", "env_step", "return_mean", "return_std", "success_rate"]
+METRICS_HEADER = ["seed", "iteration", "env", "env_step", "episode_return", "success", "tdm_loss",
+                  "state_loss", "reward_loss", "qt_loss", "tdm_grad_norm", "qt_grad_norm",
+                  "skipped_updates"]
+
+
+def make_run(root, name, task="cheetah-run", agent="qt-tdm", evals=(), metrics=()):
+    """A run directory: evals are (seed, env_step, return_mean, success_rate), metrics are
+    (seed, env, env_step, episode_return)."""
+    d = root / name
+    d.mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps({"config": {"task": task, "agent": {"kind": agent}}}))
+    with open(d / "eval.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, EVAL_HEADER)
+        w.writeheader()
+        for seed, step, ret, succ in evals:
+            w.writerow(dict(seed=seed, iteration=step // 100 - 1, env_step=step, return_mean=ret,
+                            return_std=1.0, success_rate=succ))
+    with open(d / "metrics.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, METRICS_HEADER, restval="")
+        w.writeheader()
+        for seed, env, step, ret in metrics:
+            w.writerow(dict(seed=seed, iteration=step // 100 - 1, env=env, env_step=step,
+                            episode_return=ret, success=0.0, skipped_updates=0))
+    return d
+
+
+def curves(ax):
+    """The drawn curves of an axes: {label: (x, y)}, lines and error-bar markers alike."""
+    handles, labels = ax.get_legend_handles_labels()
+    out = {}
+    for h, label in zip(handles, labels):
+        line = h.lines[0] if hasattr(h, "lines") else h  # an ErrorbarContainer's data line
+        out[label] = (np.asarray(line.get_xdata(), float), np.asarray(line.get_ydata(), float),
+                      line)
+    return out
+
+
+@pytest.fixture
+def close_figures():
+    yield
+    import matplotlib.pyplot as plt
+
+    plt.close("all")
+
+
+@pytest.fixture
+def saved(monkeypatch):
+    """The Figures that the command line saves (each still written), in order."""
+    from matplotlib.figure import Figure
+
+    figures, original = [], Figure.savefig
+
+    def savefig(self, *args, **kwargs):
+        figures.append(self)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", savefig)
+    return figures
+
+
+def test_single_evaluation_point_is_a_visible_marker(tmp_path, saved):
+    d = make_run(tmp_path, "one", evals=[(0, 1000, 10.0, 0.0), (1, 1000, 14.0, 0.0)])
+    assert plot.main([str(d), "--out", str(tmp_path / "f.png")]) == 0
+    ((label, (x, y, line)),) = curves(saved[-1].axes[0]).items()
+    assert list(x) == [1000] and y == pytest.approx([12.0])
+    assert line.get_marker() not in (None, "", " ", "None")  # a lone point drawn as a marker
+    assert "2 seeds" in label
+
+
+def test_runs_with_different_steps_are_each_drawn_on_their_own_steps(tmp_path, saved):
+    a = make_run(tmp_path, "a", evals=[(0, 500, 1.0, 0), (0, 1000, 2.0, 0)])
+    b = make_run(tmp_path, "b", evals=[(0, 600, 3.0, 0), (0, 1200, 5.0, 0)])
+    assert plot.main([str(a), str(b), "--out", str(tmp_path / "f.png")]) == 0
+    drawn = curves(saved[-1].axes[0])
+    assert len(drawn) == 2
+    by_run = {("a" if str(a) in label else "b"): (list(x), list(y)) for label, (x, y, _) in drawn.items()}
+    assert by_run == {"a": ([500, 1000], [1.0, 2.0]), "b": ([600, 1200], [3.0, 5.0])}
+
+
+def test_runs_with_the_same_steps_are_pooled(tmp_path, close_figures):
+    a = make_run(tmp_path, "a", evals=[(0, 500, 1.0, 0), (0, 1000, 2.0, 0)])
+    b = make_run(tmp_path, "b", evals=[(0, 500, 3.0, 0), (0, 1000, 6.0, 0)])
+    ((label, (x, y, _)),) = curves(plot.figure([a, b]).axes[0]).items()
+    assert "2 seeds" in label and list(x) == [500, 1000] and list(y) == [2.0, 4.0]
+
+
+def test_metric_episode_return_plots_training_returns(tmp_path, saved, close_figures):
+    d = make_run(tmp_path, "r", evals=[(0, 400, 99.0, 0)],
+                 metrics=[(0, 0, 200, 1.0), (0, 1, 200, 3.0), (0, 0, 400, 5.0), (0, 1, 400, 7.0),
+                          (1, 0, 200, 4.0), (1, 1, 200, 4.0), (1, 0, 400, 9.0), (1, 1, 400, 9.0)])
+    out = str(tmp_path / "f.png")
+    assert plot.main([str(d), "--out", out, "--metric", "episode_return"]) == 0
+    ax = saved[-1].axes[0]
+    ((_, (x, y, _)),) = curves(ax).items()
+    # per seed the mean over its envs, then the mean over seeds
+    assert list(x) == [200, 400] and list(y) == [3.0, 7.5]
+    assert "training" in ax.get_ylabel()
+    # the default stays the evaluation metric
+    ((_, (x, y, _)),) = curves(plot.figure([d]).axes[0]).items()
+    assert list(x) == [400] and list(y) == [99.0]
+
+
+def test_metaworld_default_is_success_rate_in_percent(tmp_path, close_figures):
+    d = make_run(tmp_path, "mw", task="mw-hammer",
+                 evals=[(0, 400, 50.0, 0.5), (0, 800, 60.0, 1.0)])
+    ax = plot.figure([d]).axes[0]
+    ((_, (x, y, _)),) = curves(ax).items()
+    assert list(y) == [50.0, 100.0] and "success" in ax.get_ylabel()
+
+
+def test_unknown_metric_is_a_clear_error(tmp_path, capsys):
+    d = make_run(tmp_path, "r", evals=[(0, 400, 1.0, 0)])
+    assert plot.main([str(d), "--out", str(tmp_path / "f.png"), "--metric", "reward"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: invalid --metric 'reward'")
+    assert "episode_return" in err[0] and "return_mean" in err[0]
+    assert not (tmp_path / "f.png").exists()
+
+
+def test_nothing_to_plot_is_an_error(tmp_path, capsys):
+    d = make_run(tmp_path, "empty")  # eval.csv with its header only: no evaluation yet
+    out = tmp_path / "f.png"
+    assert plot.main([str(d), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: nothing to plot")
+    assert not out.exists()
+
+
+def test_a_run_without_values_is_left_out_with_a_warning(tmp_path, capsys):
+    a = make_run(tmp_path, "a", evals=[(0, 400, 1.0, 0), (0, 800, 2.0, 0)])
+    b = make_run(tmp_path, "b")
+    assert plot.main([str(a), str(b), "--out", str(tmp_path / "f.png")]) == 0
+    assert f"warning: {b} has no return_mean values yet" in capsys.readouterr().err
+    assert (tmp_path / "f.png").stat().st_size > 0
+
+
+def test_unwritable_out_is_a_clean_error(tmp_path, capsys):
+    d = make_run(tmp_path, "r", evals=[(0, 400, 1.0, 0), (0, 800, 2.0, 0)])
+    (tmp_path / "a-file").write_text("x")
+    # a parent that cannot be created (a file is in the way): fails for root as well
+    assert plot.main([str(d), "--out", str(tmp_path / "a-file" / "fig.png")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: cannot write --out")
+    if os.geteuid() != 0:  # root writes into read-only folders
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o555)
+        try:
+            assert plot.main([str(d), "--out", str(ro / "fig.png")]) == 2
+            assert "error: cannot write --out" in capsys.readouterr().err
+        finally:
+            ro.chmod(0o755)
+    assert plot.main([str(d), "--out", str(tmp_path / "fig.nope")]) == 2
+    assert "accepted file types are" in capsys.readouterr().err
+
+
+def test_relative_paths(tmp_path, monkeypatch, capsys):
+    make_run(tmp_path, "runs/r", evals=[(0, 400, 1.0, 0), (0, 800, 2.0, 0)])
+    monkeypatch.chdir(tmp_path)
+    assert plot.main(["runs/r", "--out", "figs/fig.png"]) == 0
+    assert (tmp_path / "figs" / "fig.png").stat().st_size > 0
+    assert not list((tmp_path / "figs").glob(".*"))  # no temporary file left behind
