@@ -4,6 +4,9 @@
         [--precision float32,bfloat16] [--kv-cache on,off] [--horizons 3,9] \
         [--set section.key=value ...] [--preset tiny] [--json out.json] [--plot out.png]
 
+The speed options are config fields: `--set agent.attention=cudnn` (or xla; cuDNN needs
+bfloat16) and `--set planner.unroll_iterations=true`.
+
 A batch of B independent agents (each with its own parameters, observation, warm start and key,
 as seeds are in training) makes `--decisions` consecutive decisions inside one jitted
 `lax.scan`, after a warm-up call; the median over `--repeats` timed calls gives ms per decision
@@ -83,6 +86,8 @@ def bench_one(config, batch: int, decisions: int, repeats: int, profile: bool = 
         per_decision = flops.planning(config.planner, tdm_spec, value)["flops"]
     row = {"batch": batch, "horizon": config.planner.horizon,
             "precision": config.agent.compute_dtype, "kv_cache": config.planner.use_kv_cache,
+            "attention": config.agent.attention,
+            "unroll_iterations": config.planner.unroll_iterations,
             "ms_per_decision": 1e3 * t, "decisions_per_s": batch / t,
             "tflops": batch * per_decision / t / 1e12, "compile_s": compile_s,
             "flops_per_decision": per_decision}
@@ -140,8 +145,6 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--profile", action="store_true",
                    help="also trace one call: kernels and GPU-busy time per decision")
-    p.add_argument("--unroll", action="store_true",
-                   help="unroll the planner's iterations (default: lax.fori_loop)")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--plot", help="write decisions/s against batch here (png/pdf/svg)")
     args = p.parse_args(argv)
@@ -168,13 +171,10 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if args.unroll:
-        planner._UNROLL_ITERATIONS = True
     results = []
     for c in configs:
         for b in batches:
             results.append(bench_one(c, b, args.decisions, args.repeats, args.profile))
-            results[-1]["unrolled"] = args.unroll
             print(json.dumps(results[-1]), file=sys.stderr, flush=True)
     device = jax.devices()[0].device_kind
     print(f"device: {device}; task {args.task}, agent {args.agent}, preset {args.preset}")

@@ -21,6 +21,7 @@ from qttdm_jax import checks
 AGENT_KINDS = {"qt-tdm": (True, True), "tdm": (True, False), "qt": (False, True)}
 AGENTS = tuple(AGENT_KINDS)
 DTYPES = ("float32", "bfloat16")
+ATTENTION = ("einsum", "xla", "cudnn")
 SAMPLING = ("uniform", "return")
 
 DMC_TASKS = ("walker-walk", "cheetah-run", "reacher-easy")
@@ -48,10 +49,14 @@ class AgentConfig:
     # authors' models see raw observations); on in `tiny`, whose small TDM cannot learn rewards
     # from raw DMC observations.
     obs_norm: bool = False
+    # A speed option: the GPTs' attention as einsums (any backend, attention dropout) or through
+    # jax.nn.dot_product_attention's "xla" / "cudnn" kernels (cuDNN needs bfloat16; training with
+    # attention dropout keeps the einsums); `python -m experiments.bench_planning` compares them.
+    attention: str = "einsum"
 
     def __post_init__(self):
-        checks.section(self, "agent", {"kind": AGENTS, "compute_dtype": DTYPES},
-                       fraction="discount")
+        checks.section(self, "agent", {"kind": AGENTS, "compute_dtype": DTYPES,
+                                       "attention": ATTENTION}, fraction="discount")
         checks.require(self.num_bins >= 2, "agent.num_bins", self.num_bins, "integers >= 2")
 
     @property
@@ -156,6 +161,7 @@ class PlannerConfig:
     qt_random_prob: float = 0.1  # per-dimension random bins in the QT-sampled sequences
     explore_prob: float = 0.1  # per-dimension random bins on executed training actions
     use_kv_cache: bool = True  # chunked KV cache in rollouts (False: full recompute)
+    unroll_iterations: bool = False  # speed option: the I iterations unrolled, not a fori_loop
     # Epsilon-greedy training actions (the authors' Q-Transformer baseline): the whole executed
     # action is uniformly random with probability epsilon, which falls linearly from
     # epsilon_start to epsilon_end over the first epsilon_decay fraction of the budget.

@@ -69,7 +69,6 @@ class GPTSpec:
     dtype: str = "float32"
     input_ln: bool = False
     attention: str = "einsum"
-    scan_layers: bool = False
 
     @property
     def head_dim(self) -> int:
@@ -362,32 +361,22 @@ def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=Non
         h = dropout_bits(h, spec.embd_pdrop, bits[:n_emb].reshape(h.shape))
         layer_bits = bits[n_emb:].reshape(L, per_layer)
 
-    blocks = params["blocks"]
-    if spec.scan_layers:
-        def body(h, xs):
-            p, ko, vo, lb = xs
-            h, kn, vn = _block(spec, p, h, ko, vo, old_valid, lb)
-            return h, (kn, vn)
-
-        xs = (blocks, k_old, v_old, layer_bits)
-        h, (k_new, v_new) = lax.scan(body, h, xs)
-    else:
-        ks, vs = [], []
-        for l in range(L):
-            p = jax.tree.map(lambda a: a[l], blocks)
-            ko = None if k_old is None else k_old[l]
-            vo = None if v_old is None else v_old[l]
-            lb = None if layer_bits is None else layer_bits[l]
-            h, kn, vn = _block(spec, p, h, ko, vo, old_valid, lb)
-            ks.append(kn)
-            vs.append(vn)
-        k_new, v_new = (jnp.stack(ks), jnp.stack(vs)) if cache is not None else (None, None)
+    ks, vs = [], []
+    for l in range(L):
+        p = jax.tree.map(lambda a: a[l], params["blocks"])
+        ko = None if k_old is None else k_old[l]
+        vo = None if v_old is None else v_old[l]
+        lb = None if layer_bits is None else layer_bits[l]
+        h, kn, vn = _block(spec, p, h, ko, vo, old_valid, lb)
+        ks.append(kn)
+        vs.append(vn)
     y = layer_norm(params["ln_f"], h)
 
     if cache is None:
         return y, None
     start = (0, 0, offset, 0, 0)
-    new_cache = Cache(k=lax.dynamic_update_slice(cache.k, k_new.astype(cache.k.dtype), start),
-                      v=lax.dynamic_update_slice(cache.v, v_new.astype(cache.v.dtype), start),
+    k_new, v_new = jnp.stack(ks).astype(cache.k.dtype), jnp.stack(vs).astype(cache.v.dtype)
+    new_cache = Cache(k=lax.dynamic_update_slice(cache.k, k_new, start),
+                      v=lax.dynamic_update_slice(cache.v, v_new, start),
                       length=cache.length + T)
     return y, new_cache

@@ -29,14 +29,6 @@ from jax import lax
 from qttdm_jax.bins import from_bins, to_bins
 from qttdm_jax.config import ExperimentConfig
 
-# The I planning iterations run as a `lax.fori_loop`, not an unrolled Python loop. Each iteration
-# needs the previous one's mean and std, so unrolling leaves XLA nothing to overlap, while it copies
-# the rollout (every TDM and QT call) I times into the program. On CPU at paper sizes (J=512+24,
-# I=6, H=3, N=6, K=256) with a hand-built 2-layer d=64 transformer in the rollout: compile 15-18 s
-# of CPU looped vs 22-25 s unrolled, and the same decision time within noise (1.33 vs 1.41 s CPU).
-# On a GPU the loop costs one predicate per iteration; flip this to compare there.
-_UNROLL_ITERATIONS = False
-
 # A score that is not finite (a diverging model) is demoted to this, so it can neither be an elite
 # ahead of a finite one nor turn the weights of eq. 11 into NaN.
 _WORST_SCORE = -1e30
@@ -89,12 +81,6 @@ def init_state(cfg: ExperimentConfig, action_size: int) -> PlannerState:
     return PlannerState(mean=jnp.zeros((cfg.planner.horizon, action_size), jnp.float32))
 
 
-def reset_state(pstate: PlannerState, done: jax.Array | bool = True) -> PlannerState:
-    """Episode start: the warm start is dropped (mean 0). `done` ([] bool, may be traced) resets
-    only where true, so a vmapped batch of agents can reset lane by lane."""
-    return PlannerState(mean=jnp.where(done, jnp.zeros_like(pstate.mean), pstate.mean))
-
-
 def random_action(key: jax.Array, action_size: int, num_bins: int) -> jax.Array:
     """Uniform random bins [N] int32 (the seed phase of Algorithm 1)."""
     return jax.random.randint(key, (action_size,), 0, num_bins, dtype=jnp.int32)
@@ -130,8 +116,8 @@ def sample_sequences(key: jax.Array, mean: jax.Array, std: jax.Array, num_sample
 
     mean, std: [H, N]. Returns bins [J, H, N] int32.
     """
-    # Drawn flat and reshaped: the same distribution, and XLA:CPU compiles the flat threefry
-    # about 4x faster than a rank-3 one (2.8 s vs 0.6 s here; the tests compile it many times).
+    # Drawn flat and reshaped: the same distribution, and XLA:CPU compiles a flat threefry draw
+    # much faster than a rank-3 one.
     eps = jax.random.normal(key, (num_samples * mean.size,), jnp.float32)
     return to_bins(mean + std * eps.reshape((num_samples,) + mean.shape), num_bins)
 
@@ -304,7 +290,10 @@ def _plan(cfg: ExperimentConfig, models: Models, params, pstate: PlannerState, o
     n, k = pstate.mean.shape[1], p.num_elites
     carry = (pstate.mean.astype(jnp.float32), init_std, jnp.zeros((k, n), jnp.int32),
              jnp.zeros((k,), jnp.float32), jnp.zeros((k,), jnp.float32), jnp.zeros((), jnp.float32))
-    if _UNROLL_ITERATIONS:
+    # A fori_loop by default: each iteration needs the previous one's mean and std, so unrolling
+    # leaves XLA nothing to overlap while it copies every TDM and QT call I times into the program
+    # (a longer compile). On a GPU the loop costs a predicate per iteration: `unroll_iterations`.
+    if p.unroll_iterations:
         for i in range(p.iterations):
             carry = iteration(i, carry)
     else:

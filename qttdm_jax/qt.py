@@ -34,11 +34,12 @@ class QTSpec:
     attention: str = "einsum"
 
     @classmethod
-    def from_config(cls, cfg, obs_size: int, action_size: int, attention: str = "einsum"):
+    def from_config(cls, cfg, obs_size: int, action_size: int):
         """From an `ExperimentConfig`: its `qt` section and `agent.num_bins`, `agent.discount`,
-        `agent.compute_dtype`."""
-        return cls(cfg.qt, obs_size, action_size, cfg.agent.num_bins, cfg.agent.discount,
-                   cfg.agent.compute_dtype, attention)
+        `agent.compute_dtype`, `agent.attention`."""
+        a = cfg.agent
+        return cls(cfg.qt, obs_size, action_size, a.num_bins, a.discount, a.compute_dtype,
+                   a.attention)
 
     @property
     def gpt_spec(self) -> gpt.GPTSpec:
@@ -121,12 +122,11 @@ def _random_prob(random_prob, key):
     return p
 
 
-def greedy(spec: QTSpec, params, obs, *, key=None, random_prob=0.0, use_cache: bool = True):
+def greedy(spec: QTSpec, params, obs, *, key=None, random_prob=0.0):
     """Autoregressive argmax over the mean of the two heads (how the authors act).
 
-    N sequential GPT calls. With `use_cache` (default) call i feeds only the new token a^{i}
-    after the cached prefix (the QT is tiny, so one token per call is its natural cost);
-    `use_cache=False` re-runs the prefix each call (same result). Each dimension is replaced by a
+    N sequential GPT calls, call i feeding only the new token a^{i} after the cached prefix (the
+    QT is tiny, so one token per call is its natural cost). Each dimension is replaced by a
     uniform random bin with probability `random_prob` (a number in [0, 1], may be traced; needs
     `key` unless it is a concrete 0); later dimensions condition on the bins actually chosen.
 
@@ -142,22 +142,16 @@ def greedy(spec: QTSpec, params, obs, *, key=None, random_prob=0.0, use_cache: b
         random_bins = jax.random.randint(k_b, (N, B), 0, K, jnp.int32)
     gspec = spec.gpt_spec
     chosen = []
-    if use_cache:
-        cache = gpt.init_cache(gspec, B, N)
-        tok = _state_token(spec, params, obs)[:, None]
+    cache = gpt.init_cache(gspec, B, N)
+    tok = _state_token(spec, params, obs)[:, None]
     for i in range(N):
-        if use_cache:
-            y, cache = gpt.apply(gspec, params["gpt"], tok, cache=cache)
-            q = _heads(spec, params["heads"], y)[:, :, -1]
-        else:
-            prefix = jnp.stack(chosen, axis=1) if chosen else jnp.zeros((B, 0), jnp.int32)
-            q = _prefix_q(spec, params, obs, prefix)[:, :, -1]
-        q = jnp.mean(q, axis=0)  # [B, K]
+        y, cache = gpt.apply(gspec, params["gpt"], tok, cache=cache)
+        q = jnp.mean(_heads(spec, params["heads"], y)[:, :, -1], axis=0)  # [B, K]
         a = jnp.argmax(q, axis=-1).astype(jnp.int32)
         if p is not None:
             a = jnp.where(use_random[i], random_bins[i], a)
         chosen.append(a)
-        if use_cache and i < N - 1:
+        if i < N - 1:
             tok = jnp.asarray(params["action_emb"])[i, a][:, None]
     return jnp.stack(chosen, axis=1), jnp.max(q, axis=-1)
 

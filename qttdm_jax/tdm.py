@@ -32,7 +32,7 @@ _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 @dataclass(frozen=True)
 class TDMSpec:
     """Static description of a TDM (hashable). `dtype`: compute dtype, "float32" or "bfloat16";
-    `attention`: the GPT's attention implementation (see `gpt.GPTSpec`)."""
+    `attention`: the GPT's attention (see `gpt.GPTSpec`)."""
 
     cfg: TDMConfig
     obs_size: int
@@ -42,11 +42,11 @@ class TDMSpec:
     attention: str = "einsum"
 
     @classmethod
-    def from_config(cls, cfg, obs_size: int, action_size: int, attention: str = "einsum"):
-        """From an `ExperimentConfig`: its `tdm` section, `agent.num_bins` and
-        `agent.compute_dtype`."""
-        return cls(cfg.tdm, obs_size, action_size, cfg.agent.num_bins, cfg.agent.compute_dtype,
-                   attention)
+    def from_config(cls, cfg, obs_size: int, action_size: int):
+        """From an `ExperimentConfig`: its `tdm` section and `agent.num_bins`,
+        `agent.compute_dtype`, `agent.attention`."""
+        a = cfg.agent
+        return cls(cfg.tdm, obs_size, action_size, a.num_bins, a.compute_dtype, a.attention)
 
     @property
     def tokens_per_step(self) -> int:

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -269,6 +268,3 @@ def seed_keys(seeds) -> jax.Array:
     """[S, 2] raw keys for these integer seeds."""
     return jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
 
-
-def stack_states(states: list[Any]) -> Any:
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *states)

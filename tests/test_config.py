@@ -31,6 +31,7 @@ def test_task_presets():
         ("planner.horizon=abc", ["planner.horizon", "integers"]),
         ("planner.horizon=0", ["planner.horizon", "> 0"]),
         ("agent.kind=ppo", ["agent.kind", "qt-tdm"]),
+        ("agent.attention=flash", ["agent.attention", "cudnn"]),
         ("train.replay_sampling=prioritised", ["train.replay_sampling", "uniform"]),
         ("planner.num_elites=10000", ["planner.num_elites"]),
         ("horizon", ["section.key=value"]),
@@ -41,6 +42,16 @@ def test_bad_overrides_name_the_field(assignment, words):
         override(make_config("walker-walk"), assignment)
     for w in words:
         assert w in str(err.value)
+
+
+def test_speed_options_reach_the_models():
+    from qttdm_jax import qt, tdm
+
+    c = make_config("walker-walk", overrides=["agent.attention=cudnn",
+                                              "planner.unroll_iterations=true"])
+    assert tdm.TDMSpec.from_config(c, 24, 6).gpt_spec.attention == "cudnn"
+    assert qt.QTSpec.from_config(c, 24, 6).gpt_spec.attention == "cudnn"
+    assert c.planner.unroll_iterations and not make_config("walker-walk").planner.unroll_iterations
 
 
 def test_unknown_task_lists_valid_names():

@@ -84,7 +84,7 @@ def test_forward_matches_numpy_reference(input_ln):
     np.testing.assert_allclose(np.asarray(y), numpy_gpt(spec, params, x), atol=2e-5)
 
 
-@pytest.mark.parametrize("variant", [{}, {"attention": "xla", "scan_layers": True}])
+@pytest.mark.parametrize("variant", [{}, {"attention": "xla"}])
 def test_causality(variant):
     spec = gpt.GPTSpec(2, 2, 16, 12, **variant)
     params = make(spec)
@@ -98,7 +98,7 @@ def test_causality(variant):
         assert np.abs(y2[b, j:] - y[b, j:]).min() > 0  # later tokens do change
 
 
-@pytest.mark.parametrize("variant", [{}, {"attention": "xla", "input_ln": True, "scan_layers": True}])
+@pytest.mark.parametrize("variant", [{}, {"attention": "xla", "input_ln": True}])
 def test_chunked_cache_equals_full_recompute(variant):
     spec = gpt.GPTSpec(2, 4, 32, 16, **variant)
     params = make(spec, 3)

@@ -198,15 +198,10 @@ def test_random_action_uniform_bins():
     np.testing.assert_allclose(freq, 0.25, atol=0.02)
 
 
-def test_init_and_reset_state():
+def test_init_state():
     cfg = config("qt-tdm", horizon=5)
     s = P.init_state(cfg, 4)
     assert s.mean.shape == (5, 4) and s.mean.dtype == jnp.float32 and not s.mean.any()
-    full = P.PlannerState(mean=jnp.ones((2, 5, 4)))
-    r = jax.vmap(P.reset_state)(full, jnp.array([True, False]))
-    np.testing.assert_array_equal(r.mean[0], 0.0)
-    np.testing.assert_array_equal(r.mean[1], 1.0)
-    np.testing.assert_array_equal(P.reset_state(P.PlannerState(mean=jnp.ones((5, 4)))).mean, 0.0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -376,6 +371,20 @@ def test_vmapped_planner_equals_per_agent():
         for name in info_i:
             np.testing.assert_allclose(info[name][i], info_i[name], rtol=1e-5, atol=1e-6)
     assert len({np.asarray(a[i]).tobytes() for i in range(3)}) == 3
+
+
+def test_unrolled_iterations_make_the_same_decision():
+    cfg, m = SMALL_QTTDM, models_for(32)
+    unrolled = dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner,
+                                                                    unroll_iterations=True))
+    lanes, obs, mean = _small_lanes()
+    ps = P.PlannerState(mean=mean[0])
+    a, s, info = P.act(cfg, m, lanes[0], ps, obs[0], jax.random.key(3), True)
+    b, t, info_u = P.act(unrolled, m, lanes[0], ps, obs[0], jax.random.key(3), True)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(s.mean, t.mean, atol=1e-6)
+    for name in info:
+        np.testing.assert_allclose(info[name], info_u[name], rtol=1e-5, atol=1e-6)
 
 
 def test_same_key_same_decision_different_keys_differ():

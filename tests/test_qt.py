@@ -5,6 +5,7 @@ the smooth-L1 definition, hand parameter counts, and a bandit with a known optim
 """
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
@@ -17,13 +18,24 @@ CFG = QTConfig(n_layer=1, n_head=2, d_model=16, embd_pdrop=0.0, attn_pdrop=0.0, 
 SPEC = qt.QTSpec(CFG, obs_size=3, action_size=3, num_bins=5, discount=0.9)
 
 q_values = jax.jit(qt.q_values, static_argnums=0, static_argnames="train")
-greedy = jax.jit(qt.greedy, static_argnums=0, static_argnames="use_cache")
+greedy = jax.jit(qt.greedy, static_argnums=0)
 td_targets = jax.jit(qt.td_targets, static_argnums=0)
 loss = jax.jit(qt.loss, static_argnums=0)
 
 
 def random_params(spec, seed=0, scale=0.5):
     return _random_params(qt.init, spec, seed, scale)
+
+
+@jax.jit
+def greedy_by_recompute(params, obs):
+    """Reference for the cached decoding: q_values over the prefix chosen so far, dimension by
+    dimension (token i of q_values reads only a^{1:i})."""
+    chosen = jnp.zeros((obs.shape[0], SPEC.action_size), jnp.int32)
+    for i in range(SPEC.action_size):
+        q = qt.q_values(SPEC, params, obs, chosen).mean(0)[:, i]
+        chosen = chosen.at[:, i].set(q.argmax(-1).astype(jnp.int32))
+    return chosen, q.max(-1)
 
 
 def batch_for(spec, B, n, seed=0):
@@ -86,21 +98,20 @@ def test_greedy_equals_brute_force_argmax():
     grid = np.array([(a, b) for a in range(8) for b in range(8)], np.int32)  # all K^N actions
     q = np.asarray(q_values(spec, params, np.repeat(obs, 64, 0), np.tile(grid, (B, 1))))
     q = q.mean(0).reshape(B, 64, 2, 8)  # mean of the two heads, per (state, action)
-    for use_cache in (True, False):
-        bins, value = (np.asarray(a) for a in greedy(spec, params, obs, use_cache=use_cache))
-        for s in range(B):
-            a1 = int(np.argmax(q[s, 0, 0]))  # Q_1 does not depend on the action
-            row = [k for k in range(64) if grid[k, 0] == a1][0]
-            a2 = int(np.argmax(q[s, row, 1]))
-            assert (bins[s, 0], bins[s, 1]) == (a1, a2)
-            np.testing.assert_allclose(value[s], q[s, row, 1].max(), rtol=1e-5, atol=1e-6)
+    bins, value = (np.asarray(a) for a in greedy(spec, params, obs))
+    for s in range(B):
+        a1 = int(np.argmax(q[s, 0, 0]))  # Q_1 does not depend on the action
+        row = [k for k in range(64) if grid[k, 0] == a1][0]
+        a2 = int(np.argmax(q[s, row, 1]))
+        assert (bins[s, 0], bins[s, 1]) == (a1, a2)
+        np.testing.assert_allclose(value[s], q[s, row, 1].max(), rtol=1e-5, atol=1e-6)
 
 
 def test_greedy_cache_and_recompute_agree_and_random_bins():
     params = random_params(SPEC, 2)
     obs = np.random.default_rng(2).standard_normal((2000, 3)).astype(np.float32)
     b_c, v_c = greedy(SPEC, params, obs)
-    b_r, v_r = greedy(SPEC, params, obs, use_cache=False)
+    b_r, v_r = greedy_by_recompute(params, obs)
     np.testing.assert_array_equal(np.asarray(b_c), np.asarray(b_r))
     np.testing.assert_allclose(np.asarray(v_c), np.asarray(v_r), atol=1e-5)
     # random bins (random_prob traced: one compilation serves both probabilities)
