@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qttdm_jax import agent, flops, normalizer, planner, qt, tdm
+from qttdm_jax import flops, models, normalizer, planner, qt, tdm
 from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS, make_config, override
 
 # Observation and action sizes of the tasks (checked against the simulators in tests).
@@ -53,8 +53,8 @@ def _params(config, tdm_spec, qt_spec, batch: int):
 
 def bench_one(config, batch: int, decisions: int, repeats: int, profile: bool = False) -> dict:
     M, N = TASK_SIZES[config.task]
-    tdm_spec, qt_spec = agent.make_specs(config, M, N)
-    models = agent.make_models(config, tdm_spec, qt_spec)
+    tdm_spec, qt_spec = models.make_specs(config, M, N)
+    bundle = models.make_models(config, tdm_spec, qt_spec)
     params = _params(config, tdm_spec, qt_spec, batch)
     obs = jax.random.normal(jax.random.PRNGKey(1), (batch, M))
     keys = jax.random.split(jax.random.PRNGKey(2), batch)
@@ -63,7 +63,7 @@ def bench_one(config, batch: int, decisions: int, repeats: int, profile: bool = 
         ps = planner.init_state(config, N)
 
         def one(ps, j):
-            a, ps, _ = planner.act(config, models, params, ps, obs, jax.random.fold_in(key, j), True)
+            a, ps, _ = planner.act(config, bundle, params, ps, obs, jax.random.fold_in(key, j), True)
             return ps, a
         return jax.lax.scan(one, ps, jnp.arange(decisions))[1]
 

@@ -17,7 +17,7 @@ import sys
 
 import jax
 
-from qttdm_jax import flops, qt, tdm
+from qttdm_jax import flops, models, qt, tdm
 from qttdm_jax.config import AGENTS, METAWORLD_TASKS, SIZE_PRESETS, TASKS, make_config
 
 # task -> (observation size M, action size N), as the environments report them.
@@ -41,8 +41,7 @@ def describe(task: str, agent: str = "qt-tdm", preset: str = "paper", overrides=
     cfg = make_config(task, agent=agent, preset=preset, overrides=list(overrides))
     M, N = TASK_SIZES[task]
     uses_tdm, uses_qt = cfg.agent.uses_tdm, cfg.agent.uses_qt
-    tdm_spec = tdm.TDMSpec.from_config(cfg, M, N)
-    qt_spec = qt.QTSpec.from_config(cfg, M, N)
+    tdm_spec, qt_spec = models.make_specs(cfg, M, N)
     tdm_params = count_params(tdm.init, tdm_spec) if uses_tdm else 0
     qt_params = count_params(qt.init, qt_spec) if uses_qt else 0
     p = cfg.planner

@@ -1,17 +1,10 @@
 """Continuous actions in [-1, 1] <-> K uniformly spaced bins per dimension (paper Sec. III-A).
 
-Bin `b` stands for the value `-1 + 2 b / (K - 1)`: K values with both ends included, so bin 0 is
--1, bin K-1 is +1 and the spacing is `2 / (K - 1)`. Both directions are elementwise, vectorised and
-run on device under `jax.jit` / `jax.vmap`.
-
-Invalid values:
-- `to_bins`: values outside [-1, 1] (including +-inf) are clipped to the edge bins, because the
-  planner's Gaussian samples routinely leave the box and the environment clips them the same way.
-  NaN has no nearest bin. On an eager (concrete) input a NaN raises ValueError naming `x`; under
-  tracing (inside jit/vmap/grad) NaN maps to the middle bin `(K - 1) // 2` (the bin nearest 0,
-  the lower one for even K), so a broken sample yields a harmless action instead of an
-  out-of-range index.
-- `from_bins`: bins outside [0, K-1] raise ValueError when eager and are clipped when traced.
+Bin `b` stands for `-1 + 2 b / (K - 1)` (both ends included). `to_bins` clips values outside
+[-1, 1] to the edge bins (the planner's Gaussian samples leave the box, and the environment clips
+the same way); a NaN raises ValueError on an eager input and maps to the middle bin `(K - 1) // 2`
+when traced, so a broken sample yields a harmless action. `from_bins` raises on bins outside
+[0, K-1] when eager and clips them when traced.
 """
 
 from __future__ import annotations
@@ -34,8 +27,7 @@ def to_bins(x, num_bins: int) -> jax.Array:
     Halfway values round to the even bin (`jnp.round`). See the module docstring for values
     outside [-1, 1] and NaN.
     """
-    k = num_bins
-    xc = _concrete(x)
+    k, xc = num_bins, _concrete(x)
     if xc is not None and np.issubdtype(xc.dtype, np.floating) and np.isnan(xc).any():
         raise ValueError(f"to_bins: x contains NaN at {int(np.isnan(xc).sum())} of {xc.size} "
                          "entries: accepted values are finite or +-inf numbers (clipped to [-1, 1])")
@@ -47,8 +39,7 @@ def to_bins(x, num_bins: int) -> jax.Array:
 
 def from_bins(b, num_bins: int) -> jax.Array:
     """Value of each bin. `b: [..., N]` int -> `float32 [..., N]`, `-1 + 2 b / (K - 1)`."""
-    k = num_bins
-    bc = _concrete(b)
+    k, bc = num_bins, _concrete(b)
     if bc is not None and bc.size and (bc.min() < 0 or bc.max() > k - 1):
         raise ValueError(f"from_bins: b has values in [{bc.min()}, {bc.max()}]: accepted values "
                          f"are integers in [0, {k - 1}]")

@@ -139,8 +139,9 @@ class QTConfig:
 
     def __post_init__(self):
         checks.section(self, "qt", positive="n_layer n_head d_model batch_size target_update_every "
-                       "n_step lr grad_clip", prob="embd_pdrop attn_pdrop resid_pdrop adam_b1 adam_b2",
-                       nonneg="weight_decay adam_eps conservative_weight", fraction="ema_tau")
+                       "n_step lr grad_clip", prob="embd_pdrop attn_pdrop resid_pdrop adam_b1 "
+                       "adam_b2", nonneg="weight_decay adam_eps conservative_weight",
+                       fraction="ema_tau")
         checks.require(self.d_model % self.n_head == 0, "qt.n_head", self.n_head,
                        f"divisors of qt.d_model={self.d_model}")
 

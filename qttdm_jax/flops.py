@@ -1,19 +1,14 @@
-"""Analytic FLOP counts of the models, a planning decision and a training update.
+"""Analytic FLOP counts of the models, a planning decision and a training update (printed for a
+configuration by `python -m experiments.describe`).
 
 Convention: one multiply-add is 2 FLOPs; only matrix products are counted (projections, MLPs,
 heads, attention scores and attention-weighted values). Embedding lookups, LayerNorm, softmax,
-activations and bias adds are O(T*D) against the O(T*D^2) matmuls and are left out. Attention is
-counted as the causal computation needs it (token i of a chunk after P cached tokens scores P+i+1
-keys), not as the dense masked tensors an implementation may compute; counts are per sequence
-(batch 1) unless a batch is named.
-
-For the paper's walker model (N=6, H=3, J=512, J_QT=24, I=6) this gives 0.58 TFLOP per planning
-decision with the KV cache (0.56 rollouts, 0.019 terminal QT decodes, 0.005 building the
-QT-sampled sequences) and 1.16 TFLOP without it, and 1.86 TFLOP per update (TDM 1.85, QT 0.013),
-against REFERENCE.md's estimates of 0.6 / 1.1 / 2. The small gaps come from what is left out here
-(the elementwise work, a few percent per XLA's own count) and from rounding in the estimates; the
-cache halves the rollout cost because without it step t re-processes all (t+1)(N+1) tokens
-(42 token-passes instead of 21 for H=3).
+activations and bias adds are O(T*D) against the O(T*D^2) matmuls and are left out (a few percent
+of XLA's own count). Attention is counted as the causal computation needs it (token i of a chunk
+after P cached tokens scores P+i+1 keys), not as the dense masked tensors an implementation may
+compute; counts are per sequence (batch 1) unless a batch is named. Without the cache a rollout
+costs about twice as much: step t re-processes all (t+1)(N+1) tokens (42 token-passes instead of
+21 for H=3).
 """
 
 from __future__ import annotations

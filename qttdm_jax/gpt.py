@@ -1,38 +1,15 @@
-"""A causal pre-LayerNorm GPT with a chunked key/value cache, as pure functions.
-
-The block is minGPT's (the one the paper's TDM and QT use): `x + Attn(LN(x))`, then
-`x + MLP(LN(x))` with a 4x GELU MLP, a final LayerNorm, learned positional embeddings and dropout
-on the embedding, the attention probabilities and both residual branches. This module knows
-nothing of states, actions or rewards: it maps token embeddings `[B, T, D]` to hidden states.
-
-Chunked cache. `apply(..., cache=c)` appends a chunk of T >= 1 tokens after the `c.length` tokens
-already cached: the chunk is causal inside itself and attends to the whole cached prefix, and its
-keys/values are written into the cache. A dynamics-model rollout thus costs one call per imagined
-step (all N+1 tokens of the step at once) instead of one call per token.
-
-Attention is computed in two parts, against the cached prefix and against the chunk itself (a
-static causal mask), joined in one softmax. This reads the cache once per layer and writes only the
-T new slots (one in-place update per call), rather than copying a concatenated or updated cache per
-layer. The filled length is a Python int while a cache stays inside one trace (e.g. the unrolled
-steps of a rollout): offsets, slices and masks are then static, the prefix part reads exactly the
-filled slots and a first chunk skips it. Once the cache crosses a jit/scan boundary its length is
-an int32 array and the prefix part is masked by it (same results).
-
-Design choices for XLA (the code runs batch ~536 x 7-token chunks many times per decision and
-batch 512 x 140 tokens in training):
-- one fused QKV projection per layer; parameters stacked on a leading layer axis;
-- layers unrolled in Python by default (`scan_layers=False`): with 2-5 layers the unrolled graph
-  lets XLA fuse across layer boundaries (residual add + next LayerNorm) and run the many small
-  sequential planning calls without a while-loop per call (loop overhead and per-iteration
-  dynamic slices of the stacked weights). The price is compile time, which grows with depth
-  (measured on a 2-core CPU: 4 layers ~8 s unrolled vs ~5 s scanned); `scan_layers=True` runs the
-  same stacked parameters through `lax.scan` (a constant-size graph for deep models);
-- `attention="einsum"` (default, any backend, supports attention dropout) or `"xla"` / `"cudnn"`
-  through `jax.nn.dot_product_attention` (no dropout there: training with `attn_pdrop > 0` always
-  takes the einsum path). cuDNN needs a half-precision `dtype`.
-- compute dtype: parameters stay float32 and are cast to `dtype` at each matmul; matmuls that feed
-  the residual stream accumulate and return float32; the residual stream, LayerNorm statistics and
-  softmax are float32.
+"""A causal pre-LayerNorm GPT with a chunked key/value cache, as pure functions; it knows
+nothing of RL and maps token embeddings `[B, T, D]` to hidden states. The block is minGPT's (the
+paper's TDM and QT use it): `x + Attn(LN(x))`, `x + MLP(LN(x))` with a 4x GELU MLP, a final
+LayerNorm, learned positions and dropout on the embedding, the attention probabilities and both
+residual branches. `apply(..., cache=c)` appends a chunk of tokens after the `c.length` cached
+ones (causal inside the chunk, attending to the whole prefix), so a rollout costs one call per
+imagined step instead of one per token; prefix and chunk are scored apart and joined in one
+softmax, so each layer reads the cache once and writes only the new slots. Layers are unrolled in
+Python (XLA fuses across their boundaries, and the many small planning calls need no while-loop);
+the QKV projection is fused and the parameters are stacked on a leading layer axis. Parameters
+stay float32 and are cast to the compute dtype at each matmul; the residual stream, LayerNorm
+statistics and softmax are float32.
 """
 
 from __future__ import annotations
@@ -57,6 +34,9 @@ class GPTSpec:
 
     `max_len` is the number of learned positions (and the longest sequence or cache).
     `input_ln` applies a LayerNorm to token + position embeddings before the blocks (the TDM does).
+    `attention`: "einsum" (any backend, attention dropout) or `jax.nn.dot_product_attention`'s
+    "xla" / "cudnn" (no dropout: training with `attn_pdrop > 0` takes the einsums; cuDNN needs a
+    half-precision `dtype`).
     """
 
     n_layer: int
@@ -105,8 +85,8 @@ class Normal:
 def fill_normal(template, key):
     """Replace every `Normal` leaf of `template` by N(0, INIT_STD^2) values.
 
-    All of them come from ONE `jax.random.normal` draw, sliced: XLA on CPU takes about a second
-    to compile each random-number site, so a per-weight draw made `init` slow to compile.
+    All of them come from ONE `jax.random.normal` draw, sliced: XLA compiles every random-number
+    site on its own, so a draw per weight made `init` slow to compile.
     """
     is_normal = lambda x: isinstance(x, Normal)  # noqa: E731
     leaves, treedef = jax.tree.flatten(template, is_leaf=is_normal)
@@ -353,7 +333,7 @@ def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=Non
     layer_bits = None
     if needs_key:
         # ONE random draw for every dropout site of the forward: XLA compiles each random site
-        # separately (about a second each on CPU) and a single large draw runs as fast as many.
+        # on its own, and a single large draw runs as fast as many.
         S = 0 if k_old is None else k_old.shape[2]
         per_layer = sum(math.prod(sh) for sh in _site_shapes(spec, B, T, S))
         n_emb = B * T * D

@@ -9,10 +9,9 @@ rolls forward; the models are deterministic, so these are built and scored once 
 compete in every iteration's top-k.
 
 The models are seen only through `Models`, a bundle of functions, so this module knows nothing of
-transformers, optimisers or buffers; the parameters are an opaque pytree passed through.
-
-Shapes: `M` observation size, `N` action size, `H` horizon, `K` bins, `J` Gaussian samples,
-`J_QT` QT-sampled sequences, `k` elites, `B` any batch of sequences.
+transformers, optimisers or buffers; the parameters are an opaque pytree passed through. Shapes:
+`M` observation, `N` action size, `H` horizon, `K` bins, `J` Gaussian samples, `J_QT` QT-sampled
+sequences, `k` elites, `B` any batch of sequences.
 """
 
 from __future__ import annotations

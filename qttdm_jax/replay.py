@@ -1,38 +1,11 @@
-"""Device-resident replay buffer of whole episodes (paper Algorithm 1, line "B <- B u {...}").
-
-The buffer is a fixed-capacity ring of `C` episodes of `T` decisions each, held as device arrays
-so that collection, storage and sampling all stay inside one jitted program (no host copies).
-Every function is pure and works under `jax.jit` and `jax.vmap` (a leading seed axis over a stack
-of buffers: `jax.vmap(sample_nstep, in_axes=(0, 0, None, None, None))`).
-
-Layout (`C` capacity, `T` decisions per episode, `M` observation size, `N` action size):
-  obs          [C, T+1, M] float32  s_0 .. s_T of each episode
-  action_bins  [C, T, N]   uint8 when `num_bins <= 256` was given to `init`, else int32
-  reward       [C, T]      float32  r_0 .. r_{T-1}
-  episode_return [C]       float32  undiscounted sum of the episode's stored rewards
-  count        []          int32    episodes added so far (never wraps back)
-  pointer      []          int32    slot the next episode is written to (count mod C)
-Slots `0 .. size-1` hold stored episodes (the ring fills them in order before overwriting the
-oldest), so "stored" is simply `arange(C) < size`.
-
-Samplers return action bins as int32 whatever the storage dtype (the models' contract).
-
-Sampling from an empty buffer is the caller's contract: under `jit`/`vmap` nothing can raise, and
-the samplers then return the zero-initialised slot 0 (finite zeros, never NaN). Guard with
-`can_sample(buffer)` (a traced bool). Called eagerly (outside any transformation) on an empty
-buffer, the samplers raise ValueError.
-
-Episode weighting (`weighting`):
-  "uniform": every stored episode with probability 1 / size.
-  "return":  the authors' return-weighted replay: stored episode i with probability
-             w_i / sum_j w_j, where w_i = R_i - min(0, min_j R_j) and R_i is the episode's
-             undiscounted return (`episode_return`). With non-negative returns (all DMC and
-             MetaWorld rewards are >= 0) this is exactly "proportional to return", as in the
-             authors' code; the shift only matters if some return is negative, and then makes the
-             lowest-return episode weight 0 instead of producing negative probabilities. When
-             every weight is 0 (all returns 0, or all equal and negative), or the total is not
-             finite, it falls back to "uniform". Episodes whose return is not finite get weight 0.
-             Episodes with return 0 among positive ones are never drawn (as in the authors' code).
+"""Device-resident replay buffer of whole episodes (paper Algorithm 1, "B <- B u {...}"): a
+fixed-capacity ring of `C` episodes of `T` decisions held as device arrays, so that collection,
+storage and sampling stay inside one jitted program. Every function is pure and works under
+`jax.jit` and `jax.vmap` (a leading seed axis over a stack of buffers). Slots `0 .. size-1` hold
+the stored episodes (the ring fills them in order, then overwrites the oldest); the samplers
+return action bins as int32 whatever the storage dtype. Sampling an empty buffer is the caller's
+contract (`can_sample`): traced, the samplers return slot 0's zeros (never NaN); eager, they raise
+ValueError.
 """
 
 from __future__ import annotations
@@ -41,33 +14,17 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-__all__ = [
-    "Buffer",
-    "init",
-    "add",
-    "add_batch",
-    "size",
-    "can_sample",
-    "episode_probs",
-    "segment_indices",
-    "gather_segments",
-    "sample_segments",
-    "nstep_indices",
-    "gather_nstep",
-    "sample_nstep",
-]
-
-
 @struct.dataclass
 class Buffer:
-    """Ring buffer of whole episodes; see the module docstring for shapes and dtypes."""
+    """Ring buffer of whole episodes (`C` capacity, `T` decisions, `M` observation size, `N`
+    action size)."""
 
-    obs: jax.Array  # [C, T+1, M] float32
-    action_bins: jax.Array  # [C, T, N] uint8 or int32
-    reward: jax.Array  # [C, T] float32
-    episode_return: jax.Array  # [C] float32
-    count: jax.Array  # [] int32
-    pointer: jax.Array  # [] int32
+    obs: jax.Array  # [C, T+1, M] float32: s_0 .. s_T
+    action_bins: jax.Array  # [C, T, N] uint8 when init had num_bins <= 256, else int32
+    reward: jax.Array  # [C, T] float32: r_0 .. r_{T-1}
+    episode_return: jax.Array  # [C] float32, undiscounted
+    count: jax.Array  # [] int32, episodes added so far (never wraps)
+    pointer: jax.Array  # [] int32, slot of the next episode (count mod C)
 
     @property
     def capacity(self) -> int:
@@ -184,10 +141,15 @@ def _check_not_empty_if_concrete(buffer: Buffer) -> None:
 
 
 def episode_probs(buffer: Buffer, weighting: str = "uniform") -> jax.Array:
-    """[C] float32 probability of drawing each slot (0 for slots not yet stored).
+    """[C] float32 probability of drawing each slot (0 for slots not yet stored); never NaN,
+    sums to 1 unless the buffer is empty (all zeros then).
 
-    See the module docstring for the exact "return" rule; never NaN, sums to 1 whenever the
-    buffer is not empty (all zeros when it is).
+    "uniform": 1 / size. "return" (the authors' return-weighted replay): w_i / sum_j w_j with
+    w_i = R_i - min(0, min_j R_j), R_i the episode's undiscounted return: proportional to the
+    return when returns are >= 0 (all DMC and MetaWorld rewards are), as in the authors' code, so
+    an episode of return 0 among positive ones is never drawn; otherwise the lowest return weighs
+    0. A non-finite return weighs 0, and with no usable weight (all 0, or a non-finite total)
+    this falls back to "uniform".
     """
     stored = jnp.arange(buffer.capacity) < size(buffer)
     uniform = stored.astype(jnp.float32) / jnp.maximum(size(buffer), 1).astype(jnp.float32)

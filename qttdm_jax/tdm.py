@@ -11,7 +11,8 @@ head the mean of a unit-variance Gaussian (eq. 3c).
 Planning (`rollout`): one GPT call per imagined step, each appending that step's N+1 tokens to a
 chunked KV cache, the state token being the model's own prediction for t > 0. Positions start at
 0 for the current state, so a horizon H needs H*(N+1) <= context_steps*(N+1) learned positions.
-`use_cache=False` recomputes the whole growing sequence at every step (same result, for measuring).
+`use_cache=False` (`planner.use_kv_cache=false`) recomputes the whole growing sequence at every
+step (same result).
 """
 
 from __future__ import annotations

@@ -1,18 +1,16 @@
 """The whole experiment as one pure function (paper Algorithm 1), in the purejaxrl style.
 
-`make_train(config, env)` returns a `Trainer`; `trainer.train(key)` runs a whole run (each
-iteration collects one episode per env, stores it and makes one update per decision collected;
-every `eval_every` env steps, deterministic evaluation episodes), and
-`jax.jit(jax.vmap(trainer.train))(keys)` runs many seeds at once. For progress, checkpoints and
-logs, a host loop calls `trainer.run(state, start, num)` on chunks of iterations and
+`make_train(config, env)` returns a `Trainer`; `trainer.train(key)` is a whole run (each iteration
+collects one episode per env, stores it and makes one update per decision collected; every
+`eval_every` env steps, deterministic evaluation episodes), and
+`jax.jit(jax.vmap(trainer.train))(keys)` runs many seeds at once. A host loop (progress,
+checkpoints, logs) calls `trainer.run(state, start, num)` on chunks of iterations and
 `trainer.evaluate(state, i)` at the evaluation points instead: the same computation. Randomness
-is `fold_in(run key, iteration)`, so a resumed run (same chunks) is exact.
-
-Branches that depend on the iteration index (the random seed phase, whether to update) use
-`lax.cond` on that index. The index is shared by all seeds (it is not vmapped), so under `vmap`
-the conds stay conds and the seed phase never pays for planning. The simulator step sits outside
-every cond: JAX cannot vmap a cond around MetaWorld's host calls, so evaluations are placed at
-static iterations instead.
+is `fold_in(run key, iteration)`, so a resumed run (same chunks) is exact. Branches on the
+iteration index (the seed phase, whether to update) are `lax.cond`s on that index, shared by all
+seeds, so under `vmap` they stay conds and the seed phase never pays for planning. The simulator
+step sits outside every cond (JAX cannot vmap a cond around MetaWorld's host calls), hence
+evaluations at static iterations.
 """
 
 from __future__ import annotations
@@ -25,7 +23,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs.core import Env
-from qttdm_jax import agent, bins, checks, planner, replay
+from qttdm_jax import bins, checks, models, planner, replay
 from qttdm_jax.config import ExperimentConfig
 from qttdm_jax.update import Learner, iteration_metrics, make_learner, observe
 
@@ -94,8 +92,8 @@ class Trainer:
             checks.require(checks.is_int(v) and v > 0, f"env.{n}", v, "integers > 0")
         self.schedule = make_schedule(config, env)
         self.obs_size, self.action_size = env.observation_size, env.action_size
-        self.tdm_spec, self.qt_spec = agent.make_specs(config, self.obs_size, self.action_size)
-        self.models = agent.make_models(config, self.tdm_spec, self.qt_spec)
+        self.tdm_spec, self.qt_spec = models.make_specs(config, self.obs_size, self.action_size)
+        self.models = models.make_models(config, self.tdm_spec, self.qt_spec)
         self.learner_fns = make_learner(config, self.tdm_spec, self.qt_spec,
                                         self.schedule.total_updates)
 
@@ -205,7 +203,8 @@ class Trainer:
         """
         cfg, s = self.config, self.schedule
         k_eval = jax.random.fold_in(jax.random.fold_in(state.key, i), _EVAL_STREAM)
-        _, _, r, sc = self._collect(state.learner.acting_params, k_eval, cfg.train.eval_episodes, False)
+        _, _, r, sc = self._collect(state.learner.acting_params, k_eval, cfg.train.eval_episodes,
+                                    False)
         ret = jnp.sum(r, axis=-1)
         return dict(iteration=jnp.asarray(i, jnp.int32),
                     env_step=(jnp.asarray(i, jnp.int32) + 1) * s.env_steps_per_iteration,

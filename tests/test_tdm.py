@@ -276,7 +276,8 @@ def test_walker_planning_and_update_flops_near_reference_estimates():
     # the 24 QT-sampled sequences are built and scored once per decision, as the planner does
     assert p["context_tokens_per_rollout"] == 21 and p["rollouts"] == 6 * 512 + 24
     assert p["tdm_calls"] == 6 * 3 + 3 and p["qt_calls"] == 6 * 6 + (3 + 1) * 6
-    # REFERENCE.md estimates: ~0.6 TFLOP per decision with the cache, ~1.1 without; update ~2
+    # the orders of magnitude expected for the paper's sizes: about 0.6 TFLOP per decision with
+    # the cache, 1.1 without; about 2 per update
     assert 0.5e12 < p["flops"] < 0.7e12 and 1.0e12 < p["flops_without_cache"] < 1.3e12
     assert 1.6e12 < d["update_flops"] < 2.2e12
     assert cfg.planner.use_kv_cache

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qttdm_jax import agent, qt, replay, tdm
+from qttdm_jax import models, qt, replay, tdm
 from qttdm_jax.config import make_config
 from qttdm_jax.update import make_learner, observe
 
@@ -27,7 +27,7 @@ def _buffer_and_obs(rng, config):
 def test_losses_are_the_models_losses_on_normalised_batches(obs_norm):
     config = make_config("reacher-easy", "qt-tdm", "tiny",
                          [("agent.obs_norm", obs_norm), "tdm.batch_size=16", "qt.batch_size=16"])
-    tdm_spec, qt_spec = agent.make_specs(config, M, N)
+    tdm_spec, qt_spec = models.make_specs(config, M, N)
     buffer, obs = _buffer_and_obs(np.random.default_rng(0), config)
     fns = make_learner(config, tdm_spec, qt_spec, 100)
     learner = observe(fns.init(jax.random.key(1)), jnp.asarray(obs, jnp.float32))

@@ -1,4 +1,4 @@
-"""The agent's parts assembled from a config: model specs and the planner's view of the models."""
+"""The models of a config: their specs, and the planner's view of them (`planner.Models`)."""
 
 from __future__ import annotations
 
