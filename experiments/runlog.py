@@ -16,9 +16,12 @@ from typing import Any, Iterable
 
 import numpy as np
 
-METRICS_COLUMNS = ("seed", "iteration", "env", "env_step", "episode_return", "success",
-                   "tdm_loss", "state_loss", "reward_loss", "qt_loss", "tdm_grad_norm",
-                   "qt_grad_norm", "skipped_updates")
+from qttdm_jax.update import COUNTS, METRIC_COLUMNS
+
+# per episode (one per env), then per iteration (the learning step's, named in update.py)
+EPISODE_COLUMNS = ("episode_return", "success", "physics_errors")
+METRICS_COLUMNS = ("seed", "iteration", "env", "env_step") + EPISODE_COLUMNS + tuple(
+    METRIC_COLUMNS.values())
 EVAL_COLUMNS = ("seed", "iteration", "env_step", "return_mean", "return_std", "success_rate")
 
 
@@ -106,14 +109,9 @@ def rows_from_metrics(metrics: dict[str, np.ndarray], seeds: list[int]) -> list[
                     env_step=int(metrics["env_step"][si, j]),
                     episode_return=float(metrics["episode_return"][si, j, e]),
                     success=float(metrics["success"][si, j, e]),
-                    tdm_loss=float(metrics["tdm_loss"][si, j]),
-                    state_loss=float(metrics["state_loss"][si, j]),
-                    reward_loss=float(metrics["reward_loss"][si, j]),
-                    qt_loss=float(metrics["qt_loss"][si, j]),
-                    tdm_grad_norm=float(metrics["tdm_grad_norm"][si, j]),
-                    qt_grad_norm=float(metrics["qt_grad_norm"][si, j]),
-                    skipped_updates=int(metrics["skipped"][si, j]),
-                ))
+                    physics_errors=int(metrics["physics_errors"][si, j, e]),
+                    **{col: (int if k in COUNTS else float)(metrics[k][si, j])
+                       for k, col in METRIC_COLUMNS.items()}))
     return rows
 
 
@@ -163,8 +161,7 @@ class TensorBoard:
     def write(self, rows: list[dict[str, Any]], evals: list[dict[str, Any]]) -> None:
         for r in rows:
             w, step = self.writers[r["seed"]], r["env_step"]
-            for k in ("episode_return", "success", "tdm_loss", "qt_loss", "state_loss",
-                      "reward_loss", "tdm_grad_norm", "qt_grad_norm", "skipped_updates"):
+            for k in EPISODE_COLUMNS + tuple(METRIC_COLUMNS.values()):
                 v = r[k]
                 if not (isinstance(v, float) and math.isnan(v)):
                     w.add_scalar(f"train/{k}", v, step)

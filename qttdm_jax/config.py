@@ -291,7 +291,9 @@ TASK_PRESETS: dict[str, dict[str, Any]] = {
 AGENT_PRESETS: dict[str, dict[str, Any]] = {
     "qt-tdm": {},
     "tdm": {},
-    "qt": {"planner.epsilon_start": 1.0, "planner.epsilon_end": 0.01, "planner.epsilon_decay": 0.5},
+    # and its QT's Adam keeps torch's default beta2 (the authors' Q-Transformer agent.py)
+    "qt": {"planner.epsilon_start": 1.0, "planner.epsilon_end": 0.01, "planner.epsilon_decay": 0.5,
+           "qt.adam_b2": 0.999},
 }
 
 # Size presets: "paper" is the default; "tiny" trains on a CPU in minutes.
@@ -336,13 +338,8 @@ def _parse_value(key: str, raw: str, tp: Any) -> Any:
         raise ValueError(f"invalid value {raw!r} for {key}: accepted values are {accepted}") from None
 
 
-def override(config: ExperimentConfig, assignment: str | tuple[str, Any]) -> ExperimentConfig:
-    """Return `config` with one field changed, e.g. ``override(c, "planner.horizon=9")``.
-
-    `assignment` is "section.key=value" (value parsed by the field's type) or a
-    ("section.key", value) pair with an already typed value. Unknown sections and keys raise
-    ValueError listing the accepted ones; invalid values raise the section's own ValueError.
-    """
+def _assignment(config: ExperimentConfig, assignment: str | tuple[str, Any]):
+    """(section or None for the task, key, typed value) of one "section.key=value" or pair."""
     if isinstance(assignment, str):
         if "=" not in assignment:
             raise ValueError(f"override {assignment!r} must look like section.key=value")
@@ -351,7 +348,7 @@ def override(config: ExperimentConfig, assignment: str | tuple[str, Any]) -> Exp
     else:
         (key, value), parse = assignment, False
     if key == "task":
-        return dataclasses.replace(config, task=value)
+        return None, key, value
     if "." not in key:
         raise ValueError(f"unknown config key {key!r}: accepted keys are task or section.key with "
                          f"section one of {', '.join(_SECTIONS)}")
@@ -360,13 +357,35 @@ def override(config: ExperimentConfig, assignment: str | tuple[str, Any]) -> Exp
         raise ValueError(f"unknown config section {section!r} in {key!r}: accepted sections are "
                          f"{', '.join(_SECTIONS)}")
     sub = getattr(config, section)
-    fields = {f.name: f for f in dataclasses.fields(sub)}
+    fields = {f.name for f in dataclasses.fields(sub)}
     if name not in fields:
         raise ValueError(f"unknown config key {key!r}: accepted keys in {section!r} are "
                          f"{', '.join(sorted(fields))}")
     if parse:
         value = _parse_value(key, value, checks.type_hints(type(sub))[name])
-    return dataclasses.replace(config, **{section: dataclasses.replace(sub, **{name: value})})
+    return section, name, value
+
+
+def override(config: ExperimentConfig, *assignments: str | tuple[str, Any]) -> ExperimentConfig:
+    """Return `config` with fields changed, e.g. ``override(c, "planner.horizon=9")``.
+
+    Each assignment is "section.key=value" (value parsed by the field's type) or a
+    ("section.key", value) pair with an already typed value; a later one wins over an earlier
+    one of the same key. Each section is rebuilt once with all its changes, so its checks see the
+    final values (``planner.num_samples=16`` then ``planner.num_elites=4`` is valid). Unknown
+    sections and keys raise ValueError listing the accepted ones; invalid values raise the
+    section's own ValueError.
+    """
+    changes: dict[str, dict[str, Any]] = {}
+    for a in assignments:
+        section, name, value = _assignment(config, a)
+        if section is None:
+            config = dataclasses.replace(config, task=value)
+        else:
+            changes.setdefault(section, {})[name] = value
+    return dataclasses.replace(config, **{
+        section: dataclasses.replace(getattr(config, section), **kv)
+        for section, kv in changes.items()})
 
 
 def make_config(
@@ -380,9 +399,6 @@ def make_config(
     checks.choice("config.agent", agent, AGENTS)
     checks.choice("config.preset", preset, SIZE_PRESETS)
     config = ExperimentConfig(task=task, agent=AgentConfig(kind=agent))
-    for item in (list(TASK_PRESETS[task].items()) + list(AGENT_PRESETS[agent].items())
-                 + list(SIZE_PRESETS[preset].items())):
-        config = override(config, item)
-    for item in overrides:
-        config = override(config, item)
-    return config
+    config = override(config, *TASK_PRESETS[task].items(), *AGENT_PRESETS[agent].items(),
+                      *SIZE_PRESETS[preset].items())
+    return override(config, *overrides)

@@ -119,7 +119,9 @@ class Trainer:
 
         The choice is a `lax.cond` per decision around the action only, so the episode holds one
         copy of the simulator step and the seed phase never runs the planner.
-        Returns (obs [T+1, M], action_bins [T, N], reward [T], success [] of the last step).
+        Returns (obs [T+1, M], action_bins [T, N], reward [T], success [] of the last step,
+        physics_error [] bool: the simulator diverged, after which the env holds its last finite
+        observation with reward 0 until the episode ends).
         """
         cfg, env, K = self.config, self.env, self.config.agent.num_bins
         k_reset, k_steps = jax.random.split(key)
@@ -148,10 +150,12 @@ class Trainer:
             else:
                 a, ps = jax.lax.cond(random_phase, uniform, plan, ps, es.obs, kt, t)
             nxt = env.step(es, bins.from_bins(a, K))
-            return (nxt, ps), (nxt.obs, a, nxt.reward, nxt.info["success"])
+            return (nxt, ps), (nxt.obs, a, nxt.reward, nxt.info["success"],
+                               nxt.info["physics_error"])
 
-        _, (obs, acts, rew, succ) = jax.lax.scan(step, (s0, p0), jnp.arange(self.schedule.episode_length))
-        return jnp.concatenate([s0.obs[None], obs]), acts, rew, succ[-1]
+        _, (obs, acts, rew, succ, err) = jax.lax.scan(step, (s0, p0),
+                                                      jnp.arange(self.schedule.episode_length))
+        return jnp.concatenate([s0.obs[None], obs]), acts, rew, succ[-1], jnp.any(err)
 
     def _collect(self, params, key: jax.Array, count: int, explore: bool, random_phase=False,
                  decision0=0):
@@ -166,7 +170,7 @@ class Trainer:
         params = state.learner.acting_params
         decisions_before = i * s.episode_length * s.envs
 
-        obs, acts, rew, succ = self._collect(params, k_collect, s.envs, True,
+        obs, acts, rew, succ, err = self._collect(params, k_collect, s.envs, True,
                                              decisions_before < cfg.train.seed_steps,
                                              i * s.episode_length)
         buffer = replay.add_batch(state.buffer, obs, acts, rew)
@@ -190,6 +194,7 @@ class Trainer:
             env_step=(i + 1) * s.env_steps_per_iteration,
             episode_return=jnp.sum(rew, axis=-1),  # [E]
             success=succ,  # [E]
+            physics_errors=err.astype(jnp.int32),  # [E]
             skipped_consecutive=learner.skipped,
             **upd,
         )
@@ -203,7 +208,7 @@ class Trainer:
         """
         cfg, s = self.config, self.schedule
         k_eval = jax.random.fold_in(jax.random.fold_in(state.key, i), _EVAL_STREAM)
-        _, _, r, sc = self._collect(state.learner.acting_params, k_eval, cfg.train.eval_episodes,
+        _, _, r, sc, _ = self._collect(state.learner.acting_params, k_eval, cfg.train.eval_episodes,
                                     False)
         ret = jnp.sum(r, axis=-1)
         return dict(iteration=jnp.asarray(i, jnp.int32),

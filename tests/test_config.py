@@ -68,3 +68,30 @@ def test_override_parses_types_and_round_trips():
     assert ExperimentConfig.from_dict(c.to_dict()) == c
     hash(c)  # usable as a static jit argument
     assert len(TASKS) == 9
+
+
+def test_paper_presets_follow_the_authors_where_the_paper_is_silent():
+    for task in TASKS:
+        c = make_config(task)
+        assert c.train.replay_sampling == "return"  # their buffer.py: P(episode) ~ its return
+        assert c.env.reward_scale == (0.5 if task.startswith("mw-") else None)
+        assert c.planner.epsilon_start == 0.0  # planning agents explore by random bins only
+    q = make_config("walker-walk", "qt")
+    p = q.planner
+    assert (p.epsilon_start, p.epsilon_end, p.epsilon_decay) == (1.0, 0.01, 0.5)
+    assert q.qt.adam_b2 == 0.999 and make_config("walker-walk").qt.adam_b2 == 0.99
+    # uniform replay stays an option, and the MetaWorld scale is a field --set reaches
+    assert make_config("cheetah-run", overrides=["train.replay_sampling=uniform"]).train.replay_sampling == "uniform"
+    assert make_config("mw-hammer", overrides=["env.reward_scale=1"]).env.overrides()["reward_scale"] == 1.0
+    with pytest.raises(ValueError, match="env.reward_scale"):
+        make_config("mw-hammer", overrides=["env.reward_scale=-1"])
+
+
+def test_overrides_of_one_section_are_checked_together():
+    # valid only once both are applied: the paper's num_elites (64) exceeds 16 + 24 samples
+    c = make_config("walker-walk", overrides=["planner.num_samples=16", "planner.num_elites=4",
+                                              "planner.num_qt_samples=2"])
+    assert (c.planner.num_samples, c.planner.num_elites, c.planner.num_qt_samples) == (16, 4, 2)
+    with pytest.raises(ValueError, match="planner.num_elites"):
+        make_config("walker-walk", overrides=["planner.num_samples=16", "planner.num_qt_samples=2"])
+    assert override(make_config("walker-walk"), "planner.horizon=4", "planner.horizon=5").planner.horizon == 5

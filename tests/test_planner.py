@@ -527,3 +527,24 @@ def test_normalize_is_what_the_models_see_of_the_observation(kind):
     np.testing.assert_array_equal(s.mean, t.mean)
     c, _, _ = P.act(cfg, plain, p, ps, jnp.asarray(obs), key, False)
     assert kind == "qt-tdm" or not np.array_equal(a, c)  # the greedy QT here depends on obs
+
+
+def test_epsilon_schedule_values():
+    cfg = make_config("walker-walk", "qt")  # 1.0 -> 0.01 over the first half of the decisions
+    eps = [float(P.epsilon(cfg, d, 1000)) for d in (0, 100, 250, 499, 500, 900)]
+    np.testing.assert_allclose(eps, [1.0, 1.0 - 0.99 * 0.2, 1.0 - 0.99 * 0.5,
+                                     1.0 - 0.99 * 0.998, 0.01, 0.01], rtol=1e-5)
+    assert float(P.epsilon(make_config("walker-walk"), 0, 1000)) == 0.0  # off for planners
+
+
+def test_epsilon_greedy_replaces_whole_actions_at_its_rate():
+    greedy = jnp.full((6,), 7, jnp.int32)
+    keys = jax.random.split(jax.random.PRNGKey(0), 4000)
+    draw = jax.jit(jax.vmap(lambda k, e: P.epsilon_greedy(k, greedy, e, 256), (0, None)))
+    for eps in (0.0, 0.3, 1.0):
+        a = np.asarray(draw(keys, jnp.float32(eps)))
+        replaced = np.any(a != 7, axis=1)
+        assert abs(replaced.mean() - eps) < 0.03
+        # a replaced action is random in every dimension, not in one
+        if eps > 0:
+            assert np.mean(a[replaced] != 7) > 0.95

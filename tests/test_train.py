@@ -156,3 +156,30 @@ def test_observation_statistics_cover_every_stored_observation(runs, trainer):
         np.testing.assert_allclose(stats.mean, ref.mean(0), rtol=1e-4, atol=1e-5)
         np.testing.assert_allclose(np.sqrt(stats.m2 / stats.count), ref.std(0), rtol=1e-3,
                                    atol=1e-5)
+
+
+def test_diverged_physics_is_counted_and_never_stored():
+    """A lane whose MJX physics goes non-finite mid-episode: the iteration's metrics count it,
+    the replay buffer holds only finite numbers, and the next episode is healthy."""
+    from envs.core import Wrapper
+
+    class DivergeAt(Wrapper):  # the physics of decision 5 of the first episodes blows up
+        def step(self, state, action):
+            bad = (state.info["steps"] == 5) & (state.data.time < 1.0)
+            d = state.data
+            return self.env.step(state.replace(data=d.replace(
+                qvel=jnp.where(bad, jnp.nan, d.qvel))), action)
+
+    config = make_config("reacher-easy", "qt-tdm", "tiny", SMALL)
+    env = envs.make(config.task, **config.env.overrides())
+    t = train_lib.make_train(config, DivergeAt(env))
+    state = t.init(jax.random.PRNGKey(0))
+    state, m = jax.jit(t.run, static_argnums=2)(state, 0, 1)
+    assert int(m["physics_errors"][0, 0]) == 1
+    assert np.isfinite(np.asarray(state.buffer.obs)).all()
+    assert np.isfinite(np.asarray(state.buffer.reward)).all()
+    rewards = np.asarray(state.buffer.reward[0])
+    assert np.all(rewards[5:] == 0)  # after the divergence: the last finite obs, reward 0
+    healthy = train_lib.make_train(config, env)
+    state2, m2 = jax.jit(healthy.run, static_argnums=2)(healthy.init(jax.random.PRNGKey(0)), 0, 1)
+    assert int(m2["physics_errors"][0, 0]) == 0
