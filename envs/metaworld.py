@@ -33,21 +33,6 @@ from envs import metaworld_host as host
 from envs.metaworld_host import ACTION_SIZE, OBS_SIZE, LanePool, MetaWorldError
 from envs.metaworld_shards import PARALLEL_KINDS
 
-__all__ = [
-    "MetaWorldEnv", "MetaWorldError", "TASKS", "make", "make_drawer_open", "make_plate_slide",
-    "make_reach_wall", "make_hammer", "make_door_unlock", "make_button_press_wall",
-]
-
-# Registry name -> MetaWorld v3 task, in the paper's order.
-TASKS = {
-    "mw-drawer-open": "drawer-open",
-    "mw-plate-slide": "plate-slide",
-    "mw-reach-wall": "reach-wall",
-    "mw-hammer": "hammer",
-    "mw-door-unlock": "door-unlock",
-    "mw-button-press-wall": "button-press-wall",
-}
-
 # MetaWorld's Sawyer models: timestep 0.0025 s, frame_skip 5 per env step.
 _CONTROL_TIMESTEP = 0.0125
 
@@ -162,8 +147,8 @@ def _nothing_done(flat):
     return ~jnp.any(flat[:, 2] != 0), fallback
 
 
-_DEFAULTS = dict(action_repeat=2, episode_env_steps=200, reward_scale=1.0, max_lanes=128,
-                 workers=1, parallel="thread")
+_DEFAULTS = dict(action_repeat=None, episode_env_steps=None, reward_scale=1.0, max_lanes=128,
+                 workers=1, parallel="thread")  # the first two: the registry's paper values
 
 
 def _positive_int(name: str, value: Any) -> int:
@@ -173,10 +158,16 @@ def _positive_int(name: str, value: Any) -> int:
 
 
 def make(task: str, **overrides: Any) -> Env:
-    """The paper's protocol around MetaWorld `task` (e.g. "hammer"); see the module docstring."""
-    if task not in TASKS.values():
+    """The paper's protocol around MetaWorld `task` (e.g. "hammer"; `envs.make("mw-hammer")`
+    gives the paper's action repeat and episode length); see the module docstring."""
+    from envs.registry import names, spec
+
+    if f"mw-{task}" not in names("metaworld"):
         raise ValueError(f"unknown MetaWorld task {task!r}: valid tasks are "
-                         f"{', '.join(TASKS.values())}")
+                         f"{', '.join(n[3:] for n in names('metaworld'))}")
+    paper = spec(f"mw-{task}")
+    overrides = {"action_repeat": paper.action_repeat,
+                 "episode_env_steps": paper.episode_env_steps, **overrides}
     unknown = sorted(set(overrides) - set(_DEFAULTS))
     if unknown:
         raise ValueError(f"unknown override(s) {', '.join(map(repr, unknown))} for mw-{task}: "
@@ -200,27 +191,3 @@ def make(task: str, **overrides: Any) -> Env:
                         max_lanes=cfg["max_lanes"], workers=cfg["workers"],
                         parallel=cfg["parallel"])
     return wrap(base, repeat, env_steps // repeat)
-
-
-def make_drawer_open(**overrides: Any) -> Env:
-    return make("drawer-open", **overrides)
-
-
-def make_plate_slide(**overrides: Any) -> Env:
-    return make("plate-slide", **overrides)
-
-
-def make_reach_wall(**overrides: Any) -> Env:
-    return make("reach-wall", **overrides)
-
-
-def make_hammer(**overrides: Any) -> Env:
-    return make("hammer", **overrides)
-
-
-def make_door_unlock(**overrides: Any) -> Env:
-    return make("door-unlock", **overrides)
-
-
-def make_button_press_wall(**overrides: Any) -> Env:
-    return make("button-press-wall", **overrides)

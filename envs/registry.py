@@ -1,42 +1,74 @@
-"""Task names -> environment constructors. `make(name, **overrides)` and `names()`.
+"""The paper's nine tasks (Table 1), in one table: `make(name, **overrides)`, `names()`, `spec(name)`.
 
+Every other list of tasks (the config's, the command lines', the benchmarks') reads this one.
 Constructors are imported lazily, so that `import envs` pulls in neither MJX nor MetaWorld.
 """
 
 from __future__ import annotations
 
 import importlib
-from typing import Any, Callable
+from dataclasses import dataclass
+from typing import Any
 
 from envs.core import Env
 
-# name -> (module, factory attribute); each factory takes the overrides as keyword arguments.
-_REGISTRY: dict[str, tuple[str, str]] = {
-    "walker-walk": ("envs.dmc.walker", "make_walker_walk"),
-    "cheetah-run": ("envs.dmc.cheetah", "make_cheetah_run"),
-    "reacher-easy": ("envs.dmc.reacher", "make_reacher_easy"),
-    "mw-drawer-open": ("envs.metaworld", "make_drawer_open"),
-    "mw-plate-slide": ("envs.metaworld", "make_plate_slide"),
-    "mw-reach-wall": ("envs.metaworld", "make_reach_wall"),
-    "mw-hammer": ("envs.metaworld", "make_hammer"),
-    "mw-door-unlock": ("envs.metaworld", "make_door_unlock"),
-    "mw-button-press-wall": ("envs.metaworld", "make_button_press_wall"),
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """A task's sizes and paper settings, and where its constructor lives."""
+
+    suite: str  # "dmc" or "metaworld"
+    observation_size: int
+    action_size: int
+    action_repeat: int  # paper Table 1
+    episode_env_steps: int  # env steps per episode (the time limit)
+    module: str
+    factory: str
+    args: tuple = ()  # positional arguments of the factory before the overrides
+
+    @property
+    def episode_length(self) -> int:
+        """Decisions per episode."""
+        return self.episode_env_steps // self.action_repeat
+
+
+def _mw(task: str) -> TaskSpec:
+    return TaskSpec("metaworld", 39, 4, 2, 200, "envs.metaworld", "make", (task,))
+
+
+_TASKS: dict[str, TaskSpec] = {
+    "walker-walk": TaskSpec("dmc", 24, 6, 2, 1000, "envs.dmc.walker", "WalkerWalk"),
+    "cheetah-run": TaskSpec("dmc", 17, 6, 4, 1000, "envs.dmc.cheetah", "CheetahRun"),
+    "reacher-easy": TaskSpec("dmc", 6, 2, 4, 1000, "envs.dmc.reacher", "ReacherEasy"),
+    **{f"mw-{t}": _mw(t) for t in ("drawer-open", "plate-slide", "reach-wall", "hammer",
+                                   "door-unlock", "button-press-wall")},
 }
 
 
-def names() -> tuple[str, ...]:
-    """All task names, in the paper's order."""
-    return tuple(_REGISTRY)
+def names(suite: str | None = None) -> tuple[str, ...]:
+    """Task names in the paper's order (of one suite, "dmc" or "metaworld", if given)."""
+    return tuple(n for n, s in _TASKS.items() if suite is None or s.suite == suite)
+
+
+def spec(name: str) -> TaskSpec:
+    if name not in _TASKS:
+        raise ValueError(f"unknown environment {name!r}: valid names are {', '.join(_TASKS)}")
+    return _TASKS[name]
 
 
 def make(name: str, **overrides: Any) -> Env:
     """Build task `name` with the paper's settings, changed by `overrides`.
 
-    Accepted overrides are each task's keyword arguments (at least `action_repeat` and
-    `episode_env_steps`); an unknown name or override key raises ValueError listing the valid ones.
+    Accepted overrides are each suite's keyword arguments (at least `action_repeat` and
+    `episode_env_steps`; None keeps the paper's value); an unknown name or override key raises
+    ValueError listing the valid ones.
     """
-    if name not in _REGISTRY:
-        raise ValueError(f"unknown environment {name!r}: valid names are {', '.join(_REGISTRY)}")
-    module, attr = _REGISTRY[name]
-    factory: Callable[..., Env] = getattr(importlib.import_module(module), attr)
-    return factory(**overrides)
+    s = spec(name)
+    kwargs = {"action_repeat": s.action_repeat, "episode_env_steps": s.episode_env_steps}
+    kwargs.update({k: v for k, v in overrides.items() if v is not None})
+    module = importlib.import_module(s.module)
+    if s.suite == "dmc":
+        from envs.dmc.common import make_task
+
+        return make_task(name, getattr(module, s.factory), kwargs)
+    return getattr(module, s.factory)(*s.args, **kwargs)

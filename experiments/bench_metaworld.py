@@ -106,13 +106,13 @@ def main(argv=None) -> None:
     p.add_argument("--json", default=None, help="write the results here")
     args = p.parse_args(argv)
 
-    from envs.metaworld import TASKS
+    from envs.registry import names
 
-    if args.task not in TASKS:
-        p.error(f"--task must be one of {', '.join(TASKS)}")
+    if args.task not in names("metaworld"):
+        p.error(f"--task must be one of {', '.join(names('metaworld'))}")
     if args.steps % args.action_repeat:
         p.error("--steps must be a multiple of --action-repeat")
-    task = TASKS[args.task]
+    task = args.task[len("mw-"):]
     batches = [int(b) for b in args.batch.split(",")]
     workers = [int(w) for w in args.workers.split(",")]
     kinds = [k for k in args.parallel.split(",") if k]

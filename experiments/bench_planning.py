@@ -31,7 +31,7 @@ from qttdm_jax import flops, models, normalizer, planner, qt, tdm
 from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS, make_config, override
 
 # Observation and action sizes of the tasks (checked against the simulators in tests).
-from experiments.describe import TASK_SIZES
+from experiments.describe import task_sizes
 from experiments.gpuprofile import device_profile
 from experiments.runlog import format_table, write_json_atomic
 
@@ -52,7 +52,7 @@ def _params(config, tdm_spec, qt_spec, batch: int):
 
 
 def bench_one(config, batch: int, decisions: int, repeats: int, profile: bool = False) -> dict:
-    M, N = TASK_SIZES[config.task]
+    M, N = task_sizes(config.task)
     tdm_spec, qt_spec = models.make_specs(config, M, N)
     bundle = models.make_models(config, tdm_spec, qt_spec)
     params = _params(config, tdm_spec, qt_spec, batch)
@@ -166,7 +166,7 @@ def main(argv=None) -> int:
             c = override(base, ("planner.horizon", h))
             c = override(c, ("agent.compute_dtype", pr))
             c = override(c, ("planner.use_kv_cache", kv))
-            tdm.check_horizon(tdm.TDMSpec.from_config(c, *TASK_SIZES[c.task]), h)
+            tdm.check_horizon(tdm.TDMSpec.from_config(c, *task_sizes(c.task)), h)
             configs.append(c)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -4,9 +4,9 @@
                                    [--set planner.horizon=5 ...]
 
 Parameter counts come from the real `init` functions (shapes only, through `jax.eval_shape`, so
-nothing is allocated); FLOPs from `qttdm_jax.flops`. Observation and action sizes come from
-`TASK_SIZES` below, the one place they are written down for this command (so that describing a
-model needs neither MJX nor MetaWorld); tests check the table against dm_control and MetaWorld.
+nothing is allocated); FLOPs from `qttdm_jax.flops`. Observation and action sizes come from the
+task table (`envs.registry.spec`), so describing a model needs neither MJX nor MetaWorld; tests
+check the table against dm_control and MetaWorld.
 """
 
 from __future__ import annotations
@@ -18,15 +18,13 @@ import sys
 import jax
 
 from qttdm_jax import flops, models, qt, tdm
-from qttdm_jax.config import AGENTS, METAWORLD_TASKS, SIZE_PRESETS, TASKS, make_config
+from envs import registry
+from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS, make_config
 
-# task -> (observation size M, action size N), as the environments report them.
-TASK_SIZES: dict[str, tuple[int, int]] = {
-    "walker-walk": (24, 6),
-    "cheetah-run": (17, 6),
-    "reacher-easy": (6, 2),
-    **{t: (39, 4) for t in METAWORLD_TASKS},
-}
+def task_sizes(task: str) -> tuple[int, int]:
+    """(observation size M, action size N) of a task, from the task table."""
+    spec = registry.spec(task)
+    return spec.observation_size, spec.action_size
 
 
 def count_params(init_fn, spec) -> int:
@@ -36,10 +34,8 @@ def count_params(init_fn, spec) -> int:
 
 def describe(task: str, agent: str = "qt-tdm", preset: str = "paper", overrides=()) -> dict:
     """The description as a dict (see the module docstring). Unknown names raise ValueError."""
-    if task not in TASK_SIZES:
-        raise ValueError(f"unknown task {task!r}: accepted values are {', '.join(TASKS)}")
     cfg = make_config(task, agent=agent, preset=preset, overrides=list(overrides))
-    M, N = TASK_SIZES[task]
+    M, N = task_sizes(task)
     uses_tdm, uses_qt = cfg.agent.uses_tdm, cfg.agent.uses_qt
     tdm_spec, qt_spec = models.make_specs(cfg, M, N)
     tdm_params = count_params(tdm.init, tdm_spec) if uses_tdm else 0

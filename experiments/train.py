@@ -211,13 +211,13 @@ class CacheHits:
 
 
 def list_tasks() -> int:
-    import envs
+    from envs import registry
 
     print(f"{'task':<22} {'obs':>4} {'act':>4} {'repeat':>7} {'decisions/episode':>18}")
     for name in TASKS:
-        env = envs.make(name)
-        print(f"{name:<22} {env.observation_size:>4} {env.action_size:>4} "
-              f"{env.action_repeat:>7} {env.episode_length:>18}")
+        s = registry.spec(name)
+        print(f"{name:<22} {s.observation_size:>4} {s.action_size:>4} {s.action_repeat:>7} "
+              f"{s.episode_length:>18}")
     return 0
 
 

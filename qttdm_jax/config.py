@@ -14,6 +14,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, Iterable
 
+from envs import registry
 from qttdm_jax import checks
 
 # agent.kind -> (uses the TDM: trains it and plans with it, uses the QT): the paper's agent and
@@ -24,16 +25,9 @@ DTYPES = ("float32", "bfloat16")
 ATTENTION = ("einsum", "xla", "cudnn")
 SAMPLING = ("uniform", "return")
 
-DMC_TASKS = ("walker-walk", "cheetah-run", "reacher-easy")
-METAWORLD_TASKS = (
-    "mw-drawer-open",
-    "mw-plate-slide",
-    "mw-reach-wall",
-    "mw-hammer",
-    "mw-door-unlock",
-    "mw-button-press-wall",
-)
-TASKS = DMC_TASKS + METAWORLD_TASKS
+# the paper's nine tasks, from the one task table (envs/registry.py)
+TASKS = registry.names()
+DMC_TASKS, METAWORLD_TASKS = registry.names("dmc"), registry.names("metaworld")
 
 
 @dataclass(frozen=True)

@@ -208,3 +208,30 @@ def test_registry_names_and_errors():
         envs.make("reacher-easy", episode_steps=10)
     assert "episode_steps" in str(err.value)
     assert "action_repeat" in str(err.value) and "episode_env_steps" in str(err.value)
+
+
+def test_task_table_matches_the_simulators():
+    """The one task table (envs/registry.py) against dm_control, MetaWorld and our envs."""
+    from dm_control import suite
+    from envs import registry
+    for task, (domain, name) in {"walker-walk": ("walker", "walk"),
+                                 "cheetah-run": ("cheetah", "run"),
+                                 "reacher-easy": ("reacher", "easy")}.items():
+        env = suite.load(domain, name)
+        m = sum(int(np.prod(v.shape)) for v in env.observation_spec().values())
+        spec = registry.spec(task)
+        assert (spec.observation_size, spec.action_size) == (m, env.action_spec().shape[0]), task
+    import gymnasium as gym
+    import metaworld  # noqa: F401  (registers Meta-World/MT1)
+    env = gym.make("Meta-World/MT1", env_name="hammer-v3", seed=0)
+    for task in registry.names("metaworld"):
+        spec = registry.spec(task)
+        assert (spec.observation_size, spec.action_size) == (env.observation_space.shape[0],
+                                                              env.action_space.shape[0])
+    # paper Table 1: action repeat 2 for walker and MetaWorld, 4 for cheetah and reacher
+    assert [registry.spec(t).action_repeat for t in registry.names()] == [2, 4, 4] + [2] * 6
+    for task in ("walker-walk", "cheetah-run", "reacher-easy"):
+        ours, spec = envs.make(task), registry.spec(task)
+        assert (ours.observation_size, ours.action_size, ours.action_repeat,
+                ours.episode_length) == (spec.observation_size, spec.action_size,
+                                         spec.action_repeat, spec.episode_length)

@@ -18,7 +18,7 @@ import pytest
 
 import envs
 from envs.core import AutoReset
-from envs.metaworld import TASKS
+TASKS = {n: n[3:] for n in envs.names('metaworld')}
 
 POLICIES = {
     "mw-drawer-open": "SawyerDrawerOpenV3Policy",

@@ -285,22 +285,6 @@ def test_walker_planning_and_update_flops_near_reference_estimates():
 
 # ----------------------------------------------------------------------------- describe
 
-def test_describe_task_sizes_match_the_simulators():
-    from dm_control import suite
-    for task, (domain, name) in {"walker-walk": ("walker", "walk"),
-                                 "cheetah-run": ("cheetah", "run"),
-                                 "reacher-easy": ("reacher", "easy")}.items():
-        env = suite.load(domain, name)
-        m = sum(int(np.prod(v.shape)) for v in env.observation_spec().values())
-        assert describe.TASK_SIZES[task] == (m, env.action_spec().shape[0]), task
-    import gymnasium as gym
-    import metaworld  # noqa: F401  (registers Meta-World/MT1)
-    env = gym.make("Meta-World/MT1", env_name="hammer-v3", seed=0)
-    mw = {t: s for t, s in describe.TASK_SIZES.items() if t.startswith("mw-")}
-    assert len(mw) == 6
-    assert set(mw.values()) == {(env.observation_space.shape[0], env.action_space.shape[0])}
-
-
 def test_describe_command(capsys):
     assert describe.main(["--task", "walker-walk"]) == 0
     out = json.loads(capsys.readouterr().out)
@@ -314,6 +298,6 @@ def test_describe_command(capsys):
     assert describe.main(["--task", "walker-walk", "--set", "planner.horizon=21"]) == 2
     assert "context_steps" in capsys.readouterr().err
     assert describe.main(["--task", "no-such-task"]) == 2
-    assert "unknown task" in capsys.readouterr().err
-    with pytest.raises(ValueError, match="unknown task"):
+    assert "config.task" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="config.task.*walker-walk"):
         describe.describe("walker-run")

@@ -16,15 +16,12 @@ reset the whole batch at episode boundaries instead.
 
 from __future__ import annotations
 
-from typing import Any
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 from dm_control.suite import cheetah as dm_cheetah
 from mujoco import mjx
 
-from envs.core import Env
 from envs.dmc import common
 from envs.dmc.rewards import tolerance
 
@@ -62,11 +59,3 @@ class CheetahRun(common.DMCEnv):
     def _reward(self, data: mjx.Data) -> jax.Array:
         return tolerance(data.sensordata[self._subtreelinvel_x], bounds=(RUN_SPEED, float("inf")),
                          margin=RUN_SPEED, value_at_margin=0.0, sigmoid="linear")
-
-
-def make_cheetah_run(**overrides: Any) -> Env:
-    """cheetah-run with the paper's settings (action repeat 4, 1000 env steps per episode).
-
-    Overrides: `action_repeat`, `episode_env_steps` (see `common.make_task`).
-    """
-    return common.make_task("cheetah-run", CheetahRun, 4, overrides)

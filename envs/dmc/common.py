@@ -241,13 +241,11 @@ class DMCEnv(BaseEnv):
         return self._state(self._physics_data(qpos, qvel, time, qacc_warmstart, act), zero, zero)
 
 
-def make_task(name: str, base_factory: Callable[[], DMCEnv], default_action_repeat: int,
-              overrides: dict[str, Any]):
+def make_task(name: str, base_factory: Callable[[], DMCEnv], overrides: dict[str, Any]):
     """Validate `overrides`, build the base env and wrap it with the paper's protocol.
 
-    Accepted keys: `action_repeat` (default `default_action_repeat`), `episode_env_steps`
-    (default 1000, dm_control's time limit in control steps) and `ls_iterations` (the solver's
-    line-search cap, default the model's 50); None keeps the default.
+    `overrides` holds `action_repeat` and `episode_env_steps` (the registry gives the paper's)
+    and may hold `ls_iterations` (the solver's line-search cap; default the model's 50).
     The episode is `episode_env_steps // action_repeat` decisions.
     """
     accepted = ("action_repeat", "episode_env_steps", "ls_iterations")
@@ -255,10 +253,7 @@ def make_task(name: str, base_factory: Callable[[], DMCEnv], default_action_repe
     if unknown:
         raise ValueError(f"unknown override(s) {', '.join(map(repr, unknown))} for {name}: "
                          f"accepted keys are {', '.join(accepted)}")
-    action_repeat = overrides.get("action_repeat")
-    action_repeat = default_action_repeat if action_repeat is None else action_repeat
-    env_steps = overrides.get("episode_env_steps")
-    env_steps = 1000 if env_steps is None else env_steps
+    action_repeat, env_steps = overrides["action_repeat"], overrides["episode_env_steps"]
     for field, value in (("action_repeat", action_repeat), ("episode_env_steps", env_steps)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"invalid {field}={value!r} for {name}: accepted values are "

@@ -25,7 +25,7 @@ import numpy as np
 from dm_control.suite import reacher as dm_reacher
 from mujoco import mjx
 
-from envs.core import Env, State
+from envs.core import State
 from envs.dmc import common
 from envs.dmc.rewards import tolerance
 
@@ -92,11 +92,3 @@ class ReacherEasy(common.DMCEnv):
         data = self._with_target(data, jnp.concatenate([xy, jnp.full((1,), self._target_z)]))
         zero = jnp.zeros((), jnp.float32)
         return self._state(data, zero, zero)
-
-
-def make_reacher_easy(**overrides: Any) -> Env:
-    """reacher-easy with the paper's settings (action repeat 4, 1000 env steps per episode).
-
-    Overrides: `action_repeat`, `episode_env_steps` (see `common.make_task`).
-    """
-    return common.make_task("reacher-easy", ReacherEasy, 4, overrides)

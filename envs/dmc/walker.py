@@ -14,14 +14,11 @@ see `common.DMCEnv.step`); success is 0.
 
 from __future__ import annotations
 
-from typing import Any
-
 import jax
 import jax.numpy as jnp
 from dm_control.suite import walker as dm_walker
 from mujoco import mjx
 
-from envs.core import Env
 from envs.dmc import common
 from envs.dmc.rewards import tolerance
 
@@ -63,11 +60,3 @@ class WalkerWalk(common.DMCEnv):
                          bounds=(self.move_speed, float("inf")), margin=self.move_speed / 2,
                          value_at_margin=0.5, sigmoid="linear")
         return stand_reward * (5.0 * move + 1.0) / 6.0
-
-
-def make_walker_walk(**overrides: Any) -> Env:
-    """walker-walk with the paper's settings (action repeat 2, 1000 env steps per episode).
-
-    Overrides: `action_repeat`, `episode_env_steps` (see `common.make_task`).
-    """
-    return common.make_task("walker-walk", WalkerWalk, 2, overrides)
