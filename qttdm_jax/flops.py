@@ -99,7 +99,9 @@ def planning(planner: PlannerConfig, tdm_spec: TDMSpec, qt_spec: QTSpec | None =
     does (the model is deterministic, so re-scoring them each iteration would repeat the same
     numbers); each of the I iterations rolls out the J Gaussian sequences for H steps and decodes
     the terminal value of each. Without a QT (agent "tdm"): I iterations of J rollouts, no
-    terminal value and no QT-sampled sequences. `use_cache` defaults to the planner's setting.
+    terminal value and no QT-sampled sequences. `use_cache` (default: the planner's setting)
+    is the Gaussian rollouts' KV cache, the one `planner.use_kv_cache` switches; the QT decodes
+    and the QT-sampled sequences always use theirs.
     Returns a dict of FLOP totals and sequential call counts (calls batched over sequences).
     """
     use_cache = planner.use_kv_cache if use_cache is None else use_cache
@@ -112,10 +114,10 @@ def planning(planner: PlannerConfig, tdm_spec: TDMSpec, qt_spec: QTSpec | None =
                 "rollouts": I * J}
     jq = planner.num_qt_samples
     N = qt_spec.action_size
-    dec = qt_greedy(qt_spec, use_cache)
+    dec = qt_greedy(qt_spec, True)
     rollouts = I * J * roll
     terminal = I * J * dec
-    sampling = jq * (roll + (H + 1) * dec)
+    sampling = jq * (tdm_rollout(tdm_spec, H, True) + (H + 1) * dec)
     return {"flops": rollouts + terminal + sampling, "rollout_flops": rollouts,
             "terminal_flops": terminal, "qt_sampling_flops": sampling,
             "tdm_calls": I * H + (H if jq else 0),
