@@ -3,7 +3,7 @@ for (the figures themselves belong in BENCHMARKS.md, never in an assertion)."""
 
 import json
 
-from experiments import bench_planning, bench_train
+from experiments import bench_envs, bench_planning, bench_train
 
 
 def test_bench_planning_writes_its_json_and_plot(tmp_path):
@@ -26,6 +26,15 @@ def test_bench_train_reports_updates_and_decisions(tmp_path):
     out = tmp_path / "t.json"
     assert bench_train.main(["--task", "reacher-easy", "--preset", "tiny", "--seeds", "1",
                              "--precision", "float32", "--updates", "1", "--decisions", "1",
-                             "--repeats", "1", "--json", str(out)]) == 0
+                             "--repeats", "1", "--profile", "--json", str(out)]) == 0
     (r,) = json.loads(out.read_text())["results"]
     assert r["seeds"] == 1 and r["ms_per_update"] > 0 and r["ms_per_decision"] > 0
+
+
+def test_bench_envs_compares_line_search_caps(tmp_path):
+    out = tmp_path / "e.json"
+    assert bench_envs.main(["--task", "reacher-easy", "--batch", "2", "--steps", "2",
+                            "--repeats", "1", "--ls-iterations", "50,8", "--json", str(out)]) == 0
+    reports = json.loads(out.read_text())
+    assert [r["ls_iterations"] for r in reports] == [50, 8]
+    assert all(r["results"][0]["finite"] and r["results"][0]["env_steps_per_s"] > 0 for r in reports)
