@@ -118,10 +118,9 @@ def _episode_key(trainer, run_key, iteration: int, episodes: int):
     """The key of the first episode that `Trainer.evaluate(state, iteration)` runs."""
     import jax
 
-    from qttdm_jax.train import _EVAL_STREAM
+    from qttdm_jax.train import evaluation_key
 
-    k_eval = jax.random.fold_in(jax.random.fold_in(run_key, iteration), _EVAL_STREAM)
-    return jax.random.split(k_eval, episodes)[0]
+    return jax.random.split(evaluation_key(run_key, iteration), episodes)[0]
 
 
 def evaluate_states(trainer, states, iteration: int, seed: int = 0) -> dict:

@@ -207,7 +207,7 @@ class Trainer:
         success), iteration and env_step.
         """
         cfg, s = self.config, self.schedule
-        k_eval = jax.random.fold_in(jax.random.fold_in(state.key, i), _EVAL_STREAM)
+        k_eval = evaluation_key(state.key, i)
         _, _, r, sc, _ = self._collect(state.learner.acting_params, k_eval, cfg.train.eval_episodes,
                                     False)
         ret = jnp.sum(r, axis=-1)
@@ -248,6 +248,11 @@ class Trainer:
 
 
 _EVAL_STREAM = 0x5EED  # separates evaluation randomness from the iteration's own
+
+
+def evaluation_key(run_key: jax.Array, iteration) -> jax.Array:
+    """The key `Trainer.evaluate` splits into its episodes' keys after `iteration`."""
+    return jax.random.fold_in(jax.random.fold_in(run_key, iteration), _EVAL_STREAM)
 
 
 def _periods(eval_iterations: tuple[int, ...]) -> list[tuple[int, int]]:
