@@ -301,3 +301,13 @@ def test_resume_without_run_and_corrupt_checkpoint(full_run, tmp_path, capsys):
     code, err = run_cli_error(["--out", str(broken), "--resume", "--env-steps", "1280",
                                "--no-progress"], capsys)
     assert code == 2 and "checkpoint" in err.lower()
+
+
+def test_list_tasks_prints_the_task_table(capsys):
+    assert cli.main(["--list-tasks"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    rows = {ln.split()[0]: [int(x) for x in ln.split()[1:]] for ln in lines[1:]}
+    assert list(rows) == list(cli.TASKS)
+    # paper Table 1: sizes, action repeat and decisions per episode
+    assert rows["walker-walk"] == [24, 6, 2, 500] and rows["cheetah-run"] == [17, 6, 4, 250]
+    assert rows["reacher-easy"] == [6, 2, 4, 250] and rows["mw-hammer"] == [39, 4, 2, 100]
