@@ -30,7 +30,7 @@ import jax.numpy as jnp
 from envs import host_call
 from envs.core import BaseEnv, Env, State, initial_info, physics_guard, wrap
 from envs import metaworld_host as host
-from envs.metaworld_host import ACTION_SIZE, OBS_SIZE, LanePool, MetaWorldError
+from envs.metaworld_host import ACTION_SIZE, OBS_SIZE, LanePool
 from envs.metaworld_shards import PARALLEL_KINDS
 
 # MetaWorld's Sawyer models: timestep 0.0025 s, frame_skip 5 per env step.

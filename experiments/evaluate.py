@@ -57,22 +57,15 @@ def parse_args(argv=None) -> argparse.Namespace:
 # ---- checks before anything heavy is imported -------------------------------------------------
 def read_run(out: Path):
     """(config, seeds) of run directory `out`, or UsageError."""
-    import json
+    from experiments.runlog import read_run_config
 
-    from qttdm_jax.config import ExperimentConfig
-
-    path = out / "config.json"
-    if not out.is_dir() or not path.is_file():
-        raise UsageError(f"{out} is not a run directory: it has no config.json (give the --out "
-                         "of an experiments.train run)")
+    if not out.is_dir():
+        raise UsageError(f"{out} is not a run directory (give the --out of an experiments.train "
+                         "run)")
     try:
-        saved = json.loads(path.read_text())
-        config = ExperimentConfig.from_dict(saved["config"])
-        seeds = [int(s) for s in saved["seeds"]]
-    except (OSError, KeyError, TypeError, ValueError) as e:
-        raise UsageError(f"{path} is not a run's config ({type(e).__name__}: {e})") from None
-    if not seeds:
-        raise UsageError(f"{path} lists no seeds")
+        _, config, seeds = read_run_config(out)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
     return config, seeds
 
 

@@ -36,6 +36,25 @@ def write_json_atomic(path: Path | str, obj: Any) -> None:
     os.replace(tmp, path)
 
 
+def read_run_config(out: Path) -> tuple[dict, Any, list[int]]:
+    """(config.json as saved, its ExperimentConfig, its seeds) of run directory `out`; ValueError
+    naming the file when it is missing or not a run's config."""
+    from qttdm_jax.config import ExperimentConfig
+
+    path = Path(out) / "config.json"
+    if not path.is_file():
+        raise ValueError(f"{out} is not a run directory: {path} does not exist")
+    try:
+        saved = json.loads(path.read_text())
+        config = ExperimentConfig.from_dict(saved["config"])
+        seeds = [int(s) for s in saved["seeds"]]
+    except (OSError, KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{path} is not a run's config ({type(e).__name__}: {e})") from None
+    if not seeds:
+        raise ValueError(f"{path} lists no seeds")
+    return saved, config, seeds
+
+
 def format_table(rows: list[dict[str, Any]], columns: Iterable[str]) -> str:
     """A ` | `-separated table of `columns` (floats to 4 significant digits, "-" where absent)."""
     columns = tuple(columns)

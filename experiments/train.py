@@ -15,7 +15,6 @@ uninterrupted run. Compiled programs are kept in a persistent cache (see `--no-c
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 import sys
@@ -80,15 +79,14 @@ def _flat(d: dict, prefix: str = "") -> dict:
 
 
 def _resume_plan(args, out: Path, extra: list[str]) -> Plan:
-    path = out / "config.json"
-    if not path.is_file():
-        raise UsageError(f"nothing to resume: {path} does not exist")
+    from experiments.runlog import read_run_config
+
+    if not (out / "config.json").is_file():
+        raise UsageError(f"nothing to resume: {out / 'config.json'} does not exist")
     try:
-        saved_json = json.loads(path.read_text())
-        saved = ExperimentConfig.from_dict(saved_json["config"])
-        seeds = [int(s) for s in saved_json["seeds"]]
-    except (OSError, KeyError, TypeError, ValueError) as e:
-        raise UsageError(f"cannot resume from {path}: it is not a run's config ({e})") from None
+        saved_json, saved, seeds = read_run_config(out)
+    except ValueError as e:
+        raise UsageError(f"cannot resume: {e}") from None
     for flag, given, have in (("--task", args.task, saved.task),
                               ("--agent", args.agent, saved.agent.kind),
                               ("--seeds", args.seeds, len(seeds)),

@@ -1,45 +1,16 @@
 """`python -m experiments.train` as a user runs it: files, resume, ablations, sharding, bad input."""
 
-import csv
 import json
 import os
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
 from experiments import train as cli
-
-ROOT = Path(__file__).resolve().parents[1]
-SMALL = [
-    "env.episode_env_steps=160", "train.seed_steps=80", "train.eval_every=480",
-    "train.eval_episodes=2", "train.checkpoint_every=2", "tdm.context_steps=4",
-    "tdm.batch_size=8", "qt.batch_size=8", "planner.num_samples=16", "planner.num_qt_samples=2",
-    "planner.iterations=2", "planner.num_elites=4", "agent.num_bins=16",
-]
-
-
-def args_for(out, *extra, steps=960, task="reacher-easy", agent="qt-tdm", seeds=1, sets=SMALL):
-    a = ["--task", task, "--agent", agent, "--seeds", str(seeds), "--env-steps", str(steps),
-         "--preset", "tiny", "--out", str(out), "--no-progress"]
-    for s in sets:
-        a += ["--set", s]
-    return a + list(extra)
-
-
-def read_csv(path):
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def subprocess_env(**extra):
-    env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
-    env.update(extra)
-    return env
-
+from helpers import ROOT, SMALL, args_for, read_csv, subprocess_env
 
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory):

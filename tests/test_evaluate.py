@@ -14,17 +14,10 @@ import pytest
 
 from experiments import evaluate
 from experiments import train as train_cli
+from helpers import SMALL
 
 ROOT = Path(__file__).resolve().parents[1]
-# As tests/test_cli_train.py's SMALL: a cheetah-run run of a few minutes on 2 cores (6 episodes
-# of 40 decisions, evaluations after episodes 3 and 6, 2 episodes each, checkpoints every 2).
 # cheetah-run's dense reward makes the returns compared below non-zero.
-SMALL = [
-    "env.episode_env_steps=160", "train.seed_steps=80", "train.eval_every=480",
-    "train.eval_episodes=2", "train.checkpoint_every=2", "tdm.context_steps=4",
-    "tdm.batch_size=8", "qt.batch_size=8", "planner.num_samples=16", "planner.num_qt_samples=2",
-    "planner.iterations=2", "planner.num_elites=4", "agent.num_bins=16",
-]
 LINE = re.compile(r"^seed (\d+): return (\S+) \+- (\S+)$", re.M)
 
 

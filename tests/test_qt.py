@@ -12,7 +12,7 @@ import pytest
 
 from qttdm_jax import qt
 from qttdm_jax.config import QTConfig, make_config
-from random_params import random_params as _random_params
+from helpers import random_params as _random_params
 
 CFG = QTConfig(n_layer=1, n_head=2, d_model=16, embd_pdrop=0.0, attn_pdrop=0.0, resid_pdrop=0.0)
 SPEC = qt.QTSpec(CFG, obs_size=3, action_size=3, num_bins=5, discount=0.9)

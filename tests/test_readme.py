@@ -15,17 +15,15 @@ from pathlib import Path
 
 import pytest
 
+from helpers import SMALL
+
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 
 # Appended to every training command: a budget and model that train in about a minute. The
 # README's own --set entries come after these, so they still win.
 SHRINK = ["--preset", "tiny", "--no-progress", "--no-tensorboard"] + [
-    a for s in ("env.episode_env_steps=160", "train.seed_steps=80", "train.eval_every=480",
-                "train.eval_episodes=2", "train.checkpoint_every=2", "tdm.batch_size=8",
-                "qt.batch_size=8", "planner.num_samples=16", "planner.num_qt_samples=2",
-                "planner.iterations=2", "planner.num_elites=4", "agent.num_bins=16")
-    for a in ("--set", s)]
+    a for s in SMALL for a in ("--set", s)]
 
 
 def readme_commands(section: str | None = None) -> list[str]:

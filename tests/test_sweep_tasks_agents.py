@@ -12,7 +12,7 @@ import pytest
 
 import envs
 from experiments import train as cli
-from test_cli_train import args_for, read_csv
+from helpers import args_for, read_csv
 
 AGENTS = ("qt-tdm", "tdm", "qt")
 

@@ -17,7 +17,7 @@ import pytest
 from experiments import describe
 from qttdm_jax import flops, tdm
 from qttdm_jax.config import TDMConfig, make_config
-from random_params import random_params as _random_params
+from helpers import random_params as _random_params
 
 CFG = TDMConfig(n_layer=1, n_head=2, d_model=16, context_steps=4, head_hidden=16, head_layers=2,
                 embd_pdrop=0.0, attn_pdrop=0.0, resid_pdrop=0.0, head_pdrop=0.0)

@@ -19,16 +19,11 @@ import numpy as np
 import pytest
 
 import envs
+import helpers
 from qttdm_jax import train as train_lib
 from qttdm_jax.config import make_config
 
-SMALL = [
-    "env.episode_env_steps=160",  # 40 decisions per episode at action repeat 4
-    "train.seed_steps=80", "train.env_steps=960", "train.eval_every=480", "train.eval_episodes=2",
-    "tdm.context_steps=4", "tdm.batch_size=8", "qt.batch_size=8",
-    "planner.num_samples=16", "planner.num_qt_samples=2", "planner.iterations=2",
-    "planner.num_elites=4", "agent.num_bins=16",
-]
+SMALL = helpers.SMALL + ["train.env_steps=960"]  # the command-line tests' run
 ITERATIONS = 6
 SEED_PHASE = 2  # iterations of random actions (80 decisions / 40)
 
