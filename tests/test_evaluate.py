@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 LINE = re.compile(r"^seed (\d+): return (\S+) \+- (\S+)$", re.M)
 
 
-def train_args(out, task="cheetah-run", steps=960):
+def train_args(out, task="cheetah-run", steps=640):
     a = ["--task", task, "--seeds", "1", "--env-steps", str(steps), "--preset", "tiny",
          "--out", str(out), "--no-progress", "--no-tensorboard"]
     for s in SMALL:
@@ -78,7 +78,7 @@ def test_evaluation_repeats_the_runs_own_and_is_deterministic(run, evaluated, mo
 
     got = results(evaluated[0])
     assert list(got) == [0] and all(np.isfinite(got[0])) and got[0][0] != 0
-    assert "checkpoint 6" in evaluated[1]
+    assert "checkpoint 4" in evaluated[1]
 
     # Trainer.evaluate on the same checkpoint, with the run's own key (--seed 0)
     config = ExperimentConfig.from_dict(json.loads((run / "config.json").read_text())["config"])
@@ -90,7 +90,7 @@ def test_evaluation_repeats_the_runs_own_and_is_deterministic(run, evaluated, mo
     # ... which is the run's last evaluation (the final checkpoint is an evaluation point)
     with open(run / "eval.csv", newline="") as f:
         last = list(csv.DictReader(f))[-1]
-    assert int(last["env_step"]) == 960
+    assert int(last["env_step"]) == 640
     assert got[0][0] == pytest.approx(float(last["return_mean"]), abs=1e-3)
 
     monkeypatch.chdir(run.parent)

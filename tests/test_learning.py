@@ -13,12 +13,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import envs
+from experiments.study import random_reference
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -26,22 +24,7 @@ TASK, STEPS, SEEDS, EVAL_EPISODES = "cheetah-run", 30_000, 2, 4
 
 
 def random_returns(task, episodes, seed=0):
-    env = envs.make(task)
-
-    def episode(key):
-        k_reset, k_act = jax.random.split(key)
-
-        def step(state, k):
-            a = jax.random.uniform(k, (env.action_size,), minval=-1.0, maxval=1.0)
-            state = env.step(state, a)
-            return state, state.reward
-
-        keys = jax.random.split(k_act, env.episode_length)
-        _, rewards = jax.lax.scan(step, env.reset(k_reset), keys)
-        return jnp.sum(rewards)
-
-    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
-    return np.asarray(jax.jit(jax.vmap(episode))(keys))
+    return np.asarray(random_reference(task, episodes, seed)["returns"])
 
 
 @pytest.mark.slow

@@ -75,20 +75,28 @@ def test_readme_has_the_two_set_up_commands():
     assert 'pip install -e ".[dev]"' in ci and "python -m pytest -q\n" in ci
 
 
-def test_set_up_command_runs_as_written(tmp_path):
-    """The first set-up command from a fresh working directory, relative --out and all; then its
-    second start comes from the compilation cache."""
+def run_set_up_command(tmp_path, cache):
     (cmd,) = readme_commands("## Set-up")
     argv = shrunk(cmd)
     out = Path(argv[argv.index("--out") + 1])
     assert not out.is_absolute()  # the README's form, which once crashed at its first checkpoint
-    cache = tmp_path / "xla-cache"
-    first = run(argv, tmp_path, QTTDM_COMPILE_CACHE=str(cache))
+    res = run(argv, tmp_path, QTTDM_COMPILE_CACHE=str(cache))
     run_dir = tmp_path / out
     assert sorted(p.name for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit()) == ["4", "6"]
     assert (run_dir / "eval.csv").read_text().count("\n") == 1 + 2 * 2
+    return argv, res
+
+
+def test_set_up_command_runs_as_written(tmp_path):
+    """The first set-up command from a fresh working directory, relative --out and all."""
+    _, first = run_set_up_command(tmp_path, tmp_path / "xla-cache")
     assert "compiled afresh" in first.stderr
-    second = run(argv + ["--force"], tmp_path, QTTDM_COMPILE_CACHE=str(cache))
+
+
+@pytest.mark.slow
+def test_second_start_comes_from_the_compilation_cache(tmp_path):
+    argv, _ = run_set_up_command(tmp_path, tmp_path / "xla-cache")
+    second = run(argv + ["--force"], tmp_path, QTTDM_COMPILE_CACHE=str(tmp_path / "xla-cache"))
     assert "from the compilation cache" in second.stderr, second.stderr[-2000:]
 
 
