@@ -14,8 +14,10 @@ Local file systems, one writer per directory, one process.
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import pathlib
+import sys
 import zlib
 from typing import Any, NamedTuple
 
@@ -44,17 +46,55 @@ def _manager(directory, keep: int = 2) -> ocp.CheckpointManager:
     return ocp.CheckpointManager(pathlib.Path(directory).absolute(), options=options)
 
 
+def _orbax_leftover(unraisable) -> bool:
+    """Whether an unraisable exception is debris of a failed orbax read: one of the read
+    coroutines it abandons, or a tensorstore read finishing after orbax closed its event loop."""
+    code = getattr(unraisable.object, "cr_code", None)
+    if code is not None:
+        return "orbax" in code.co_filename
+    tb = unraisable.exc_traceback
+    frames = []
+    while tb is not None:
+        frames.append(tb.tb_frame.f_code.co_name)
+        tb = tb.tb_next
+    return (isinstance(unraisable.exc_value, RuntimeError)
+            and "Event loop is closed" in str(unraisable.exc_value)
+            and "call_soon_threadsafe" in frames)
+
+
+_hook_installed = False
+
+
+def _drop_orbax_leftovers() -> None:
+    """Route unraisable exceptions past `_orbax_leftover` from now on, for the whole process:
+    tensorstore's late callbacks can fire after the restore returned."""
+    global _hook_installed
+    if _hook_installed:
+        return
+    previous = sys.unraisablehook
+
+    def hook(unraisable):
+        if not _orbax_leftover(unraisable):
+            previous(unraisable)
+
+    sys.unraisablehook = hook
+    _hook_installed = True
+
+
 @contextlib.contextmanager
 def _quiet():
-    """Orbax reports a damaged file also through asyncio's and absl's loggers, once per task;
-    the caller gets one CheckpointError instead."""
+    """Orbax reports a damaged file through asyncio's and absl's loggers, once per task, and
+    through unraisable exceptions of the reads it abandons, each printed with a traceback; the
+    caller gets one CheckpointError instead."""
     loggers = [logging.getLogger(n) for n in ("asyncio", "absl")]
     levels = [lg.level for lg in loggers]
     for lg in loggers:
         lg.setLevel(logging.CRITICAL)
+    _drop_orbax_leftovers()
     try:
         yield
     finally:
+        gc.collect()  # the abandoned coroutines are collected while absl is still quiet
         for lg, level in zip(loggers, levels):
             lg.setLevel(level)
 
@@ -116,12 +156,15 @@ def _abstract(template):
 
 
 def _restore_step(m: ocp.CheckpointManager, path: pathlib.Path, step: int, template):
+    # Each failure is raised outside its `except` so that orbax's exception, and through its
+    # traceback the coroutines it left behind, are freed here, inside `_quiet`.
+    failure = None
     try:
-        with _quiet():
-            meta = m.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
+        meta = m.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
     except Exception as e:  # orbax raises many types for damaged files
-        raise CheckpointError(f"{path} is damaged: its metadata does not read "
-                              f"({type(e).__name__})") from None
+        failure = f"{path} is damaged: its metadata does not read ({type(e).__name__})"
+    if failure:
+        raise CheckpointError(failure)
     if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"{path} has checkpoint format "
                               f"{meta.get('format_version') if isinstance(meta, dict) else '?'}; "
@@ -140,12 +183,13 @@ def _restore_step(m: ocp.CheckpointManager, path: pathlib.Path, step: int, templ
                                   f"dtype {dtype} but the template has shape {tuple(leaf.shape)} "
                                   f"dtype {leaf.dtype}")
     try:
-        with _quiet():
-            state = m.restore(step, args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(_abstract(template)))).state
+        state = m.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(_abstract(template)))).state
     except Exception as e:
-        raise CheckpointError(f"{path} is damaged or truncated: orbax could not read its state "
-                              f"({type(e).__name__})") from None
+        failure = (f"{path} is damaged or truncated: orbax could not read its state "
+                   f"({type(e).__name__})")
+    if failure:
+        raise CheckpointError(failure)
     for (where, _, _, crc), leaf in zip(saved, _leaves(state)[0]):
         if _crc32(np.asarray(jax.device_get(leaf))) != crc:
             raise CheckpointError(f"{path} is damaged: leaf {where} does not match its checksum")
@@ -166,7 +210,7 @@ def restore(directory, template, step: int | None = None) -> tuple[Any, dict]:
     if step not in steps:
         raise CheckpointError(f"no checkpoint {directory / str(step)}; checkpoints in "
                               f"{directory}: {steps}")
-    with _manager(directory) as m:
+    with _quiet(), _manager(directory) as m:
         return _restore_step(m, directory / str(step), step, template)
 
 
@@ -178,7 +222,7 @@ def restore_newest(directory, template) -> Restored:
     if not steps:
         raise CheckpointError(f"no checkpoint in {directory}")
     skipped: list[tuple[int, str]] = []
-    with _manager(directory) as m:
+    with _quiet(), _manager(directory) as m:
         for step in reversed(steps):
             try:
                 state, meta = _restore_step(m, directory / str(step), step, template)

@@ -309,6 +309,41 @@ def test_restore_newest_falls_back_past_damaged_ones(tmp_path, capfd):
         ckpt.restore_newest(tmp_path, states[10])
 
 
+QUIET_CHILD = textwrap.dedent("""
+    import gc, pathlib, sys
+    import jax.numpy as jnp
+    from qttdm_jax import checkpoint as ckpt
+
+    state = {"a": jnp.arange(2 * 32 * 64, dtype=jnp.float32).reshape(2, 32, 64),
+             "b": jnp.ones((2, 32)), "k": jnp.zeros((2, 2), jnp.uint32)}
+    for attempt in range(10):
+        directory = pathlib.Path(sys.argv[1]) / str(attempt)
+        ckpt.save(directory, 1, state, {})
+        ckpt.save(directory, 2, state, {})
+        data = max((f for f in (directory / "2").rglob("*") if f.is_file()),
+                   key=lambda f: f.stat().st_size)
+        data.write_bytes(data.read_bytes()[: data.stat().st_size // 3])
+        assert ckpt.restore_newest(directory, state).step == 1
+        gc.collect()
+    print("done")
+""")
+
+
+def test_failed_restores_print_nothing_even_later(tmp_path):
+    """A truncated data file makes orbax abandon reads whose coroutines and late tensorstore
+    callbacks print tracebacks as unraisable exceptions, some after restore returned (seen in
+    CI, about one process in ten); a user sees only the skipped checkpoint's line."""
+    script = tmp_path / "child.py"
+    script.write_text(QUIET_CHILD)
+    env = dict(os.environ, PYTHONPATH=str(pathlib.Path(__file__).resolve().parents[1]),
+               JAX_PLATFORMS="cpu")
+    res = subprocess.run([sys.executable, str(script), str(tmp_path / "ckpt")], env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0 and "done" in res.stdout, res.stderr[-3000:]
+    assert "Traceback" not in res.stderr and "Exception ignored" not in res.stderr, \
+        res.stderr[-3000:]
+
+
 @pytest.mark.parametrize("template,message", [
     ({"w": jnp.zeros(50_000)}, r"structure.*\['b'\]"),
     ({"w": jnp.zeros(50_000), "b": jnp.ones(3, jnp.int32), "c": jnp.zeros(1)},

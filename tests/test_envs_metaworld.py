@@ -347,9 +347,11 @@ def test_invalid_action_flags_only_its_step_and_the_next_episode_truncates():
     assert not c_invalid.any()
 
 
-def test_mujoco_divergence_is_a_physics_error_and_the_next_episode_is_healthy():
+def test_mujoco_divergence_is_a_physics_error_and_the_next_episode_is_healthy(tmp_path,
+                                                                             monkeypatch):
     # MuJoCo C resets a simulation whose velocity passes 1e10 (with a warning) and MetaWorld
     # then returns finite, healthy-looking observations: the host must report it.
+    monkeypatch.chdir(tmp_path)  # the warning goes to ./MUJOCO_LOG.TXT, not the checkout's
     env = AutoReset(envs.make("mw-reach-wall", episode_env_steps=20))
     pool = env.unwrapped.pool
     keys = jax.random.split(jax.random.key(25), 2)
