@@ -56,15 +56,23 @@ class _ProcessShard:
         self.name = name
         self.proc = None
         self._sent = False
+        self._start_failure: ShardError | None = None
 
     def _ensure_started(self) -> None:
         if self.proc is None:
             ctx = multiprocessing.get_context("spawn")  # fork after JAX started threads can hang
-            self.conn, child = ctx.Pipe()
-            self.proc = ctx.Process(target=_worker_main, args=(child, self.factory),
-                                    name=f"{self.name}-worker{self.index}", daemon=True)
-            self.proc.start()
-            child.close()
+            conn, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker_main, args=(child, self.factory),
+                               name=f"{self.name}-worker{self.index}", daemon=True)
+            try:
+                proc.start()
+            except Exception as exc:  # e.g. spawn needs a working directory that still exists
+                conn.close()
+                raise ShardError(f"worker process {self.index} could not start: "
+                                 f"{type(exc).__name__}: {exc}") from exc
+            finally:
+                child.close()
+            self.conn, self.proc = conn, proc
 
     def _died(self) -> ShardError:
         self.proc.join(timeout=1)
@@ -72,7 +80,11 @@ class _ProcessShard:
                           "its lanes are lost and must be reset")
 
     def submit(self, op: str, args: tuple) -> None:
-        self._ensure_started()
+        try:
+            self._ensure_started()
+        except ShardError as exc:  # reported by `result`, after the other shards' results
+            self._start_failure, self._sent = exc, False
+            return
         try:
             self.conn.send((op, args))
             self._sent = True
@@ -80,6 +92,9 @@ class _ProcessShard:
             self._sent = False
 
     def result(self):
+        if self._start_failure is not None:
+            failure, self._start_failure = self._start_failure, None
+            raise failure
         if not self._sent:
             raise self._died()
         self._sent = False

@@ -518,3 +518,20 @@ def test_dead_worker_process_is_an_error_not_a_hang():
     s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(20), 2))  # a new worker
     assert bool(np.all(np.isfinite(np.asarray(step(s, jnp.zeros((2, 4))).obs))))
     env.unwrapped.close()
+
+
+def test_a_worker_that_cannot_start_is_an_error_and_closes(tmp_path, monkeypatch):
+    # spawn reads the working directory; one deleted under the process (as the device tool's
+    # re-sync did to a lease's checkout) must give the shard's error, and closing must still work
+    from envs.metaworld_shards import ShardError, Shards
+
+    gone = tmp_path / "gone"
+    gone.mkdir()
+    monkeypatch.chdir(gone)
+    gone.rmdir()
+    shards = Shards(dict, workers=2, parallel="process", name="t")
+    with pytest.raises(ShardError, match=r"worker process 1 could not start: FileNotFoundError"):
+        shards.run("copy", [(0, ()), (1, ())])
+    monkeypatch.chdir(tmp_path)  # the next call starts the worker
+    assert shards.run("copy", [(0, ()), (1, ())]) == [{}, {}]
+    shards.close()
