@@ -20,6 +20,7 @@ JSON: {"device", "task", "results": [{"batch", "decisions_per_s", "env_steps_per
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 
@@ -77,6 +78,9 @@ def bench_task(task: str, batches: list[int], steps: int, repeats: int, autorese
             "env_steps_per_s": dps * env.action_repeat, "compile_s": compile_s,
             "reset_compile_s": reset_compile_s, "finite": bool(jnp.isfinite(total)),
         })
+        # each row as it is measured, so a run stopped by a time limit keeps what it had
+        print(json.dumps({"task": task, "ls_iterations": ls_iterations, **results[-1]}),
+              file=sys.stderr, flush=True)
     return {"device": _device_name(), "task": task, "action_repeat": env.action_repeat,
             "autoreset": autoreset, "ls_iterations": ls_iterations, "results": results}
 

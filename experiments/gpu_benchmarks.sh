@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
-# The GPU figures of BENCHMARKS.md in one command (at most about 7 minutes of one H100/H200, start excluded).
+# The GPU figures of BENCHMARKS.md in one command (at most about 14 minutes of one H100/H200, start
+# excluded). Each configuration compiles for 33-43 s on an H100 (2026-12-15), so the limits allow
+# about 60 s a row; rows print as JSON lines to the step's log as they finish.
 # Each step writes its JSON/PNG/log under $OUT (default ./bench-out) as it finishes, so a run cut
 # short still returns what it measured.   bash experiments/gpu_benchmarks.sh [full]
 # `full` adds float32 planning at every batch, batch 8, horizon 9 and the no-cache variant.
@@ -16,15 +18,15 @@ step() {  # name, time limit (s), command...
 }
 python -c "import jax; print(jax.__version__, jax.devices())"
 P="python -m experiments.bench_planning --task walker-walk --decisions 10 --repeats 5 --profile"
-step planning_bf16 150 $P --batch 1,64,256 --precision bfloat16 --json "$OUT/planning_bf16.json" --plot "$OUT/planning_bf16.png"
-step train 150 python -m experiments.bench_train --task walker-walk --seeds 1,8 --precision bfloat16 \
+step planning_bf16 240 $P --batch 1,64 --precision bfloat16 --json "$OUT/planning_bf16.json" --plot "$OUT/planning_bf16.png"
+step train 300 python -m experiments.bench_train --task walker-walk --seeds 1,8 --precision bfloat16 \
   --updates 20 --decisions 10 --profile --json "$OUT/train.json"
-step planning_f32 70 $P --batch 1,64 --precision float32 --json "$OUT/planning_f32.json"
-step envs 120 python -m experiments.bench_envs --task walker-walk --batch 1,1024,4096 --steps 50 \
+step planning_f32 150 $P --batch 64,1 --precision float32 --json "$OUT/planning_f32.json"
+step envs 150 python -m experiments.bench_envs --task walker-walk --batch 1024,1 --steps 50 \
   --ls-iterations 50,8 --json "$OUT/envs.json"
 if [[ $full == full ]]; then
-  step planning_more 240 $P --batch 8,64,256 --precision float32,bfloat16 --horizons 3,9 --json "$OUT/planning_more.json"
-  step planning_nocache 90 $P --batch 1,64 --precision bfloat16 --kv-cache off --json "$OUT/planning_nocache.json"
-  step train_f32 90 python -m experiments.bench_train --task walker-walk --seeds 1,8 --precision float32 --json "$OUT/train_f32.json"
-  step envs_all 90 python -m experiments.bench_envs --all-dmc --batch 1,64,1024,4096 --steps 50 --json "$OUT/envs_all.json"
+  step planning_more 480 $P --batch 8,64,256 --precision float32,bfloat16 --horizons 3,9 --json "$OUT/planning_more.json"
+  step planning_nocache 150 $P --batch 1,64 --precision bfloat16 --kv-cache off --json "$OUT/planning_nocache.json"
+  step train_f32 300 python -m experiments.bench_train --task walker-walk --seeds 1,8 --precision float32 --json "$OUT/train_f32.json"
+  step envs_all 300 python -m experiments.bench_envs --all-dmc --batch 1,64,1024,4096 --steps 50 --json "$OUT/envs_all.json"
 fi

@@ -7,7 +7,7 @@
 #                                                     # ends), then copy logs and results to $OUT
 #   bash experiments/gpu_lease.sh stop                # SIGINT the run (it checkpoints), end the driver
 #
-# First call of a lease:  bash experiments/gpu_lease.sh start && bash experiments/gpu_lease.sh poll 500
+# First call of a lease:  bash experiments/gpu_lease.sh start && bash experiments/gpu_lease.sh poll 470
 # Every next call, at once after the last returns:  bash experiments/gpu_lease.sh poll 540
 # (carry .gpu-site.tar.gz, built by ../shared/gpu/make_gpu_site.sh). BENCH_ARG is passed to
 # gpu_benchmarks.sh ("full" for the long set, "none" to skip the benchmarks). The run's command
@@ -20,7 +20,7 @@ L=/tmp/qttdm-lease
 OUT=${OUT:-$L/out}
 mkdir -p "$L" "$OUT"
 export PYTHONUNBUFFERED=1 MUJOCO_GL=disable
-if [[ -d /tmp/site && -z ${LEASE_NO_SITE:-} ]]; then export PYTHONPATH=/tmp/site:$PWD; fi
+if [[ -d /tmp/site && -z ${LEASE_NO_SITE:-} ]]; then export PYTHONPATH=/tmp/site:$L/code; fi
 
 summary() {
   {
@@ -51,6 +51,12 @@ start)
     export PYTHONPATH=/tmp/site:$PWD
   fi
   python -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"
+  # The device tool copies the working tree afresh on every call, replacing the directory this
+  # runs from; the driver runs from its own copy, or MetaWorld's process pool (which needs a
+  # working directory) and any relative path break at the next poll (seen 2026-12-15).
+  rm -rf "$L/code" && mkdir -p "$L/code" && cp -r qttdm_jax envs experiments pyproject.toml "$L/code/"
+  cd "$L/code" || exit 1
+  if [[ -z ${LEASE_NO_SITE:-} ]]; then export PYTHONPATH=/tmp/site:$PWD; fi
   bench=${2:-}
   train_args=${LEASE_TRAIN_ARGS:---task walker-walk --agent qt-tdm --seeds 3 --env-steps 500000}
   cat > "$L/driver.sh" <<EOF
