@@ -161,19 +161,24 @@ def figure(run_dirs: list[Path], metric: str | None = None, say=None):
     for r in empty:
         say(f"warning: {r.path} has no {r.metric} values yet; left out")
     tasks = sorted(groups)
+    # one colour per agent in every panel (an agent with several curves in a panel cycles)
+    agents = sorted({a for g in groups.values() for a in g})
+    colour = {a: f"C{i}" for i, a in enumerate(agents)}
     cols = min(3, len(tasks))
     rows = math.ceil(len(tasks) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
     for ax, task in zip(axes.flat, tasks):
         shown = set()
         for agent in sorted(groups[task]):
-            for label, curves in group_curves(groups[task][agent]):
+            labelled = group_curves(groups[task][agent])
+            for label, curves in labelled:
                 steps, mean, std = aggregate(curves)
+                c = colour[agent] if len(labelled) == 1 else None
                 if len(steps) == 1:
-                    line = ax.errorbar(steps, mean, yerr=std, fmt="o", capsize=3,
+                    line = ax.errorbar(steps, mean, yerr=std, fmt="o", capsize=3, color=c,
                                        label=label).lines[0]
                 else:
-                    (line,) = ax.plot(steps, mean, label=label)
+                    (line,) = ax.plot(steps, mean, color=c, label=label)
                     ax.fill_between(steps, mean - std, mean + std, color=line.get_color(),
                                     alpha=0.2)
                 shown.add(groups[task][agent][0].metric)
