@@ -3,7 +3,11 @@ for (the figures themselves belong in BENCHMARKS.md, never in an assertion)."""
 
 import json
 
+import pytest
+
 from experiments import bench_envs, bench_planning, bench_train
+
+pytestmark = pytest.mark.slow  # each compiles the walker-size programs: minutes on 2 cores
 
 
 def test_bench_planning_writes_its_json_and_plot(tmp_path):

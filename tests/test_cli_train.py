@@ -161,6 +161,7 @@ def test_unwritable_out(tmp_path, capsys):
     assert code == 2 and "cannot write" in err
 
 
+@pytest.mark.slow  # the README's set-up test, in the default run, also checkpoints a relative --out
 def test_relative_out_checkpoints(tmp_path, monkeypatch):
     """orbax refuses relative paths: the run directory is made absolute where it enters."""
     monkeypatch.chdir(tmp_path)

@@ -182,6 +182,7 @@ def _egl_unavailable() -> str | None:
     return None if p.returncode == 0 else (p.stderr.strip().splitlines() or ["?"])[-1]
 
 
+@pytest.mark.slow  # rendering 40 frames on a CPU; the MetaWorld replay test checks the recording
 def test_video_of_the_first_episode(run, evaluated):
     why = _egl_unavailable()
     if why is not None:
