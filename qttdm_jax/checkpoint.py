@@ -2,7 +2,9 @@
 
 `<directory>/<step>/` is written by `ocp.CheckpointManager` with a synchronous save: orbax writes
 a temporary directory and renames it only once it is complete, so a crash or SIGKILL never leaves
-a half-written checkpoint under a step's name, and it keeps the newest `keep` checkpoints. Each
+a half-written checkpoint under a step's name. Old checkpoints are removed here, not by orbax's
+`max_to_keep`: orbax deletes a step's directory in place, and a SIGKILL during that left a listed
+step without its metadata; here the directory is first renamed out of the step names. Each
 holds `state` (the pytree of jax arrays, `StandardSave`) and `meta` (`JsonSave`: the caller's
 metadata, this module's format version, and every leaf's path, shape, dtype and CRC-32). Orbax
 does not notice flipped bytes in its data files, so `restore` checks the checksums and returns
@@ -16,7 +18,9 @@ from __future__ import annotations
 import contextlib
 import gc
 import logging
+import os
 import pathlib
+import shutil
 import sys
 import zlib
 from typing import Any, NamedTuple
@@ -40,10 +44,25 @@ class Restored(NamedTuple):
     skipped: list[tuple[int, str]]  # newer checkpoints that did not restore, and why
 
 
-def _manager(directory, keep: int = 2) -> ocp.CheckpointManager:
-    options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
-                                           enable_async_checkpointing=False)
+def _manager(directory) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(create=True, enable_async_checkpointing=False)
     return ocp.CheckpointManager(pathlib.Path(directory).absolute(), options=options)
+
+
+_TRASH = ".removing-"  # not a step's name, so orbax never lists it
+
+
+def _remove(directory: pathlib.Path, step: int) -> None:
+    """Remove checkpoint `step` atomically as far as readers see: rename, then delete."""
+    trash = directory / f"{_TRASH}{step}-{os.getpid()}"
+    os.rename(directory / str(step), trash)
+    shutil.rmtree(trash)
+
+
+def _empty_trash(directory: pathlib.Path) -> None:
+    """Leftovers of a removal that a kill interrupted."""
+    for p in directory.glob(f"{_TRASH}*"):
+        shutil.rmtree(p, ignore_errors=True)
 
 
 def _orbax_leftover(unraisable) -> bool:
@@ -127,6 +146,8 @@ def save(directory, step: int, state, metadata: dict, keep: int = 2) -> pathlib.
     Checkpoints of this step or later ones are replaced (a resumed run overwrites the future it
     abandoned); afterwards the newest `keep` remain. Returns the checkpoint's path.
     """
+    if isinstance(keep, bool) or not isinstance(keep, int) or keep < 1:
+        raise ValueError(f"invalid keep={keep!r}: accepted values are integers >= 1")
     leaves, paths = _leaves(state)
     manifest = []
     for leaf, where in zip(leaves, paths):
@@ -137,14 +158,19 @@ def save(directory, step: int, state, metadata: dict, keep: int = 2) -> pathlib.
         host = np.asarray(jax.device_get(leaf))
         manifest.append([where, list(host.shape), str(host.dtype), _crc32(host)])
     meta = {"format_version": FORMAT_VERSION, "leaves": manifest, "metadata": metadata}
-    with _manager(directory, keep) as m:
-        for s in m.all_steps():
+    directory = pathlib.Path(directory).absolute()
+    if directory.is_dir():
+        _empty_trash(directory)
+        for s in all_steps(directory):
             if s >= step:
-                m.delete(s)
+                _remove(directory, s)
+    with _manager(directory) as m:
         m.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
                                              meta=ocp.args.JsonSave(meta)), force=True)
         m.wait_until_finished()
-    return pathlib.Path(directory).absolute() / str(step)
+    for s in all_steps(directory)[:-keep]:
+        _remove(directory, s)
+    return directory / str(step)
 
 
 def _abstract(template):
