@@ -48,15 +48,14 @@ start)
   fi
   if [[ -z ${LEASE_NO_SITE:-} ]]; then  # LEASE_NO_SITE=1: use the installed packages (a CPU check)
     mkdir -p /tmp/site && tar xzf .gpu-site.tar.gz -C /tmp/site || exit 1
-    export PYTHONPATH=/tmp/site:$PWD
   fi
-  python -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"
   # The device tool copies the working tree afresh on every call, replacing the directory this
   # runs from; the driver runs from its own copy, or MetaWorld's process pool (which needs a
   # working directory) and any relative path break at the next poll (seen 2026-12-15).
   rm -rf "$L/code" && mkdir -p "$L/code" && cp -r qttdm_jax envs experiments pyproject.toml "$L/code/"
   cd "$L/code" || exit 1
   if [[ -z ${LEASE_NO_SITE:-} ]]; then export PYTHONPATH=/tmp/site:$PWD; fi
+  python -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"
   bench=${2:-}
   train_args=${LEASE_TRAIN_ARGS:---task walker-walk --agent qt-tdm --seeds 3 --env-steps 500000}
   cat > "$L/driver.sh" <<EOF
