@@ -60,16 +60,17 @@ start)
   train_args=${LEASE_TRAIN_ARGS:---task walker-walk --agent qt-tdm --seeds 3 --env-steps 500000}
   cat > "$L/driver.sh" <<EOF
 cd "$PWD"
+mkdir -p $L/bench
 if [[ "$bench" != none ]]; then
+  # CPU only and first, alone on the machine's cores: MetaWorld's host pool, serial vs shards
+  echo metaworld > $L/phase
+  JAX_PLATFORMS=cpu timeout 300 python -m experiments.bench_metaworld --task mw-hammer --batch 16,64 \
+    --workers 1,4,8,16 --parallel thread,process --repeats 2 --json $L/bench/metaworld.json \
+    > $L/bench/metaworld.log 2>&1
   echo bench > $L/phase
   OUT=$L/bench bash experiments/gpu_benchmarks.sh $bench > $L/bench.log 2>&1
 fi
 echo run > $L/phase
-# CPU-only beside the run (no GPU memory taken): MetaWorld's host pool on this machine's cores
-mkdir -p $L/bench
-JAX_PLATFORMS=cpu timeout 900 python -m experiments.bench_metaworld --task mw-hammer --batch 16,64 \
-  --workers 1,4,8 --parallel thread,process --repeats 2 --json $L/bench/metaworld.json \
-  > $L/bench/metaworld.log 2>&1 &
 python -m experiments.train $train_args --out $L/run --no-progress --no-tensorboard --force > $L/run.log 2>&1
 echo "done rc=\$?" > $L/phase
 EOF
