@@ -1,23 +1,13 @@
 """Command-line faces of qttdm-jax: training, evaluation, benchmarks, description and plots.
 
 Importing this package (which `python -m experiments.<command>` does first) silences three
-start-up messages of the libraries below us that a user reads as errors but that are neither
-ours to fix nor a problem. Each filter matches one message exactly, at its source; nothing else
-(our own errors, JAX's warnings, other messages of the same libraries) is touched:
-
-- "Failed to import warp: No module named 'warp'" and "Failed to import mujoco_warp: No module
-  named 'warp'": printed to stdout by `mujoco/mjx/warp/__init__.py` when the optional NVIDIA Warp
-  backend is not installed (we run MJX's JAX implementation). Other failures to import an
-  installed warp still print.
-- absl's WARNING "compiler attribute 'settotalmass' is deprecated ...": MuJoCo compiling
-  dm_control's cheetah.xml, passed to absl logging by dm_control's MuJoCo warning callback
-  (`dm_control/mujoco/wrapper/core.py`). Other MuJoCo warnings still show.
-- GLFWError "(65550) b'X11: The DISPLAY environment variable is missing'": glfw's error callback
-  (`glfw/__init__.py`) when dm_control probes its default GLFW renderer on a headless machine;
-  dm_control then falls back to EGL/OSMesa by itself. Other GLFW errors still warn.
-
-Nothing is imported for this: the two import-time filters hook the imports of
-`mujoco.mjx.warp` and `absl.logging` and act when (and if) those modules are loaded.
+start-up messages of the libraries below us that a user reads as errors but that are neither ours
+to fix nor a problem, each matched exactly at its source (the constants below quote them): MJX's
+"Failed to import warp" on stdout when the optional Warp backend is absent, MuJoCo's absl warning
+that dm_control's cheetah.xml uses the deprecated `settotalmass`, and glfw's "DISPLAY is missing"
+when dm_control probes GLFW on a headless machine (it falls back to EGL/OSMesa itself). Other
+messages of the same libraries still show. The import-time filters hook the imports of
+`mujoco.mjx.warp` and `absl.logging`, so nothing is imported here.
 """
 
 from __future__ import annotations

@@ -51,6 +51,16 @@ def _params(config, tdm_spec, qt_spec, batch: int):
     return jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(0), batch))
 
 
+def decision_scan(config, bundle, action_size: int, decisions: int):
+    """(params, obs, key) -> the actions of `decisions` planning decisions from one state."""
+    def run(params, obs, key):
+        def one(ps, j):
+            a, ps, _ = planner.act(config, bundle, params, ps, obs, jax.random.fold_in(key, j), True)
+            return ps, a
+        return jax.lax.scan(one, planner.init_state(config, action_size), jnp.arange(decisions))[1]
+    return run
+
+
 def bench_one(config, batch: int, decisions: int, repeats: int, profile: bool = False) -> dict:
     M, N = task_sizes(config.task)
     tdm_spec, qt_spec = models.make_specs(config, M, N)
@@ -59,15 +69,7 @@ def bench_one(config, batch: int, decisions: int, repeats: int, profile: bool = 
     obs = jax.random.normal(jax.random.PRNGKey(1), (batch, M))
     keys = jax.random.split(jax.random.PRNGKey(2), batch)
 
-    def run(params, obs, key):
-        ps = planner.init_state(config, N)
-
-        def one(ps, j):
-            a, ps, _ = planner.act(config, bundle, params, ps, obs, jax.random.fold_in(key, j), True)
-            return ps, a
-        return jax.lax.scan(one, ps, jnp.arange(decisions))[1]
-
-    fn = jax.jit(jax.vmap(run))
+    fn = jax.jit(jax.vmap(decision_scan(config, bundle, N, decisions)))
     t0 = time.perf_counter()
     compiled = fn.lower(params, obs, keys).compile()
     compile_s = time.perf_counter() - t0

@@ -25,27 +25,23 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from experiments.bench_planning import decision_scan
 from experiments.gpuprofile import device_profile
 from experiments.runlog import format_table, write_json_atomic
-from qttdm_jax import flops, planner, replay
+from qttdm_jax import flops, replay
 from qttdm_jax import train as train_lib
 from qttdm_jax.config import SIZE_PRESETS, TASKS, make_config
-
-
-def _block(x):
-    jax.block_until_ready(x)
-    return x
 
 
 def _timed(fn, *args, repeats: int = 3):
     """(compile+first-call seconds, median seconds of `repeats` further calls)."""
     t0 = time.perf_counter()
-    _block(fn(*args))
+    jax.block_until_ready(fn(*args))
     first = time.perf_counter() - t0
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        _block(fn(*args))
+        jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - t0)
     return first, float(np.median(times))
 
@@ -81,7 +77,9 @@ def bench(config, num_seeds: int, updates: int, decisions: int, loop: int, repea
     first, t = _timed(f_upd, states.learner, buffers, keys, repeats=repeats)
     row.update(update_compile_s=first - t, ms_per_update=1e3 * t / updates,
                updates_per_s=num_seeds * updates / t,
-               update_tflops=num_seeds * updates * _update_flops(config, trainer) / t / 1e12)
+               update_tflops=num_seeds * updates * flops.update(
+                   trainer.tdm_spec if config.agent.uses_tdm else None,
+                   trainer.qt_spec if config.agent.uses_qt else None)["flops"] / t / 1e12)
     if profile:
         prof = device_profile(f_upd, states.learner, buffers, keys)
         if prof:
@@ -91,15 +89,8 @@ def bench(config, num_seeds: int, updates: int, decisions: int, loop: int, repea
 
     obs = jax.vmap(lambda k: env.reset(k).obs)(keys)
 
-    def many_decisions(params, obs, key):
-        ps = planner.init_state(config, trainer.action_size)
-
-        def one(ps, j):
-            a, ps, _ = planner.act(config, trainer.models, params, ps, obs, jax.random.fold_in(key, j), True)
-            return ps, a
-        return jax.lax.scan(one, ps, jnp.arange(decisions))
-
-    f_act = jax.jit(jax.vmap(many_decisions))
+    f_act = jax.jit(jax.vmap(decision_scan(config, trainer.models, trainer.action_size,
+                                           decisions)))
     first, t = _timed(f_act, states.learner.acting_params, obs, keys, repeats=repeats)
     row.update(decision_compile_s=first - t, ms_per_decision=1e3 * t / decisions,
                decisions_per_s=num_seeds * decisions / t)
@@ -114,11 +105,6 @@ def bench(config, num_seeds: int, updates: int, decisions: int, loop: int, repea
         row.update(loop_compile_s=first - t, ms_per_agent_step=1e3 * t / agent_steps,
                    env_steps_per_s=num_seeds * agent_steps * s.action_repeat / t)
     return row
-
-
-def _update_flops(config, trainer) -> int:
-    return flops.update(trainer.tdm_spec if config.agent.uses_tdm else None,
-                        trainer.qt_spec if config.agent.uses_qt else None)["flops"]
 
 
 def _fill(target: replay.Buffer, source: replay.Buffer) -> replay.Buffer:

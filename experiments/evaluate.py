@@ -19,8 +19,7 @@ same numbers.
 one frame per decision (the state after each decision), at the decision rate. DMC tasks render
 the MJX states of the episode (`mjx.get_data`); MetaWorld tasks replay the episode's actions
 from the same reset seed on a separate host simulator, which is deterministic, and render that.
-Rendering is headless: when MUJOCO_GL is unset, this command sets MUJOCO_GL=egl (before MuJoCo is
-imported). An .mp4 needs PyAV (`pip install -e ".[video]"`); a .gif needs only Pillow.
+Rendering is headless (MUJOCO_GL=egl unless set).
 """
 
 from __future__ import annotations
@@ -34,10 +33,6 @@ from pathlib import Path
 VIDEO_SUFFIXES = (".mp4", ".gif")
 FRAME_HEIGHT, FRAME_WIDTH = 240, 320  # dm_control's default render size
 METAWORLD_CAMERA = "corner2"  # MetaWorld's corner cameras are rolled by 180 degrees: turned back
-
-
-class UsageError(ValueError):
-    """A problem with the command line or the run directory, found before anything compiles."""
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -55,49 +50,29 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 # ---- checks before anything heavy is imported -------------------------------------------------
-def read_run(out: Path):
-    """(config, seeds) of run directory `out`, or UsageError."""
-    from experiments.runlog import read_run_config
-
-    if not out.is_dir():
-        raise UsageError(f"{out} is not a run directory (give the --out of an experiments.train "
-                         "run)")
-    try:
-        _, config, seeds = read_run_config(out)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    return config, seeds
-
-
 def check_video_path(video: Path) -> None:
     """The video path has an accepted suffix, its writer is installed and its folder is writable
     (created if missing)."""
     if video.suffix.lower() not in VIDEO_SUFFIXES:
-        raise UsageError(f"invalid --video {video}: accepted file types are "
+        raise ValueError(f"invalid --video {video}: accepted file types are "
                          f"{', '.join(VIDEO_SUFFIXES)}")
     if video.is_dir():
-        raise UsageError(f"invalid --video {video}: it is a directory; give a file path")
+        raise ValueError(f"invalid --video {video}: it is a directory; give a file path")
     if video.suffix.lower() == ".mp4":
         try:
             import av  # noqa: F401
         except ImportError:
-            raise UsageError("--video .mp4 needs PyAV: pip install -e \".[video]\" (or give a "
+            raise ValueError("--video .mp4 needs PyAV: pip install -e \".[video]\" (or give a "
                              ".gif path)") from None
     try:
         video.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=video.parent, prefix=".write-test-"):
             pass
     except OSError as e:
-        raise UsageError(f"cannot write --video {video}: {e.strerror or e}") from None
+        raise ValueError(f"cannot write --video {video}: {e.strerror or e}") from None
 
 
 # ---- evaluation -------------------------------------------------------------------------------
-def _policy_params(state):
-    """What the planner reads from a RunState (as `Trainer.evaluate` passes it): the models'
-    parameters and, for agent.obs_norm, the observation statistics."""
-    return state.learner.acting_params
-
-
 def _eval_keys(states, seed: int):
     """The run keys that `Trainer.evaluate` folds the evaluation stream from, for --seed."""
     import jax
@@ -105,15 +80,6 @@ def _eval_keys(states, seed: int):
     if seed == 0:
         return states.key
     return jax.vmap(lambda k: jax.random.fold_in(k, seed))(states.key)
-
-
-def _episode_key(trainer, run_key, iteration: int, episodes: int):
-    """The key of the first episode that `Trainer.evaluate(state, iteration)` runs."""
-    import jax
-
-    from qttdm_jax.train import evaluation_key
-
-    return jax.random.split(evaluation_key(run_key, iteration), episodes)[0]
 
 
 def evaluate_states(trainer, states, iteration: int, seed: int = 0) -> dict:
@@ -141,7 +107,7 @@ def record_episode(trainer, state, key):
 
     cfg, env, K = trainer.config, trainer.env, trainer.config.agent.num_bins
     host_sim = _is_metaworld(trainer)
-    params = _policy_params(state)
+    params = state.learner.acting_params  # what Trainer.evaluate hands the planner
 
     @jax.jit
     def episode(params, key):
@@ -264,15 +230,17 @@ def main(argv=None) -> int:
     video = None if args.video is None else Path(args.video).expanduser().absolute()
     try:
         if args.episodes is not None and args.episodes < 1:
-            raise UsageError(f"invalid --episodes={args.episodes}: accepted values are "
+            raise ValueError(f"invalid --episodes={args.episodes}: accepted values are "
                              "integers >= 1")
-        config, seeds = read_run(out)
+        from experiments.runlog import read_run_config
+
+        _, config, seeds = read_run_config(out)
         if video is not None:
             check_video_path(video)
         from qttdm_jax import checkpoint
 
         if checkpoint.latest_step(out / "checkpoints") is None:
-            raise UsageError(f"no checkpoint in {out / 'checkpoints'}: the run stopped before its "
+            raise ValueError(f"no checkpoint in {out / 'checkpoints'}: the run stopped before its "
                              "first one")
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -350,7 +318,10 @@ def _record(trainer, states, i: int, episodes: int, seed: int, first_seed: int,
     import jax
 
     state0 = jax.tree.map(lambda x: x[0], states)
-    key = _episode_key(trainer, _eval_keys(states, seed)[0], i, episodes)
+    from qttdm_jax.train import evaluation_key
+
+    # the key of the first episode that Trainer.evaluate(state, i) runs
+    key = jax.random.split(evaluation_key(_eval_keys(states, seed)[0], i), episodes)[0]
     (data, actions, obs, rewards, success), k_reset = record_episode(trainer, state0, key)
     env = trainer.env
     try:

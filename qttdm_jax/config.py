@@ -10,7 +10,6 @@ changes one field, failing loudly on unknown sections, unknown keys and invalid 
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass, field
 from typing import Any, Iterable
 
@@ -231,9 +230,6 @@ class ExperimentConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
-
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "ExperimentConfig":
         d = dict(d)
@@ -258,14 +254,8 @@ class ExperimentConfig:
         return cls(**kwargs)
 
 
-_SECTIONS: dict[str, type] = {
-    "agent": AgentConfig,
-    "env": EnvConfig,
-    "tdm": TDMConfig,
-    "qt": QTConfig,
-    "planner": PlannerConfig,
-    "train": TrainConfig,
-}
+_SECTIONS: dict[str, type] = {f.name: f.default_factory
+                              for f in dataclasses.fields(ExperimentConfig) if f.name != "task"}
 
 # Per-task differences from the defaults: paper Tables 1 and 4, and where the paper is silent
 # the authors' code (return-weighted replay in their buffer.py, MetaWorld rewards x0.5 in their

@@ -6,9 +6,7 @@ heads, attention scores and attention-weighted values). Embedding lookups, Layer
 activations and bias adds are O(T*D) against the O(T*D^2) matmuls and are left out (a few percent
 of XLA's own count). Attention is counted as the causal computation needs it (token i of a chunk
 after P cached tokens scores P+i+1 keys), not as the dense masked tensors an implementation may
-compute; counts are per sequence (batch 1) unless a batch is named. Without the cache a rollout
-costs about twice as much: step t re-processes all (t+1)(N+1) tokens (42 token-passes instead of
-21 for H=3).
+compute; counts are per sequence (batch 1) unless a batch is named.
 """
 
 from __future__ import annotations
@@ -76,18 +74,10 @@ def qt_forward(spec: QTSpec, tokens: int | None = None) -> int:
             + T * qt_heads(spec))
 
 
-def qt_greedy(spec: QTSpec, use_cache: bool = True) -> int:
-    """`qt.greedy` on one state: N calls of one token after i cached ones (or i+1 recomputed)."""
-    N = spec.action_size
-    total = 2 * spec.obs_size * spec.cfg.d_model
-    for i in range(N):
-        if use_cache:
-            total += gpt_forward(spec.gpt_spec, 1, i)
-        else:
-            total += gpt_forward(spec.gpt_spec, i + 1) + (2 * spec.obs_size * spec.cfg.d_model
-                                                         if i else 0)
-        total += qt_heads(spec)
-    return total
+def qt_greedy(spec: QTSpec) -> int:
+    """`qt.greedy` on one state: N calls of one token after i cached ones."""
+    return 2 * spec.obs_size * spec.cfg.d_model + sum(
+        gpt_forward(spec.gpt_spec, 1, i) + qt_heads(spec) for i in range(spec.action_size))
 
 
 def planning(planner: PlannerConfig, tdm_spec: TDMSpec, qt_spec: QTSpec | None = None,
@@ -106,16 +96,10 @@ def planning(planner: PlannerConfig, tdm_spec: TDMSpec, qt_spec: QTSpec | None =
     """
     use_cache = planner.use_kv_cache if use_cache is None else use_cache
     H, I, J = planner.horizon, planner.iterations, planner.num_samples
-    roll = tdm_rollout(tdm_spec, H, use_cache)
-    if qt_spec is None:
-        rollouts = I * J * roll
-        return {"flops": rollouts, "rollout_flops": rollouts, "terminal_flops": 0,
-                "qt_sampling_flops": 0, "tdm_calls": I * H, "qt_calls": 0,
-                "rollouts": I * J}
-    jq = planner.num_qt_samples
-    N = qt_spec.action_size
-    dec = qt_greedy(qt_spec, True)
-    rollouts = I * J * roll
+    jq = planner.num_qt_samples if qt_spec is not None else 0
+    N = qt_spec.action_size if qt_spec is not None else 0
+    dec = qt_greedy(qt_spec) if qt_spec is not None else 0
+    rollouts = I * J * tdm_rollout(tdm_spec, H, use_cache)
     terminal = I * J * dec
     sampling = jq * (tdm_rollout(tdm_spec, H, True) + (H + 1) * dec)
     return {"flops": rollouts + terminal + sampling, "rollout_flops": rollouts,

@@ -90,17 +90,19 @@ def fill_normal(template, key):
     """
     is_normal = lambda x: isinstance(x, Normal)  # noqa: E731
     leaves, treedef = jax.tree.flatten(template, is_leaf=is_normal)
-    sizes = [math.prod(x.shape) for x in leaves if is_normal(x)]
-    flat = INIT_STD * jax.random.normal(key, (sum(sizes),), jnp.float32)
+    shapes = [x.shape for x in leaves if is_normal(x)]
+    flat = INIT_STD * jax.random.normal(key, (sum(map(math.prod, shapes)),), jnp.float32)
+    parts = iter(_split(flat, shapes))
+    return jax.tree.unflatten(treedef, [next(parts) if is_normal(x) else x for x in leaves])
+
+
+def _split(flat, shapes) -> list:
+    """Consecutive slices of the 1-D `flat`, reshaped to `shapes`."""
     out, i = [], 0
-    for x in leaves:
-        if is_normal(x):
-            n = math.prod(x.shape)
-            out.append(flat[i:i + n].reshape(x.shape))
-            i += n
-        else:
-            out.append(x)
-    return jax.tree.unflatten(treedef, out)
+    for shape in shapes:
+        out.append(flat[i:i + math.prod(shape)].reshape(shape))
+        i += math.prod(shape)
+    return out
 
 
 def _ln_params(*lead, d):
@@ -164,28 +166,15 @@ def dense(p, x, dtype, out_dtype=None):
     return y + p["b"].astype(out_dtype)
 
 
-def _drop_threshold(rate: float) -> int:
-    return min(int(round(rate * 65536)), 65535)
-
-
 def dropout_bits(x, rate: float, bits):
     """Inverted dropout from precomputed uint16 random bits of x's shape: an element is dropped
     when its bits fall below round(rate * 2^16) (drop rate within 1e-5 of `rate`)."""
+    # 16 random bits per element rather than a float32 uniform: half the random numbers, which
+    # is what dropout costs on a GPU (threefry is arithmetic-heavy).
     if rate == 0.0:
         return x
-    keep = bits >= jnp.uint16(_drop_threshold(rate))
+    keep = bits >= jnp.uint16(min(int(round(rate * 65536)), 65535))
     return jnp.where(keep, x / (1.0 - rate), jnp.zeros((), x.dtype)).astype(x.dtype)
-
-
-def dropout(x, rate: float, key, train: bool):
-    """Inverted dropout; identity unless `train` and `rate > 0`.
-
-    16 random bits per element rather than a float32 uniform: half the random numbers, which is
-    what dropout costs on a GPU (threefry is arithmetic-heavy).
-    """
-    if not train or rate == 0.0:
-        return x
-    return dropout_bits(x, rate, jax.random.bits(key, x.shape, jnp.uint16))
 
 
 def _attend_einsum(spec, q, k_new, v_new, k_old, v_old, old_valid, drop_bits):
@@ -251,14 +240,8 @@ def _block(spec, p, h, k_old, v_old, old_valid, bits):
     dt = spec.compute_dtype
     qkv = dense(p["qkv"], layer_norm(p["ln1"], h), dt).reshape(B, T, 3, spec.n_head, spec.head_dim)
     q, k_new, v_new = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
-    site = []
-    if bits is not None:
-        S = 0 if k_old is None else k_old.shape[1]
-        offs = 0
-        for shape in _site_shapes(spec, B, T, S):
-            n = math.prod(shape)
-            site.append(bits[offs:offs + n].reshape(shape))
-            offs += n
+    S = 0 if k_old is None else k_old.shape[1]
+    site = [] if bits is None else _split(bits, _site_shapes(spec, B, T, S))
     attn_bits = site.pop(0) if bits is not None and spec.attn_pdrop > 0 else None
     if spec.attention == "einsum" or attn_bits is not None:
         att = _attend_einsum(spec, q, k_new, v_new, k_old, v_old, old_valid, attn_bits)

@@ -15,6 +15,7 @@ evaluations at static iterations.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -54,9 +55,6 @@ class Schedule:
     @property
     def env_steps_per_iteration(self) -> int:
         return self.episode_length * self.envs * self.action_repeat
-
-    def env_steps_after(self, iteration: int) -> int:
-        return (iteration + 1) * self.env_steps_per_iteration
 
 
 def make_schedule(config: ExperimentConfig, env: Env) -> Schedule:
@@ -257,16 +255,8 @@ def evaluation_key(run_key: jax.Array, iteration) -> jax.Array:
 
 def _periods(eval_iterations: tuple[int, ...]) -> list[tuple[int, int]]:
     """Runs of equal evaluation periods: [(iterations per period, periods), ...]."""
-    out: list[list[int]] = []
-    prev = -1
-    for e in eval_iterations:
-        length = e - prev
-        if out and out[-1][0] == length:
-            out[-1][1] += 1
-        else:
-            out.append([length, 1])
-        prev = e
-    return [(a, b) for a, b in out]
+    lengths = [e - p for p, e in zip((-1,) + tuple(eval_iterations), eval_iterations)]
+    return [(length, len(list(run))) for length, run in itertools.groupby(lengths)]
 
 
 def make_train(config: ExperimentConfig, env: Env) -> Trainer:

@@ -158,10 +158,9 @@ def make_learner(config: ExperimentConfig, tdm_spec, qt_spec, total_updates: int
 # The metrics of an update, each with its column in the run's logs (metrics.csv, TensorBoard).
 # A training iteration reports the mean over its updates, or for a count the sum (an integer
 # column); a model the agent does not train reports NaN.
-METRIC_COLUMNS = {"tdm_loss": "tdm_loss", "state_loss": "state_loss", "reward_loss": "reward_loss",
-                  "qt_loss": "qt_loss", "tdm_grad_norm": "tdm_grad_norm",
-                  "qt_grad_norm": "qt_grad_norm", "skipped": "skipped_updates"}
-METRIC_NAMES = tuple(METRIC_COLUMNS)
+METRIC_NAMES = ("tdm_loss", "state_loss", "reward_loss", "qt_loss", "tdm_grad_norm",
+                "qt_grad_norm", "skipped")
+METRIC_COLUMNS = {k: k for k in METRIC_NAMES} | {"skipped": "skipped_updates"}
 COUNTS = ("skipped",)
 
 
