@@ -49,6 +49,13 @@ class State:
 STEP_FLAGS = ("invalid_action", "physics_error")
 
 
+def positive_int(name: str, value: Any, where: str = "") -> int:
+    """`value` if it is an int >= 1 (not a bool); else ValueError naming `name` (and `where`)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"invalid {name}={value!r}{where}: accepted values are integers >= 1")
+    return value
+
+
 def initial_info() -> dict[str, jax.Array]:
     return {
         "success": jnp.zeros((), jnp.float32),

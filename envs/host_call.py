@@ -23,6 +23,8 @@ from jax.custom_batching import custom_vmap
 from jax.extend.core import Primitive
 from jax.interpreters import mlir
 
+from envs.core import positive_int
+
 try:  # the public path if a later JAX promotes it; jax 0.10 has it only here
     from jax import io_callback  # type: ignore[attr-defined]
 except ImportError:
@@ -107,12 +109,6 @@ def _call(callback: Callable, spec: jax.ShapeDtypeStruct, arg: jax.Array) -> jax
     return io_callback(lambda flat: callback(np.asarray(flat)), spec, arg, ordered=True)
 
 
-def _positive_int(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"invalid {name}={value!r}: accepted values are integers >= 1")
-    return value
-
-
 def _checked(callback: Callable, out_width: int, out_dtype: np.dtype) -> Callable:
     def run(flat):
         out = np.asarray(callback(flat))
@@ -137,8 +133,8 @@ def host_op(callback: Callable, in_width: int, out_width: int, out_dtype,
     `skip(flat) -> (pred, out)` (traced), the callback is not made when the scalar `pred` is true
     and `out [B, out_width]` is returned instead.
     """
-    in_width = _positive_int("in_width", in_width)
-    out_width = _positive_int("out_width", out_width)
+    in_width = positive_int("in_width", in_width)
+    out_width = positive_int("out_width", out_width)
     try:
         dtype = np.dtype(out_dtype)
     except TypeError:

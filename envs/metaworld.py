@@ -1,21 +1,15 @@
 """The six MetaWorld tasks of the paper (Table 1): the real CPU simulator stepped from jitted code.
 
 Each task is MetaWorld v3's `<task>-v3` (obs 39, action 4), goal observable, goals and object
-placements re-drawn at every reset from the reset key (same key, same episode). `make(task,
-**overrides)` wraps `MetaWorldEnv` in the paper's protocol (`envs.core.wrap`); overrides:
-`action_repeat` (2), `episode_env_steps` (200, also MetaWorld's `max_path_length`),
-`reward_scale` (1.0; the authors train on 0.5 x the reward), `max_lanes` (128), `workers` (1)
-and `parallel` ("thread" or "process"), see `envs/metaworld_host.py`. The task never ends an
-episode itself except when MuJoCo finds its state diverged (`info["physics_error"]`);
-`info["success"]` is the last env step's success. `State.data` is a receipt `{"lane", "gen",
-"t"}` naming a simulator in the Env's host pool, validated at every call (a copied, replayed or
-stale State raises a `MetaWorldError` naming task and lane). Every simulator call is an ordered
-host call (`envs/host_call.py`): one decision (`step_repeat`, the repeat fused) or one
-`masked_reset` (skipped when no lane is done) is ONE host call for the whole batch, under any
-vmaps, `lax.scan` and `jax.jit`. A host simulator cannot be branched, replayed or
-differentiated: do not step lanes inside a `lax.cond` or `lax.while_loop` whose predicate
-differs between vmapped lanes (vmap would step every lane and select afterwards; the receipts
-turn that into an error, not silent drift).
+placements re-drawn at every reset from the reset key (same key, same episode). Overrides are
+`OVERRIDES`: the authors train on `reward_scale` 0.5; `max_lanes`, `workers` and `parallel` size
+the host pool (`envs/metaworld_host.py`). The task ends an episode itself only when MuJoCo finds
+its state diverged (`info["physics_error"]`); `info["success"]` is the last env step's success.
+`State.data` is a receipt `{"lane", "gen", "t"}` naming a simulator in the host pool, checked at
+every call. One decision or one `masked_reset` is ONE ordered host call (`envs/host_call.py`)
+for the whole batch. A host simulator cannot be branched or replayed: do not step lanes inside a
+`lax.cond` or `lax.while_loop` whose predicate differs between vmapped lanes (vmap would step
+every lane and select afterwards; the receipts turn that into an error, not silent drift).
 """
 
 from __future__ import annotations
@@ -28,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from envs import host_call
-from envs.core import BaseEnv, Env, State, initial_info, physics_guard, wrap
+from envs.core import BaseEnv, Env, State, initial_info, physics_guard, positive_int, wrap
 from envs import metaworld_host as host
 from envs.metaworld_host import ACTION_SIZE, OBS_SIZE, LanePool
 from envs.metaworld_shards import PARALLEL_KINDS
@@ -147,47 +141,23 @@ def _nothing_done(flat):
     return ~jnp.any(flat[:, 2] != 0), fallback
 
 
-_DEFAULTS = dict(action_repeat=None, episode_env_steps=None, reward_scale=1.0, max_lanes=128,
-                 workers=1, parallel="thread")  # the first two: the registry's paper values
+_DEFAULTS = dict(reward_scale=1.0, max_lanes=128, workers=1, parallel="thread")
+OVERRIDES = ("action_repeat", "episode_env_steps", *_DEFAULTS)  # what `envs.make` accepts
 
 
-def _positive_int(name: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"invalid {name}={value!r}: accepted values are integers >= 1")
-    return value
-
-
-def make(task: str, **overrides: Any) -> Env:
-    """The paper's protocol around MetaWorld `task` (e.g. "hammer"; `envs.make("mw-hammer")`
-    gives the paper's action repeat and episode length); see the module docstring."""
-    from envs.registry import names, spec
-
-    if f"mw-{task}" not in names("metaworld"):
-        raise ValueError(f"unknown MetaWorld task {task!r}: valid tasks are "
-                         f"{', '.join(n[3:] for n in names('metaworld'))}")
-    paper = spec(f"mw-{task}")
-    overrides = {"action_repeat": paper.action_repeat,
-                 "episode_env_steps": paper.episode_env_steps, **overrides}
-    unknown = sorted(set(overrides) - set(_DEFAULTS))
-    if unknown:
-        raise ValueError(f"unknown override(s) {', '.join(map(repr, unknown))} for mw-{task}: "
-                         f"accepted keys are {', '.join(_DEFAULTS)}")
+def make(task: str, *, action_repeat: int, episode_env_steps: int, **overrides: Any) -> Env:
+    """The paper's protocol around MetaWorld `task` (e.g. "hammer"); built by `envs.make`
+    ("mw-hammer"), which gives the paper's action repeat and episode length and checks them."""
     cfg = dict(_DEFAULTS, **overrides)
-    repeat = _positive_int("action_repeat", cfg["action_repeat"])
-    env_steps = _positive_int("episode_env_steps", cfg["episode_env_steps"])
-    if env_steps % repeat:
-        raise ValueError(f"episode_env_steps={env_steps} is not a multiple of action_repeat="
-                         f"{repeat}: accepted values make episode_env_steps / action_repeat an "
-                         "integer number of decisions")
     scale = cfg["reward_scale"]
     if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not math.isfinite(scale):
         raise ValueError(f"invalid reward_scale={scale!r}: accepted values are finite numbers")
-    _positive_int("max_lanes", cfg["max_lanes"])
-    _positive_int("workers", cfg["workers"])
+    positive_int("max_lanes", cfg["max_lanes"])
+    positive_int("workers", cfg["workers"])
     if cfg["parallel"] not in PARALLEL_KINDS:
         raise ValueError(f"invalid parallel={cfg['parallel']!r}: accepted values are "
                          f"{', '.join(PARALLEL_KINDS)}")
-    base = MetaWorldEnv(task, episode_env_steps=env_steps, reward_scale=float(scale),
+    base = MetaWorldEnv(task, episode_env_steps=episode_env_steps, reward_scale=float(scale),
                         max_lanes=cfg["max_lanes"], workers=cfg["workers"],
                         parallel=cfg["parallel"])
-    return wrap(base, repeat, env_steps // repeat)
+    return wrap(base, action_repeat, episode_env_steps // action_repeat)

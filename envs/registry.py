@@ -10,7 +10,7 @@ import importlib
 from dataclasses import dataclass
 from typing import Any
 
-from envs.core import Env
+from envs.core import Env, positive_int
 
 
 @dataclass(frozen=True)
@@ -59,16 +59,25 @@ def spec(name: str) -> TaskSpec:
 def make(name: str, **overrides: Any) -> Env:
     """Build task `name` with the paper's settings, changed by `overrides`.
 
-    Accepted overrides are each suite's keyword arguments (at least `action_repeat` and
+    Accepted overrides are the suite's `OVERRIDES` (at least `action_repeat` and
     `episode_env_steps`; None keeps the paper's value); an unknown name or override key raises
-    ValueError listing the valid ones.
+    ValueError listing the valid ones. The episode is `episode_env_steps // action_repeat`
+    decisions; the suite's factory checks its own overrides.
     """
     s = spec(name)
+    module = importlib.import_module(s.module)
+    suite = importlib.import_module("envs.dmc.common") if s.suite == "dmc" else module
+    unknown = sorted(set(overrides) - set(suite.OVERRIDES))
+    if unknown:
+        raise ValueError(f"unknown override(s) {', '.join(map(repr, unknown))} for {name}: "
+                         f"accepted keys are {', '.join(suite.OVERRIDES)}")
     kwargs = {"action_repeat": s.action_repeat, "episode_env_steps": s.episode_env_steps}
     kwargs.update({k: v for k, v in overrides.items() if v is not None})
-    module = importlib.import_module(s.module)
+    repeat = positive_int("action_repeat", kwargs["action_repeat"], f" for {name}")
+    env_steps = positive_int("episode_env_steps", kwargs["episode_env_steps"], f" for {name}")
+    if env_steps % repeat:
+        raise ValueError(f"episode_env_steps={env_steps} is not a multiple of action_repeat="
+                         f"{repeat} for {name}: an episode must be a whole number of decisions")
     if s.suite == "dmc":
-        from envs.dmc.common import make_task
-
-        return make_task(name, getattr(module, s.factory), kwargs)
+        return suite.make_task(getattr(module, s.factory), kwargs)
     return getattr(module, s.factory)(*s.args, **kwargs)

@@ -46,3 +46,30 @@ def random_params(init, spec, seed=0, scale=0.5):
     shapes = jax.eval_shape(lambda k: init(spec, k), jax.random.key(0))
     return jax.tree.map(lambda s: (scale * rng.standard_normal(s.shape)).astype(np.float32),
                         shapes)
+
+
+def state_from_physics(env, qpos, qvel, *, time=0.0, qacc_warmstart=None, act=None, target=None):
+    """The state of DMC env `env` (unwrapped) whose physics is the given MuJoCo state, after
+    dm_control's forward pass: what dm_control's `physics.set_state` + `after_reset` give.
+
+    qacc_warmstart [nv] is the solver's starting point (zero as after a reset if None); `target`
+    is the reacher's target (x, y). Reward and success are 0, as after a reset."""
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    from envs.dmc.common import step1
+
+    m = env.mjx_model
+    d = mjx.make_data(m)
+    d = d.replace(qpos=jnp.asarray(qpos, d.qpos.dtype), qvel=jnp.asarray(qvel, d.qvel.dtype),
+                  time=jnp.asarray(time, d.time.dtype))
+    if qacc_warmstart is not None:
+        d = d.replace(qacc_warmstart=jnp.asarray(qacc_warmstart, d.qacc_warmstart.dtype))
+    if act is not None and m.na:
+        d = d.replace(act=jnp.asarray(act, d.act.dtype))
+    d = step1(m, d)
+    if target is not None:  # the reacher's target lives in the model part of its data
+        xy = jnp.asarray(target, jnp.float32)[:2]
+        d = env._with_target(d, jnp.concatenate([xy, jnp.full((1,), env._target_z)]))
+    zero = jnp.zeros((), jnp.float32)
+    return env._state(d, zero, zero)

@@ -18,6 +18,7 @@ import pytest
 
 import envs
 from envs.core import AutoReset
+from helpers import state_from_physics
 
 FAST_COMPILE = {"xla_backend_optimization_level": 0}
 REPEAT, DECISIONS = 4, 3
@@ -87,7 +88,7 @@ def test_action_repeat_is_repeated_single_steps_with_summed_reward(fx):
     # of the four control steps, so the summed reward is neither 0 nor 4.
     qpos, qvel = jnp.zeros(2, jnp.float32), jnp.array([10.0, 0.0], jnp.float32)
     target = jnp.array([0.24, 0.05], jnp.float32)
-    start = _compile(lambda q, v, t: fx.base.state_from_physics(q, v, target=t),
+    start = _compile(lambda q, v, t: state_from_physics(fx.base, q, v, target=t),
                      qpos, qvel, target)(qpos, qvel, target)
     np.testing.assert_allclose(np.asarray(start.obs[2:4]), [0.0, 0.05], atol=1e-6)
     s, total, rewards = start, 0.0, []

@@ -38,6 +38,7 @@ from dm_control import suite
 from dm_control.rl.control import flatten_observation
 
 import envs
+from helpers import state_from_physics
 
 OBS_TOL = {"walker-walk": 1e-3, "cheetah-run": 1e-3, "reacher-easy": 1e-4}  # atol = rtol
 REWARD_ATOL = 1e-4
@@ -110,7 +111,7 @@ class Case:
 
     def _from_physics(self, qpos, qvel, time, warm, target):
         kw = {"target": target} if self.domain == "reacher" else {}
-        return self.base.state_from_physics(qpos, qvel, time=time, qacc_warmstart=warm, **kw)
+        return state_from_physics(self.base, qpos, qvel, time=time, qacc_warmstart=warm, **kw)
 
     @functools.cached_property
     def parity_args(self) -> list[jax.Array]:

@@ -28,7 +28,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs.core import BaseEnv, State, initial_info, physics_guard, wrap
+from envs.core import BaseEnv, State, initial_info, physics_guard, positive_int, wrap
 
 
 def load_model(domain_module: Any) -> mujoco.MjModel:
@@ -147,15 +147,6 @@ class DMCEnv(BaseEnv):
         self.action_size = int(mj_model.nu)
         self.control_timestep = float(mj_model.opt.timestep) * self.n_sub_steps
 
-    def set_line_search(self, iterations: int) -> None:
-        """Cap the Newton solver's line search at `iterations` (the XML's own is 50).
-
-        MJX runs its line search as a fixed-length loop that `vmap` turns into selects, so every
-        lane pays for every iteration; MuJoCo C stops early. Fewer iterations are a speed option.
-        """
-        self.mj_model.opt.ls_iterations = iterations
-        self.mjx_model = put_model(self.mj_model)
-
     # -- task hooks ------------------------------------------------------------------------
     def _initial_data(self, draws: jax.Array) -> mjx.Data:
         raise NotImplementedError
@@ -217,56 +208,20 @@ class DMCEnv(BaseEnv):
         return (jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
                 & jnp.all(jnp.isfinite(data.act)))
 
-    def _physics_data(self, qpos: Any, qvel: Any, time: float, qacc_warmstart: Any,
-                      act: Any) -> mjx.Data:
-        m = self.mjx_model
-        d = mjx.make_data(m)
-        d = d.replace(qpos=jnp.asarray(qpos, d.qpos.dtype), qvel=jnp.asarray(qvel, d.qvel.dtype),
-                      time=jnp.asarray(time, d.time.dtype))
-        if qacc_warmstart is not None:
-            d = d.replace(qacc_warmstart=jnp.asarray(qacc_warmstart, d.qacc_warmstart.dtype))
-        if act is not None and m.na:
-            d = d.replace(act=jnp.asarray(act, d.act.dtype))
-        return step1(m, d)
 
-    def state_from_physics(self, qpos: Any, qvel: Any, *, time: float = 0.0,
-                           qacc_warmstart: Any = None, act: Any = None) -> State:
-        """The state whose physics is the given MuJoCo state (after dm_control's forward pass).
-
-        qpos: [nq], qvel: [nv], act: [na], qacc_warmstart: [nv] (the solver's starting point;
-        zero as after a reset if None). Reward and success are 0, as after a reset. Tasks with
-        randomised model parts (the reacher's target) take them as extra keyword arguments.
-        """
-        zero = jnp.zeros((), jnp.float32)
-        return self._state(self._physics_data(qpos, qvel, time, qacc_warmstart, act), zero, zero)
+# What `envs.make` accepts for a DMC task: `ls_iterations` caps the Newton solver's line search
+# (the XML's own is 50). MJX runs it as a fixed-length loop that vmap turns into selects, so
+# every lane pays for every iteration (MuJoCo C stops early): fewer are a speed option.
+OVERRIDES = ("action_repeat", "episode_env_steps", "ls_iterations")
 
 
-def make_task(name: str, base_factory: Callable[[], DMCEnv], overrides: dict[str, Any]):
-    """Validate `overrides`, build the base env and wrap it with the paper's protocol.
-
-    `overrides` holds `action_repeat` and `episode_env_steps` (the registry gives the paper's)
-    and may hold `ls_iterations` (the solver's line-search cap; default the model's 50).
-    The episode is `episode_env_steps // action_repeat` decisions.
-    """
-    accepted = ("action_repeat", "episode_env_steps", "ls_iterations")
-    unknown = sorted(set(overrides) - set(accepted))
-    if unknown:
-        raise ValueError(f"unknown override(s) {', '.join(map(repr, unknown))} for {name}: "
-                         f"accepted keys are {', '.join(accepted)}")
-    action_repeat, env_steps = overrides["action_repeat"], overrides["episode_env_steps"]
-    for field, value in (("action_repeat", action_repeat), ("episode_env_steps", env_steps)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"invalid {field}={value!r} for {name}: accepted values are "
-                             "integers >= 1")
-    if env_steps % action_repeat:
-        raise ValueError(f"episode_env_steps={env_steps} is not a multiple of "
-                         f"action_repeat={action_repeat} for {name}: an episode must be a whole "
-                         "number of decisions")
+def make_task(base_factory: Callable[[], DMCEnv], overrides: dict[str, Any]):
+    """The base env with `overrides` (checked by `envs.make`, bar ls_iterations), wrapped in the
+    paper's protocol."""
     base = base_factory()
     ls = overrides.get("ls_iterations")
     if ls is not None:
-        if isinstance(ls, bool) or not isinstance(ls, int) or ls < 1:
-            raise ValueError(f"invalid ls_iterations={ls!r} for {name}: accepted values are "
-                             "integers >= 1 (None keeps the model's own)")
-        base.set_line_search(ls)
-    return wrap(base, action_repeat, env_steps // action_repeat)
+        base.mj_model.opt.ls_iterations = positive_int("ls_iterations", ls)
+        base.mjx_model = put_model(base.mj_model)
+    repeat = overrides["action_repeat"]
+    return wrap(base, repeat, overrides["episode_env_steps"] // repeat)

@@ -17,15 +17,12 @@ and writes it back after every step, so one compiled model serves a batch of tar
 
 from __future__ import annotations
 
-from typing import Any
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 from dm_control.suite import reacher as dm_reacher
 from mujoco import mjx
 
-from envs.core import State
 from envs.dmc import common
 from envs.dmc.rewards import tolerance
 
@@ -83,12 +80,3 @@ class ReacherEasy(common.DMCEnv):
 
     def _success(self, data: mjx.Data, reward: jax.Array) -> jax.Array:
         return (reward > 0).astype(jnp.float32)
-
-    def state_from_physics(self, qpos: Any, qvel: Any, *, target: Any, time: float = 0.0,
-                           qacc_warmstart: Any = None, act: Any = None) -> State:
-        """As `DMCEnv.state_from_physics`, with the target's (x, y) [2] (model `geom_pos`)."""
-        data = self._physics_data(qpos, qvel, time, qacc_warmstart, act)
-        xy = jnp.asarray(target, jnp.float32)[:2]
-        data = self._with_target(data, jnp.concatenate([xy, jnp.full((1,), self._target_z)]))
-        zero = jnp.zeros((), jnp.float32)
-        return self._state(data, zero, zero)
