@@ -1,15 +1,10 @@
-"""A causal pre-LayerNorm GPT with a chunked key/value cache, as pure functions; it knows
-nothing of RL and maps token embeddings `[B, T, D]` to hidden states. The block is minGPT's (the
-paper's TDM and QT use it): `x + Attn(LN(x))`, `x + MLP(LN(x))` with a 4x GELU MLP, a final
-LayerNorm, learned positions and dropout on the embedding, the attention probabilities and both
-residual branches. `apply(..., cache=c)` appends a chunk of tokens after the `c.length` cached
-ones (causal inside the chunk, attending to the whole prefix), so a rollout costs one call per
-imagined step instead of one per token; prefix and chunk are scored apart and joined in one
-softmax, so each layer reads the cache once and writes only the new slots. Layers are unrolled in
-Python (XLA fuses across their boundaries, and the many small planning calls need no while-loop);
-the QKV projection is fused and the parameters are stacked on a leading layer axis. Parameters
-stay float32 and are cast to the compute dtype at each matmul; the residual stream, LayerNorm
-statistics and softmax are float32.
+"""A causal pre-LayerNorm GPT (minGPT's block, as in the paper's TDM and QT) with a chunked
+key/value cache, as pure functions of token embeddings `[B, T, D]`. A chunk appended after the
+cached prefix costs a rollout one call per imagined step instead of one per token; prefix and
+chunk are scored apart and joined in one softmax, so each layer reads the cache once and writes
+only the new slots. Layers are unrolled in Python (XLA fuses across their boundaries, and the many
+small planning calls need no while-loop). Parameters stay float32 and are cast to the compute
+dtype at each matmul; the residual stream, LayerNorm statistics and softmax are float32.
 """
 
 from __future__ import annotations
@@ -128,13 +123,9 @@ def template(spec: GPTSpec) -> dict:
 
 
 def init(spec: GPTSpec, key) -> dict:
-    """Parameters (float32): weights and positions N(0, 0.02), biases 0, LayerNorms (1, 0).
-
-    Blocks are stacked on a leading axis of size `n_layer`:
-    `{"pos": [S, D], ["ln_in"], "blocks": {"ln1", "qkv": {"w": [L, D, 3D], "b"}, "proj",
-    "ln2", "fc": {"w": [L, D, 4D]}, "out": {"w": [L, 4D, D]}}, "ln_f"}`. The QKV columns are
-    [queries | keys | values], each split into heads of `head_dim` consecutive columns.
-    """
+    """The parameters of `template` (float32): weights and positions N(0, 0.02), biases 0,
+    LayerNorms (1, 0). The QKV columns are [queries | keys | values], each split into heads of
+    `head_dim` consecutive columns."""
     return fill_normal(template(spec), key)
 
 
@@ -149,6 +140,12 @@ def init_cache(spec: GPTSpec, batch: int, max_len: int | None = None) -> Cache:
 
 
 # ----------------------------------------------------------------------------- layers
+
+def check_last(name: str, arr, size: int, what: str) -> None:
+    """ValueError unless `arr.shape[-1] == size`, naming the size `what`."""
+    if arr.shape[-1] != size:
+        checks.fail(f"{name}.shape[-1]", arr.shape[-1], f"{what}={size}")
+
 
 def layer_norm(p, x):
     """LayerNorm over the last axis with float32 statistics; returns float32."""
@@ -263,22 +260,16 @@ def _block(spec, p, h, k_old, v_old, old_valid, bits):
 
 def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=None,
           train: bool = False):
-    """Hidden states of a chunk of tokens. `x: [B, T, D]` token embeddings (no positions).
-
-    Positions are added here: token i of the chunk gets position `offset + i`, with offset the
-    cache's filled length (0 without a cache). Without a cache the chunk is a whole causal
-    sequence (T <= max_len); with one, the chunk is appended after the cached prefix and the
-    returned cache holds it too. The caller keeps `length + T` within the cache's slots: that is
-    checked when the length is concrete; under tracing an overflow is not detectable and
-    `dynamic_update_slice` would clamp the write position (wrong results).
-
-    `train=True` enables dropout and then needs `key` (when any dropout rate is > 0).
-
-    Returns `(y [B, T, D] float32 after the final LayerNorm, cache or None)`.
+    """`(y [B, T, D] float32 after the final LayerNorm, cache or None)` of token embeddings
+    `x [B, T, D]` (no positions): token i gets position `offset + i`, offset the cache's filled
+    length (0 without a cache, the chunk then a whole causal sequence, T <= max_len). With a cache
+    the chunk is appended after the cached prefix and the returned cache holds it too; the caller
+    keeps `length + T` within its slots (checked when the length is concrete; a traced overflow
+    would clamp `dynamic_update_slice`'s write position: wrong results). `train=True` enables
+    dropout and then needs `key` (when any dropout rate is > 0).
     """
     B, T, D = x.shape
-    if D != spec.d_model:
-        checks.fail("x.shape[-1]", D, f"d_model={spec.d_model}")
+    check_last("x", x, spec.d_model, "d_model")
     if T > spec.max_len:
         checks.fail("x.shape[1]", T, f"lengths <= max_len={spec.max_len}")
     needs_key = train and max(spec.embd_pdrop, spec.attn_pdrop, spec.resid_pdrop) > 0
@@ -286,11 +277,8 @@ def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=Non
         raise ValueError("apply(train=True) with dropout needs a PRNG key: pass key=...")
     L = spec.n_layer
 
-    if cache is None:
-        offset = 0
-        pos = params["pos"][:T]
-        k_old = v_old = old_valid = None
-    else:
+    offset = 0 if cache is None else cache.length
+    if cache is not None:
         S = cache.k.shape[2]
         if cache.k.shape[1] != B:
             checks.fail("cache batch", cache.k.shape[1], f"the chunk's batch {B}")
@@ -299,24 +287,22 @@ def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=Non
         if not isinstance(cache.length, jax.core.Tracer) and int(cache.length) + T > S:
             raise ValueError(f"cache overflow: {int(cache.length)} cached + {T} new tokens > "
                              f"{S} slots")
-        offset = cache.length
-        if isinstance(offset, int):  # static: read exactly the filled slots, no mask
-            pos = params["pos"][offset:offset + T]
-            k_old = cache.k[:, :, :offset] if offset else None
-            v_old = cache.v[:, :, :offset] if offset else None
-            old_valid = None
-        else:
-            pos = lax.dynamic_slice_in_dim(params["pos"], offset, T, axis=0)
-            k_old, v_old = cache.k, cache.v
-            old_valid = jnp.arange(S) < offset
+    if isinstance(offset, int):  # static (always without a cache): the filled slots, no mask
+        pos = params["pos"][offset:offset + T]
+        k_old = cache.k[:, :, :offset] if offset else None
+        v_old = cache.v[:, :, :offset] if offset else None
+        old_valid = None
+    else:
+        pos = lax.dynamic_slice_in_dim(params["pos"], offset, T, axis=0)
+        k_old, v_old = cache.k, cache.v
+        old_valid = jnp.arange(S) < offset
 
     h = x.astype(jnp.float32) + pos
     if spec.input_ln:
         h = layer_norm(params["ln_in"], h)
     layer_bits = None
     if needs_key:
-        # ONE random draw for every dropout site of the forward: XLA compiles each random site
-        # on its own, and a single large draw runs as fast as many.
+        # ONE random draw for every dropout site (see `fill_normal`); it runs as fast as many.
         S = 0 if k_old is None else k_old.shape[2]
         per_layer = sum(math.prod(sh) for sh in _site_shapes(spec, B, T, S))
         n_emb = B * T * D

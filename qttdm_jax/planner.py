@@ -1,17 +1,12 @@
 """One planning decision of QT-TDM (paper Algorithm 2, eq. 10-11) as one jitted pure function.
 
-The planner is MPPI over discretised action sequences: each iteration draws J sequences from a
-time-dependent diagonal Gaussian, clips and discretises them to bins, rolls them through the
-dynamics model, scores them with eq. 10 (discounted predicted rewards plus, for "qt-tdm", the
-Q-Transformer's terminal value of the last action dimension), and refits the Gaussian to the
-top-k with exponential weights (eq. 11). J_QT more sequences are chosen by the QT while the TDM
-rolls forward; the models are deterministic, so these are built and scored once per decision and
-compete in every iteration's top-k.
-
-The models are seen only through `Models`, a bundle of functions, so this module knows nothing of
-transformers, optimisers or buffers; the parameters are an opaque pytree passed through. Shapes:
-`M` observation, `N` action size, `H` horizon, `K` bins, `J` Gaussian samples, `J_QT` QT-sampled
-sequences, `k` elites, `B` any batch of sequences.
+MPPI over discretised action sequences: each iteration draws J sequences from a time-dependent
+diagonal Gaussian, discretises them, rolls them through the dynamics model, scores them with
+eq. 10 and refits the Gaussian to the top-k (eq. 11). J_QT more sequences are chosen by the QT
+while the TDM rolls forward; the models are deterministic, so these are built and scored once per
+decision and compete in every iteration's top-k. The models are seen only through `Models`.
+Shapes: `M` observation, `N` action size, `H` horizon, `K` bins, `J` Gaussian samples, `J_QT`
+QT-sampled sequences, `k` elites, `B` any batch of sequences.
 """
 
 from __future__ import annotations
@@ -25,6 +20,7 @@ import jax.numpy as jnp
 from flax import struct
 from jax import lax
 
+from qttdm_jax import checks
 from qttdm_jax.bins import from_bins, to_bins
 from qttdm_jax.config import ExperimentConfig
 
@@ -46,7 +42,7 @@ class PlannerState:
 
 @dataclasses.dataclass(frozen=True)
 class Models:
-    """The planner's view of the models: pure functions, `params` opaque to the planner.
+    """The planner's view of the models: pure functions of an opaque `params` pytree.
 
     rollout(params, obs0 [B, M], bins [B, H, N] int32) -> (next_obs [B, H, M], reward [B, H])
     rollout_init(params, batch: int, horizon: int) -> cache
@@ -54,13 +50,12 @@ class Models:
         -> (next_obs [B, M], reward [B], cache)
     greedy(params, obs [B, M], key, random_prob: float) -> (bins [B, N] int32, value [B])
         `value` is the QT's terminal value of the last action dimension (eq. 10).
-    num_bins: K, bins per action dimension.
     normalize(params, obs [M]) -> obs [M]: what the models see of a real observation (None: the
-        observation itself). Applied once per decision; imagined states stay in model space.
+        observation itself), once per decision; imagined states stay in model space.
 
-    Callables a kind does not use may be None: "tdm" needs only `rollout`; "qt" only `greedy`;
-    "qt-tdm" all four (the rollout_init/rollout_step pair only when J_QT > 0). The bundle is a
-    static argument of `act`, so its callables must be hashable (functions and partials are).
+    Callables a kind does not use may be None: "tdm" needs only `rollout`, "qt" only `greedy`,
+    "qt-tdm" all four (rollout_init/rollout_step only when J_QT > 0). The bundle is a static
+    argument of `act`: its callables must be hashable (functions and partials are).
     """
 
     num_bins: int
@@ -86,11 +81,8 @@ def random_action(key: jax.Array, action_size: int, num_bins: int) -> jax.Array:
 
 
 def epsilon(cfg: ExperimentConfig, decision: jax.Array, total_decisions: int) -> jax.Array:
-    """The epsilon-greedy rate at training decision `decision` (0-based, of `total_decisions`).
-
-    Falls linearly from planner.epsilon_start to planner.epsilon_end over the first
-    planner.epsilon_decay fraction of the run, then stays at epsilon_end. Returns [] float32.
-    """
+    """The epsilon-greedy rate [] float32 at training decision `decision` (0-based, of
+    `total_decisions`), on the schedule that `PlannerConfig`'s epsilon fields describe."""
     p = cfg.planner
     span = max(p.epsilon_decay * total_decisions, 1.0)
     frac = jnp.minimum(jnp.asarray(decision, jnp.float32) / span, 1.0)
@@ -153,8 +145,10 @@ def sequence_returns(cfg: ExperimentConfig, models: Models, params: Any, obs: ja
     batch = bins.shape[0]
     obs0 = jnp.broadcast_to(obs, (batch,) + obs.shape)
     next_obs, reward = models.rollout(params, obs0, bins)
-    _check_shape("models.rollout next_obs", next_obs, (batch, bins.shape[1], obs.shape[0]))
-    _check_shape("models.rollout reward", reward, (batch, bins.shape[1]))
+    for name, x, shape in (("next_obs", next_obs, (batch, bins.shape[1], obs.shape[0])),
+                           ("reward", reward, (batch, bins.shape[1]))):
+        if tuple(x.shape) != shape:
+            raise ValueError(f"models.rollout {name} has shape {tuple(x.shape)}: expected {shape}")
     value = _terminal_value(cfg, models, params, next_obs[:, -1], key)
     return discounted_return(reward, value, cfg.agent.discount)
 
@@ -219,22 +213,15 @@ def _explore(key: jax.Array, bins: jax.Array, prob: float, num_bins: int) -> jax
 # Validation (at trace time: plain Python on static config and shapes).
 
 
-def _check_shape(name: str, x: jax.Array, shape: tuple[int, ...]) -> None:
-    if tuple(x.shape) != tuple(shape):
-        raise ValueError(f"{name} has shape {tuple(x.shape)}: expected {tuple(shape)}")
-
-
 def _validate(cfg: ExperimentConfig, models: Models, pstate: PlannerState, obs: jax.Array,
               explore: Any) -> None:
     agent, p = cfg.agent, cfg.planner
     if not isinstance(models, Models):
         raise ValueError(f"models must be a planner.Models bundle, got {type(models).__name__}")
-    if models.num_bins != agent.num_bins:
-        raise ValueError(f"models.num_bins={models.num_bins!r} does not match "
-                         f"agent.num_bins={agent.num_bins!r}: accepted values are equal ones")
-    if not isinstance(explore, bool):
-        raise ValueError(f"invalid explore={explore!r}: accepted values are True or False "
-                         "(a Python bool, static)")
+    checks.require(models.num_bins == agent.num_bins, "models.num_bins", models.num_bins,
+                   f"agent.num_bins={agent.num_bins!r}")
+    checks.require(isinstance(explore, bool), "explore", explore,
+                   "True or False (a Python bool, static)")
     if obs.ndim != 1:
         raise ValueError(f"obs has shape {tuple(obs.shape)}: expected [M] (one agent; "
                          "jax.vmap over agents)")
@@ -242,19 +229,17 @@ def _validate(cfg: ExperimentConfig, models: Models, pstate: PlannerState, obs: 
     if agent.terminal_value and p.num_qt_samples > 0:
         needed += ("rollout_init", "rollout_step")
     for name in needed:
-        if getattr(models, name) is None:
-            raise ValueError(f"models.{name} is None but agent.kind={agent.kind!r} needs it: "
-                             "accepted values are callables")
+        checks.require(getattr(models, name) is not None, f"models.{name}", None,
+                       f"callables (agent.kind={agent.kind!r} needs it)")
     if not agent.plans:
         return
     if pstate.mean.ndim != 2 or pstate.mean.shape[0] != p.horizon:
         raise ValueError(f"pstate.mean has shape {tuple(pstate.mean.shape)}: expected "
                          f"[planner.horizon={p.horizon}, N] (build it with init_state(cfg, N))")
     candidates = p.num_samples + (p.num_qt_samples if agent.terminal_value else 0)
-    if p.num_elites > candidates:
-        raise ValueError(f"invalid planner.num_elites={p.num_elites}: accepted values "
-                         f"are integers <= {candidates}, the sequences agent.kind={agent.kind!r} "
-                         "scores per iteration")
+    checks.require(p.num_elites <= candidates, "planner.num_elites", p.num_elites,
+                   f"integers <= {candidates}, the sequences agent.kind={agent.kind!r} scores "
+                   "per iteration")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -314,35 +299,25 @@ def _plan(cfg: ExperimentConfig, models: Models, params, pstate: PlannerState, o
     return action, PlannerState(mean=new_mean), info
 
 
-def _greedy_act(cfg: ExperimentConfig, models: Models, params, pstate: PlannerState, obs, key,
-                explore: bool):
-    # The QT explores inside its own autoregression (later dimensions see the random earlier
-    # ones), as the Q-Transformer acts; `greedy`'s random_prob is exactly that per-dimension rate.
-    prob = cfg.planner.explore_prob if explore else 0.0
-    bins, value = models.greedy(params, obs[None], key, prob)
-    return bins[0].astype(jnp.int32), pstate, {"value": value[0]}
-
-
 @functools.partial(jax.jit, static_argnames=("cfg", "models", "explore"))
 def act(cfg: ExperimentConfig, models: Models, params: Any, pstate: PlannerState, obs: jax.Array,
         key: jax.Array, explore: bool):
-    """One decision of one agent (paper Algorithm 2); `jax.vmap` it over agents.
+    """One decision of one agent (paper Algorithm 2) at `obs [M]`; `jax.vmap` it over agents.
 
-    cfg, models, explore: static. params: the models' pytree. pstate: PlannerState (mean [H, N]).
-    obs: [M]. key: a PRNG key. explore: True in training (QT-sampled sequences keep
-    planner.qt_random_prob random bins, and each executed dimension becomes a uniform random bin
-    with probability planner.explore_prob), False in evaluation.
-
+    explore: True in training (planner.qt_random_prob and planner.explore_prob apply).
     agent.kind "qt-tdm": MPPI with the QT's terminal value (eq. 10) and J_QT QT-sampled sequences;
     "tdm": the same without either; "qt": the QT's greedy action, model-free.
-    Returns (action_bins [N] int32, new pstate, info). info for "qt-tdm"/"tdm":
-    `elite_return` (F of the executed elite), `elite_return_mean` (mean F of the last top-k),
-    `std_mean` (mean of the final std), `qt_elite_frac` (share of the last top-k that are
-    QT-sampled); for "qt": `value` (the QT's terminal value at obs).
+    Returns (action_bins [N] int32, new pstate, info). info for "qt-tdm"/"tdm": `elite_return` (F
+    of the executed elite), `elite_return_mean` (mean F of the last top-k), `std_mean` (mean of the
+    final std), `qt_elite_frac` (share of the last top-k that are QT-sampled); for "qt": `value`.
     """
     _validate(cfg, models, pstate, obs, explore)
     if models.normalize is not None:
         obs = models.normalize(params, obs)
     if not cfg.agent.plans:
-        return _greedy_act(cfg, models, params, pstate, obs, key, explore)
+        # The QT explores inside its own autoregression (later dimensions see the random earlier
+        # ones), as the Q-Transformer acts: `greedy`'s random_prob is that per-dimension rate.
+        prob = cfg.planner.explore_prob if explore else 0.0
+        bins, value = models.greedy(params, obs[None], key, prob)
+        return bins[0].astype(jnp.int32), pstate, {"value": value[0]}
     return _plan(cfg, models, params, pstate, obs, key, explore)

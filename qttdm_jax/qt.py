@@ -1,13 +1,11 @@
 """Q-Transformer (paper Sec. II-C and III-A, eq. 1, 2, 4, 9), as pure functions.
 
-Tokens `[s, a^1 .. a^{N-1}]` (N tokens; the last action dimension is never an input), a learned
-positional embedding (no input LayerNorm, as the authors' QT), a small GPT, and two Q heads
-`Linear(D, D) - ReLU - Linear(D, K)` (last layer zero at init). Token i (0-based) sees
-`s, a^{1:i}` and gives both heads' Q over the K bins of dimension i+1 (eq. 1, 4).
-
-Action-dimension n < N has its own embedding table `action_emb [N-1, K, D]` (zero at init). The
-authors allocate N tables; the table of dimension N is never read (only N-1 action tokens exist),
-so it is left out here: K*D parameters fewer (32,768 for K=256, D=128).
+Tokens `[s, a^1 .. a^{N-1}]` (the last action dimension is never an input) with learned
+positions (no input LayerNorm, as the authors' QT), a small GPT, and two Q heads
+`Linear(D, D) - ReLU - Linear(D, K)`. Token i (0-based) sees `s, a^{1:i}` and gives both heads'
+Q over the K bins of dimension i+1 (eq. 1, 4). The authors allocate N action embedding tables;
+the table of dimension N is never read, so it is left out here: K*D parameters fewer (32,768 for
+K=256, D=128).
 """
 
 from __future__ import annotations
@@ -35,8 +33,7 @@ class QTSpec:
 
     @classmethod
     def from_config(cls, cfg, obs_size: int, action_size: int):
-        """From an `ExperimentConfig`: its `qt` section and `agent.num_bins`, `agent.discount`,
-        `agent.compute_dtype`, `agent.attention`."""
+        """From an `ExperimentConfig` (its `qt` section and `agent` fields)."""
         a = cfg.agent
         return cls(cfg.qt, obs_size, action_size, a.num_bins, a.discount, a.compute_dtype,
                    a.attention)
@@ -76,8 +73,7 @@ def _heads(spec: QTSpec, p, h):
 
 
 def _state_token(spec: QTSpec, params, obs):
-    if obs.shape[-1] != spec.obs_size:
-        checks.fail("obs.shape[-1]", obs.shape[-1], f"obs_size={spec.obs_size}")
+    gpt.check_last("obs", obs, spec.obs_size, "obs_size")
     return gpt.dense(params["obs_emb"], obs, spec.gpt_spec.compute_dtype, jnp.float32)
 
 
@@ -97,28 +93,20 @@ def q_values(spec: QTSpec, params, obs, action_bins, *, key=None, train=False):
     """Both heads' Q of every dimension (eq. 1, 4): `obs [B, M]`, `action_bins [B, N]` ->
     `[2, B, N, K]`, where `[:, :, i]` is Q(s, a^{1:i}, .) over the bins of dimension i+1 (only
     `a^{1:N-1}` are read)."""
-    if action_bins.shape[-1] != spec.action_size:
-        checks.fail("action_bins.shape[-1]", action_bins.shape[-1],
-                    f"action_size={spec.action_size}")
-    c = spec.cfg
-    if train and key is None and max(c.embd_pdrop, c.attn_pdrop, c.resid_pdrop) > 0:
-        raise ValueError("q_values(train=True) with dropout needs a PRNG key: pass key=...")
+    gpt.check_last("action_bins", action_bins, spec.action_size, "action_size")
     return _prefix_q(spec, params, obs, action_bins[:, :-1], key=key, train=train)
 
 
 def _random_prob(random_prob, key):
     """None when no random bins are possible (a concrete 0), else the probability."""
-    if isinstance(random_prob, jax.core.Tracer):
-        if key is None:
-            raise ValueError("greedy with a traced random_prob needs a PRNG key: pass key=...")
-        return random_prob
-    p = float(random_prob)
-    if not 0.0 <= p <= 1.0:
-        checks.fail("random_prob", random_prob, "numbers in [0, 1]")
-    if p == 0.0:
+    traced = isinstance(random_prob, jax.core.Tracer)
+    p = random_prob if traced else float(random_prob)
+    checks.require(traced or 0.0 <= p <= 1.0, "random_prob", random_prob, "numbers in [0, 1]")
+    if not traced and p == 0.0:
         return None
     if key is None:
-        raise ValueError(f"greedy with random_prob={p} needs a PRNG key: pass key=...")
+        shown = "a traced random_prob" if traced else f"random_prob={p}"
+        raise ValueError(f"greedy with {shown} needs a PRNG key: pass key=...")
     return p
 
 
@@ -158,32 +146,15 @@ def greedy(spec: QTSpec, params, obs, *, key=None, random_prob=0.0):
 
 # ----------------------------------------------------------------------------- learning
 
-def _check_batch(spec: QTSpec, batch):
-    B = batch["obs"].shape[0]
-    want = {"obs": (B, spec.obs_size), "action_bins": (B, spec.action_size),
-            "next_obs": (B, spec.obs_size), "discount": (B,), "mc_return": (B,)}
-    for k, shape in want.items():
-        if k not in batch:
-            raise ValueError(f"QT batch lacks {k!r}: accepted keys are obs, action_bins, rewards, "
-                             "discount, next_obs, mc_return")
-        if batch[k].shape != shape:
-            checks.fail(f"batch[{k!r}].shape", batch[k].shape, str(shape))
-    if batch["rewards"].ndim != 2 or batch["rewards"].shape[0] != B:
-        checks.fail("batch['rewards'].shape", batch["rewards"].shape, f"({B}, n)")
-
-
 def td_targets(spec: QTSpec, target_params, batch):
     """Per-dimension Bellman targets (eq. 2, n-step), from the minimum of the two EMA heads.
 
-    `batch`: `obs [B, M]`, `action_bins [B, N]`, `rewards [B, n]` (zeros past an episode end),
-    `discount [B]` (gamma^n of the bootstrap, 0 where none), `next_obs [B, M]` (s_{t+n}),
-    `mc_return [B]`. Returns `[B, N]` (no gradient):
+    `batch`: as `replay.gather_nstep` builds it. Returns `[B, N]` (no gradient):
     - i < N: `max_b Qbar_{i+1}(s_t, a_t^{1:i}, b)`  (same step, no reward, no discount),
     - i = N: `sum_k gamma^k r_{t+k} + discount * max_b Qbar_1(s_{t+n}, b)`,
     with `Qbar = min(head 1, head 2)` of `target_params`; with `qt.mc_lower_bound`, every target is
     `max(target, mc_return)`.
     """
-    _check_batch(spec, batch)
     qbar = jnp.min(q_values(spec, target_params, batch["obs"], batch["action_bins"]), axis=0)
     same_step = jnp.max(qbar, axis=-1)[:, 1:]  # [B, N-1]
     B = batch["obs"].shape[0]

@@ -1,18 +1,9 @@
 """Transformer Dynamics Model (paper Sec. III-A, eq. 3 and eq. 8), as pure functions.
 
-Tokens: each step t contributes N+1 tokens `[s_t, a_t^1 .. a_t^N]`; the state token is a learned
-Linear of the observation, action dimension n has its own embedding table (`action_emb [N, K, D]`,
-zero at init as in the authors' code). A learned positional embedding is added and the sequence is
-layer-normalised before the GPT (the authors' TDM does both). The next-state and reward heads (MLPs
-D-512-512-512-out with LeakyReLU) read the hidden state of each step's LAST action token, which has
-seen `s_<=t, a_<=t` (eq. 3a); the state head predicts the absolute next state (eq. 3b), the reward
-head the mean of a unit-variance Gaussian (eq. 3c).
-
-Planning (`rollout`): one GPT call per imagined step, each appending that step's N+1 tokens to a
-chunked KV cache, the state token being the model's own prediction for t > 0. Positions start at
-0 for the current state, so a horizon H needs H*(N+1) <= context_steps*(N+1) learned positions.
-`use_cache=False` (`planner.use_kv_cache=false`) recomputes the whole growing sequence at every
-step (same result).
+Each step t contributes N+1 tokens `[s_t, a_t^1 .. a_t^N]` (action dimension n has its own
+embedding table, zero at init as in the authors' code); the sequence gets learned positions and a
+LayerNorm before the GPT (as the authors' TDM). The next-state and reward heads (LeakyReLU MLPs)
+read the hidden state of each step's LAST action token, which has seen `s_<=t, a_<=t` (eq. 3a).
 """
 
 from __future__ import annotations
@@ -44,8 +35,7 @@ class TDMSpec:
 
     @classmethod
     def from_config(cls, cfg, obs_size: int, action_size: int):
-        """From an `ExperimentConfig`: its `tdm` section and `agent.num_bins`,
-        `agent.compute_dtype`, `agent.attention`."""
+        """From an `ExperimentConfig` (its `tdm` section and `agent` fields)."""
         a = cfg.agent
         return cls(cfg.tdm, obs_size, action_size, a.num_bins, a.compute_dtype, a.attention)
 
@@ -75,9 +65,8 @@ def _mlp_template(sizes):
 
 
 def init(spec: TDMSpec, key) -> dict:
-    """Parameters: `{"obs_emb": {"w": [M, D], "b"}, "action_emb": [N, K, D] (zeros), "gpt": ...,
-    "state_head": [Linear...], "reward_head": [Linear...]}`; Linear weights N(0, 0.02), biases 0,
-    the heads' last layers zero."""
+    """Parameters: `obs_emb` (Linear M -> D), `action_emb [N, K, D]`, `gpt`, and the heads as
+    lists of Linear layers; Linear weights N(0, 0.02), biases 0."""
     c = spec.cfg
     hidden = [c.d_model] + [c.head_hidden] * c.head_layers
     return gpt.fill_normal({
@@ -91,20 +80,15 @@ def init(spec: TDMSpec, key) -> dict:
 
 # ----------------------------------------------------------------------------- pieces
 
-def _check_last(name, arr, size, what):
-    if arr.shape[-1] != size:
-        checks.fail(f"{name}.shape[-1]", arr.shape[-1], f"{what}={size}")
-
-
 def state_tokens(spec: TDMSpec, params, obs):
     """`obs [..., M]` -> `[..., D]` float32 (learned Linear; paper Sec. III-A)."""
-    _check_last("obs", obs, spec.obs_size, "obs_size")
+    gpt.check_last("obs", obs, spec.obs_size, "obs_size")
     return gpt.dense(params["obs_emb"], obs, spec.gpt_spec.compute_dtype, jnp.float32)
 
 
 def action_tokens(spec: TDMSpec, params, action_bins):
     """`action_bins [..., N]` int -> `[..., N, D]`: dimension n looks up its own table."""
-    _check_last("action_bins", action_bins, spec.action_size, "action_size")
+    gpt.check_last("action_bins", action_bins, spec.action_size, "action_size")
     table = jnp.asarray(params["action_emb"])  # numpy parameters index like device ones
     return table[jnp.arange(spec.action_size), action_bins.astype(jnp.int32)]
 
@@ -131,7 +115,7 @@ def _mlp(layers, x, dtype, rate, bits):
 
 def heads(spec: TDMSpec, params, h, *, key=None, train=False):
     """Hidden states of last action tokens `h [..., D]` -> `(next_obs [..., M], reward [...])`
-    (eq. 3b, 3c: the reward head gives the Gaussian's mean)."""
+    (eq. 3b: the absolute next state; eq. 3c: the mean of a unit-variance Gaussian)."""
     dt = spec.gpt_spec.compute_dtype
     rate = spec.cfg.head_pdrop
     bits = (None, None)
@@ -139,17 +123,10 @@ def heads(spec: TDMSpec, params, h, *, key=None, train=False):
         # Both heads' dropout masks from one draw (one random site to compile).
         hidden = len(params["state_head"]) - 1
         shape = (2, hidden) + h.shape[:-1] + (spec.cfg.head_hidden,)
-        both = jax.random.bits(key, shape, jnp.uint16)
-        bits = (both[0], both[1])
+        bits = jax.random.bits(key, shape, jnp.uint16)
     next_obs = _mlp(params["state_head"], h, dt, rate, bits[0])
     reward = _mlp(params["reward_head"], h, dt, rate, bits[1])[..., 0]
     return next_obs, reward
-
-
-def _need_key(spec, key, train):
-    c = spec.cfg
-    if train and key is None and max(c.embd_pdrop, c.attn_pdrop, c.resid_pdrop, c.head_pdrop) > 0:
-        raise ValueError("train=True with dropout needs a PRNG key: pass key=...")
 
 
 # ----------------------------------------------------------------------------- training
@@ -160,7 +137,9 @@ def forward(spec: TDMSpec, params, obs, action_bins, *, key=None, train=False):
     `obs [B, T, M]` (s_0..s_{T-1}), `action_bins [B, T, N]` -> `(next_obs [B, T, M] predicting
     s_1..s_T, reward [B, T] predicting r_0..r_{T-1})`, read at each step's last action token.
     """
-    _need_key(spec, key, train)
+    c = spec.cfg
+    if train and key is None and max(c.embd_pdrop, c.attn_pdrop, c.resid_pdrop, c.head_pdrop) > 0:
+        raise ValueError("train=True with dropout needs a PRNG key: pass key=...")
     B, T = action_bins.shape[:2]
     if obs.shape[:2] != (B, T):
         checks.fail("obs.shape[:2]", obs.shape[:2], f"action_bins.shape[:2]={(B, T)}")
@@ -183,9 +162,6 @@ def loss(spec: TDMSpec, params, batch, key=None):
     constant 0.5 log(2 pi). Returns `(scalar, metrics)`.
     """
     obs, bins, reward = batch["obs"], batch["action_bins"], batch["reward"]
-    L = bins.shape[1]
-    if obs.shape[1] != L + 1:
-        checks.fail("batch['obs'].shape[1]", obs.shape[1], f"action_bins steps + 1 = {L + 1}")
     if reward.shape != bins.shape[:2]:
         checks.fail("batch['reward'].shape", reward.shape, f"{bins.shape[:2]}")
     pred_obs, pred_r = forward(spec, params, obs[:, :-1], bins, key=key, train=key is not None)
@@ -201,13 +177,10 @@ def loss(spec: TDMSpec, params, batch, key=None):
 
 def check_horizon(spec: TDMSpec, horizon):
     """ValueError unless 1 <= horizon <= context_steps (the positions a rollout needs)."""
-    checks.require(checks.is_int(horizon) and horizon > 0, "horizon", horizon, "integers > 0")
-    if horizon > spec.cfg.context_steps:
-        n = spec.tokens_per_step
-        raise ValueError(f"invalid horizon={horizon}: a rollout needs horizon*(N+1)="
-                         f"{horizon * n} positions but the TDM has context_steps*(N+1)="
-                         f"{spec.cfg.context_steps * n}; accepted values are integers in "
-                         f"[1, tdm.context_steps={spec.cfg.context_steps}]")
+    c = spec.cfg.context_steps
+    checks.require(checks.is_int(horizon) and 0 < horizon <= c, "horizon", horizon,
+                   f"integers in [1, tdm.context_steps={c}] (a rollout needs horizon*(N+1) of "
+                   f"the TDM's context_steps*(N+1)={c * spec.tokens_per_step} positions)")
 
 
 def rollout_init(spec: TDMSpec, params, batch: int, horizon: int) -> gpt.Cache:
@@ -233,27 +206,23 @@ def rollout(spec: TDMSpec, params, obs0, action_bins, *, use_cache: bool = True)
     """Imagine H steps from `obs0 [B, M]` under `action_bins [B, H, N]` (Algorithm 2's inner loop).
 
     H sequential GPT calls. With the cache each call processes the step's N+1 new tokens; without
-    it, call t re-processes all (t+1)(N+1) tokens. The H loop is unrolled (H is small; XLA then
+    it (`planner.use_kv_cache=false`), call t re-processes all (t+1)(N+1) tokens (same result),
+    positions starting at 0 for `obs0` either way. The H loop is unrolled (H is small; XLA then
     sees constant cache offsets). Returns `(next_obs [B, H, M], reward [B, H])`.
     """
     B, H = action_bins.shape[:2]
     check_horizon(spec, H)
-    _check_last("obs0", obs0, spec.obs_size, "obs_size")
     states, rewards = [], []
     s = obs0
     if use_cache:
         cache = rollout_init(spec, params, B, H)
-        for t in range(H):
+    for t in range(H):
+        if use_cache:
             s, r, cache = rollout_step(spec, params, cache, s, action_bins[:, t])
-            states.append(s)
-            rewards.append(r)
-    else:
-        seq = [obs0]
-        for t in range(H):
-            x = tokens(spec, params, jnp.stack(seq, axis=1), action_bins[:, :t + 1])
+        else:
+            x = tokens(spec, params, jnp.stack([obs0] + states, axis=1), action_bins[:, :t + 1])
             y, _ = gpt.apply(spec.gpt_spec, params["gpt"], x)
             s, r = heads(spec, params, y[:, -1])
-            seq.append(s)
-            states.append(s)
-            rewards.append(r)
+        states.append(s)
+        rewards.append(r)
     return jnp.stack(states, axis=1), jnp.stack(rewards, axis=1)
