@@ -116,7 +116,6 @@ class Env:
 class BaseEnv(Env):
     """One control step of a simulator; wrap it with `wrap` to get the paper's protocol."""
 
-    name: str = "base"
     control_timestep: float  # seconds of simulated time per control step
 
 
@@ -187,9 +186,7 @@ class ActionRepeat(Wrapper):
 
     def __init__(self, env: Env, repeat: int):
         super().__init__(env)
-        if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
-            raise ValueError(f"invalid action_repeat={repeat!r}: accepted values are integers >= 1")
-        self._repeat = repeat
+        self._repeat = positive_int("action_repeat", repeat)
 
     @property
     def action_repeat(self) -> int:
@@ -224,10 +221,7 @@ class EpisodeLimit(Wrapper):
 
     def __init__(self, env: Env, episode_length: int):
         super().__init__(env)
-        if isinstance(episode_length, bool) or not isinstance(episode_length, int) or episode_length < 1:
-            raise ValueError(f"invalid episode_length={episode_length!r}: accepted values are "
-                             "integers >= 1")
-        self.episode_length = episode_length
+        self.episode_length = positive_int("episode_length", episode_length)
 
     def reset(self, key: jax.Array) -> State:
         state = self.env.reset(key)

@@ -1,27 +1,26 @@
 """Checkpoints of a run's state: orbax's `CheckpointManager`, plus the two things it lacks.
 
-`<directory>/<step>/` is written by `ocp.CheckpointManager` with a synchronous save: orbax writes
-a temporary directory and renames it only once it is complete, so a crash or SIGKILL never leaves
-a half-written checkpoint under a step's name. Old checkpoints are removed here, not by orbax's
-`max_to_keep`: orbax deletes a step's directory in place, and a SIGKILL during that left a listed
-step without its metadata; here the directory is first renamed out of the step names. Each
-holds `state` (the pytree of jax arrays, `StandardSave`) and `meta` (`JsonSave`: the caller's
-metadata, this module's format version, and every leaf's path, shape, dtype and CRC-32). Orbax
-does not notice flipped bytes in its data files, so `restore` checks the checksums and returns
-the saved values bit for bit or raises `CheckpointError`; `restore_newest` falls back from a
-damaged newest checkpoint to the newest one that restores and verifies, and says what it skipped.
-Local file systems, one writer per directory, one process.
+`<directory>/<step>/` is written with a synchronous save, which orbax renames into place only
+once complete, so a crash or SIGKILL never leaves a half-written step. Old checkpoints are
+removed here, not by orbax's `max_to_keep`, which deletes in place (a SIGKILL during that left a
+listed step without its metadata): here the directory is first renamed out of the step names.
+Each holds `state` (`StandardSave`) and `meta` (`JsonSave`: the caller's metadata, the format
+version, every leaf's path, shape, dtype and CRC-32): orbax does not notice flipped bytes in its
+data files, so `restore` checks the checksums. Local file systems, one writer per directory,
+one process.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import gc
 import logging
 import os
 import pathlib
 import shutil
 import sys
+import traceback
 import zlib
 from typing import Any, NamedTuple
 
@@ -71,25 +70,16 @@ def _orbax_leftover(unraisable) -> bool:
     code = getattr(unraisable.object, "cr_code", None)
     if code is not None:
         return "orbax" in code.co_filename
-    tb = unraisable.exc_traceback
-    frames = []
-    while tb is not None:
-        frames.append(tb.tb_frame.f_code.co_name)
-        tb = tb.tb_next
+    frames = [f.f_code.co_name for f, _ in traceback.walk_tb(unraisable.exc_traceback)]
     return (isinstance(unraisable.exc_value, RuntimeError)
             and "Event loop is closed" in str(unraisable.exc_value)
             and "call_soon_threadsafe" in frames)
 
 
-_hook_installed = False
-
-
+@functools.cache
 def _drop_orbax_leftovers() -> None:
-    """Route unraisable exceptions past `_orbax_leftover` from now on, for the whole process:
-    tensorstore's late callbacks can fire after the restore returned."""
-    global _hook_installed
-    if _hook_installed:
-        return
+    """Route unraisable exceptions past `_orbax_leftover` from now on (once), for the whole
+    process: tensorstore's late callbacks can fire after the restore returned."""
     previous = sys.unraisablehook
 
     def hook(unraisable):
@@ -97,7 +87,6 @@ def _drop_orbax_leftovers() -> None:
             previous(unraisable)
 
     sys.unraisablehook = hook
-    _hook_installed = True
 
 
 @contextlib.contextmanager
@@ -159,11 +148,10 @@ def save(directory, step: int, state, metadata: dict, keep: int = 2) -> pathlib.
         manifest.append([where, list(host.shape), str(host.dtype), _crc32(host)])
     meta = {"format_version": FORMAT_VERSION, "leaves": manifest, "metadata": metadata}
     directory = pathlib.Path(directory).absolute()
-    if directory.is_dir():
-        _empty_trash(directory)
-        for s in all_steps(directory):
-            if s >= step:
-                _remove(directory, s)
+    _empty_trash(directory)
+    for s in all_steps(directory):
+        if s >= step:
+            _remove(directory, s)
     with _manager(directory) as m:
         m.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
                                              meta=ocp.args.JsonSave(meta)), force=True)
@@ -224,10 +212,8 @@ def _restore_step(m: ocp.CheckpointManager, path: pathlib.Path, step: int, templ
 
 def restore(directory, template, step: int | None = None) -> tuple[Any, dict]:
     """Load `<directory>/<step>` (the newest if None) into the structure of `template`, a pytree
-    whose leaves (arrays or `jax.ShapeDtypeStruct`s) fix shapes, dtypes and placement.
-
-    Returns (state, metadata), bitwise what `save` wrote, or raises `CheckpointError`.
-    """
+    whose leaves (arrays or `jax.ShapeDtypeStruct`s) fix shapes, dtypes and placement. Returns
+    (state, metadata), bitwise what `save` wrote, or raises `CheckpointError`."""
     directory = pathlib.Path(directory).absolute()
     steps = all_steps(directory)
     if not steps:
@@ -243,18 +229,11 @@ def restore(directory, template, step: int | None = None) -> tuple[Any, dict]:
 def restore_newest(directory, template) -> Restored:
     """The newest checkpoint in `directory` that restores and verifies, newer damaged ones
     skipped (each with the reason). Raises `CheckpointError` when none does."""
-    directory = pathlib.Path(directory).absolute()
-    steps = all_steps(directory)
-    if not steps:
-        raise CheckpointError(f"no checkpoint in {directory}")
     skipped: list[tuple[int, str]] = []
-    with _quiet(), _manager(directory) as m:
-        for step in reversed(steps):
-            try:
-                state, meta = _restore_step(m, directory / str(step), step, template)
-            except CheckpointError as e:
-                skipped.append((step, str(e)))
-                continue
-            return Restored(state, meta, step, skipped)
-    raise CheckpointError("no checkpoint in " + str(directory) + " restores: "
-                          + "; ".join(reason for _, reason in skipped))
+    for step in reversed(all_steps(directory)):
+        try:
+            return Restored(*restore(directory, template, step), step, skipped)
+        except CheckpointError as e:
+            skipped.append((step, str(e)))
+    why = " restores: " + "; ".join(reason for _, reason in skipped) if skipped else ""
+    raise CheckpointError(f"no checkpoint in {pathlib.Path(directory).absolute()}{why}")

@@ -37,6 +37,12 @@ def require(ok: bool, name: str, value: Any, accepted: str) -> None:
         fail(name, value, accepted)
 
 
+def shape(name: str, x: Any, expected: tuple) -> None:
+    """Raise ValueError unless `x.shape == expected` (a trace-time check)."""
+    if tuple(x.shape) != tuple(expected):
+        raise ValueError(f"invalid {name} shape {tuple(x.shape)}: expected {tuple(expected)}")
+
+
 def is_int(v: Any) -> bool:
     """A Python int that is not a bool."""
     return isinstance(v, int) and not isinstance(v, bool)
@@ -49,8 +55,7 @@ def choice(name: str, value: Any, choices: Iterable[str]) -> None:
 
 @functools.cache
 def type_hints(cls: type) -> dict[str, Any]:
-    """The resolved field annotations of a class (strings under `from __future__ import
-    annotations`)."""
+    """The resolved field annotations of a class (strings under postponed evaluation)."""
     return typing.get_type_hints(cls)
 
 

@@ -1,10 +1,8 @@
 """Typed, frozen configuration for QT-TDM, with the paper's presets and strict overrides.
 
 Every number that the paper fixes (Tables 1-4) is a default here; the per-task differences
-(action repeat, budget, Monte-Carlo returns for the sparse task, MetaWorld's QT learning-rate
-decay and slower target updates) live in `TASK_PRESETS`. A config is built with
-`make_config(task, agent=..., preset=..., overrides=[...])`, and `override(config, "a.b=v")`
-changes one field, failing loudly on unknown sections, unknown keys and invalid values.
+(budget, Monte-Carlo returns for the sparse task, MetaWorld's QT learning-rate decay and slower
+target updates) live in `TASK_PRESETS`.
 """
 
 from __future__ import annotations
@@ -26,7 +24,7 @@ SAMPLING = ("uniform", "return")
 
 # the paper's nine tasks, from the one task table (envs/registry.py)
 TASKS = registry.names()
-DMC_TASKS, METAWORLD_TASKS = registry.names("dmc"), registry.names("metaworld")
+METAWORLD_TASKS = registry.names("metaworld")
 
 
 @dataclass(frozen=True)
@@ -232,30 +230,14 @@ class ExperimentConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "ExperimentConfig":
-        d = dict(d)
-        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown config keys {sorted(unknown)}: accepted keys are "
-                             f"{', '.join(f.name for f in dataclasses.fields(cls))}")
-        kwargs: dict[str, Any] = {}
-        for f in dataclasses.fields(cls):
-            if f.name not in d:
-                continue
-            sub = _SECTIONS.get(f.name)
-            if sub is None:
-                kwargs[f.name] = d[f.name]
-            else:
-                known = {g.name for g in dataclasses.fields(sub)}
-                bad = set(d[f.name]) - known
-                if bad:
-                    raise ValueError(f"unknown keys {sorted(bad)} in section {f.name!r}: "
-                                     f"accepted keys are {', '.join(sorted(known))}")
-                kwargs[f.name] = sub(**d[f.name])
-        return cls(**kwargs)
+        """The inverse of `to_dict`, with `override`'s checks of sections, keys and values."""
+        items = [(k, v) for k, v in d.items() if not isinstance(v, dict)]
+        items += [(f"{k}.{name}", x) for k, v in d.items() if isinstance(v, dict)
+                  for name, x in v.items()]
+        return override(cls(), *items)
 
 
-_SECTIONS: dict[str, type] = {f.name: f.default_factory
-                              for f in dataclasses.fields(ExperimentConfig) if f.name != "task"}
+_SECTIONS = tuple(f.name for f in dataclasses.fields(ExperimentConfig) if f.name != "task")
 
 # Per-task differences from the defaults: paper Tables 1 and 4, and where the paper is silent
 # the authors' code (return-weighted replay in their buffer.py, MetaWorld rewards x0.5 in their
@@ -296,6 +278,9 @@ SIZE_PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+_BOOLS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
+
+
 def _parse_value(key: str, raw: str, tp: Any) -> Any:
     """Parse `raw` as the annotated type `tp` of field `key` (int, float, bool, str, or X | None)."""
     tp, optional = checks.optional_type(tp)
@@ -303,12 +288,7 @@ def _parse_value(key: str, raw: str, tp: Any) -> Any:
         return None
     try:
         if tp is bool:
-            low = raw.lower()
-            if low in ("true", "1", "yes"):
-                return True
-            if low in ("false", "0", "no"):
-                return False
-            raise ValueError
+            return _BOOLS[raw.lower()]
         if tp is int:
             f = float(raw)
             if not f.is_integer():
@@ -317,7 +297,7 @@ def _parse_value(key: str, raw: str, tp: Any) -> Any:
         if tp is float:
             return float(raw)
         return str(raw)
-    except ValueError:
+    except (KeyError, ValueError):
         accepted = checks.TYPES[tp][1]
         raise ValueError(f"invalid value {raw!r} for {key}: accepted values are {accepted}") from None
 
@@ -333,13 +313,10 @@ def _assignment(config: ExperimentConfig, assignment: str | tuple[str, Any]):
         (key, value), parse = assignment, False
     if key == "task":
         return None, key, value
-    if "." not in key:
-        raise ValueError(f"unknown config key {key!r}: accepted keys are task or section.key with "
-                         f"section one of {', '.join(_SECTIONS)}")
-    section, name = key.split(".", 1)
+    section, _, name = key.partition(".")
     if section not in _SECTIONS:
-        raise ValueError(f"unknown config section {section!r} in {key!r}: accepted sections are "
-                         f"{', '.join(_SECTIONS)}")
+        raise ValueError(f"unknown config section {section!r} in {key!r}: accepted keys are task "
+                         f"or section.key with section one of {', '.join(_SECTIONS)}")
     sub = getattr(config, section)
     fields = {f.name for f in dataclasses.fields(sub)}
     if name not in fields:
@@ -356,9 +333,8 @@ def override(config: ExperimentConfig, *assignments: str | tuple[str, Any]) -> E
     Each assignment is "section.key=value" (value parsed by the field's type) or a
     ("section.key", value) pair with an already typed value; a later one wins over an earlier
     one of the same key. Each section is rebuilt once with all its changes, so its checks see the
-    final values (``planner.num_samples=16`` then ``planner.num_elites=4`` is valid). Unknown
-    sections and keys raise ValueError listing the accepted ones; invalid values raise the
-    section's own ValueError.
+    final values. Unknown sections and keys raise ValueError listing the accepted ones; invalid
+    values raise the section's own ValueError.
     """
     changes: dict[str, dict[str, Any]] = {}
     for a in assignments:
@@ -379,10 +355,8 @@ def make_config(
     overrides: Iterable[str | tuple[str, Any]] = (),
 ) -> ExperimentConfig:
     """The paper's configuration for `task`, then the size preset, then user overrides."""
-    checks.choice("config.task", task, TASKS)
-    checks.choice("config.agent", agent, AGENTS)
     checks.choice("config.preset", preset, SIZE_PRESETS)
-    config = ExperimentConfig(task=task, agent=AgentConfig(kind=agent))
+    config = ExperimentConfig(task=task, agent=AgentConfig(kind=agent))  # checks task and agent
     config = override(config, *TASK_PRESETS[task].items(), *AGENT_PRESETS[agent].items(),
                       *SIZE_PRESETS[preset].items())
     return override(config, *overrides)

@@ -2,11 +2,10 @@
 configuration by `python -m experiments.describe`).
 
 Convention: one multiply-add is 2 FLOPs; only matrix products are counted (projections, MLPs,
-heads, attention scores and attention-weighted values). Embedding lookups, LayerNorm, softmax,
-activations and bias adds are O(T*D) against the O(T*D^2) matmuls and are left out (a few percent
-of XLA's own count). Attention is counted as the causal computation needs it (token i of a chunk
-after P cached tokens scores P+i+1 keys), not as the dense masked tensors an implementation may
-compute; counts are per sequence (batch 1) unless a batch is named.
+heads, attention scores and attention-weighted values): the O(T*D) rest (embedding lookups,
+LayerNorm, softmax, activations, bias adds) is a few percent of XLA's own count. Attention is
+counted as the causal computation needs it (token i of a chunk after P cached tokens scores P+i+1
+keys), not as dense masked tensors; counts are per sequence (batch 1) unless a batch is named.
 """
 
 from __future__ import annotations
@@ -82,17 +81,15 @@ def qt_greedy(spec: QTSpec) -> int:
 
 def planning(planner: PlannerConfig, tdm_spec: TDMSpec, qt_spec: QTSpec | None = None,
              use_cache: bool | None = None) -> dict:
-    """One planning decision (paper Algorithm 2), FLOPs and sequential model calls.
+    """One planning decision (paper Algorithm 2): a dict of FLOP totals and sequential model
+    calls (calls batched over sequences).
 
     With a QT (`qt_spec`): the J_QT QT-sampled sequences are built and scored once per decision
     (H steps of a greedy decode and a TDM step each, then the terminal decode), as the planner
-    does (the model is deterministic, so re-scoring them each iteration would repeat the same
-    numbers); each of the I iterations rolls out the J Gaussian sequences for H steps and decodes
-    the terminal value of each. Without a QT (agent "tdm"): I iterations of J rollouts, no
-    terminal value and no QT-sampled sequences. `use_cache` (default: the planner's setting)
-    is the Gaussian rollouts' KV cache, the one `planner.use_kv_cache` switches; the QT decodes
-    and the QT-sampled sequences always use theirs.
-    Returns a dict of FLOP totals and sequential call counts (calls batched over sequences).
+    does; each of the I iterations rolls out the J Gaussian sequences for H steps and decodes the
+    terminal value of each. Without a QT (agent "tdm"): I iterations of J rollouts only.
+    `use_cache` (default: `planner.use_kv_cache`) is the Gaussian rollouts' KV cache; the QT
+    decodes and the QT-sampled sequences always use theirs.
     """
     use_cache = planner.use_kv_cache if use_cache is None else use_cache
     H, I, J = planner.horizon, planner.iterations, planner.num_samples
@@ -112,10 +109,8 @@ def planning(planner: PlannerConfig, tdm_spec: TDMSpec, qt_spec: QTSpec | None =
 def update(tdm_spec: TDMSpec | None, qt_spec: QTSpec | None, tdm_batch: int | None = None,
            qt_batch: int | None = None) -> dict:
     """One training update: TDM and/or QT forward + backward (~3x forward), plus the QT's two
-    target forwards (all N tokens at s_t, the state token at s_{t+n}) without backward.
-
-    Batches default to the specs' configs; the TDM segment has `context_steps` steps.
-    """
+    target forwards (all N tokens at s_t, the state token at s_{t+n}) without backward; batches
+    default to the specs' configs, the TDM segment has `context_steps` steps."""
     out = {"tdm_flops": 0, "qt_flops": 0}
     if tdm_spec is not None:
         B = tdm_spec.cfg.batch_size if tdm_batch is None else tdm_batch

@@ -1,9 +1,7 @@
 """Device-resident replay buffer of whole episodes (paper Algorithm 1, "B <- B u {...}"): a
 fixed-capacity ring of `C` episodes of `T` decisions held as device arrays, so that collection,
-storage and sampling stay inside one jitted program. Every function is pure and works under
-`jax.jit` and `jax.vmap` (a leading seed axis over a stack of buffers). Slots `0 .. size-1` hold
-the stored episodes (the ring fills them in order, then overwrites the oldest); the samplers
-return action bins as int32 whatever the storage dtype. Sampling an empty buffer is the caller's
+storage and sampling stay inside one jitted program; every function is pure and jit/vmap-safe
+(vmap: a leading seed axis over a stack of buffers). Sampling an empty buffer is the caller's
 contract (`can_sample`): traced, the samplers return slot 0's zeros (never NaN); eager, they raise
 ValueError.
 """
@@ -13,6 +11,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from flax import struct
+
+from qttdm_jax import checks
 
 @struct.dataclass
 class Buffer:
@@ -37,11 +37,8 @@ class Buffer:
 
 def init(capacity: int, episode_length: int, obs_size: int, action_size: int,
          num_bins: int | None = None) -> Buffer:
-    """An empty buffer for `capacity` episodes of `episode_length` decisions.
-
-    `num_bins` (optional): the number of action bins K; with K <= 256 the bins are stored as
-    uint8 (4x less memory), otherwise (or when not given) as int32.
-    """
+    """An empty buffer for `capacity` episodes of `episode_length` decisions; action bins are
+    stored as uint8 when `num_bins` (K, optional) is <= 256 (4x less memory), else as int32."""
     bins_dtype = jnp.uint8 if num_bins is not None and num_bins <= 256 else jnp.int32
     c, t = capacity, episode_length
     return Buffer(
@@ -54,11 +51,6 @@ def init(capacity: int, episode_length: int, obs_size: int, action_size: int,
     )
 
 
-def _check_shape(name: str, x, expected: tuple) -> None:
-    if tuple(x.shape) != expected:
-        raise ValueError(f"invalid {name} shape {tuple(x.shape)}: expected {expected}")
-
-
 def add(buffer: Buffer, obs, action_bins, reward) -> Buffer:
     """Store one episode, overwriting the oldest when full.
 
@@ -67,9 +59,9 @@ def add(buffer: Buffer, obs, action_bins, reward) -> Buffer:
     c, t1, m = buffer.obs.shape[-3:]
     n = buffer.action_bins.shape[-1]
     t = t1 - 1
-    _check_shape("obs", obs, (t1, m))
-    _check_shape("action_bins", action_bins, (t, n))
-    _check_shape("reward", reward, (t,))
+    checks.shape("obs", obs, (t1, m))
+    checks.shape("action_bins", action_bins, (t, n))
+    checks.shape("reward", reward, (t,))
     reward = jnp.asarray(reward, jnp.float32)
     p = buffer.pointer
     return buffer.replace(
@@ -86,17 +78,8 @@ def add(buffer: Buffer, obs, action_bins, reward) -> Buffer:
 def add_batch(buffer: Buffer, obs, action_bins, reward) -> Buffer:
     """Store E episodes in order (as E calls of `add`): obs [E, T+1, M], action_bins [E, T, N],
     reward [E, T]; for several environments per seed."""
-    if obs.ndim != 3 or action_bins.ndim != 3 or reward.ndim != 2:
-        raise ValueError(
-            f"invalid add_batch shapes obs {tuple(obs.shape)}, action_bins "
-            f"{tuple(action_bins.shape)}, reward {tuple(reward.shape)}: expected "
-            "[E, T+1, M], [E, T, N], [E, T]")
-
-    def body(buf, episode):
-        return add(buf, *episode), None
-
-    buffer, _ = jax.lax.scan(body, buffer, (obs, action_bins, reward))
-    return buffer
+    return jax.lax.scan(lambda buf, ep: (add(buf, *ep), None), buffer,
+                        (obs, action_bins, reward))[0]
 
 
 def grow(buffer: Buffer, capacity: int) -> Buffer:
@@ -104,9 +87,7 @@ def grow(buffer: Buffer, capacity: int) -> Buffer:
     budget). Episodes keep their order of arrival; when none was overwritten yet they also keep
     their slots, so sampling draws exactly what it would have drawn from the original buffer."""
     old = buffer.capacity
-    if capacity < old:
-        raise ValueError(f"invalid capacity={capacity}: accepted values are >= the current "
-                         f"capacity {old}")
+    checks.require(capacity >= old, "capacity", capacity, f">= the current capacity {old}")
     stored = jnp.minimum(buffer.count, old)
     # Oldest first: from the write pointer once the ring has wrapped, from slot 0 before.
     order = jnp.where(buffer.count > old, (buffer.pointer + jnp.arange(old)) % old, jnp.arange(old))
@@ -121,7 +102,7 @@ def grow(buffer: Buffer, capacity: int) -> Buffer:
 
 
 def size(buffer: Buffer) -> jax.Array:
-    """Episodes stored: [] int32, min(count, C)."""
+    """Episodes stored, in slots 0 .. size-1: [] int32, min(count, C)."""
     return jnp.minimum(buffer.count, buffer.capacity)
 
 
@@ -132,11 +113,7 @@ def can_sample(buffer: Buffer) -> jax.Array:
 
 def _check_not_empty_if_concrete(buffer: Buffer) -> None:
     # Only an eager call can raise; under jit/vmap the count is a tracer and the contract holds.
-    try:
-        empty = bool(buffer.count == 0)
-    except jax.errors.ConcretizationTypeError:
-        return
-    if empty:
+    if not isinstance(buffer.count, jax.core.Tracer) and buffer.count == 0:
         raise ValueError("cannot sample from an empty replay buffer (check can_sample(buffer))")
 
 
@@ -145,11 +122,9 @@ def episode_probs(buffer: Buffer, weighting: str = "uniform") -> jax.Array:
     sums to 1 unless the buffer is empty (all zeros then).
 
     "uniform": 1 / size. "return" (the authors' return-weighted replay): w_i / sum_j w_j with
-    w_i = R_i - min(0, min_j R_j), R_i the episode's undiscounted return: proportional to the
-    return when returns are >= 0 (all DMC and MetaWorld rewards are), as in the authors' code, so
-    an episode of return 0 among positive ones is never drawn; otherwise the lowest return weighs
-    0. A non-finite return weighs 0, and with no usable weight (all 0, or a non-finite total)
-    this falls back to "uniform".
+    w_i = R_i - min(0, min_j R_j), R_i the episode's undiscounted return (the authors' w_i = R_i
+    for the non-negative DMC and MetaWorld rewards). A non-finite return weighs 0; with no usable
+    weight (all 0, or a non-finite total) this falls back to "uniform".
     """
     stored = jnp.arange(buffer.capacity) < size(buffer)
     uniform = stored.astype(jnp.float32) / jnp.maximum(size(buffer), 1).astype(jnp.float32)
@@ -179,15 +154,11 @@ def segment_indices(buffer: Buffer, key, batch: int, length: int,
     """Draw `batch` segments of `length` transitions: (episode [B] int32, start [B] int32).
 
     The episode is drawn by `weighting`, the start uniformly in [0, T-L] (both ends included), so
-    the last transition of an episode can be drawn. Per episode, transition t then lies in a
-    drawn segment with probability (min(t, T-L) - max(0, t-L+1) + 1) / (T-L+1): L/(T-L+1) in the
-    middle, falling linearly to 1/(T-L+1) at t = 0 and t = T-1 (the edges are seen less often,
-    but every transition is seen).
+    transition t lies in a drawn segment with probability (min(t, T-L) - max(0, t-L+1) + 1) /
+    (T-L+1): L/(T-L+1) in the middle, falling linearly to 1/(T-L+1) at t = 0 and t = T-1.
     """
     t = buffer.episode_length
-    if length > t:
-        raise ValueError(f"invalid length={length}: accepted values are integers in [1, {t}] "
-                         "(the episode length)")
+    checks.require(length <= t, "length", length, f"integers in [1, {t}] (the episode length)")
     k_ep, k_start = jax.random.split(key)
     episode = _draw_episodes(buffer, k_ep, batch, weighting)
     start = jax.random.randint(k_start, (batch,), 0, t - length + 1, jnp.int32)
@@ -228,15 +199,11 @@ def nstep_indices(buffer: Buffer, key, batch: int,
 
 
 def gather_nstep(buffer: Buffer, episode, t, n: int, discount) -> dict[str, jax.Array]:
-    """The QT batch (paper eq. 2, 9 with n-step returns) at given indices.
-
-    With n_eff = min(n, T - t):
-      obs [B, M] = s_t, action_bins [B, N] int32 = a_t,
-      rewards [B, n] = r_t .. r_{t+n-1}, zero past the episode end,
-      discount [B] = gamma^n_eff (the bootstrap weight of Q(next_obs)),
-      next_obs [B, M] = s_{t+n_eff} (s_T at the end: episodes are truncated, not terminated),
-      mc_return [B] = sum_{k=0}^{T-1-t} gamma^k r_{t+k} (return-to-go to the episode end; the
-      Monte-Carlo lower bound of the sparse tasks).
+    """The QT batch (paper eq. 2, 9 with n-step returns) at given indices, n_eff = min(n, T - t):
+    obs [B, M] = s_t, action_bins [B, N] int32 = a_t, rewards [B, n] = r_t .. r_{t+n-1} (zero
+    past the episode end), discount [B] = gamma^n_eff (the bootstrap weight of Q(next_obs)),
+    next_obs [B, M] = s_{t+n_eff} (s_T at the end: episodes are truncated, not terminated),
+    mc_return [B] = sum_{k=0}^{T-1-t} gamma^k r_{t+k} (the sparse tasks' Monte-Carlo bound).
     """
     big_t = buffer.episode_length
     gamma = jnp.asarray(discount, jnp.float32)

@@ -1,16 +1,11 @@
 """The whole experiment as one pure function (paper Algorithm 1), in the purejaxrl style.
 
-`make_train(config, env)` returns a `Trainer`; `trainer.train(key)` is a whole run (each iteration
-collects one episode per env, stores it and makes one update per decision collected; every
-`eval_every` env steps, deterministic evaluation episodes), and
-`jax.jit(jax.vmap(trainer.train))(keys)` runs many seeds at once. A host loop (progress,
-checkpoints, logs) calls `trainer.run(state, start, num)` on chunks of iterations and
-`trainer.evaluate(state, i)` at the evaluation points instead: the same computation. Randomness
-is `fold_in(run key, iteration)`, so a resumed run (same chunks) is exact. Branches on the
-iteration index (the seed phase, whether to update) are `lax.cond`s on that index, shared by all
-seeds, so under `vmap` they stay conds and the seed phase never pays for planning. The simulator
-step sits outside every cond (JAX cannot vmap a cond around MetaWorld's host calls), hence
-evaluations at static iterations.
+`make_train(config, env).train(key)` is a whole run and `jax.jit(jax.vmap(trainer.train))(keys)`
+runs many seeds at once; a host loop (progress, checkpoints, logs) calling `trainer.run` on chunks
+of iterations and `trainer.evaluate` at the evaluation points computes the same. Randomness is
+`fold_in(run key, iteration)`, so a resumed run (same chunks) is exact. Branches on the iteration
+index (the seed phase, whether to update) are `lax.cond`s on that index, shared by all seeds, so
+under `vmap` they stay conds and the seed phase never pays for planning.
 """
 
 from __future__ import annotations
@@ -63,11 +58,9 @@ def make_schedule(config: ExperimentConfig, env: Env) -> Schedule:
     per_iteration = T * E * repeat
     iterations = math.ceil(t.env_steps / per_iteration)
     random_iterations = math.ceil(t.seed_steps / (T * E))
-    if iterations <= random_iterations:
-        raise ValueError(
-            f"invalid train.env_steps={t.env_steps}: the run would end inside the random seed phase "
-            f"(train.seed_steps={t.seed_steps} decisions = {random_iterations * per_iteration} env "
-            f"steps here); accepted values are > {random_iterations * per_iteration}")
+    checks.require(iterations > random_iterations, "train.env_steps", t.env_steps,
+                   f"> {random_iterations * per_iteration} (train.seed_steps={t.seed_steps} "
+                   "decisions: the run would otherwise end inside the random seed phase)")
     updates = max(1, round(t.updates_per_step * T * E))
     update_iterations = iterations - max(random_iterations - 1, 0)
     capacity = t.buffer_episodes or iterations * E
@@ -111,12 +104,9 @@ class Trainer:
     # -- acting ------------------------------------------------------------------------------
     def _episode(self, params, key: jax.Array, explore: bool, random_phase=False, decision0=0):
         """One episode of one env: uniform random bins while `random_phase` (the seed phase; a
-        traced bool shared by all seeds), else planning with exploration (`explore`, training)
-        or without (evaluation). In training, `planner.epsilon_*` makes the executed action
-        uniformly random with the rate of the run's decision `decision0 + t`.
-
-        The choice is a `lax.cond` per decision around the action only, so the episode holds one
-        copy of the simulator step and the seed phase never runs the planner.
+        traced bool shared by all seeds), else planning with exploration (`explore`, training;
+        epsilon-greedy at the rate of the run's decision `decision0 + t`) or without. The cond
+        per decision wraps the action only, so the episode holds one copy of the simulator step.
         Returns (obs [T+1, M], action_bins [T, N], reward [T], success [] of the last step,
         physics_error [] bool: the simulator diverged, after which the env holds its last finite
         observation with reward 0 until the episode ends).
@@ -199,11 +189,9 @@ class Trainer:
         return state.replace(learner=learner, buffer=buffer, iteration=i + 1), metrics
 
     def evaluate(self, state: RunState, i: jax.Array) -> dict[str, jax.Array]:
-        """`eval_episodes` deterministic episodes with the current parameters, after iteration i.
-
-        Returns eval_return_mean, eval_return_std, eval_success (mean of the last step's
-        success), iteration and env_step.
-        """
+        """`eval_episodes` deterministic episodes with the current parameters, after iteration i:
+        eval_return_mean, eval_return_std, eval_success (mean of the last step's success),
+        iteration and env_step."""
         cfg, s = self.config, self.schedule
         k_eval = evaluation_key(state.key, i)
         _, _, r, sc, _ = self._collect(state.learner.acting_params, k_eval, cfg.train.eval_episodes,
@@ -221,12 +209,11 @@ class Trainer:
         return jax.lax.scan(self._iteration, state, idx)
 
     def train(self, key: jax.Array):
-        """The whole run from a raw key, as one program: (final state, iteration metrics
-        stacked [iterations], evaluation metrics stacked [evaluations]).
-
-        Evaluations sit at static iterations (`schedule.eval_iterations`), so the program is a
-        scan over equal evaluation periods (then the evaluation) rather than a cond inside
-        every iteration: a cond around MetaWorld's host calls could not be vmapped over seeds.
+        """The whole run from a raw key, as one program: (final state, iteration metrics stacked
+        [iterations], evaluation metrics stacked [evaluations]). Evaluations sit at static
+        iterations (`schedule.eval_iterations`): a scan over equal evaluation periods, each ending
+        with the evaluation, not a cond in every iteration (a cond around MetaWorld's host calls
+        could not be vmapped over seeds).
         """
         state = self.init(key)
         metrics, evals = [], []

@@ -1,9 +1,7 @@
 """The learning step of the agent (paper Algorithm 1, inner loop): TDM, then QT, then EMA target.
 
-The optimisers follow paper Table 4: Adam(0.9, 0.99, eps 1e-5) with L2 weight decay added to the
-gradient (torch's Adam semantics), global-norm clipping, and for MetaWorld a QT learning rate that
-decays linearly to 0 over the run. A step whose losses or gradients are not finite is skipped
-(parameters and optimiser states unchanged) and counted, so one bad batch cannot poison a run.
+A step whose losses or gradients are not finite is skipped (parameters and optimiser states
+unchanged) and counted, so one bad batch cannot poison a run.
 """
 
 from __future__ import annotations
@@ -86,12 +84,10 @@ def _all_finite(*trees) -> jax.Array:
 
 def make_learner(config: ExperimentConfig, tdm_spec, qt_spec, total_updates: int) -> LearnerFns:
     """The learner of a run with `total_updates` updates: `init(key) -> Learner` and
-    `update(learner, buffer, key) -> (learner, metrics)`, pure and jit/vmap-safe.
-
-    One update samples the TDM segments and the QT n-step tuples, takes a TDM step (eq. 8) and a
-    QT step (eq. 9), each for the models the agent trains, and every `qt.target_update_every`
-    updates moves the EMA target. `metrics`: scalars named in `METRIC_NAMES`, those of a model the
-    agent does not train left out.
+    `update(learner, buffer, key) -> (learner, metrics)`, pure and jit/vmap-safe: a TDM step
+    (eq. 8) and a QT step (eq. 9) for the models the agent trains, the EMA target moved every
+    `qt.target_update_every` updates. `metrics`: scalars named in `METRIC_NAMES`, those of a
+    model the agent does not train left out.
     """
     t, q, agent, sampling = config.tdm, config.qt, config.agent, config.train.replay_sampling
     qt_lr = optax.linear_schedule(q.lr, 0.0, max(int(total_updates), 1)) if q.lr_decay else q.lr
@@ -130,20 +126,19 @@ def make_learner(config: ExperimentConfig, tdm_spec, qt_spec, total_updates: int
             if name == "tdm":
                 metrics.update(state_loss=aux["state_mse"], reward_loss=aux["reward_nll"])
 
-        def keep_if_finite(new, old):
-            return jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)
+        def select(cond, new, old):
+            return jax.tree.map(lambda n, o: jnp.where(cond, n, o), new, old)
 
-        params = keep_if_finite(params, learner.params)
+        params = select(finite, params, learner.params)
         updates = learner.updates + 1
         target = learner.target_qt
         if agent.uses_qt:
             do_ema = finite & (updates % q.target_update_every == 0)
-            ema = qt.ema(target, params["qt"], q.ema_tau)
-            target = jax.tree.map(lambda e, o: jnp.where(do_ema, e, o), ema, target)
+            target = select(do_ema, qt.ema(target, params["qt"], q.ema_tau), target)
         skipped = (~finite).astype(jnp.int32)
         learner = learner.replace(
             params=params,
-            opt_state=keep_if_finite(opt_state, learner.opt_state),
+            opt_state=select(finite, opt_state, learner.opt_state),
             target_qt=target,
             updates=updates,
             skipped=jnp.where(finite, 0, learner.skipped + 1),
