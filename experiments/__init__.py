@@ -1,13 +1,12 @@
 """Command-line faces of qttdm-jax: training, evaluation, benchmarks, description and plots.
 
 Importing this package (which `python -m experiments.<command>` does first) silences three
-start-up messages of the libraries below us that a user reads as errors but that are neither ours
-to fix nor a problem, each matched exactly at its source (the constants below quote them): MJX's
-"Failed to import warp" on stdout when the optional Warp backend is absent, MuJoCo's absl warning
-that dm_control's cheetah.xml uses the deprecated `settotalmass`, and glfw's "DISPLAY is missing"
-when dm_control probes GLFW on a headless machine (it falls back to EGL/OSMesa itself). Other
-messages of the same libraries still show. The import-time filters hook the imports of
-`mujoco.mjx.warp` and `absl.logging`, so nothing is imported here.
+start-up messages of the libraries below us that read as errors but are neither ours to fix nor a
+problem, each matched exactly at its source: MJX's "Failed to import warp" (the optional Warp
+backend is absent), MuJoCo's absl warning that dm_control's cheetah.xml uses the deprecated
+`settotalmass`, and glfw's "DISPLAY is missing" on a headless machine (dm_control falls back to
+EGL/OSMesa itself). The filters hook the imports of `mujoco.mjx.warp` and `absl.logging`, so
+nothing is imported here.
 """
 
 from __future__ import annotations
@@ -25,6 +24,17 @@ _WARP_MODULE = "mujoco.mjx.warp"
 _WARP_MISSING = re.compile(r"^Failed to import (warp|mujoco_warp): No module named 'warp'$")
 _SETTOTALMASS = "compiler attribute 'settotalmass' is deprecated"
 _GLFW_NO_DISPLAY = r"\(65550\) b'X11: The DISPLAY environment variable is missing'"
+
+
+def fail(msg) -> int:
+    """Print `error: msg` on stderr; returns 2, a command's exit status for a clean error."""
+    print(f"error: {msg}", file=sys.stderr)
+    return 2
+
+
+def inform(msg: str) -> None:
+    """A progress or warning line on stderr, flushed at once."""
+    print(msg, file=sys.stderr, flush=True)
 
 
 class _AbslFilter(logging.Filter):

@@ -1,7 +1,6 @@
 """Environment throughput: decisions/s and env steps/s of `jit(vmap(step))` in a `lax.scan`.
 
-    python -m experiments.bench_envs --task walker-walk --batch 1,64,1024,4096 [--steps N]
-        [--repeats R] [--autoreset] [--json out.json]
+    python -m experiments.bench_envs --task walker-walk --batch 1,64,1024,4096 --json out.json
     python -m experiments.bench_envs --all-dmc --batch 1,64
 
 For each task and batch B: B environments are reset (jit(vmap(reset))), then one jitted program
@@ -11,10 +10,6 @@ ahead of time (`compile_s`, tracing included), run once as warm-up, then timed `
 around a blocking call; the best run gives decisions/s = B * steps / seconds, and env steps/s =
 decisions/s * action_repeat. Episodes are not reset unless `--autoreset` wraps the env in
 `envs.core.AutoReset` (after the episode limit the simulation just goes on, which costs the same).
-
-Works for any name in `envs.names()` on any JAX backend; the device is `jax.devices()[0]`.
-JSON: {"device", "task", "results": [{"batch", "decisions_per_s", "env_steps_per_s",
-"compile_s", ...}]} for one task, a list of such objects for several.
 """
 
 from __future__ import annotations
@@ -30,11 +25,6 @@ import jax.numpy as jnp
 import envs
 from envs.core import AutoReset
 from experiments.runlog import write_json_atomic
-
-
-def _device_name() -> str:
-    d = jax.devices()[0]
-    return f"{d.platform}:{getattr(d, 'device_kind', d.platform)}"
 
 
 def bench_task(task: str, batches: list[int], steps: int, repeats: int, autoreset: bool,
@@ -81,8 +71,10 @@ def bench_task(task: str, batches: list[int], steps: int, repeats: int, autorese
         # each row as it is measured, so a run stopped by a time limit keeps what it had
         print(json.dumps({"task": task, "ls_iterations": ls_iterations, **results[-1]}),
               file=sys.stderr, flush=True)
-    return {"device": _device_name(), "task": task, "action_repeat": env.action_repeat,
-            "autoreset": autoreset, "ls_iterations": ls_iterations, "results": results}
+    d = jax.devices()[0]
+    return {"device": f"{d.platform}:{getattr(d, 'device_kind', d.platform)}", "task": task,
+            "action_repeat": env.action_repeat, "autoreset": autoreset,
+            "ls_iterations": ls_iterations, "results": results}
 
 
 def _table(report: dict) -> str:
@@ -98,17 +90,6 @@ def _table(report: dict) -> str:
     return "\n".join(lines)
 
 
-def _batches(text: str) -> list[int]:
-    try:
-        values = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        values = []
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"invalid --batch {text!r}: accepted values are "
-                                         "comma-separated integers >= 1, e.g. 1,64,1024")
-    return values
-
-
 def _positive(text: str) -> int:
     try:
         v = int(text)
@@ -120,25 +101,30 @@ def _positive(text: str) -> int:
     return v
 
 
+def _positives(text: str) -> list[int]:
+    """Comma-separated integers >= 1, e.g. 1,64,1024 (an argparse type)."""
+    return [_positive(v) for v in text.split(",")]
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     which = p.add_mutually_exclusive_group(required=True)
     which.add_argument("--task", choices=envs.names())
     which.add_argument("--all-dmc", action="store_true",
                        help="walker-walk, cheetah-run and reacher-easy in turn")
-    p.add_argument("--batch", type=_batches, default=[1, 64], help="comma-separated batch sizes")
+    p.add_argument("--batch", type=_positives, default=[1, 64], help="comma-separated batch sizes")
     p.add_argument("--steps", type=_positive, default=100, help="decisions per timed scan")
     p.add_argument("--repeats", type=_positive, default=2, help="timed runs; the best is kept")
     p.add_argument("--autoreset", action="store_true", help="wrap the env in AutoReset")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--ls-iterations", default="",
+    p.add_argument("--ls-iterations", type=_positives,
                    help="comma-separated solver line-search caps to compare (default: the model's)")
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
 
     tasks = ["walker-walk", "cheetah-run", "reacher-easy"] if args.all_dmc else [args.task]
     reports = []
-    caps = [None] if not args.ls_iterations else [_positive(v) for v in args.ls_iterations.split(",")]
+    caps = args.ls_iterations or [None]
     for task in tasks:
         for cap in caps:
             report = bench_task(task, args.batch, args.steps, args.repeats, args.autoreset,

@@ -1,8 +1,7 @@
 """Planning throughput: full decisions (paper Algorithm 2) against the number of agents.
 
     python -m experiments.bench_planning --task walker-walk --batch 1,8,64,256 \
-        [--precision float32,bfloat16] [--kv-cache on,off] [--horizons 3,9] \
-        [--set section.key=value ...] [--preset tiny] [--json out.json] [--plot out.png]
+        --precision float32,bfloat16 --kv-cache on,off --horizons 3,9 --plot out.png
 
 The speed options are config fields: `--set agent.attention=cudnn` (or xla; cuDNN needs
 bfloat16) and `--set planner.unroll_iterations=true`.
@@ -30,7 +29,7 @@ import numpy as np
 from qttdm_jax import flops, models, normalizer, planner, qt, tdm
 from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS, make_config, override
 
-# Observation and action sizes of the tasks (checked against the simulators in tests).
+from experiments import fail
 from experiments.describe import task_sizes
 from experiments.gpuprofile import device_profile
 from experiments.runlog import format_table, write_json_atomic
@@ -128,66 +127,76 @@ def plot(results: list[dict], path: str, title: str) -> None:
     plt.close(fig)
 
 
+def parser(module: str, doc: str, *, precision: str, decisions: int, repeats: int,
+           profile: str) -> argparse.ArgumentParser:
+    """The options that bench_planning and bench_train share, with this tool's defaults."""
+    p = argparse.ArgumentParser(prog=f"python -m {module}", description=doc.split("\n")[0])
+    p.add_argument("--task", default="walker-walk", choices=TASKS)
+    p.add_argument("--agent", default="qt-tdm", choices=AGENTS)
+    p.add_argument("--precision", default=precision,
+                   help="compute dtypes (float32 and/or bfloat16), comma-separated")
+    p.add_argument("--preset", default="paper", choices=tuple(SIZE_PRESETS))
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    p.add_argument("--decisions", type=int, default=decisions, help="decisions per timed call")
+    p.add_argument("--repeats", type=int, default=repeats)
+    p.add_argument("--profile", action="store_true", help=profile)
+    p.add_argument("--json", help="write the results here")
+    return p
+
+
+def report(args, results: list[dict], columns, **extra) -> str:
+    """Print the device line and the table of `results`, write `--json` (the common keys and
+    `extra`) when given; returns the device's name."""
+    device = jax.devices()[0].device_kind
+    print(f"device: {device}; task {args.task}, agent {args.agent}, preset {args.preset}")
+    print(format_table(results, columns))
+    if args.json:
+        write_json_atomic(args.json, {"device": device, "task": args.task, "agent": args.agent,
+                                      "preset": args.preset, "overrides": args.set,
+                                      "results": results, **extra})
+    return device
+
+
 COLUMNS = ("batch", "horizon", "precision", "kv_cache", "ms_per_decision", "decisions_per_s",
            "tflops", "compile_s")
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.bench_planning",
-                                description=__doc__.split("\n")[0])
-    p.add_argument("--task", default="walker-walk", choices=TASKS)
-    p.add_argument("--agent", default="qt-tdm", choices=AGENTS)
+    p = parser("experiments.bench_planning", __doc__, precision="float32", decisions=10, repeats=5,
+               profile="also trace one call: kernels and GPU-busy time per decision")
     p.add_argument("--batch", default="1,8,64,256", help="comma-separated agent counts")
-    p.add_argument("--precision", default="float32", help="float32 and/or bfloat16, comma-separated")
     p.add_argument("--kv-cache", default="on", help="on and/or off, comma-separated")
     p.add_argument("--horizons", default=None, help="comma-separated horizons (default: config's)")
-    p.add_argument("--preset", default="paper", choices=tuple(SIZE_PRESETS))
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
-    p.add_argument("--decisions", type=int, default=10, help="decisions per timed call")
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--profile", action="store_true",
-                   help="also trace one call: kernels and GPU-busy time per decision")
-    p.add_argument("--json", help="write the results here")
     p.add_argument("--plot", help="write decisions/s against batch here (png/pdf/svg)")
     args = p.parse_args(argv)
     try:
         batches = [int(b) for b in args.batch.split(",")]
         if min(batches) < 1:
             raise ValueError(f"invalid --batch={args.batch}: accepted values are integers >= 1")
-        cache_opts = {"on": True, "off": False}
-        caches = []
-        for c in args.kv_cache.split(","):
-            if c not in cache_opts:
+        caches = args.kv_cache.split(",")
+        for c in caches:
+            if c not in ("on", "off"):
                 raise ValueError(f"invalid --kv-cache={c!r}: accepted values are on, off")
-            caches.append(cache_opts[c])
         base = make_config(args.task, args.agent, args.preset, args.set)
         horizons = ([int(h) for h in args.horizons.split(",")] if args.horizons
                     else [base.planner.horizon])
         configs = []
         for h, pr, kv in itertools.product(horizons, args.precision.split(","), caches):
-            c = override(base, ("planner.horizon", h))
-            c = override(c, ("agent.compute_dtype", pr))
-            c = override(c, ("planner.use_kv_cache", kv))
+            c = override(base, ("planner.horizon", h), ("agent.compute_dtype", pr),
+                         ("planner.use_kv_cache", kv == "on"))
             tdm.check_horizon(tdm.TDMSpec.from_config(c, *task_sizes(c.task)), h)
             configs.append(c)
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return fail(e)
     results = []
     for c in configs:
         for b in batches:
             results.append(bench_one(c, b, args.decisions, args.repeats, args.profile))
             print(json.dumps(results[-1]), file=sys.stderr, flush=True)
-    device = jax.devices()[0].device_kind
-    print(f"device: {device}; task {args.task}, agent {args.agent}, preset {args.preset}")
     cols = COLUMNS + tuple(k for k in ("kernels_per_decision", "gpu_busy_ms_per_decision",
                                        "gpu_busy_fraction") if any(k in r for r in results))
-    print(format_table(results, cols))
-    if args.json:
-        write_json_atomic(args.json, {"device": device, "precision": args.precision,
-                                      "task": args.task, "agent": args.agent,
-                                      "preset": args.preset, "config": configs[0].to_dict(),
-                                      "overrides": args.set, "results": results})
+    device = report(args, results, cols, precision=args.precision,
+                    config=configs[0].to_dict())
     if args.plot:
         plot(results, args.plot, f"{args.task} / {args.agent} on {device}")
     return 0

@@ -15,7 +15,6 @@ Speed claims live here and in BENCHMARKS.md, never in a unit test.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -25,12 +24,12 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from experiments.bench_planning import decision_scan
+from experiments import fail
+from experiments.bench_planning import decision_scan, parser, report
 from experiments.gpuprofile import device_profile
-from experiments.runlog import format_table, write_json_atomic
 from qttdm_jax import flops, replay
 from qttdm_jax import train as train_lib
-from qttdm_jax.config import SIZE_PRESETS, TASKS, make_config
+from qttdm_jax.config import make_config
 
 
 def _timed(fn, *args, repeats: int = 3):
@@ -118,20 +117,12 @@ COLUMNS = ("seeds", "precision", "ms_per_update", "updates_per_s", "update_tflop
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.bench_train", description=__doc__.split("\n")[0])
-    p.add_argument("--task", default="walker-walk", choices=TASKS)
-    p.add_argument("--agent", default="qt-tdm")
+    p = parser("experiments.bench_train", __doc__, precision="float32,bfloat16", decisions=20,
+               repeats=3, profile="also trace one update call: kernels, GPU-busy fraction, "
+                                  "top kernels")
     p.add_argument("--seeds", default="1,8", help="comma-separated seed counts")
-    p.add_argument("--precision", default="float32,bfloat16", help="comma-separated compute dtypes")
-    p.add_argument("--preset", default="paper", choices=tuple(SIZE_PRESETS))
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     p.add_argument("--updates", type=int, default=20)
-    p.add_argument("--decisions", type=int, default=20)
     p.add_argument("--loop", type=int, default=0, help="training iterations to time (0: skip)")
-    p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--profile", action="store_true",
-                   help="also trace one update call: kernels, GPU-busy fraction, top kernels")
-    p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
     try:
         seeds = [int(x) for x in args.seeds.split(",")]
@@ -139,21 +130,14 @@ def main(argv=None) -> int:
         configs = {pr: make_config(args.task, args.agent, args.preset,
                                    list(args.set) + [f"agent.compute_dtype={pr}"]) for pr in precisions}
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return fail(e)
     results = []
     for pr in precisions:
         for n in seeds:
             results.append(bench(configs[pr], n, args.updates, args.decisions, args.loop, args.repeats,
                                  args.profile))
             print(json.dumps(results[-1]), file=sys.stderr, flush=True)
-    device = jax.devices()[0].device_kind
-    print(f"device: {device}; task {args.task}, agent {args.agent}, preset {args.preset}")
-    print(format_table(results, COLUMNS))
-    if args.json:
-        write_json_atomic(args.json, {"device": device, "task": args.task, "agent": args.agent,
-                                      "preset": args.preset, "overrides": args.set,
-                                      "results": results})
+    report(args, results, COLUMNS)
     return 0
 
 

@@ -17,8 +17,9 @@ import sys
 
 import jax
 
-from qttdm_jax import flops, models, qt, tdm
 from envs import registry
+from experiments import fail
+from qttdm_jax import flops, models, qt, tdm
 from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS, make_config
 
 def task_sizes(task: str) -> tuple[int, int]:
@@ -90,8 +91,7 @@ def main(argv=None) -> int:
     try:
         out = describe(args.task, args.agent, args.preset, args.overrides)
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return fail(e)
     print(json.dumps(out, indent=2))
     return 0
 

@@ -2,24 +2,14 @@
 
     python -m experiments.evaluate --out runs/walker [--episodes 10] [--seed 0] [--video walker.mp4]
 
-Loads the newest checkpoint of the run directory that verifies (damaged newer ones are skipped,
-and said so), rebuilds the agent from the run's saved config, and runs `--episodes` evaluation
-episodes (default: the config's `train.eval_episodes`) for every trained seed, in one vmapped
-program: `Trainer.evaluate`, the computation behind eval.csv. It prints one line per trained seed
-with the return's mean and standard deviation over the episodes (and the success rate on
-MetaWorld tasks).
+The episodes are `Trainer.evaluate`'s (the computation behind eval.csv), for every trained seed in
+one vmapped program. Seed 0 is the run's own evaluation stream at the checkpoint's iteration: for
+a checkpoint taken at an evaluation point, with the config's episode count, it repeats eval.csv's
+row of that point; any other `--seed S` folds S into the run key.
 
-`--seed S` picks the evaluation randomness (initial states and the planner's samples). Seed 0,
-the default, is the run's own evaluation stream at the checkpoint's iteration: for a checkpoint
-taken at an evaluation point, with the config's episode count, it repeats eval.csv's row of that
-point. Any other S draws other episodes (the run key folded with S); the same S always gives the
-same numbers.
-
-`--video PATH` (.mp4, or .gif) also records the first of those episodes of the first trained seed,
-one frame per decision (the state after each decision), at the decision rate. DMC tasks render
-the MJX states of the episode (`mjx.get_data`); MetaWorld tasks replay the episode's actions
-from the same reset seed on a separate host simulator, which is deterministic, and render that.
-Rendering is headless (MUJOCO_GL=egl unless set).
+`--video` records the first episode of the first seed, one frame per decision. DMC tasks render
+the episode's MJX states (`mjx.get_data`); MetaWorld tasks replay its actions from the same reset
+seed on a separate, deterministic host simulator and render that.
 """
 
 from __future__ import annotations
@@ -29,6 +19,8 @@ import os
 import sys
 import tempfile
 from pathlib import Path
+
+from experiments import fail, inform
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 FRAME_HEIGHT, FRAME_WIDTH = 240, 320  # dm_control's default render size
@@ -242,28 +234,19 @@ def main(argv=None) -> int:
         if checkpoint.latest_step(out / "checkpoints") is None:
             raise ValueError(f"no checkpoint in {out / 'checkpoints'}: the run stopped before its "
                              "first one")
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    if video is not None and "MUJOCO_GL" not in os.environ:
-        os.environ["MUJOCO_GL"] = "egl"  # headless rendering; read once, when MuJoCo is imported
-    import envs
+        if video is not None and "MUJOCO_GL" not in os.environ:
+            os.environ["MUJOCO_GL"] = "egl"  # headless; read once, when MuJoCo is imported
+        import envs
 
-    try:
         env = envs.make(config.task, **config.env.overrides())
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return fail(e)
     try:
         return _evaluate(args, out, config, seeds, env, video)
     finally:
         close = getattr(env.unwrapped, "close", None)  # MetaWorld's simulators and workers
         if close is not None:
             close()
-
-
-def _say(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
 
 
 def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
@@ -277,24 +260,18 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
     episodes = args.episodes or config.train.eval_episodes
     try:
         saved_trainer = make_train(config, env)
-        trainer = saved_trainer
-        if episodes != config.train.eval_episodes:
-            trainer = make_train(override(config, ("train.eval_episodes", episodes)), env)
+        trainer = make_train(override(config, ("train.eval_episodes", episodes)), env)
 
         def say(msg: str) -> None:  # restore_run speaks of resuming: here nothing resumes
-            _say(msg.replace("resuming from checkpoint", "loaded checkpoint", 1))
+            inform(msg.replace("resuming from checkpoint", "loaded checkpoint", 1))
 
         states, iteration = restore_run(trainer, saved_trainer, seeds, out / "checkpoints", say)
     except checkpoint.CheckpointError as e:
-        print(f"error: no intact checkpoint: {e}", file=sys.stderr)
-        return 2
+        return fail(f"no intact checkpoint: {e}")
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return fail(e)
     if iteration < 1:
-        print(f"error: the checkpoint in {out / 'checkpoints'} holds no finished iteration",
-              file=sys.stderr)
-        return 2
+        return fail(f"the checkpoint in {out / 'checkpoints'} holds no finished iteration")
     s = trainer.schedule
     i = iteration - 1  # the last iteration done
     mw = _is_metaworld(trainer)
@@ -326,20 +303,18 @@ def _record(trainer, states, i: int, episodes: int, seed: int, first_seed: int,
     env = trainer.env
     try:
         if _is_metaworld(trainer):
-            frames = render_metaworld(env, k_reset, actions, obs, _say)
+            frames = render_metaworld(env, k_reset, actions, obs, inform)
         else:
             frames = render_dmc(env, data)
     except Exception as e:  # no GL context (EGL/OSMesa missing), or the renderer failed
-        print(f"error: cannot render the episode ({type(e).__name__}: {e}); rendering needs a "
-              f"working MUJOCO_GL backend (egl or osmesa; now "
-              f"{os.environ.get('MUJOCO_GL', 'unset')!r})", file=sys.stderr)
-        return 2
+        return fail(f"cannot render the episode ({type(e).__name__}: {e}); rendering needs a "
+                    f"working MUJOCO_GL backend (egl or osmesa; now "
+                    f"{os.environ.get('MUJOCO_GL', 'unset')!r})")
     fps = 1.0 / (env.unwrapped.control_timestep * env.action_repeat)
     try:
         write_video(video, frames, fps)
     except OSError as e:
-        print(f"error: cannot write --video {video}: {e.strerror or e}", file=sys.stderr)
-        return 2
+        return fail(f"cannot write --video {video}: {e.strerror or e}")
     line = (f"video: seed {first_seed}, episode 0, return {float(rewards.sum()):.3f}, "
             f"{len(frames)} frames (one per decision) at {fps:.3g} fps -> {video}")
     if _is_metaworld(trainer):

@@ -10,7 +10,8 @@
 # First call of a lease:  bash experiments/gpu_lease.sh start && bash experiments/gpu_lease.sh poll 470
 # Every next call, at once after the last returns:  bash experiments/gpu_lease.sh poll 540
 # (carry .gpu-site.tar.gz, built by ../shared/gpu/make_gpu_site.sh). BENCH_ARG is passed to
-# gpu_benchmarks.sh ("full" for the long set, "none" to skip the benchmarks). The run's command
+# gpu_benchmarks.sh ("full" for the long set, "none" to skip the benchmarks, "metaworld" for
+# the MetaWorld shard benchmark alone). The run's command
 # is LEASE_TRAIN_ARGS (default: the paper preset, qt-tdm, 3 seeds, 500K env steps).
 # What comes back: $OUT/summary.txt (also printed) and $OUT/lease.tar.gz (benchmark JSONs and
 # logs, the run's config.json, metrics.csv, eval.csv and log).
@@ -67,6 +68,7 @@ if [[ "$bench" != none ]]; then
   JAX_PLATFORMS=cpu timeout 300 python -m experiments.bench_metaworld --task mw-hammer --batch 16,64 \
     --workers 1,4,8,16 --parallel thread,process --repeats 2 --json $L/bench/metaworld.json \
     > $L/bench/metaworld.log 2>&1
+  [[ "$bench" == metaworld ]] && { echo "done rc=0" > $L/phase; exit 0; }
   echo bench > $L/phase
   OUT=$L/bench bash experiments/gpu_benchmarks.sh $bench > $L/bench.log 2>&1
 fi
@@ -93,6 +95,7 @@ stop)
   pkill -f "driver.sh"; summary
   ;;
 *)
-  echo "usage: bash experiments/gpu_lease.sh start [full|none] | poll [SECONDS] | stop" >&2; exit 2
+  echo "usage: bash experiments/gpu_lease.sh start [full|none|metaworld] | poll [SECONDS] | stop" >&2
+  exit 2
   ;;
 esac

@@ -42,14 +42,10 @@ def device_profile(fn, *args) -> dict:
     if not spans:
         return {}
     spans.sort()
-    busy, cur_s, cur_e = 0.0, *spans[0]
-    for s, e in spans[1:]:
-        if s > cur_e:
-            busy += cur_e - cur_s
-            cur_s, cur_e = s, e
-        else:
-            cur_e = max(cur_e, e)
-    busy += cur_e - cur_s
+    busy, end = 0.0, spans[0][0]
+    for s, e in spans:  # the length of the union of the spans
+        busy += max(0, e - max(s, end))
+        end = max(end, e)
     total = sum(e - s for s, e in spans)
     return {"wall_ms": 1e3 * wall, "kernels": len(spans), "busy_ms": busy / 1e6,
             "kernel_ms_sum": total / 1e6, "mean_kernel_us": total / 1e3 / len(spans),

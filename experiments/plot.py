@@ -3,15 +3,9 @@
     python -m experiments.plot runs/walker-qttdm runs/walker-tdm runs/hammer-qttdm --out fig.png
     python -m experiments.plot runs/walker-qttdm --metric episode_return --out train.png
 
-One panel per task, one line per agent: the mean over seeds of a metric against env steps, with
-a band of one standard deviation over seeds. The default metric is the evaluation's (eval.csv):
-the episode return (`return_mean`) for DMC tasks, the success rate in % (`success_rate`) for
-MetaWorld. `--metric` picks another eval.csv column or a metrics.csv one (training episodes:
-`episode_return`, `success`, the losses; several envs per seed are averaged per env step).
-
-Runs of the same task and agent are pooled when all their seeds have the same env steps;
-otherwise each run is drawn on its own steps (and within a run, each seed, if its seeds differ).
-A curve of one point is drawn as a marker with an error bar. Nothing to plot is an error.
+One panel per task, one line per agent: the mean over seeds of a metric (an eval.csv column, or
+a metrics.csv one for the training episodes, several envs per seed averaged per env step) against
+env steps, with a band of one standard deviation over seeds.
 """
 
 from __future__ import annotations
@@ -28,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments import fail, inform
 from experiments.runlog import EVAL_COLUMNS, METRICS_COLUMNS
 
 _KEYS = ("seed", "iteration", "env", "env_step")
@@ -72,7 +67,6 @@ def load_run(path: Path, metric: str | None = None) -> Run:
     except (OSError, KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{cfg_path} is not a run's config ({type(e).__name__}: {e})") from None
     metric = metric or default_metric(task)
-    check_metric(metric)
     table = path / ("eval.csv" if metric in EVAL_METRICS else "metrics.csv")
     if not table.is_file():
         raise ValueError(f"{path} has no {table.name} (needed for --metric {metric})")
@@ -135,10 +129,10 @@ def group_curves(runs: list[Run]) -> list[tuple[str, dict]]:
     return out
 
 
-def figure(run_dirs: list[Path], metric: str | None = None, say=None):
+def figure(run_dirs: list[Path], metric: str | None = None):
     """The matplotlib Figure of the runs' curves. Raises ValueError when there is nothing to plot.
 
-    Runs without any value of the metric are left out (and named through `say`).
+    Runs without any value of the metric are left out (and named on stderr).
     """
     import matplotlib
 
@@ -146,7 +140,6 @@ def figure(run_dirs: list[Path], metric: str | None = None, say=None):
     import matplotlib.pyplot as plt
 
     check_metric(metric)
-    say = say or (lambda msg: print(msg, file=sys.stderr))
     groups: dict[str, dict[str, list[Run]]] = defaultdict(lambda: defaultdict(list))
     empty = []
     for d in run_dirs:
@@ -159,7 +152,7 @@ def figure(run_dirs: list[Path], metric: str | None = None, say=None):
         names = ", ".join(f"{r.path} ({r.metric})" for r in empty)
         raise ValueError(f"nothing to plot: no run has any value of its metric yet: {names}")
     for r in empty:
-        say(f"warning: {r.path} has no {r.metric} values yet; left out")
+        inform(f"warning: {r.path} has no {r.metric} values yet; left out")
     tasks = sorted(groups)
     # one colour per agent in every panel (an agent with several curves in a panel cycles)
     agents = sorted({a for g in groups.values() for a in g})
@@ -229,14 +222,11 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     out = args.out.expanduser()
     try:
-        check_metric(args.metric)
         plot(args.runs, out, args.metric)
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return fail(e)
     except OSError as e:
-        print(f"error: cannot write --out {out}: {e.strerror or e}", file=sys.stderr)
-        return 2
+        return fail(f"cannot write --out {out}: {e.strerror or e}")
     print(out)
     return 0
 

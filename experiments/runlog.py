@@ -25,15 +25,18 @@ METRICS_COLUMNS = ("seed", "iteration", "env", "env_step") + EPISODE_COLUMNS + t
 EVAL_COLUMNS = ("seed", "iteration", "env_step", "return_mean", "return_std", "success_rate")
 
 
-def write_json_atomic(path: Path | str, obj: Any) -> None:
-    """Write `obj` as JSON so that `path` holds either its old content or the whole new one."""
-    path = Path(path)
+def _write_atomic(path: Path, text: str) -> None:
+    """Write `text` so that `path` holds either its old content or the whole new one."""
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True)
+    with open(tmp, "w", newline="") as f:
+        f.write(text)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def write_json_atomic(path: Path | str, obj: Any) -> None:
+    _write_atomic(Path(path), json.dumps(obj, indent=2, sort_keys=True))
 
 
 def read_run_config(out: Path) -> tuple[dict, Any, list[int]]:
@@ -94,12 +97,7 @@ class CsvLog:
         col = self.columns.index("iteration")
         keep = [ln for ln in lines[1:]
                 if len(ln.split(",")) == len(self.columns) and int(ln.split(",")[col]) < iterations]
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with open(tmp, "w", newline="") as f:
-            f.write("\n".join([header] + keep) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path)
+        _write_atomic(self.path, "\n".join([header] + keep) + "\n")
         self._f = open(self.path, "a", newline="")
 
     def append(self, rows: Iterable[dict[str, Any]]) -> None:

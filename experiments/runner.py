@@ -1,9 +1,7 @@
 """The host loop of a training run: run chunks on the device, log, checkpoint, stop cleanly.
 
-`run_training(trainer, seeds, out, states, start)` is what `experiments/train.py` calls once it
-has parsed and checked the command line and built the trainer; `restore_run` gives it the states
-of a run being resumed. Everything inside a chunk runs on the device; metrics come back only at
-chunk boundaries, which end at every evaluation point.
+Everything inside a chunk runs on the device; metrics come back only at chunk boundaries, which
+end at every evaluation point.
 """
 
 from __future__ import annotations
@@ -20,16 +18,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments import inform
 from experiments.runlog import (EVAL_COLUMNS, METRICS_COLUMNS, CsvLog, TensorBoard,
                                 rows_from_eval, rows_from_metrics, write_json_atomic)
 from qttdm_jax import checkpoint, replay, sharding
 from qttdm_jax import train as train_lib
 
 FORMAT = 1
-
-
-def _say(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
 
 
 class _Stop:
@@ -55,7 +50,7 @@ class _Stop:
             signal.signal(s, h)
 
 
-def restore_run(trainer, saved_trainer, seeds, ckpt_dir: Path, say=_say):
+def restore_run(trainer, saved_trainer, seeds, ckpt_dir: Path, say=inform):
     """(states, iteration) of the newest intact checkpoint in `ckpt_dir`, made to fit `trainer`.
 
     `saved_trainer` is the run as it was saved (its buffer capacity fixes the checkpoint's
@@ -171,7 +166,7 @@ def _check_skipped(metrics, seeds, it: int, limit: int, last_ckpt: int) -> None:
 
 def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: int = 1,
                  resume: bool = False, tensorboard: bool = True, progress: bool = True,
-                 command: dict | None = None, say: Callable[[str], None] = _say) -> int:
+                 command: dict | None = None, say: Callable[[str], None] = inform) -> int:
     """Run iterations start .. end of `trainer`'s schedule from `states` ([S]-stacked), logging
     into `out` and checkpointing into `out/checkpoints`. Returns the process exit code (0, or
     128 + the signal that stopped it after its checkpoint)."""

@@ -8,10 +8,9 @@ uniformly random actions on the same environment, summarised as one table and on
 Each (task, agent) is one `python -m experiments.train` subprocess, exactly the command a user
 types, into `OUT/<task>/<agent>/` (its log in `train.log`, its wall-clock and CPU seconds in
 `study.json`); a run that already finished is kept, so an interrupted study continues where it
-stopped. The random reference of a task (`OUT/<task>/random.json`) is `--random-episodes`
-episodes of uniform random actions in [-1, 1]^N through the same env and wrappers. `--report`
-and `--figure` summarise every run found under OUT (nothing is trained if only those are given
-with `--tasks none`).
+stopped. The random reference of a task is `random_reference` in `OUT/<task>/random.json`.
+`--report` and `--figure` summarise every run found under OUT (nothing is trained if only those
+are given with `--tasks none`).
 """
 
 from __future__ import annotations
@@ -28,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments import fail
 from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS
 
 # Env steps per task that fit about 10-15 minutes of the `tiny` preset with 2 seeds on 2 cores
@@ -78,6 +78,8 @@ def _run_done(run: Path) -> bool:
 def train_one(out: Path, task: str, agent: str, preset: str, seeds: int, env_steps: int,
               extra: list[str]) -> dict:
     """One `experiments.train` subprocess; returns its study.json record."""
+    from experiments.runlog import write_json_atomic  # imports jax: only when something trains
+
     run = out / task / agent
     if _run_done(run):
         return json.loads((run / "study.json").read_text())
@@ -97,9 +99,7 @@ def train_one(out: Path, task: str, agent: str, preset: str, seeds: int, env_ste
     record = {"task": task, "agent": agent, "preset": preset, "seeds": seeds,
               "env_steps": env_steps, "rc": rc, "wall_s": wall, "cpu_s": cpu,
               "load_avg_end": os.getloadavg()[0], "command": " ".join(cmd[1:])}
-    tmp = run / "study.json.tmp"
-    tmp.write_text(json.dumps(record, indent=2))
-    tmp.replace(run / "study.json")
+    write_json_atomic(run / "study.json", record)
     return record
 
 
@@ -182,8 +182,7 @@ def main(argv=None) -> int:
         if args.env_steps is not None and args.env_steps < 1:
             raise ValueError(f"invalid --env-steps={args.env_steps}: accepted values are integers >= 1")
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return fail(e)
     out = args.out.expanduser().absolute()
     for task in tasks:
         ref_path = out / task / "random.json"

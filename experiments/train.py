@@ -3,13 +3,9 @@
     python -m experiments.train --task walker-walk --agent qt-tdm --seeds 3 \
         --env-steps 500000 --out runs/walker
 
-Everything that can be checked is checked before anything compiles: the task, agent and
-`--set section.key=value` overrides, the budget against the random seed phase, the output
-directory, and on `--resume` that the flags agree with the saved run. The seeds run as one
-vmapped program, sharded over the local devices. Checkpoints are written every
-`train.checkpoint_every` episodes, at the end, and on SIGINT/SIGTERM; `--resume` continues a run
-(also past its old budget, given a larger --env-steps) and ends with exactly the logs of an
-uninterrupted run. Compiled programs are kept in a persistent cache (see `--no-compile-cache`).
+Everything that can be checked (task, agent, `--set` overrides, the budget against the seed
+phase, the output directory, and on `--resume` the flags against the saved run) is checked before
+anything compiles; README.md describes the run directory, `--resume` and the compilation cache.
 """
 
 from __future__ import annotations
@@ -21,14 +17,11 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from experiments import fail, inform
 from qttdm_jax.config import (AGENTS, SIZE_PRESETS, TASKS, ExperimentConfig, make_config,
                               override)
 
 CACHE_ENV = "QTTDM_COMPILE_CACHE"
-
-
-class UsageError(ValueError):
-    """A problem with the command line or the run directory, found before any compile."""
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -82,41 +75,37 @@ def _resume_plan(args, out: Path, extra: list[str]) -> Plan:
     from experiments.runlog import read_run_config
 
     if not (out / "config.json").is_file():
-        raise UsageError(f"nothing to resume: {out / 'config.json'} does not exist")
+        raise ValueError(f"nothing to resume: {out / 'config.json'} does not exist")
     try:
         saved_json, saved, seeds = read_run_config(out)
     except ValueError as e:
-        raise UsageError(f"cannot resume: {e}") from None
+        raise ValueError(f"cannot resume: {e}") from None
     for flag, given, have in (("--task", args.task, saved.task),
                               ("--agent", args.agent, saved.agent.kind),
                               ("--seeds", args.seeds, len(seeds)),
                               ("--seed-offset", args.seed_offset, seeds[0])):
         if given is not None and given != have:
-            raise UsageError(f"{flag}={given} differs from the run being resumed ({have}); "
+            raise ValueError(f"{flag}={given} differs from the run being resumed ({have}); "
                              "only --env-steps may change (upwards)")
     # The flags, applied as at the start, must rebuild the saved config (the budget aside).
-    if args.preset is not None:
-        given = make_config(saved.task, saved.agent.kind, args.preset, list(args.set) + extra)
-    else:
-        given = saved
-        for item in list(args.set) + extra:
-            given = override(given, item)
+    base = saved if args.preset is None else make_config(saved.task, saved.agent.kind, args.preset)
+    given = override(base, *args.set, *extra)
     old, new = _flat(saved.to_dict()), _flat(given.to_dict())
     for key in old:
         if key != "train.env_steps" and old[key] != new[key]:
-            raise UsageError(f"{key} is {old[key]!r} in the run being resumed but {new[key]!r} "
+            raise ValueError(f"{key} is {old[key]!r} in the run being resumed but {new[key]!r} "
                              "from the given --preset/--set/--envs-per-seed; a resumed run keeps "
                              "its config (only --env-steps may grow)")
     config = saved
     if args.env_steps is not None:
         if args.env_steps < saved.train.env_steps:
-            raise UsageError(f"--env-steps={args.env_steps} is smaller than the run's budget "
+            raise ValueError(f"--env-steps={args.env_steps} is smaller than the run's budget "
                              f"({saved.train.env_steps}): a resumed run can only be extended")
         config = override(saved, ("train.env_steps", args.env_steps))
     from qttdm_jax import checkpoint
 
     if checkpoint.latest_step(out / "checkpoints") is None:
-        raise UsageError(f"nothing to resume: no checkpoint in {out / 'checkpoints'} (the run "
+        raise ValueError(f"nothing to resume: no checkpoint in {out / 'checkpoints'} (the run "
                          "stopped before its first one; start it again with --force)")
     return Plan(config, seeds, saved, saved_json.get("command", {}))
 
@@ -127,19 +116,16 @@ def resolve(args) -> Plan:
     extra = []
     if args.envs_per_seed is not None:
         extra.append(f"train.envs_per_seed={args.envs_per_seed}")
-    if args.chunk < 1:
-        raise UsageError(f"invalid --chunk={args.chunk}: accepted values are integers >= 1")
-    if args.seed_offset is not None and args.seed_offset < 0:
-        raise UsageError(f"invalid --seed-offset={args.seed_offset}: accepted values are "
-                         "integers >= 0")
-    if args.seeds is not None and args.seeds < 1:
-        raise UsageError(f"invalid --seeds={args.seeds}: accepted values are integers >= 1")
+    for flag, value, least in (("--chunk", args.chunk, 1), ("--seed-offset", args.seed_offset, 0),
+                               ("--seeds", args.seeds, 1)):
+        if value is not None and value < least:
+            raise ValueError(f"invalid {flag}={value}: accepted values are integers >= {least}")
     if args.resume:
         if args.force:
-            raise UsageError("--resume and --force exclude each other: choose one")
+            raise ValueError("--resume and --force exclude each other: choose one")
         return _resume_plan(args, out, extra)
     if args.task is None:
-        raise UsageError("--task is required: accepted values are " + ", ".join(TASKS))
+        raise ValueError("--task is required: accepted values are " + ", ".join(TASKS))
     if args.env_steps is not None:
         extra.append(f"train.env_steps={args.env_steps}")
     offset, n = args.seed_offset or 0, args.seeds or 1
@@ -153,10 +139,10 @@ def prepare_out(args) -> Path:
     """The run directory, checked writable; an existing run is deleted only with --force."""
     out = Path(args.out)
     if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out} is a file, not a directory: give a directory path")
+        raise ValueError(f"--out {out} is a file, not a directory: give a directory path")
     if not args.resume and out.exists() and any(out.iterdir()):
         if not args.force:
-            raise UsageError(f"{out} already holds a run: use --resume to continue it or --force "
+            raise ValueError(f"{out} already holds a run: use --resume to continue it or --force "
                              "to delete it and start again")
         shutil.rmtree(out)
     try:
@@ -165,7 +151,7 @@ def prepare_out(args) -> Path:
         probe.write_text("ok")
         probe.unlink()
     except OSError as e:
-        raise UsageError(f"cannot write to --out {out}: {e.strerror or e}") from None
+        raise ValueError(f"cannot write to --out {out}: {e.strerror or e}") from None
     return out
 
 
@@ -191,12 +177,11 @@ class CacheHits:
         import jax
 
         self.hits = self.misses = 0
-        self._on = True
 
         def listen(event, **kwargs):
-            if self._on and event == "/jax/compilation_cache/cache_hits":
+            if event == "/jax/compilation_cache/cache_hits":
                 self.hits += 1
-            elif self._on and event == "/jax/compilation_cache/cache_misses":
+            elif event == "/jax/compilation_cache/cache_misses":
                 self.misses += 1
         jax.monitoring.register_event_listener(listen)
 
@@ -235,8 +220,7 @@ def main(argv=None) -> int:
         saved_trainer = None if plan.saved is None else make_train(plan.saved, env)
         out = prepare_out(args)
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return fail(e)
     import jax
 
     from experiments.runner import restore_run, run_training
@@ -256,14 +240,13 @@ def main(argv=None) -> int:
         def say(msg):
             if msg.startswith("compiled in") and cache:
                 msg += f", {hits.summary()} [{cache}]"
-            print(msg, file=sys.stderr, flush=True)
+            inform(msg)
 
         return run_training(trainer, plan.seeds, out, states, start, chunk=args.chunk,
                             resume=plan.saved is not None, tensorboard=not args.no_tensorboard,
                             progress=not args.no_progress, command=plan.command, say=say)
     except checkpoint.CheckpointError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return fail(e)
 
 
 if __name__ == "__main__":
