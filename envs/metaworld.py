@@ -59,13 +59,11 @@ class MetaWorldEnv(BaseEnv):
     def __init__(self, task: str, *, episode_env_steps: int = 200, reward_scale: float = 1.0,
                  max_lanes: int = 128, workers: int = 1, parallel: str = "thread"):
         self.task = task
-        self.name = f"mw-{task}"
         self.episode_env_steps = episode_env_steps
         self.reward_scale = float(reward_scale)
         host_call.kind()  # decide the host-call path here, outside any trace
         self.pool = LanePool(task, max_path_length=episode_env_steps, max_lanes=max_lanes,
                              workers=workers, parallel=parallel)
-        self.episode_length = episode_env_steps
         pool = self.pool
         self._reset_op = host_call.host_op(functools.partial(host.packed_reset, pool),
                                            host.RESET_IN, host.RESET_OUT, jnp.int32)

@@ -30,7 +30,6 @@ SETTLE_STEPS = 200
 
 
 class CheetahRun(common.DMCEnv):
-    name = "cheetah-run"
     observation_size = 17
     n_sub_steps = 1
 

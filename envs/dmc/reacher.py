@@ -30,7 +30,6 @@ BIG_TARGET = 0.05  # dm_control.suite.reacher._BIG_TARGET (the easy task)
 
 
 class ReacherEasy(common.DMCEnv):
-    name = "reacher-easy"
     observation_size = 6
     n_sub_steps = 1
 

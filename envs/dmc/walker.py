@@ -28,7 +28,6 @@ WALK_SPEED = 1.0
 
 
 class WalkerWalk(common.DMCEnv):
-    name = "walker-walk"
     observation_size = 24
 
     def __init__(self, move_speed: float = WALK_SPEED):
