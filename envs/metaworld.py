@@ -2,8 +2,8 @@
 
 Each task is MetaWorld v3's `<task>-v3` (obs 39, action 4), goal observable, goals and object
 placements re-drawn at every reset from the reset key (same key, same episode). Overrides are
-`OVERRIDES`: the authors train on `reward_scale` 0.5; `max_lanes`, `workers` and `parallel` size
-the host pool (`envs/metaworld_host.py`). The task ends an episode itself only when MuJoCo finds
+`OVERRIDES`: the authors train on `reward_scale` 0.5; `max_lanes` and `workers` size the host
+pool (`envs/metaworld_host.py`). The task ends an episode itself only when MuJoCo finds
 its state diverged (`info["physics_error"]`); `info["success"]` is the last env step's success.
 `State.data` is a receipt `{"lane", "gen", "t"}` naming a simulator in the host pool, checked at
 every call. One decision or one `masked_reset` is ONE ordered host call (`envs/host_call.py`)
@@ -25,7 +25,6 @@ from envs import host_call
 from envs.core import BaseEnv, Env, State, initial_info, physics_guard, positive_int, wrap
 from envs import metaworld_host as host
 from envs.metaworld_host import ACTION_SIZE, OBS_SIZE, LanePool
-from envs.metaworld_shards import PARALLEL_KINDS
 
 # MetaWorld's Sawyer models: timestep 0.0025 s, frame_skip 5 per env step.
 _CONTROL_TIMESTEP = 0.0125
@@ -57,13 +56,13 @@ class MetaWorldEnv(BaseEnv):
     control_timestep = _CONTROL_TIMESTEP
 
     def __init__(self, task: str, *, episode_env_steps: int = 200, reward_scale: float = 1.0,
-                 max_lanes: int = 128, workers: int = 1, parallel: str = "thread"):
+                 max_lanes: int = 128, workers: int = 1):
         self.task = task
         self.episode_env_steps = episode_env_steps
         self.reward_scale = float(reward_scale)
         host_call.kind()  # decide the host-call path here, outside any trace
         self.pool = LanePool(task, max_path_length=episode_env_steps, max_lanes=max_lanes,
-                             workers=workers, parallel=parallel)
+                             workers=workers)
         pool = self.pool
         self._reset_op = host_call.host_op(functools.partial(host.packed_reset, pool),
                                            host.RESET_IN, host.RESET_OUT, jnp.int32)
@@ -139,7 +138,7 @@ def _nothing_done(flat):
     return ~jnp.any(flat[:, 2] != 0), fallback
 
 
-_DEFAULTS = dict(reward_scale=1.0, max_lanes=128, workers=1, parallel="thread")
+_DEFAULTS = dict(reward_scale=1.0, max_lanes=128, workers=1)
 OVERRIDES = ("action_repeat", "episode_env_steps", *_DEFAULTS)  # what `envs.make` accepts
 
 
@@ -152,10 +151,6 @@ def make(task: str, *, action_repeat: int, episode_env_steps: int, **overrides: 
         raise ValueError(f"invalid reward_scale={scale!r}: accepted values are finite numbers")
     positive_int("max_lanes", cfg["max_lanes"])
     positive_int("workers", cfg["workers"])
-    if cfg["parallel"] not in PARALLEL_KINDS:
-        raise ValueError(f"invalid parallel={cfg['parallel']!r}: accepted values are "
-                         f"{', '.join(PARALLEL_KINDS)}")
     base = MetaWorldEnv(task, episode_env_steps=episode_env_steps, reward_scale=float(scale),
-                        max_lanes=cfg["max_lanes"], workers=cfg["workers"],
-                        parallel=cfg["parallel"])
+                        max_lanes=cfg["max_lanes"], workers=cfg["workers"])
     return wrap(base, action_repeat, episode_env_steps // action_repeat)

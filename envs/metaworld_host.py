@@ -23,7 +23,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from envs.metaworld_shards import PARALLEL_KINDS, ShardError, Shards, describe
+from envs.metaworld_shards import ShardError, Shards, describe
 
 OBS_SIZE = 39
 ACTION_SIZE = 4
@@ -136,25 +136,20 @@ class LanePool:
 
     task: MetaWorld task name without version ("hammer"); max_path_length: env steps per episode
     (MetaWorld raises when a lane is stepped past it); max_lanes: most simulators alive at once;
-    workers: shards stepped in parallel (1: all in the calling thread); parallel: "thread" or
-    "process", how shards other than the first run (`envs/metaworld_shards.py`).
+    workers: shards stepped in parallel, all but the first in worker processes (1: all in the
+    calling thread; `envs/metaworld_shards.py`).
 
     A host call that fails (MetaWorld raised for some lane, a receipt was invalid, a worker
     process died) raises, so the jitted caller gets no State back; every lane of that batch is
     then marked as needing a reset (and says why if stepped again), and `reset` takes them first.
     """
 
-    def __init__(self, task: str, max_path_length: int, max_lanes: int = 128, workers: int = 1,
-                 parallel: str = "thread"):
-        if parallel not in PARALLEL_KINDS:
-            raise ValueError(f"invalid parallel={parallel!r}: accepted values are "
-                             f"{', '.join(PARALLEL_KINDS)}")
+    def __init__(self, task: str, max_path_length: int, max_lanes: int = 128, workers: int = 1):
         self.task = task
         self.name = f"mw-{task}"
         self.max_path_length = max_path_length
         self.max_lanes = max_lanes
         self.workers = workers
-        self.parallel = parallel
         self._lock = threading.Lock()
         self._clock = itertools.count(1)
         self._lanes: list[_Lane] = []
@@ -165,7 +160,7 @@ class LanePool:
     def _start(self) -> Shards:
         if self._shards is None:
             factory = functools.partial(_Simulators, self.task, self.max_path_length)
-            self._shards = Shards(factory, self.workers, self.parallel, self.name)
+            self._shards = Shards(factory, self.workers, self.name)
         return self._shards
 
     def close(self) -> None:

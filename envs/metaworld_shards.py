@@ -1,12 +1,11 @@
-"""Parallel shards for the MetaWorld lane pool: the same object, run on several threads/processes.
+"""Parallel shards for the MetaWorld lane pool: the same object, run in several processes.
 
-`Shards(factory, workers, parallel, name)` holds `workers` objects built by `factory()` (the pool's
+`Shards(factory, workers, name)` holds `workers` objects built by `factory()` (the pool's
 per-shard simulators); `run(op, jobs)` calls `getattr(obj, op)(*args)` on every listed shard at
 once and returns their results. Shard 0 lives in the calling process and runs in the caller's
-thread; with `parallel="thread"` the others run on threads of this process (MuJoCo's `mj_step`
-releases the GIL, MetaWorld's Python reward code does not), with `parallel="process"` in spawned
-worker processes that own their objects (`factory` must be picklable; results come back through
-pipes). A worker that died or failed outside the object's own error handling raises
+thread, the others in spawned worker processes that own their objects (`factory` must be
+picklable; results come back through pipes). Threads are no option: MetaWorld's Python reward
+code holds the GIL, and thread shards ran at half the serial rate (BENCHMARKS.md). A worker that died or failed outside the object's own error handling raises
 `ShardError`, after every other shard's result has been collected (no pipe keeps a stale
 answer); `replace_dead()` then starts fresh workers. Nothing here imports JAX.
 """
@@ -16,10 +15,7 @@ from __future__ import annotations
 import multiprocessing
 import traceback
 import weakref
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable
-
-PARALLEL_KINDS = ("thread", "process")
 
 
 class ShardError(RuntimeError):
@@ -127,25 +123,18 @@ class _ProcessShard:
 
 
 class _LocalShard:
-    """An object in this process; with an executor its work runs on a thread of that executor."""
+    """An object in this process, run in the caller's thread when its result is asked for."""
 
-    def __init__(self, obj: Any, executor: ThreadPoolExecutor | None):
+    def __init__(self, obj: Any):
         self.obj = obj
-        self.executor = executor
         self._pending = None
 
     def submit(self, op: str, args: tuple) -> None:
-        if self.executor is None:
-            self._pending = (op, args)
-        else:
-            self._pending = self.executor.submit(lambda: getattr(self.obj, op)(*args))
+        self._pending = (op, args)
 
     def result(self):
-        pending, self._pending = self._pending, None
-        if self.executor is None:
-            op, args = pending
-            return getattr(self.obj, op)(*args)
-        return pending.result()
+        (op, args), self._pending = self._pending, None
+        return getattr(self.obj, op)(*args)
 
     alive = True
 
@@ -155,31 +144,21 @@ class _LocalShard:
             close()
 
 
-def _close_all(shards: list, executor: ThreadPoolExecutor | None) -> None:
+def _close_all(shards: list) -> None:
     for s in shards:
         s.close()
-    if executor is not None:
-        executor.shutdown(wait=False)
 
 
 class Shards:
     """`workers` objects from `factory`, shard 0 in this thread (see the module docstring)."""
 
-    def __init__(self, factory: Callable[[], Any], workers: int, parallel: str, name: str):
-        if parallel not in PARALLEL_KINDS:
-            raise ValueError(f"invalid parallel={parallel!r}: accepted values are "
-                             f"{', '.join(PARALLEL_KINDS)}")
+    def __init__(self, factory: Callable[[], Any], workers: int, name: str):
         self.factory = factory
         self.name = name
-        self._executor = None
-        shards: list[Any] = [_LocalShard(factory(), None)]
-        if parallel == "thread" and workers > 1:
-            self._executor = ThreadPoolExecutor(workers - 1, thread_name_prefix=f"{name}-lanes")
-            shards += [_LocalShard(factory(), self._executor) for _ in range(workers - 1)]
-        elif parallel == "process":
-            shards += [_ProcessShard(factory, k, name) for k in range(1, workers)]
+        shards: list[Any] = [_LocalShard(factory())]
+        shards += [_ProcessShard(factory, k, name) for k in range(1, workers)]
         self._shards = shards
-        self._finalizer = weakref.finalize(self, _close_all, shards, self._executor)
+        self._finalizer = weakref.finalize(self, _close_all, shards)
 
     def __len__(self) -> int:
         return len(self._shards)
@@ -220,5 +199,5 @@ class Shards:
         return dead
 
     def close(self) -> None:
-        """Stops the worker processes and threads and closes every object."""
+        """Stops the worker processes and closes every object."""
         self._finalizer()

@@ -9,9 +9,9 @@ For each batch size B it times, on this machine and in the same process:
 - `raw`: the same loop over B bare `<task>-v3-goal-observable` simulators (no gymnasium wrappers,
   the simulator our lanes run) started in the same episodes as our lanes: the same physics work,
   the cost floor of stepping MetaWorld from Python;
-- `cb/<parallel>x<workers>`: `jax.jit` of a `lax.scan` over decisions of `jax.vmap(env.step)`
-  (one ordered host call per decision for the whole batch, `action_repeat` env steps fused),
-  with the pool's lanes in 1 shard or spread over worker threads/processes.
+- `cb/serialx1`, `cb/processx<workers>`: `jax.jit` of a `lax.scan` over decisions of
+  `jax.vmap(env.step)` (one ordered host call per decision for the whole batch, `action_repeat`
+  env steps fused), with the pool's lanes in 1 shard or spread over worker processes.
 All runs use the same uniform random actions; each path is timed `--repeats` times, interleaved so
 that a load change on the machine hits every path alike, and the best time is reported
 (env steps/s = B * steps / seconds; resets and compilation are outside the timed region).
@@ -65,13 +65,13 @@ def _time_plain(envs, actions: np.ndarray, seeds=None) -> tuple[float, float]:
     return time.perf_counter() - t0, time.process_time() - c0
 
 
-def _callback_runner(task: str, batch: int, steps: int, repeat: int, workers: int, parallel: str):
+def _callback_runner(task: str, batch: int, steps: int, repeat: int, workers: int):
     import jax
 
     import envs
 
     env = envs.make(f"mw-{task}", action_repeat=repeat, episode_env_steps=steps,
-                    workers=workers, parallel=parallel)
+                    workers=workers)
 
     def rollout(state, actions):  # actions [decisions, B, 4]
         def body(s, a):
@@ -100,8 +100,6 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=200, help="env steps per env (one episode: 200)")
     p.add_argument("--action-repeat", type=int, default=2)
     p.add_argument("--workers", default="1,2", help="comma-separated shard counts to try")
-    p.add_argument("--parallel", default="thread,process",
-                   help="how shards beyond the first run: thread and/or process")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per path (best is kept)")
     p.add_argument("--json", default=None, help="write the results here")
     args = p.parse_args(argv)
@@ -115,7 +113,6 @@ def main(argv=None) -> None:
     task = args.task[len("mw-"):]
     batches = [int(b) for b in args.batch.split(",")]
     workers = [int(w) for w in args.workers.split(",")]
-    kinds = [k for k in args.parallel.split(",") if k]
     warnings.simplefilter("ignore")
 
     results = []
@@ -135,12 +132,10 @@ def main(argv=None) -> None:
         paths["raw"] = lambda r: _time_plain(raw_envs, actions, seeds[r])
         closers = []
         for w in workers:
-            for kind in (kinds if w > 1 else ["serial"]):
-                env, timed = _callback_runner(task, batch, args.steps, args.action_repeat, w,
-                                              "thread" if kind == "serial" else kind)
-                timed(actions, -1)  # compile, create the lanes, start the workers
-                paths[f"cb/{kind}x{w}"] = lambda r, t=timed: t(actions, r)
-                closers.append(env.unwrapped.close)
+            env, timed = _callback_runner(task, batch, args.steps, args.action_repeat, w)
+            timed(actions, -1)  # compile, create the lanes, start the workers
+            paths[f"cb/{'serial' if w == 1 else 'process'}x{w}"] = lambda r, t=timed: t(actions, r)
+            closers.append(env.unwrapped.close)
         times = {name: [] for name in paths}
         for r in range(args.repeats):
             for name, fn in paths.items():

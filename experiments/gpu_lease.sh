@@ -66,7 +66,7 @@ if [[ "$bench" != none ]]; then
   # CPU only and first, alone on the machine's cores: MetaWorld's host pool, serial vs shards
   echo metaworld > $L/phase
   JAX_PLATFORMS=cpu timeout 300 python -m experiments.bench_metaworld --task mw-hammer --batch 16,64 \
-    --workers 1,4,8,16 --parallel thread,process --repeats 2 --json $L/bench/metaworld.json \
+    --workers 1,4,8,16 --repeats 2 --json $L/bench/metaworld.json \
     > $L/bench/metaworld.log 2>&1
   [[ "$bench" == metaworld ]] && { echo "done rc=0" > $L/phase; exit 0; }
   echo bench > $L/phase

@@ -99,7 +99,7 @@ def test_registry_defaults_and_override_errors():
     with pytest.raises(ValueError, match="episode_env_steps=200.*action_repeat=3"):
         envs.make("mw-plate-slide", action_repeat=3)
     for bad in (dict(action_repeat=0), dict(episode_env_steps=2.5), dict(reward_scale="x"),
-                dict(max_lanes=0), dict(workers=True), dict(parallel="gpu")):
+                dict(max_lanes=0), dict(workers=True)):
         with pytest.raises(ValueError, match=f"invalid {next(iter(bad))}="):
             envs.make("mw-reach-wall", **bad)
 
@@ -462,13 +462,12 @@ def test_scripted_policy_succeeds(name):
 
 # ---- parallel shards give the serial results ----------------------------------------------------
 
-@pytest.mark.parametrize("parallel", ["thread", pytest.param("process", marks=pytest.mark.slow)])
-def test_parallel_shards_match_serial(parallel):
+def test_parallel_shards_match_serial():
     keys = jax.random.split(jax.random.key(17), 4)
     actions = jax.random.uniform(jax.random.key(18), (4, 3, 4), minval=-1.0, maxval=1.0)
     out = {}
     for workers in (1, 2):
-        env = envs.make("mw-drawer-open", workers=workers, parallel=parallel)
+        env = envs.make("mw-drawer-open", workers=workers)
         s = jax.jit(jax.vmap(env.reset))(keys)
         _, (obs, rew, _, _) = jax.jit(jax.vmap(rollout, in_axes=(None, 0, 0)),
                                       static_argnums=0)(env, s, actions)
@@ -503,7 +502,7 @@ def test_dead_worker_process_is_an_error_not_a_hang():
     import os
     import signal
 
-    env = envs.make("mw-hammer", workers=2, parallel="process")
+    env = envs.make("mw-hammer", workers=2)
     s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(20), 2))
     pool = env.unwrapped.pool
     worker = pool._shards[1].proc
@@ -529,7 +528,7 @@ def test_a_worker_that_cannot_start_is_an_error_and_closes(tmp_path, monkeypatch
     gone.mkdir()
     monkeypatch.chdir(gone)
     gone.rmdir()
-    shards = Shards(dict, workers=2, parallel="process", name="t")
+    shards = Shards(dict, workers=2, name="t")
     with pytest.raises(ShardError, match=r"worker process 1 could not start: FileNotFoundError"):
         shards.run("copy", [(0, ()), (1, ())])
     monkeypatch.chdir(tmp_path)  # the next call starts the worker
