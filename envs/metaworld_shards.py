@@ -5,9 +5,10 @@ per-shard simulators); `run(op, jobs)` calls `getattr(obj, op)(*args)` on every 
 once and returns their results. Shard 0 lives in the calling process and runs in the caller's
 thread, the others in spawned worker processes that own their objects (`factory` must be
 picklable; results come back through pipes). Threads are no option: MetaWorld's Python reward
-code holds the GIL, and thread shards ran at half the serial rate (BENCHMARKS.md). A worker that died or failed outside the object's own error handling raises
-`ShardError`, after every other shard's result has been collected (no pipe keeps a stale
-answer); `replace_dead()` then starts fresh workers. Nothing here imports JAX.
+code holds the GIL, and thread shards ran at half the serial rate (BENCHMARKS.md). A worker that
+died or failed outside the object's own error handling raises `ShardError`, after every other
+shard's result has been collected (no pipe keeps a stale answer); `replace_dead()` then starts
+fresh workers. Nothing here imports JAX.
 """
 
 from __future__ import annotations

@@ -67,12 +67,13 @@ def make(name: str, **overrides: Any) -> Env:
     s = spec(name)
     module = importlib.import_module(s.module)
     suite = importlib.import_module("envs.dmc.common") if s.suite == "dmc" else module
+    overrides = {k: v for k, v in overrides.items() if v is not None}
     unknown = sorted(set(overrides) - set(suite.OVERRIDES))
     if unknown:
         raise ValueError(f"unknown override(s) {', '.join(map(repr, unknown))} for {name}: "
                          f"accepted keys are {', '.join(suite.OVERRIDES)}")
     kwargs = {"action_repeat": s.action_repeat, "episode_env_steps": s.episode_env_steps}
-    kwargs.update({k: v for k, v in overrides.items() if v is not None})
+    kwargs.update(overrides)
     repeat = positive_int("action_repeat", kwargs["action_repeat"], f" for {name}")
     env_steps = positive_int("episode_env_steps", kwargs["episode_env_steps"], f" for {name}")
     if env_steps % repeat:

@@ -54,7 +54,8 @@ def decision_scan(config, bundle, action_size: int, decisions: int):
     """(params, obs, key) -> the actions of `decisions` planning decisions from one state."""
     def run(params, obs, key):
         def one(ps, j):
-            a, ps, _ = planner.act(config, bundle, params, ps, obs, jax.random.fold_in(key, j), True)
+            k = jax.random.fold_in(key, j)
+            a, ps, _ = planner.act(config, bundle, params, ps, obs, k, True)
             return ps, a
         return jax.lax.scan(one, planner.init_state(config, action_size), jnp.arange(decisions))[1]
     return run

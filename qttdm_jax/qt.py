@@ -146,15 +146,27 @@ def greedy(spec: QTSpec, params, obs, *, key=None, random_prob=0.0):
 
 # ----------------------------------------------------------------------------- learning
 
+def _check_batch(spec: QTSpec, batch):
+    B = batch["obs"].shape[0]
+    want = {"obs": (B, spec.obs_size), "action_bins": (B, spec.action_size),
+            "next_obs": (B, spec.obs_size), "discount": (B,), "mc_return": (B,),
+            "rewards": (B, batch["rewards"].shape[-1])}
+    for k, shape in want.items():
+        checks.shape(f"batch[{k!r}]", batch[k], shape)
+
+
 def td_targets(spec: QTSpec, target_params, batch):
     """Per-dimension Bellman targets (eq. 2, n-step), from the minimum of the two EMA heads.
 
-    `batch`: as `replay.gather_nstep` builds it. Returns `[B, N]` (no gradient):
+    `batch`: `obs [B, M]`, `action_bins [B, N]`, `rewards [B, n]` (zeros past an episode end),
+    `discount [B]` (gamma^n of the bootstrap, 0 where none), `next_obs [B, M]` (s_{t+n}),
+    `mc_return [B]` (`replay.gather_nstep` builds it). Returns `[B, N]` (no gradient):
     - i < N: `max_b Qbar_{i+1}(s_t, a_t^{1:i}, b)`  (same step, no reward, no discount),
     - i = N: `sum_k gamma^k r_{t+k} + discount * max_b Qbar_1(s_{t+n}, b)`,
     with `Qbar = min(head 1, head 2)` of `target_params`; with `qt.mc_lower_bound`, every target is
     `max(target, mc_return)`.
     """
+    _check_batch(spec, batch)
     qbar = jnp.min(q_values(spec, target_params, batch["obs"], batch["action_bins"]), axis=0)
     same_step = jnp.max(qbar, axis=-1)[:, 1:]  # [B, N-1]
     B = batch["obs"].shape[0]

@@ -78,6 +78,10 @@ def add(buffer: Buffer, obs, action_bins, reward) -> Buffer:
 def add_batch(buffer: Buffer, obs, action_bins, reward) -> Buffer:
     """Store E episodes in order (as E calls of `add`): obs [E, T+1, M], action_bins [E, T, N],
     reward [E, T]; for several environments per seed."""
+    if obs.ndim != 3 or action_bins.ndim != 3 or reward.ndim != 2:
+        raise ValueError(f"invalid add_batch shapes obs {tuple(obs.shape)}, action_bins "
+                         f"{tuple(action_bins.shape)}, reward {tuple(reward.shape)}: expected "
+                         "[E, T+1, M], [E, T, N], [E, T]")
     return jax.lax.scan(lambda buf, ep: (add(buf, *ep), None), buffer,
                         (obs, action_bins, reward))[0]
 

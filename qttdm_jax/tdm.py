@@ -65,8 +65,9 @@ def _mlp_template(sizes):
 
 
 def init(spec: TDMSpec, key) -> dict:
-    """Parameters: `obs_emb` (Linear M -> D), `action_emb [N, K, D]`, `gpt`, and the heads as
-    lists of Linear layers; Linear weights N(0, 0.02), biases 0."""
+    """Parameters: `obs_emb` (Linear M -> D), `action_emb [N, K, D]` (zeros), `gpt`, and the
+    heads as lists of Linear layers; Linear weights N(0, 0.02), biases 0, the heads' last layers
+    zero."""
     c = spec.cfg
     hidden = [c.d_model] + [c.head_hidden] * c.head_layers
     return gpt.fill_normal({
@@ -162,6 +163,9 @@ def loss(spec: TDMSpec, params, batch, key=None):
     constant 0.5 log(2 pi). Returns `(scalar, metrics)`.
     """
     obs, bins, reward = batch["obs"], batch["action_bins"], batch["reward"]
+    if obs.shape[1] != bins.shape[1] + 1:
+        checks.fail("batch['obs'].shape[1]", obs.shape[1], f"action_bins steps + 1 = "
+                    f"{bins.shape[1] + 1}")
     if reward.shape != bins.shape[:2]:
         checks.fail("batch['reward'].shape", reward.shape, f"{bins.shape[:2]}")
     pred_obs, pred_r = forward(spec, params, obs[:, :-1], bins, key=key, train=key is not None)

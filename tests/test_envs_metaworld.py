@@ -93,9 +93,10 @@ def test_registry_defaults_and_override_errors():
 
     with pytest.raises(ValueError, match="mw-nope.*valid names are.*mw-hammer"):
         envs.make("mw-nope")
-    with pytest.raises(ValueError, match="'frame_skip'.*accepted keys are action_repeat, "
-                                         "episode_env_steps, reward_scale"):
-        envs.make("mw-hammer", frame_skip=3)
+    for bad in (dict(frame_skip=3), dict(parallel="gpu")):  # parallel: thread shards are gone
+        with pytest.raises(ValueError, match=f"'{next(iter(bad))}'.*accepted keys are "
+                                             "action_repeat, episode_env_steps, reward_scale"):
+            envs.make("mw-hammer", **bad)
     with pytest.raises(ValueError, match="episode_env_steps=200.*action_repeat=3"):
         envs.make("mw-plate-slide", action_repeat=3)
     for bad in (dict(action_repeat=0), dict(episode_env_steps=2.5), dict(reward_scale="x"),

@@ -221,7 +221,8 @@ def make_task(base_factory: Callable[[], DMCEnv], overrides: dict[str, Any]):
     base = base_factory()
     ls = overrides.get("ls_iterations")
     if ls is not None:
-        base.mj_model.opt.ls_iterations = positive_int("ls_iterations", ls)
+        base.mj_model.opt.ls_iterations = positive_int(
+            "ls_iterations", ls, " (None keeps the model's own)")
         base.mjx_model = put_model(base.mj_model)
     repeat = overrides["action_repeat"]
     return wrap(base, repeat, overrides["episode_env_steps"] // repeat)
