@@ -26,13 +26,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qttdm_jax import flops, models, normalizer, planner, qt, tdm
-from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS, make_config, override
-
 from experiments import fail
 from experiments.describe import task_sizes
 from experiments.gpuprofile import device_profile
 from experiments.runlog import format_table, write_json_atomic
+from qttdm_jax import flops, models, normalizer, planner, qt, tdm
+from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS, make_config, override
 
 
 def _params(config, tdm_spec, qt_spec, batch: int):
