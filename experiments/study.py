@@ -1,5 +1,7 @@
-"""A learning study on a CPU: each task (and agent) trained through `experiments.train`, next to
-uniformly random actions on the same environment, summarised as one table and one figure.
+"""A learning study on a CPU: tasks and agents trained next to random actions, in one table.
+
+Each task (and agent) is trained through `experiments.train`, next to uniformly random actions
+on the same environment, and summarised as one table and one figure.
 
     python -m experiments.study --tasks all --agents qt-tdm --preset tiny --seeds 2 --out runs/study
     python -m experiments.study --tasks walker-walk,cheetah-run --agents tdm,qt --out runs/study
@@ -39,11 +41,14 @@ BUDGETS = {"walker-walk": 30_000, "cheetah-run": 50_000, "reacher-easy": 50_000,
 EVAL = ["train.eval_every=5000", "train.eval_episodes=6"]
 
 
-def random_reference(task: str, episodes: int, seed: int = 0, **env_overrides) -> dict:
+def random_reference(task: str, episodes: int, seed: int = 0, hold: tuple[int, float] | None = None,
+                     **env_overrides) -> dict:
     """Returns and last-step successes of `episodes` episodes of uniform random actions.
 
     The env is `envs.make(task, **env_overrides)` with its wrappers (action repeat, episode
     limit), run as one jitted, vmapped `lax.scan`: the simulator alone, no agent code.
+    `hold=(dim, value)` keeps action dimension `dim` at `value` (e.g. a gripper held closed)
+    and draws the others at random, which tells what one dimension alone is worth.
     """
     import jax
     import jax.numpy as jnp
@@ -51,12 +56,19 @@ def random_reference(task: str, episodes: int, seed: int = 0, **env_overrides) -
     import envs
 
     env = envs.make(task, **env_overrides)
+    if hold is not None:
+        dim, value = hold
+        if not (isinstance(dim, int) and 0 <= dim < env.action_size and -1.0 <= value <= 1.0):
+            raise ValueError(f"invalid hold={hold!r} for {task}: accepted values are (dim, value) "
+                             f"with dim in 0..{env.action_size - 1} and value in [-1, 1]")
 
     def episode(key):
         k_reset, k_act = jax.random.split(key)
 
         def step(state, k):
             a = jax.random.uniform(k, (env.action_size,), minval=-1.0, maxval=1.0)
+            if hold is not None:
+                a = a.at[hold[0]].set(hold[1])
             state = env.step(state, a)
             return state, (state.reward, state.info["success"])
 
@@ -67,7 +79,8 @@ def random_reference(task: str, episodes: int, seed: int = 0, **env_overrides) -
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
     ret, succ = jax.jit(jax.vmap(episode))(keys)
     return {"task": task, "episodes": episodes, "returns": np.asarray(ret).tolist(),
-            "successes": np.asarray(succ).tolist(), "env": env_overrides}
+            "successes": np.asarray(succ).tolist(), "env": env_overrides,
+            **({"hold": list(hold)} if hold is not None else {})}
 
 
 def _run_done(run: Path) -> bool:
