@@ -86,43 +86,20 @@ def evaluate_states(trainer, states, iteration: int, seed: int = 0) -> dict:
 
 
 def record_episode(trainer, state, key):
-    """One deterministic evaluation episode of one seed's `state` from `key`, as `Trainer`
-    evaluates it (the same reset key, per-decision keys and planner call).
+    """One evaluation episode of one seed's `state` from `key`: `Trainer.evaluate`'s own episode
+    (`Trainer._episode` without exploration), with the env's state after each decision.
 
-    Returns host arrays: (data [T] of the env's states after each decision (None for host
-    simulators), actions [T, N] float32, obs [T, M], rewards [T], success [T]) and the reset key.
+    Returns host arrays (data [T] of env states, actions [T, N] float32, obs [T, M], rewards [T],
+    success of the last step) and the reset key.
     """
     import jax
-    import jax.numpy as jnp
 
-    from qttdm_jax import bins, planner
+    from qttdm_jax import bins
 
-    cfg, env, K = trainer.config, trainer.env, trainer.config.agent.num_bins
-    host_sim = _is_metaworld(trainer)
-    params = state.learner.acting_params  # what Trainer.evaluate hands the planner
-
-    @jax.jit
-    def episode(params, key):
-        k_reset, k_steps = jax.random.split(key)
-        s0 = env.reset(k_reset)
-        p0 = planner.init_state(cfg, env.action_size)
-
-        def step(carry, t):
-            es, ps = carry
-            a, ps, _ = planner.act(cfg, trainer.models, params, ps, es.obs,
-                                   jax.random.fold_in(k_steps, t), False)
-            action = bins.from_bins(a, K)
-            nxt = env.step(es, action)
-            data = None if host_sim else nxt.data
-            return (nxt, ps), (data, action, nxt.obs, nxt.reward, nxt.info["success"])
-
-        _, out = jax.lax.scan(step, (s0, p0), jnp.arange(env.episode_length))
-        return out, k_reset
-
-    out, k_reset = episode(params, key)
-    data, actions, obs, rewards, success = out
-    host = jax.device_get((actions, obs, rewards, success))
-    return (data, *host), k_reset
+    episode = jax.jit(lambda params, k: trainer._episode(params, k, False, record=True))
+    obs, acts, rewards, success, _, data = episode(state.learner.acting_params, key)
+    actions = bins.from_bins(acts, trainer.config.agent.num_bins)
+    return (data, *jax.device_get((actions, obs[1:], rewards, success))), jax.random.split(key)[0]
 
 
 def _is_metaworld(trainer) -> bool:
@@ -318,7 +295,7 @@ def _record(trainer, states, i: int, episodes: int, seed: int, first_seed: int,
     line = (f"video: seed {first_seed}, episode 0, return {float(rewards.sum()):.3f}, "
             f"{len(frames)} frames (one per decision) at {fps:.3g} fps -> {video}")
     if _is_metaworld(trainer):
-        line += f" (success at the end: {bool(success[-1] > 0)})"
+        line += f" (success at the end: {bool(success > 0)})"
     print(line)
     return 0
 

@@ -102,14 +102,16 @@ class Trainer:
         )
 
     # -- acting ------------------------------------------------------------------------------
-    def _episode(self, params, key: jax.Array, explore: bool, random_phase=False, decision0=0):
+    def _episode(self, params, key: jax.Array, explore: bool, random_phase=False, decision0=0,
+                 record=False):
         """One episode of one env: uniform random bins while `random_phase` (the seed phase; a
         traced bool shared by all seeds), else planning with exploration (`explore`, training;
         epsilon-greedy at the rate of the run's decision `decision0 + t`) or without. The cond
         per decision wraps the action only, so the episode holds one copy of the simulator step.
         Returns (obs [T+1, M], action_bins [T, N], reward [T], success [] of the last step,
         physics_error [] bool: the simulator diverged, after which the env holds its last finite
-        observation with reward 0 until the episode ends).
+        observation with reward 0 until the episode ends). `record` also returns the env's
+        `data` after each decision [T] (for rendering a video).
         """
         cfg, env, K = self.config, self.env, self.config.agent.num_bins
         k_reset, k_steps = jax.random.split(key)
@@ -139,11 +141,12 @@ class Trainer:
                 a, ps = jax.lax.cond(random_phase, uniform, plan, ps, es.obs, kt, t)
             nxt = env.step(es, bins.from_bins(a, K))
             return (nxt, ps), (nxt.obs, a, nxt.reward, nxt.info["success"],
-                               nxt.info["physics_error"])
+                               nxt.info["physics_error"], nxt.data if record else None)
 
-        _, (obs, acts, rew, succ, err) = jax.lax.scan(step, (s0, p0),
-                                                      jnp.arange(self.schedule.episode_length))
-        return jnp.concatenate([s0.obs[None], obs]), acts, rew, succ[-1], jnp.any(err)
+        _, (obs, acts, rew, succ, err, data) = jax.lax.scan(
+            step, (s0, p0), jnp.arange(self.schedule.episode_length))
+        out = jnp.concatenate([s0.obs[None], obs]), acts, rew, succ[-1], jnp.any(err)
+        return (*out, data) if record else out
 
     def _collect(self, params, key: jax.Array, count: int, explore: bool, random_phase=False,
                  decision0=0):
