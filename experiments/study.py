@@ -57,10 +57,13 @@ def random_reference(task: str, episodes: int, seed: int = 0, hold: tuple[int, f
 
     env = envs.make(task, **env_overrides)
     if hold is not None:
-        dim, value = hold
-        if not (isinstance(dim, int) and 0 <= dim < env.action_size and -1.0 <= value <= 1.0):
-            raise ValueError(f"invalid hold={hold!r} for {task}: accepted values are (dim, value) "
-                             f"with dim in 0..{env.action_size - 1} and value in [-1, 1]")
+        from qttdm_jax import checks
+
+        pair = isinstance(hold, (tuple, list)) and len(hold) == 2
+        dim, value = hold if pair else (None, None)
+        checks.require(pair and checks.is_int(dim) and 0 <= dim < env.action_size
+                       and checks.TYPES[float][0](value) and -1.0 <= value <= 1.0, "hold", hold,
+                       f"(dim, value) with dim in 0..{env.action_size - 1} and value in [-1, 1]")
 
     def episode(key):
         k_reset, k_act = jax.random.split(key)

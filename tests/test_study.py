@@ -39,7 +39,8 @@ def test_random_reference_matches_a_python_loop_with_and_without_a_held_dimensio
     assert not np.allclose(loop[None], loop[holds[1]])  # the held dimension reached the physics
 
 
-@pytest.mark.parametrize("hold", [(2, 0.0), (-1, 0.0), (0, 1.5), (0.0, 0.0)])
+@pytest.mark.parametrize("hold", [(2, 0.0), (-1, 0.0), (0, 1.5), (0.0, 0.0), (True, 0.0),
+                                  (0, "1"), (0, float("nan")), (0,), 3])
 def test_bad_hold_names_the_field_and_the_accepted_values(hold):
     with pytest.raises(ValueError, match=r"hold=.*dim in 0\.\.1 and value in \[-1, 1\]"):
         random_reference(TASK, 1, hold=hold, **OVERRIDES)
