@@ -19,3 +19,17 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="qttdm-jax-cache-")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
+
+import pytest  # noqa: E402  (after the environment is set)
+
+
+@pytest.fixture(scope="session")
+def set_up_run(tmp_path_factory):
+    """The README's set-up command, shrunk, as a user runs it (from a fresh folder, its relative
+    --out, an empty compilation cache): run once, for test_readme's check of the command and
+    test_evaluate's evaluation of its checkpoints (a cheetah-run compile costs minutes)."""
+    from helpers import run_set_up_command
+
+    cwd = tmp_path_factory.mktemp("set-up")
+    return run_set_up_command(cwd, cwd / "xla-cache")

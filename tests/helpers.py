@@ -3,7 +3,12 @@ line that starts it, CSV reading, the subprocess environment, random parameter t
 
 import csv
 import os
+import re
+import shlex
+import subprocess
+import sys
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -73,3 +78,71 @@ def state_from_physics(env, qpos, qvel, *, time=0.0, qacc_warmstart=None, act=No
         d = env._with_target(d, jnp.concatenate([xy, jnp.full((1,), env._target_z)]))
     zero = jnp.zeros((), jnp.float32)
     return env._state(d, zero, zero)
+
+
+# ---- the README's commands --------------------------------------------------------------
+README = (ROOT / "README.md").read_text()
+
+# Appended to every training command: a budget and model that train in about a minute. The
+# README's own --set entries come after these, so they still win.
+SHRINK = ["--preset", "tiny", "--no-progress", "--no-tensorboard"] + [
+    a for s in SMALL for a in ("--set", s)]
+
+
+def readme_commands(section: str | None = None) -> list[str]:
+    """Every `python -m experiments.X ...` of the README's bash blocks (of one section)."""
+    text = README
+    if section is not None:
+        start = text.index(section)
+        end = text.find("\n## ", start + len(section))
+        text = text[start:end if end > 0 else None]
+    cmds = []
+    for block in re.findall(r"```bash\n(.*?)```", text, re.S):
+        for line in block.replace("\\\n", " ").splitlines():
+            line = line.split(" #")[0].strip()
+            for part in line.split("&&"):
+                part = part.strip()
+                if part.startswith("python -m experiments."):
+                    cmds.append(part)
+    return cmds
+
+
+def shrunk(cmd: str) -> list[str]:
+    argv = shlex.split(cmd)
+    module = argv[2]
+    if module == "experiments.train" and "--list-tasks" not in argv:
+        steps = 1280 if "--resume" in argv else 960
+        extra = [] if "--resume" in argv else SHRINK
+        horizon = [a.split("=")[1] for a in argv if a.startswith("planner.horizon=")]
+        if horizon:  # the TDM's context must hold the planning horizon
+            extra = extra + ["--set", f"tdm.context_steps={int(horizon[0])}"]
+        # the README's own --set entries stay last, so they win; the budget is ours
+        return [sys.executable] + argv[1:3] + extra + argv[3:] + ["--env-steps", str(steps)]
+    return [sys.executable] + argv[1:]
+
+
+def run(argv, cwd, **env):
+    full = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1", **env)
+    res = subprocess.run(argv, cwd=cwd, env=full, capture_output=True, text=True, timeout=1800)
+    assert res.returncode == 0, (argv, res.stderr[-3000:])
+    return res
+
+
+class SetUpRun(NamedTuple):
+    argv: list[str]
+    result: subprocess.CompletedProcess
+    run_dir: Path
+
+
+def run_set_up_command(tmp_path, cache) -> "SetUpRun":
+    """The README's set-up training command, shrunk, run from `tmp_path` with its relative
+    --out and an empty compilation cache `cache`; checks its checkpoints and evaluations."""
+    (cmd,) = readme_commands("## Set-up")
+    argv = shrunk(cmd)
+    out = Path(argv[argv.index("--out") + 1])
+    assert not out.is_absolute()  # the README's form, which once crashed at its first checkpoint
+    res = run(argv, tmp_path, QTTDM_COMPILE_CACHE=str(cache))
+    run_dir = tmp_path / out
+    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit()) == ["4", "6"]
+    assert (run_dir / "eval.csv").read_text().count("\n") == 1 + 2 * 2
+    return SetUpRun(argv, res, run_dir)

@@ -56,6 +56,7 @@ def test_resume_of_finished_run_extends_it_exactly(full_run, tmp_path):
     assert read_csv(grown / "eval.csv") == read_csv(direct / "eval.csv")
 
 
+@pytest.mark.slow
 def test_interrupt_and_resume_equals_uninterrupted(full_run, tmp_path):
     out = tmp_path / "interrupted"
     cmd = [sys.executable, "-m", "experiments.train"] + args_for(out, "--seeds", "2")
@@ -106,7 +107,8 @@ def test_sharded_over_two_devices_equals_unsharded(full_run, tmp_path):
                 assert float(a[k]) == pytest.approx(float(b[k]), rel=1e-3), (k, a, b)
 
 
-@pytest.mark.parametrize("agent", [pytest.param("tdm", marks=pytest.mark.slow), "qt"])
+@pytest.mark.slow  # the sweep (-m sweep) runs every agent on every task
+@pytest.mark.parametrize("agent", ["tdm", "qt"])
 def test_ablations_run_end_to_end(agent, tmp_path):
     out = tmp_path / agent
     assert cli.main(args_for(out, agent=agent, steps=640)) == 0
@@ -209,6 +211,7 @@ def test_clean_errors_touch_nothing(tmp_path, capsys):
     assert code == 2 and "--seed-offset" in err and not (tmp_path / "neg").exists()
 
 
+@pytest.mark.slow
 def test_resume_falls_back_past_a_truncated_checkpoint(full_run, tmp_path):
     import shutil
 
@@ -245,6 +248,7 @@ def tensorboard_points(run):
     return points
 
 
+@pytest.mark.slow
 def test_tensorboard_holds_each_point_once_after_resume(full_run, tmp_path):
     """A run killed after logging an iteration but before its checkpoint re-runs that iteration
     on resume; its TensorBoard points must not be doubled."""

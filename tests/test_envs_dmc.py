@@ -318,7 +318,8 @@ def _ks_statistic(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.abs(fa - fb).max())
 
 
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("name", [  # cheetah-run's reset compiles for a minute: slow
+    "walker-walk", "reacher-easy", pytest.param("cheetah-run", marks=pytest.mark.slow)])
 def test_reset_replays_dm_control_from_its_draws(cases, name):
     c = cases(name)
     n = SPECS[name][6]

@@ -13,20 +13,10 @@ import numpy as np
 import pytest
 
 from experiments import evaluate
-from experiments import train as train_cli
-from helpers import SMALL
 
 ROOT = Path(__file__).resolve().parents[1]
 # cheetah-run's dense reward makes the returns compared below non-zero.
 LINE = re.compile(r"^seed (\d+): return (\S+) \+- (\S+)$", re.M)
-
-
-def train_args(out, task="cheetah-run", steps=640):
-    a = ["--task", task, "--seeds", "1", "--env-steps", str(steps), "--preset", "tiny",
-         "--out", str(out), "--no-progress", "--no-tensorboard"]
-    for s in SMALL:
-        a += ["--set", s]
-    return a
 
 
 def subprocess_env(**extra):
@@ -42,15 +32,14 @@ def results(text):
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("evaluate") / "run"
-    assert train_cli.main(train_args(out)) == 0
-    return out
+def run(set_up_run):
+    """The README's set-up run (cheetah-run, 2 seeds, 960 env steps; checkpoints 4 and 6)."""
+    return set_up_run.run_dir
 
 
 @pytest.fixture(scope="module")
 def evaluated(run):
-    """(stdout, stderr) of `evaluate --out run` run in-process from the run's parent folder
+    """(stdout, stderr) of `evaluate --out <run>` run in-process from the run's parent folder
     (a relative --out: made absolute for orbax)."""
     import contextlib
     import io
@@ -59,7 +48,7 @@ def evaluated(run):
     os.chdir(run.parent)
     try:
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            code = evaluate.main(["--out", "run"])
+            code = evaluate.main(["--out", run.name])
     finally:
         os.chdir(cwd)
     assert code == 0, err.getvalue()
@@ -77,28 +66,30 @@ def test_evaluation_repeats_the_runs_own_and_is_deterministic(run, evaluated, mo
     from qttdm_jax.train import make_train
 
     got = results(evaluated[0])
-    assert list(got) == [0] and all(np.isfinite(got[0])) and got[0][0] != 0
-    assert "checkpoint 4" in evaluated[1]
+    assert list(got) == [0, 1] and all(np.isfinite(got[s]).all() and got[s][0] != 0 for s in got)
+    assert "checkpoint 6" in evaluated[1]
 
     # Trainer.evaluate on the same checkpoint, with the run's own key (--seed 0)
     config = ExperimentConfig.from_dict(json.loads((run / "config.json").read_text())["config"])
     trainer = make_train(config, envs.make(config.task, **config.env.overrides()))
-    states, iteration = restore_run(trainer, trainer, [0], run / "checkpoints", say=lambda m: None)
+    states, iteration = restore_run(trainer, trainer, [0, 1], run / "checkpoints",
+                                    say=lambda m: None)
     ev = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None)))(states, jnp.int32(iteration - 1))
-    assert got[0][0] == pytest.approx(float(ev["eval_return_mean"][0]), abs=1e-3)
-    assert got[0][1] == pytest.approx(float(ev["eval_return_std"][0]), abs=1e-3)
     # ... which is the run's last evaluation (the final checkpoint is an evaluation point)
     with open(run / "eval.csv", newline="") as f:
-        last = list(csv.DictReader(f))[-1]
-    assert int(last["env_step"]) == 640
-    assert got[0][0] == pytest.approx(float(last["return_mean"]), abs=1e-3)
+        last = [r for r in csv.DictReader(f) if int(r["env_step"]) == 960]
+    assert [int(r["seed"]) for r in last] == [0, 1]
+    for s in (0, 1):
+        assert got[s][0] == pytest.approx(float(ev["eval_return_mean"][s]), abs=1e-3)
+        assert got[s][1] == pytest.approx(float(ev["eval_return_std"][s]), abs=1e-3)
+        assert got[s][0] == pytest.approx(float(last[s]["return_mean"]), abs=1e-3)
 
     monkeypatch.chdir(run.parent)
-    assert evaluate.main(["--out", "run"]) == 0  # deterministic
+    assert evaluate.main(["--out", run.name]) == 0  # deterministic
     assert results(capsys.readouterr().out) == got
-    assert evaluate.main(["--out", "run", "--seed", "3"]) == 0  # other episodes
+    assert evaluate.main(["--out", run.name, "--seed", "3"]) == 0  # other episodes
     other = results(capsys.readouterr().out)
-    assert all(np.isfinite(other[0])) and other[0] != got[0]
+    assert all(np.isfinite(other[s]).all() and other[s] != got[s] for s in (0, 1))
 
 
 def _error(capsys) -> str:
@@ -190,7 +181,7 @@ def test_video_of_the_first_episode(run, evaluated):
     # .mp4 needs the [video] extra (PyAV); without it the same episode is checked as a .gif
     name = "videos/episode.mp4" if _has_pyav() else "videos/episode.gif"
     # as a user runs it: MUJOCO_GL unset (the command picks EGL before MuJoCo is imported)
-    p = subprocess.run([sys.executable, "-m", "experiments.evaluate", "--out", "run",
+    p = subprocess.run([sys.executable, "-m", "experiments.evaluate", "--out", run.name,
                         "--video", name], cwd=run.parent, env=subprocess_env(),
                        capture_output=True, text=True, timeout=900)
     assert p.returncode == 0, p.stderr

@@ -153,7 +153,7 @@ def test_observation_statistics_cover_every_stored_observation(runs, trainer):
                                    atol=1e-5)
 
 
-def test_diverged_physics_is_counted_and_never_stored():
+def test_diverged_physics_is_counted_and_never_stored(runs):
     """A lane whose MJX physics goes non-finite mid-episode: the iteration's metrics count it,
     the replay buffer holds only finite numbers, and the next episode is healthy."""
     from envs.core import Wrapper
@@ -175,6 +175,5 @@ def test_diverged_physics_is_counted_and_never_stored():
     assert np.isfinite(np.asarray(state.buffer.reward)).all()
     rewards = np.asarray(state.buffer.reward[0])
     assert np.all(rewards[5:] == 0)  # after the divergence: the last finite obs, reward 0
-    healthy = train_lib.make_train(config, env)
-    state2, m2 = jax.jit(healthy.run, static_argnums=2)(healthy.init(jax.random.PRNGKey(0)), 0, 1)
-    assert int(m2["physics_errors"][0, 0]) == 0
+    # the same run on the healthy env (the module's runs) counts none
+    assert np.all(runs["01"][1]["physics_errors"] == 0)

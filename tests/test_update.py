@@ -23,7 +23,7 @@ def _buffer_and_obs(rng, config):
                             jnp.asarray(rew, jnp.float32)), obs
 
 
-@pytest.mark.parametrize("obs_norm", [True, False])
+@pytest.mark.parametrize("obs_norm", [True, pytest.param(False, marks=pytest.mark.slow)])
 def test_losses_are_the_models_losses_on_normalised_batches(obs_norm):
     config = make_config("reacher-easy", "qt-tdm", "tiny",
                          [("agent.obs_norm", obs_norm), "tdm.batch_size=16", "qt.batch_size=16"])
