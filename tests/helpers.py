@@ -122,8 +122,8 @@ def shrunk(cmd: str) -> list[str]:
 
 
 def run(argv, cwd, **env):
-    full = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1", **env)
-    res = subprocess.run(argv, cwd=cwd, env=full, capture_output=True, text=True, timeout=1800)
+    res = subprocess.run(argv, cwd=cwd, env=subprocess_env(**env), capture_output=True, text=True,
+                         timeout=1800)
     assert res.returncode == 0, (argv, res.stderr[-3000:])
     return res
 
