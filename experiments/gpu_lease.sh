@@ -11,7 +11,7 @@
 # Every next call, at once after the last returns:  bash experiments/gpu_lease.sh poll 540
 # (carry .gpu-site.tar.gz, built by ../shared/gpu/make_gpu_site.sh). BENCH_ARG is passed to
 # gpu_benchmarks.sh ("full" for the long set, "none" to skip the benchmarks, "metaworld" for
-# the MetaWorld shard benchmark alone). The run's command
+# the MetaWorld shard benchmark alone, "metaworld-run" for it and then the run, without the GPU set). The run's command
 # is LEASE_TRAIN_ARGS (default: the paper preset, qt-tdm, 3 seeds, 500K env steps).
 # What comes back: $OUT/summary.txt (also printed) and $OUT/lease.tar.gz (benchmark JSONs and
 # logs, the run's config.json, metrics.csv, eval.csv and log).
@@ -65,12 +65,14 @@ mkdir -p $L/bench
 if [[ "$bench" != none ]]; then
   # CPU only and first, alone on the machine's cores: MetaWorld's host pool, serial vs shards
   echo metaworld > $L/phase
-  JAX_PLATFORMS=cpu timeout 300 python -m experiments.bench_metaworld --task mw-hammer --batch 16,64 \
-    --workers 1,4,8,16 --repeats 2 --json $L/bench/metaworld.json \
+  JAX_PLATFORMS=cpu timeout 200 python -m experiments.bench_metaworld --task mw-hammer --batch 16,64 --steps 100 \
+    --workers 1,8,16 --repeats 2 --json $L/bench/metaworld.json \
     > $L/bench/metaworld.log 2>&1
   [[ "$bench" == metaworld ]] && { echo "done rc=0" > $L/phase; exit 0; }
-  echo bench > $L/phase
-  OUT=$L/bench bash experiments/gpu_benchmarks.sh $bench > $L/bench.log 2>&1
+  if [[ "$bench" != metaworld-run ]]; then
+    echo bench > $L/phase
+    OUT=$L/bench bash experiments/gpu_benchmarks.sh $bench > $L/bench.log 2>&1
+  fi
 fi
 echo run > $L/phase
 python -m experiments.train $train_args --out $L/run --no-progress --no-tensorboard --force > $L/run.log 2>&1
@@ -95,7 +97,7 @@ stop)
   pkill -f "driver.sh"; summary
   ;;
 *)
-  echo "usage: bash experiments/gpu_lease.sh start [full|none|metaworld] | poll [SECONDS] | stop" >&2
+  echo "usage: bash experiments/gpu_lease.sh start [full|none|metaworld|metaworld-run] | poll [SECONDS] | stop" >&2
   exit 2
   ;;
 esac
