@@ -7,9 +7,9 @@ one vmapped program. Seed 0 is the run's own evaluation stream at the checkpoint
 a checkpoint taken at an evaluation point, with the config's episode count, it repeats eval.csv's
 row of that point; any other `--seed S` folds S into the run key.
 
-`--video` records the first episode of the first seed, one frame per decision. DMC tasks render
-the episode's MJX states (`mjx.get_data`); MetaWorld tasks replay its actions from the same reset
-seed on a separate, deterministic host simulator and render that.
+`--video` records the first evaluated episode of the first seed, one frame per decision: its
+actions replayed from the same reset, on the MJX env for DMC tasks (rendered through
+`mjx.get_data`), on a separate deterministic host simulator for MetaWorld tasks.
 """
 
 from __future__ import annotations
@@ -19,6 +19,8 @@ import os
 import sys
 import tempfile
 from pathlib import Path
+
+import numpy as np
 
 from experiments import fail, inform
 
@@ -76,30 +78,21 @@ def _eval_keys(states, seed: int):
 
 def evaluate_states(trainer, states, iteration: int, seed: int = 0) -> dict:
     """`Trainer.evaluate` of every seed of `states` ([S]-stacked) after iteration `iteration`,
-    with the evaluation randomness of `seed`; host numpy arrays [S]."""
+    with the evaluation randomness of `seed`, from its episodes: host numpy arrays of returns
+    [S, E] and last-step success [S, E], and the first episode's action bins [S, T, N] and
+    observations [S, T+1, M] (what a video replays). One program, with or without a video: a
+    planner's episode on MJX follows how XLA compiled it, so the video's episode must be one
+    that this program evaluated, not a second program's."""
     import jax
     import jax.numpy as jnp
 
+    def episodes(state):
+        obs, acts, rewards, success, _ = trainer.evaluation_episodes(state, jnp.int32(iteration))
+        return dict(returns=jnp.sum(rewards, axis=-1), success=success, actions=acts[0],
+                    obs=obs[0])
+
     states = states.replace(key=_eval_keys(states, seed))
-    fn = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None)))
-    return jax.device_get(fn(states, jnp.int32(iteration)))
-
-
-def record_episode(trainer, state, key):
-    """One evaluation episode of one seed's `state` from `key`: `Trainer.evaluate`'s own episode
-    (`Trainer._episode` without exploration), with the env's state after each decision.
-
-    Returns host arrays (data [T] of env states, actions [T, N] float32, obs [T, M], rewards [T],
-    success of the last step) and the reset key.
-    """
-    import jax
-
-    from qttdm_jax import bins
-
-    episode = jax.jit(lambda params, k: trainer._episode(params, k, False, record=True))
-    obs, acts, rewards, success, _, data = episode(state.learner.acting_params, key)
-    actions = bins.from_bins(acts, trainer.config.agent.num_bins)
-    return (data, *jax.device_get((actions, obs[1:], rewards, success))), jax.random.split(key)[0]
+    return jax.device_get(jax.jit(jax.vmap(episodes))(states))
 
 
 def _is_metaworld(trainer) -> bool:
@@ -107,11 +100,29 @@ def _is_metaworld(trainer) -> bool:
 
 
 # ---- rendering --------------------------------------------------------------------------------
-def render_dmc(env, data) -> list:
-    """Frames [H, W, 3] uint8 of the MJX states `data` (stacked [T]) of a DMC task."""
+def _drift_warning(drift: float, say) -> None:
+    if drift > 1e-4:
+        say(f"warning: the replayed episode drifted from the evaluated one (observations differ "
+            f"by up to {drift:.3g})")
+
+
+def render_dmc(env, reset_key, actions, obs, say) -> list:
+    """Frames [H, W, 3] uint8 of a DMC episode, replayed on the MJX env: its reset from
+    `reset_key`, then `actions` [T, N]. Says so when the replay's observations drift from
+    `obs` [T, M]."""
+    import jax
     import mujoco
     from mujoco import mjx
 
+    @jax.jit
+    def replay(key, acts):
+        def step(s, a):
+            s = env.step(s, a)
+            return s, (s.data, s.obs)
+        return jax.lax.scan(step, env.reset(key), acts)[1]
+
+    data, replayed = replay(reset_key, np.asarray(actions, np.float32))
+    _drift_warning(float(np.max(np.abs(np.asarray(replayed) - obs), initial=0.0)), say)
     model = env.unwrapped.mj_model
     host = mjx.get_data(model, data)
     host = host if isinstance(host, list) else [host]
@@ -136,7 +147,6 @@ def render_metaworld(env, reset_key, actions, obs, say) -> list:
     action_repeat env steps. Says so when the replay's observations drift from `obs` [T, M]."""
     import jax
     import mujoco
-    import numpy as np
 
     from envs.metaworld_host import make_simulator, seed_simulator
 
@@ -156,15 +166,12 @@ def render_metaworld(env, reset_key, actions, obs, say) -> list:
     finally:
         renderer.close()
         sim.close()
-    if drift > 1e-4:
-        say(f"warning: the replayed episode drifted from the evaluated one (observations differ "
-            f"by up to {drift:.3g})")
+    _drift_warning(drift, say)
     return frames
 
 
 def write_video(path: Path, frames, fps: float) -> None:
     """Frames [H, W, 3] uint8 as an H.264 .mp4 (PyAV) or a .gif (Pillow), written atomically."""
-    import numpy as np
 
     tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
     try:
@@ -257,32 +264,33 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
           f"evaluation seed {args.seed}")
     ev = evaluate_states(trainer, states, i, args.seed)
     for si, seed in enumerate(seeds):
-        line = (f"seed {seed}: return {float(ev['eval_return_mean'][si]):.3f} +- "
-                f"{float(ev['eval_return_std'][si]):.3f}")
+        r = ev["returns"][si]
+        line = f"seed {seed}: return {float(np.mean(r)):.3f} +- {float(np.std(r)):.3f}"
         if mw:
-            line += f", success {100 * float(ev['eval_success'][si]):.1f}%"
+            line += f", success {100 * float(np.mean(ev['success'][si])):.1f}%"
         print(line, flush=True)
     if video is None:
         return 0
-    return _record(trainer, states, i, episodes, args.seed, seeds[0], video)
+    return _record(trainer, states, i, ev, episodes, args.seed, seeds[0], video)
 
 
-def _record(trainer, states, i: int, episodes: int, seed: int, first_seed: int,
+def _record(trainer, states, i: int, ev: dict, episodes: int, seed: int, first_seed: int,
             video: Path) -> int:
     import jax
 
-    state0 = jax.tree.map(lambda x: x[0], states)
+    from qttdm_jax import bins
     from qttdm_jax.train import evaluation_key
 
-    # the key of the first episode that Trainer.evaluate(state, i) runs
+    # the reset key of the first episode that Trainer.evaluate(state, i) runs (`_collect` splits
+    # the evaluation key into episode keys, `_episode` each into reset and decision keys)
     key = jax.random.split(evaluation_key(_eval_keys(states, seed)[0], i), episodes)[0]
-    (data, actions, obs, rewards, success), k_reset = record_episode(trainer, state0, key)
+    k_reset = jax.random.split(key)[0]
+    actions = np.asarray(bins.from_bins(ev["actions"][0], trainer.config.agent.num_bins))
+    obs = ev["obs"][0][1:]
     env = trainer.env
     try:
-        if _is_metaworld(trainer):
-            frames = render_metaworld(env, k_reset, actions, obs, inform)
-        else:
-            frames = render_dmc(env, data)
+        render = render_metaworld if _is_metaworld(trainer) else render_dmc
+        frames = render(env, k_reset, actions, obs, inform)
     except Exception as e:  # no GL context (EGL/OSMesa missing), or the renderer failed
         return fail(f"cannot render the episode ({type(e).__name__}: {e}); rendering needs a "
                     f"working MUJOCO_GL backend (egl or osmesa; now "
@@ -292,10 +300,10 @@ def _record(trainer, states, i: int, episodes: int, seed: int, first_seed: int,
         write_video(video, frames, fps)
     except OSError as e:
         return fail(f"cannot write --video {video}: {e.strerror or e}")
-    line = (f"video: seed {first_seed}, episode 0, return {float(rewards.sum()):.3f}, "
+    line = (f"video: seed {first_seed}, episode 0, return {float(ev['returns'][0][0]):.3f}, "
             f"{len(frames)} frames (one per decision) at {fps:.3g} fps -> {video}")
     if _is_metaworld(trainer):
-        line += f" (success at the end: {bool(success > 0)})"
+        line += f" (success at the end: {bool(ev['success'][0][0] > 0)})"
     print(line)
     return 0
 

@@ -102,16 +102,14 @@ class Trainer:
         )
 
     # -- acting ------------------------------------------------------------------------------
-    def _episode(self, params, key: jax.Array, explore: bool, random_phase=False, decision0=0,
-                 record=False):
+    def _episode(self, params, key: jax.Array, explore: bool, random_phase=False, decision0=0):
         """One episode of one env: uniform random bins while `random_phase` (the seed phase; a
         traced bool shared by all seeds), else planning with exploration (`explore`, training;
         epsilon-greedy at the rate of the run's decision `decision0 + t`) or without. The cond
         per decision wraps the action only, so the episode holds one copy of the simulator step.
         Returns (obs [T+1, M], action_bins [T, N], reward [T], success [] of the last step,
         physics_error [] bool: the simulator diverged, after which the env holds its last finite
-        observation with reward 0 until the episode ends). `record` also returns the env's
-        `data` after each decision [T] (for rendering a video).
+        observation with reward 0 until the episode ends).
         """
         cfg, env, K = self.config, self.env, self.config.agent.num_bins
         k_reset, k_steps = jax.random.split(key)
@@ -141,12 +139,11 @@ class Trainer:
                 a, ps = jax.lax.cond(random_phase, uniform, plan, ps, es.obs, kt, t)
             nxt = env.step(es, bins.from_bins(a, K))
             return (nxt, ps), (nxt.obs, a, nxt.reward, nxt.info["success"],
-                               nxt.info["physics_error"], nxt.data if record else None)
+                               nxt.info["physics_error"])
 
-        _, (obs, acts, rew, succ, err, data) = jax.lax.scan(
+        _, (obs, acts, rew, succ, err) = jax.lax.scan(
             step, (s0, p0), jnp.arange(self.schedule.episode_length))
-        out = jnp.concatenate([s0.obs[None], obs]), acts, rew, succ[-1], jnp.any(err)
-        return (*out, data) if record else out
+        return jnp.concatenate([s0.obs[None], obs]), acts, rew, succ[-1], jnp.any(err)
 
     def _collect(self, params, key: jax.Array, count: int, explore: bool, random_phase=False,
                  decision0=0):
@@ -191,14 +188,17 @@ class Trainer:
         )
         return state.replace(learner=learner, buffer=buffer, iteration=i + 1), metrics
 
+    def evaluation_episodes(self, state: RunState, i: jax.Array):
+        """The `eval_episodes` deterministic episodes with the current parameters after iteration
+        i that `evaluate` sums up: `_episode`'s outputs stacked [eval_episodes]."""
+        return self._collect(state.learner.acting_params, evaluation_key(state.key, i),
+                             self.config.train.eval_episodes, False)
+
     def evaluate(self, state: RunState, i: jax.Array) -> dict[str, jax.Array]:
-        """`eval_episodes` deterministic episodes with the current parameters, after iteration i:
-        eval_return_mean, eval_return_std, eval_success (mean of the last step's success),
-        iteration and env_step."""
-        cfg, s = self.config, self.schedule
-        k_eval = evaluation_key(state.key, i)
-        _, _, r, sc, _ = self._collect(state.learner.acting_params, k_eval, cfg.train.eval_episodes,
-                                    False)
+        """eval_return_mean, eval_return_std, eval_success (mean of the last step's success),
+        iteration and env_step of `evaluation_episodes(state, i)`."""
+        s = self.schedule
+        _, _, r, sc, _ = self.evaluation_episodes(state, i)
         ret = jnp.sum(r, axis=-1)
         return dict(iteration=jnp.asarray(i, jnp.int32),
                     env_step=(jnp.asarray(i, jnp.int32) + 1) * s.env_steps_per_iteration,

@@ -196,6 +196,12 @@ def test_video_of_the_first_episode(run, evaluated):
 
     # the numbers printed alongside are the in-process ones (same program, same checkpoint)
     assert results(p.stdout) == results(evaluated[0])
+    # ... and the video's episode is one of that evaluation's two: their returns are mean +- std
+    mean, std = results(p.stdout)[0]
+    video_return = float(re.search(r"^video: seed 0, episode 0, return (\S+),", p.stdout,
+                                   re.M).group(1))
+    assert min(abs(video_return - (mean + std)), abs(video_return - (mean - std))) < 2e-3
+    assert "drifted" not in p.stderr, p.stderr  # the replay is the evaluated episode
 
 
 def test_metaworld_video_replays_the_episode_exactly(tmp_path):
