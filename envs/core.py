@@ -2,9 +2,8 @@
 
 An environment is a plain object with sizes and two pure functions, `reset(key) -> State` and
 `step(state, action) -> State`, that work under `jax.jit`, `lax.scan` and `jax.vmap`. A task
-implements one control step of its simulator (`BaseEnv`); action clipping and the non-finite
-guard, action repeat, the episode limit and auto-reset are wrappers around it, so no task copies
-them.
+implements one control step of its simulator (`BaseEnv`); action clipping, the non-finite guard,
+action repeat, the episode limit and auto-reset are wrappers, so no task copies them.
 """
 
 from __future__ import annotations
@@ -25,16 +24,11 @@ class State:
     reward:    [] float32, summed over the action repeat.
     done:      [] bool, the episode is over (time limit, invalid action or physics error).
     truncated: [] bool, it ended by the time limit, so the value of `obs` may be bootstrapped.
-    info:      dict with at least
-               `success` ([] float32),
-               `invalid_action` ([] bool): this decision's action had a non-finite component
-                 (the simulator got zeros instead; the episode ends, not truncated),
-               `physics_error` ([] bool): this decision's physics became non-finite (NaN/inf
-                 state); the episode ends, not truncated, `reward` is 0 and `obs` the last
-                 finite observation, so that nothing non-finite leaves the env,
-               `steps` ([] int32, decisions taken in this episode).
-               The two flags (`STEP_FLAGS`) describe the step that returned them only: the
-               next step clears them, in every episode.
+    info:      dict with at least `success` ([] float32), `steps` ([] int32, decisions taken
+               in this episode) and the flags `STEP_FLAGS` of the step that returned them
+               ([] bool; each ends the episode, not truncated): `invalid_action` (a non-finite
+               action component; the simulator got zeros), `physics_error` (the physics became
+               non-finite; `reward` is 0 and `obs` the last finite one).
     """
 
     data: Any

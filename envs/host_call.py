@@ -1,14 +1,10 @@
 """An ordered, vmappable host call: Python code with side effects called from jitted programs.
 
-A stateful host function (a CPU simulator) must be called exactly once per traced call, in
-program order, and never dropped when its result is unused: `pure_callback` promises none of
-that, and `io_callback(..., ordered=True)` cannot be vmapped and converts each argument to a
-jax.Array before calling Python. `host_op` gives such a function a primitive that carries
-io_callback's own ordered-IO effect (so jit, scan and cond thread its token exactly as for
-io_callback) but hands the callback plain numpy arrays, and a `custom_vmap` rule that folds any
-number of vmaps into ONE call over all lanes. A self-test at first use falls back to
-`io_callback` itself if this JAX version lowers the primitive differently (`kind()` tells which
-path is in use). Never call JAX inside a callback: it deadlocks.
+`host_op` calls a stateful host function (a CPU simulator) exactly once per traced call, in
+program order, even when its result is unused (`pure_callback` promises none of that) and under
+vmap (`io_callback(ordered=True)` cannot be vmapped); the callback gets numpy arrays and any vmaps
+fold into ONE call over all lanes. `kind()` says whether a self-test fell back to `io_callback`.
+Never call JAX inside a callback: it deadlocks.
 """
 
 from __future__ import annotations
@@ -128,8 +124,7 @@ def host_op(callback: Callable, in_width: int, out_width: int, out_dtype,
     `callback(flat)` gets the numpy array `flat [B, in_width]` (B = the product of all leading
     and vmapped axes, 1 for an unbatched call) and returns numpy `[B, out_width]` of `out_dtype`.
     Inside one traced program every `op` call is one callback, made in program order and never
-    dropped or duplicated, whatever the vmaps around it (the rule broadcasts an unbatched input
-    and calls the op again on the stacked array, so nested vmaps collapse into one call). With
+    dropped or duplicated, whatever the vmaps around it (nested vmaps collapse into one). With
     `skip(flat) -> (pred, out)` (traced), the callback is not made when the scalar `pred` is true
     and `out [B, out_width]` is returned instead.
     """

@@ -1,15 +1,10 @@
 """The six MetaWorld tasks of the paper (Table 1): the real CPU simulator stepped from jitted code.
 
-Each task is MetaWorld v3's `<task>-v3` (obs 39, action 4), goal observable, goals and object
-placements re-drawn at every reset from the reset key (same key, same episode). Overrides are
-`OVERRIDES`: the authors train on `reward_scale` 0.5; `max_lanes` and `workers` size the host
-pool (`envs/metaworld_host.py`). The task ends an episode itself only when MuJoCo finds
-its state diverged (`info["physics_error"]`); `info["success"]` is the last env step's success.
-`State.data` is a receipt `{"lane", "gen", "t"}` naming a simulator in the host pool, checked at
-every call. One decision or one `masked_reset` is ONE ordered host call (`envs/host_call.py`)
-for the whole batch. A host simulator cannot be branched or replayed: do not step lanes inside a
-`lax.cond` or `lax.while_loop` whose predicate differs between vmapped lanes (vmap would step
-every lane and select afterwards; the receipts turn that into an error, not silent drift).
+Each task is MetaWorld v3's `<task>-v3` (obs 39, action 4), goal observable, its goal and object
+placement drawn from the reset key (same key, same episode). `State.data` is a receipt naming a
+simulator of the host pool (`envs/metaworld_host.py`); a decision or a `masked_reset` is ONE
+ordered host call for the batch (`envs/host_call.py`). A host simulator cannot be branched or
+replayed: never step lanes in a `lax.cond` or `lax.while_loop` whose predicate differs by lane.
 """
 
 from __future__ import annotations

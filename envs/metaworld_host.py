@@ -1,15 +1,10 @@
 """Host side of the MetaWorld tasks: a bounded pool of real MetaWorld simulators ("lanes").
 
-A lane is one `<task>-v3-goal-observable` simulator whose goal and object placement are re-drawn
-at every reset from two uint32 seed words (the same words give the same episode, in any lane).
-Jitted code never holds a simulator, only a receipt `(lane, gen, t)`: the lane, its generation
-(bumped at every reset, never 0 once handed out) and the env steps taken in the episode. Every
-call validates the receipts, so a State that was copied, replayed, kept after its lane was reset
-or recycled, or never came from a reset raises a `MetaWorldError` naming the task and the lane
-instead of stepping someone else's episode; a simulator exception raises one too and leaves
-every lane of that batch needing a reset. The pool never holds more than `max_lanes`
-simulators. Nothing here may call JAX: this code runs inside host callbacks, where calling JAX
-deadlocks, and inside worker processes (`envs/metaworld_shards.py`).
+A lane is one `<task>-v3-goal-observable` simulator, reset from two uint32 seed words (the same
+words give the same episode in any lane). Jitted code holds only a receipt `(lane, gen, t)`,
+checked at every call, so a copied, replayed or stale State raises a `MetaWorldError` instead of
+stepping someone else's episode. Nothing here may call JAX: it runs inside host callbacks (where
+calling JAX deadlocks) and in worker processes (`envs/metaworld_shards.py`).
 """
 
 from __future__ import annotations
@@ -139,9 +134,8 @@ class LanePool:
     workers: shards stepped in parallel, all but the first in worker processes (1: all in the
     calling thread; `envs/metaworld_shards.py`).
 
-    A host call that fails (MetaWorld raised for some lane, a receipt was invalid, a worker
-    process died) raises, so the jitted caller gets no State back; every lane of that batch is
-    then marked as needing a reset (and says why if stepped again), and `reset` takes them first.
+    A failed host call (MetaWorld raised, a receipt was invalid, a worker died) raises, and every
+    lane of that batch then needs a reset (stepping it says why); `reset` takes them first.
     """
 
     def __init__(self, task: str, max_path_length: int, max_lanes: int = 128, workers: int = 1):

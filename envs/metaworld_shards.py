@@ -1,14 +1,10 @@
 """Parallel shards for the MetaWorld lane pool: the same object, run in several processes.
 
-`Shards(factory, workers, name)` holds `workers` objects built by `factory()` (the pool's
-per-shard simulators); `run(op, jobs)` calls `getattr(obj, op)(*args)` on every listed shard at
-once and returns their results. Shard 0 lives in the calling process and runs in the caller's
-thread, the others in spawned worker processes that own their objects (`factory` must be
-picklable; results come back through pipes). Threads are no option: MetaWorld's Python reward
-code holds the GIL, and thread shards ran at half the serial rate (BENCHMARKS.md). A worker that
-died or failed outside the object's own error handling raises `ShardError`, after every other
-shard's result has been collected (no pipe keeps a stale answer); `replace_dead()` then starts
-fresh workers. Nothing here imports JAX.
+`Shards(factory, workers, name)` holds `workers` objects built by `factory()`; `run(op, jobs)`
+calls `getattr(obj, op)(*args)` on every listed shard at once and returns their results. Shard 0
+runs in the caller's thread, the others in spawned processes (`factory` must be picklable; not
+threads: MetaWorld's Python reward code holds the GIL). A dead or failing worker raises
+`ShardError` once every shard has answered; `replace_dead()` starts fresh ones. No JAX here.
 """
 
 from __future__ import annotations

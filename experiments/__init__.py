@@ -1,12 +1,10 @@
 """Command-line faces of qttdm-jax: training, evaluation, benchmarks, description and plots.
 
-Importing this package (which `python -m experiments.<command>` does first) silences three
-start-up messages of the libraries below us that read as errors but are neither ours to fix nor a
-problem, each matched exactly at its source: MJX's "Failed to import warp" (the optional Warp
-backend is absent), MuJoCo's absl warning that dm_control's cheetah.xml uses the deprecated
-`settotalmass`, and glfw's "DISPLAY is missing" on a headless machine (dm_control falls back to
-EGL/OSMesa itself). The filters hook the imports of `mujoco.mjx.warp` and `absl.logging`, so
-nothing is imported here.
+Importing this package (as `python -m experiments.<command>` does) silences three harmless
+start-up messages of our dependencies, each matched exactly at its source: MJX's "Failed to import
+warp", MuJoCo's absl warning about cheetah.xml's `settotalmass`, and glfw's "DISPLAY is missing"
+(dm_control falls back to EGL/OSMesa). The filters hook the imports of `mujoco.mjx.warp` and
+`absl.logging`, so nothing is imported here.
 """
 
 from __future__ import annotations

@@ -3,13 +3,10 @@
     python -m experiments.bench_envs --task walker-walk --batch 1,64,1024,4096 --json out.json
     python -m experiments.bench_envs --all-dmc --batch 1,64
 
-For each task and batch B: B environments are reset (jit(vmap(reset))), then one jitted program
-runs `--steps` decisions as a `lax.scan` whose body is `vmap(step)` with uniform random actions
-in [-1, 1]^N drawn inside the program (so no host transfer is timed). The program is compiled
-ahead of time (`compile_s`, tracing included), run once as warm-up, then timed `--repeats` times
-around a blocking call; the best run gives decisions/s = B * steps / seconds, and env steps/s =
-decisions/s * action_repeat. Episodes are not reset unless `--autoreset` wraps the env in
-`envs.core.AutoReset` (after the episode limit the simulation just goes on, which costs the same).
+B reset envs run `--steps` decisions of uniform random actions drawn inside the program (no host
+transfer is timed), compiled ahead of time (`compile_s`), warmed up, timed `--repeats` times: the
+best gives decisions/s = B * steps / seconds and env steps/s = that * action_repeat. Episodes are
+not reset unless `--autoreset` (past the limit the simulation goes on, which costs the same).
 """
 
 from __future__ import annotations

@@ -2,19 +2,11 @@
 
     python -m experiments.bench_metaworld --task mw-hammer --batch 1,4,16 [--steps N] [--json F]
 
-For each batch size B it times, on this machine and in the same process:
-- `gym`: a plain gymnasium loop over B envs
-  `gymnasium.make("Meta-World/MT1", env_name=<task>-v3, seed=i)`, `env.step(a)` for every env and
-  env step (what a PyTorch agent does);
-- `raw`: the same loop over B bare `<task>-v3-goal-observable` simulators (no gymnasium wrappers,
-  the simulator our lanes run) started in the same episodes as our lanes: the same physics work,
-  the cost floor of stepping MetaWorld from Python;
-- `cb/serialx1`, `cb/processx<workers>`: `jax.jit` of a `lax.scan` over decisions of
-  `jax.vmap(env.step)` (one ordered host call per decision for the whole batch, `action_repeat`
-  env steps fused), with the pool's lanes in 1 shard or spread over worker processes.
-All runs use the same uniform random actions; each path is timed `--repeats` times, interleaved so
-that a load change on the machine hits every path alike, and the best time is reported
-(env steps/s = B * steps / seconds; resets and compilation are outside the timed region).
+Paths per batch size B, with the same random actions: `gym`, a loop over B envs
+`gymnasium.make("Meta-World/MT1", env_name=<task>-v3)` (what a PyTorch agent does); `raw`, that
+loop over bare simulators in our lanes' episodes (the cost floor); `cb/serialx1` and
+`cb/processx<W>`, jit(scan(vmap(env.step))) with the lanes in 1 shard or W worker processes.
+Paths are interleaved, the best of `--repeats` counts, and resets and compilation are not timed.
 """
 
 from __future__ import annotations

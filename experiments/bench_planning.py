@@ -3,15 +3,11 @@
     python -m experiments.bench_planning --task walker-walk --batch 1,8,64,256 \
         --precision float32,bfloat16 --kv-cache on,off --horizons 3,9 --plot out.png
 
-The speed options are config fields: `--set agent.attention=cudnn` (or xla; cuDNN needs
-bfloat16) and `--set planner.unroll_iterations=true`.
-
-A batch of B independent agents (each with its own parameters, observation, warm start and key,
-as seeds are in training) makes `--decisions` consecutive decisions inside one jitted
-`lax.scan`, after a warm-up call; the median over `--repeats` timed calls gives ms per decision
-(wall time of one batched decision), decisions/s (B agents / that time) and achieved TFLOP/s
-against the analytic count of `qttdm_jax.flops` (matrix products only). Compile time is timed
-apart. The plot shows decisions/s against batch, one line per (horizon, precision, cache).
+B independent agents (own parameters, observation, warm start and key) make `--decisions`
+decisions in one jitted `lax.scan`; after a warm-up, the median of `--repeats` calls gives ms per
+batched decision, decisions/s and TFLOP/s against `qttdm_jax.flops` (matrix products only);
+compile time is timed apart. Speed options are `--set agent.attention=cudnn` (or xla; cuDNN
+needs bfloat16) and `--set planner.unroll_iterations=true`.
 """
 
 from __future__ import annotations

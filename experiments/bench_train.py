@@ -3,14 +3,10 @@
     python -m experiments.bench_train --task walker-walk --seeds 1,8 [--precision bfloat16]
         [--set section.key=value ...] [--preset tiny] [--loop] [--json out.json]
 
-Three measurements per (seeds, precision), each after a warm-up call, timed around a blocking
-call of a jitted, seed-vmapped program:
-- update: a `lax.scan` of `--updates` TDM+QT updates (batch 512 x 20 steps at paper sizes) from a
-  buffer of random episodes;
-- decision: a `lax.scan` of `--decisions` planning decisions (the training `act`, exploration on);
-- loop (with --loop): whole training iterations (collect an episode with planning and the env,
-  store it, one update per decision), giving env steps/s and ms per agent step.
-Speed claims live here and in BENCHMARKS.md, never in a unit test.
+Per (seeds, precision), each timed after a warm-up around a blocking call of a jitted,
+seed-vmapped program: update, a `lax.scan` of `--updates` TDM+QT updates from random episodes;
+decision, a scan of `--decisions` training decisions (exploration on); with `--loop`, whole
+training iterations (collect, store, one update per decision): env steps/s, ms per agent step.
 """
 
 from __future__ import annotations

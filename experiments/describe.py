@@ -3,10 +3,9 @@
     python -m experiments.describe --task walker-walk [--agent qt-tdm] [--preset paper]
                                    [--set planner.horizon=5 ...]
 
-Parameter counts come from the real `init` functions (shapes only, through `jax.eval_shape`, so
-nothing is allocated); FLOPs from `qttdm_jax.flops`. Observation and action sizes come from the
-task table (`envs.registry.spec`), so describing a model needs neither MJX nor MetaWorld; tests
-check the table against dm_control and MetaWorld.
+Parameter counts come from the real `init` functions through `jax.eval_shape` (nothing is
+allocated), FLOPs from `qttdm_jax.flops`, sizes from the task table (`envs.registry.spec`), so
+neither MJX nor MetaWorld is needed.
 """
 
 from __future__ import annotations

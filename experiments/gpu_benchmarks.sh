@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# The GPU figures of BENCHMARKS.md in one command (at most about 14 minutes of one H100/H200, start
-# excluded). Each configuration compiles for 33-43 s on an H100 (2026-12-15), so the limits allow
-# about 60 s a row. Rows print as JSON lines to each step's log under $OUT (default bench-out) as
-# they finish (a run cut short keeps what it measured).   bash experiments/gpu_benchmarks.sh [full]
+# The GPU figures of BENCHMARKS.md in one command; each step's time limit is sized to the H100
+# compile times recorded there. Rows print as JSON lines to each step's log under $OUT (default
+# bench-out) as they finish (a run cut short keeps what it measured).
+#   bash experiments/gpu_benchmarks.sh [full]
 # `full` adds float32 planning at every batch, batch 8, horizon 9 and the no-cache variant.
 set -uo pipefail
 OUT=${OUT:-bench-out}

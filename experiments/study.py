@@ -1,18 +1,13 @@
 """A learning study on a CPU: tasks and agents trained next to random actions, in one table.
 
-Each task (and agent) is trained through `experiments.train`, next to uniformly random actions
-on the same environment, and summarised as one table and one figure.
-
     python -m experiments.study --tasks all --agents qt-tdm --preset tiny --seeds 2 --out runs/study
     python -m experiments.study --tasks walker-walk,cheetah-run --agents tdm,qt --out runs/study
     python -m experiments.study --out runs/study --report RESULTS-table.md --figure fig.png
 
-Each (task, agent) is one `python -m experiments.train` subprocess, exactly the command a user
-types, into `OUT/<task>/<agent>/` (its log in `train.log`, its wall-clock and CPU seconds in
-`study.json`); a run that already finished is kept, so an interrupted study continues where it
-stopped. The random reference of a task is `random_reference` in `OUT/<task>/random.json`.
-`--report` and `--figure` summarise every run found under OUT (nothing is trained if only those
-are given with `--tasks none`).
+Each (task, agent) is one `python -m experiments.train` subprocess into `OUT/<task>/<agent>/`
+(`train.log`; wall-clock and CPU seconds in `study.json`); finished runs are kept, so an
+interrupted study resumes. A task's random reference is `OUT/<task>/random.json`. `--report` and
+`--figure` summarise every run under OUT (with `--tasks none` nothing is trained).
 """
 
 from __future__ import annotations
@@ -32,9 +27,8 @@ import numpy as np
 from experiments import fail
 from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS
 
-# Env steps per task that fit about 10-15 minutes of the `tiny` preset with 2 seeds on 2 cores
-# (BENCHMARKS.md has the measured times): a decision costs the same everywhere, so tasks with
-# less action repeat (walker: 2) get fewer env steps.
+# Env steps per task sized to a short CPU run of the `tiny` preset with 2 seeds (BENCHMARKS.md):
+# a decision costs the same everywhere, so tasks with less action repeat (walker: 2) get fewer.
 BUDGETS = {"walker-walk": 30_000, "cheetah-run": 50_000, "reacher-easy": 50_000,
            **{t: 50_000 for t in TASKS if t.startswith("mw-")}}
 # Evaluation for the study: more episodes than `tiny`'s 2, so that a sparse task can be judged.

@@ -1,13 +1,10 @@
 """Checkpoints of a run's state: orbax's `CheckpointManager`, plus the two things it lacks.
 
-`<directory>/<step>/` is written with a synchronous save, which orbax renames into place only
-once complete, so a crash or SIGKILL never leaves a half-written step. Old checkpoints are
-removed here, not by orbax's `max_to_keep`, which deletes in place (a SIGKILL during that left a
-listed step without its metadata): here the directory is first renamed out of the step names.
-Each holds `state` (`StandardSave`) and `meta` (`JsonSave`: the caller's metadata, the format
-version, every leaf's path, shape, dtype and CRC-32): orbax does not notice flipped bytes in its
-data files, so `restore` checks the checksums. Local file systems, one writer per directory,
-one process.
+Steps `<directory>/<step>/` are saved synchronously (orbax renames a step into place only once it
+is complete), and old ones are renamed out of the step names before they are deleted, so a crash
+never leaves a half-written or half-deleted step listed. Each holds `state` and `meta` (the
+caller's metadata, the format version, and every leaf's path, shape, dtype and CRC-32, which
+`restore` checks: orbax misses flipped bytes). Local file systems, one writer, one process.
 """
 
 from __future__ import annotations

@@ -1,11 +1,9 @@
 """Analytic FLOP counts of the models, a planning decision and a training update (printed for a
 configuration by `python -m experiments.describe`).
 
-Convention: one multiply-add is 2 FLOPs; only matrix products are counted (projections, MLPs,
-heads, attention scores and attention-weighted values): the O(T*D) rest (embedding lookups,
-LayerNorm, softmax, activations, bias adds) is a few percent of XLA's own count. Attention is
-counted as the causal computation needs it (token i of a chunk after P cached tokens scores P+i+1
-keys), not as dense masked tensors; counts are per sequence (batch 1) unless a batch is named.
+Convention: a multiply-add is 2 FLOPs; only matrix products count (the O(T*D) rest is a few
+percent of XLA's own count); attention is counted causally (token i of a chunk after P cached
+tokens scores P+i+1 keys), per sequence (batch 1) unless a batch is named.
 """
 
 from __future__ import annotations
@@ -84,10 +82,9 @@ def planning(planner: PlannerConfig, tdm_spec: TDMSpec, qt_spec: QTSpec | None =
     """One planning decision (paper Algorithm 2): a dict of FLOP totals and sequential model
     calls (calls batched over sequences).
 
-    With a QT (`qt_spec`): the J_QT QT-sampled sequences are built and scored once per decision
-    (H steps of a greedy decode and a TDM step each, then the terminal decode), as the planner
-    does; each of the I iterations rolls out the J Gaussian sequences for H steps and decodes the
-    terminal value of each. Without a QT (agent "tdm"): I iterations of J rollouts only.
+    With a QT (`qt_spec`), as the planner: the J_QT QT-sampled sequences once per decision (H
+    greedy decodes and TDM steps, then the terminal decode), and I iterations of J Gaussian
+    rollouts of H steps, each with a terminal decode; without (agent "tdm"), the rollouts only.
     `use_cache` (default: `planner.use_kv_cache`) is the Gaussian rollouts' KV cache; the QT
     decodes and the QT-sampled sequences always use theirs.
     """

@@ -1,12 +1,10 @@
 """Running per-dimension observation statistics, and the normalisation the models see.
 
-Not in the paper (the authors feed raw observations): a small TDM (the `tiny` preset) fed raw DMC
-observations, whose velocity dimensions span two orders of magnitude more than the joint angles,
-learns a next-state head that dominates its trunk and a reward head that stays at the mean;
-normalised inputs (and a normalised next-state target) fix that. The statistics cover every
-observation collected (also those a full buffer has since overwritten), merged one batch at a time
-with the parallel form of Welford's update (Chan, Golub and LeVeque 1979), which stays accurate in
-float32 over a whole run where sums of squares would not.
+Not in the paper (the authors feed raw observations): a small TDM fed raw DMC observations, whose
+velocities span two orders of magnitude more than the joint angles, learns a next-state head that
+dominates its trunk and a reward head stuck at the mean. The statistics cover every observation
+collected, merged per batch with the parallel form of Welford's update (Chan, Golub and LeVeque
+1979), which stays accurate in float32 where sums of squares would not.
 """
 
 from __future__ import annotations

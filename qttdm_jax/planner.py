@@ -1,12 +1,10 @@
 """One planning decision of QT-TDM (paper Algorithm 2, eq. 10-11) as one jitted pure function.
 
 MPPI over discretised action sequences: each iteration draws J sequences from a time-dependent
-diagonal Gaussian, discretises them, rolls them through the dynamics model, scores them with
-eq. 10 and refits the Gaussian to the top-k (eq. 11). J_QT more sequences are chosen by the QT
-while the TDM rolls forward; the models are deterministic, so these are built and scored once per
-decision and compete in every iteration's top-k. The models are seen only through `Models`.
-Shapes: `M` observation, `N` action size, `H` horizon, `K` bins, `J` Gaussian samples, `J_QT`
-QT-sampled sequences, `k` elites, `B` any batch of sequences.
+diagonal Gaussian, rolls them through the dynamics model, scores them with eq. 10 and refits the
+Gaussian to the top-k (eq. 11); J_QT sequences chosen by the QT are built and scored once per
+decision (the models are deterministic) and compete in every top-k. Shapes: `M` observation, `N`
+action, `H` horizon, `K` bins, `J`/`J_QT` sequences, `k` elites, `B` any batch of sequences.
 """
 
 from __future__ import annotations
@@ -53,9 +51,8 @@ class Models:
     normalize(params, obs [M]) -> obs [M]: what the models see of a real observation (None: the
         observation itself), once per decision; imagined states stay in model space.
 
-    Callables a kind does not use may be None: "tdm" needs only `rollout`, "qt" only `greedy`,
-    "qt-tdm" all four (rollout_init/rollout_step only when J_QT > 0). The bundle is a static
-    argument of `act`: its callables must be hashable (functions and partials are).
+    Unused callables may be None ("tdm" needs only `rollout`, "qt" only `greedy`, "qt-tdm" all,
+    rollout_init/rollout_step only when J_QT > 0). A static argument of `act`: hashable callables.
     """
 
     num_bins: int
@@ -66,7 +63,6 @@ class Models:
     normalize: Callable[..., Any] | None = None
 
 
-# ---------------------------------------------------------------------------------------------
 # State.
 
 
@@ -97,7 +93,6 @@ def epsilon_greedy(key: jax.Array, action_bins: jax.Array, eps: jax.Array,
     return jnp.where(coin, random_action(k_action, action_bins.shape[-1], num_bins), action_bins)
 
 
-# ---------------------------------------------------------------------------------------------
 # Pieces of a decision, each a small pure function.
 
 
@@ -209,7 +204,6 @@ def _explore(key: jax.Array, bins: jax.Array, prob: float, num_bins: int) -> jax
     return jnp.where(mask, (bits[1] % jnp.uint32(num_bins)).astype(jnp.int32), bins)
 
 
-# ---------------------------------------------------------------------------------------------
 # Validation (at trace time: plain Python on static config and shapes).
 
 
@@ -242,7 +236,6 @@ def _validate(cfg: ExperimentConfig, models: Models, pstate: PlannerState, obs: 
                    "per iteration")
 
 
-# ---------------------------------------------------------------------------------------------
 # One decision.
 
 

@@ -2,10 +2,9 @@
 
 Tokens `[s, a^1 .. a^{N-1}]` (the last action dimension is never an input) with learned
 positions (no input LayerNorm, as the authors' QT), a small GPT, and two Q heads
-`Linear(D, D) - ReLU - Linear(D, K)`. Token i (0-based) sees `s, a^{1:i}` and gives both heads'
-Q over the K bins of dimension i+1 (eq. 1, 4). The authors allocate N action embedding tables;
-the table of dimension N is never read, so it is left out here: K*D parameters fewer (32,768 for
-K=256, D=128).
+`Linear(D, D) - ReLU - Linear(D, K)`: token i (0-based) sees `s, a^{1:i}` and gives both heads'
+Q over the K bins of dimension i+1 (eq. 1, 4). The authors' never-read embedding table of
+dimension N is left out (K*D parameters fewer).
 """
 
 from __future__ import annotations
@@ -113,10 +112,9 @@ def _random_prob(random_prob, key):
 def greedy(spec: QTSpec, params, obs, *, key=None, random_prob=0.0):
     """Autoregressive argmax over the mean of the two heads (how the authors act).
 
-    N sequential GPT calls, call i feeding only the new token a^{i} after the cached prefix (the
-    QT is tiny, so one token per call is its natural cost). Each dimension is replaced by a
-    uniform random bin with probability `random_prob` (a number in [0, 1], may be traced; needs
-    `key` unless it is a concrete 0); later dimensions condition on the bins actually chosen.
+    N sequential KV-cached GPT calls of one token each (the QT is tiny). Each dimension is a
+    uniform random bin with probability `random_prob` (in [0, 1], may be traced; needs `key`
+    unless a concrete 0); later dimensions condition on the bins actually chosen.
 
     `obs [B, M]` -> `(bins [B, N] int32, value [B])`, `value = max_b mean-head Q_N(s, a^{1:N-1}, b)`
     given the chosen prefix (the planner's terminal value, eq. 10).

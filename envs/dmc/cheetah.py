@@ -1,17 +1,11 @@
 """cheetah-run: dm_control's planar cheetah (suite/cheetah.py, task `run`) on MJX.
 
-Physics: timestep 0.01 s; the suite builds the environment without a control timestep, so one
-control step is one physics step. Observation [17]: position = qpos[1:] [8] (the horizontal
-root position is left out), velocity = qvel [9]. Reward: tolerance(subtree linear velocity x of
-the torso, (10, inf), margin 10, linear, value_at_margin 0).
-Initial state: the limited joints (the six leg hinges) U(range), then 200 physics steps with
-zero controls, then time reset to 0. The task never ends an episode itself (only a physics
-error does, see `common.DMCEnv.step`); success is 0.
-
-A reset costs 200 physics steps (50 decisions at action repeat 4). Under `jax.vmap`,
-`envs.core.AutoReset` evaluates the reset on every decision (a batched `lax.cond` runs both
-branches), so every decision pays for a reset; since DMC episodes all have the same length,
-reset the whole batch at episode boundaries instead.
+One 0.01 s physics step per control step. Observation [17]: qpos[1:] [8], qvel [9]. Reward:
+tolerance(torso subtree velocity x, (10, inf), margin 10, linear, value_at_margin 0). A reset
+draws the six leg hinges U(range), then settles for 200 zero-control physics steps; only a
+physics error ends an episode; success is 0. Under `jax.vmap`, `envs.core.AutoReset` would run
+this costly reset at every decision (a batched `lax.cond` runs both branches): reset the whole
+batch at episode boundaries instead (DMC episodes all have the same length).
 """
 
 from __future__ import annotations

@@ -1,21 +1,10 @@
 """What the three DMC ports share: dm_control's models on MJX, its step order, the task skeleton.
 
-dm_control (`Physics.step` with `legacy_step=True`, the suite's default) keeps the MuJoCo data
-"one half-step ahead": after every control step it has run `mj_step1` (positions, velocities,
-their sensors), so observations and rewards read an up-to-date state, and the next step begins
-with `mj_step2` (actuation, acceleration, constraints, integration). `physics_step` runs the same
-split with MJX's stage functions, which costs no more than `mjx.step` (it does the same work in
-another order) and leaves observations in sync with the post-step state. It also reproduces what
-dm_control does when a task edits `qpos` between steps without a forward pass (cheetah's reset):
-the first `step2` then uses the stale position stage, exactly as `mj_step2` does.
-
-MJX runs the three models with MuJoCo's settings unchanged (checked against dm_control's loaded
-model in the tests): Euler integrator (with implicit joint damping), Newton solver with 100
-iterations, tolerance 1e-8 and 50 line-search iterations, pyramidal friction cones, Jacobian
-"auto" (dense below 60 dofs in both); contacts are capsule-plane (walker), capsule-plane and
-capsule-capsule (cheetah) or disabled (reacher's XML), all implemented by MJX. The only
-difference is float32 arithmetic; its measured effect on one control step is below 1.2e-4
-relative (see tests/test_envs_dmc.py).
+Like dm_control's `Physics.step` (`legacy_step=True`, the suite's default), `physics_step` keeps
+the data one half-step ahead: a control step ends with `mj_step1`'s stages, so observations and
+rewards read the post-step state, and the next begins with `mj_step2`'s (with a stale position
+stage after a task edits `qpos`, as cheetah's reset does, exactly as in dm_control). The models
+run with MuJoCo's settings unchanged; the only difference is float32 (tests/test_envs_dmc.py).
 """
 
 from __future__ import annotations
@@ -127,10 +116,9 @@ def randomized_joints(mj_model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray,
 class DMCEnv(BaseEnv):
     """One dm_control control step of a suite task on MJX (subclasses define the task).
 
-    Every reset of the three tasks is a function of K independent uniform numbers, drawn by
-    dm_control in a fixed order: `init_low`/`init_high` [K] are their ranges, `sample_init(key)`
-    draws them and `reset_with(draws)` builds the episode's first state from them, so a reset
-    can be replayed from dm_control's own draws.
+    A reset is a function of K uniform numbers in dm_control's order, in ranges `init_low` and
+    `init_high` [K]: `sample_init(key)` draws them, `reset_with(draws)` builds the first state,
+    so a reset can be replayed from dm_control's own draws.
 
     Subclasses set `name`, `n_sub_steps`, `observation_size`, `init_low`, `init_high`, and
     implement `_initial_data(draws [K]) -> mjx.Data` (brought up to date), `_observe(data) ->

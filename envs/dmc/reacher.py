@@ -1,18 +1,10 @@
 """reacher-easy: dm_control's two-link reacher (suite/reacher.py, task `easy`) on MJX.
 
-Physics: timestep 0.02 s, one physics step per control step; contacts are disabled by the
-model's own XML (`<flag contact="disable"/>`), which MJX honours unchanged.
-Observation [6]: position = qpos [2], to_target = target - finger (geom xy) [2], velocity [2].
-Reward (sparse): tolerance(|finger - target|, (0, target size 0.05 + finger size 0.01)) with
-margin 0, i.e. 1 within 6 cm of the target centre, else 0.
-Initial state: shoulder U(-pi, pi), wrist U(+-160 deg), zero velocity; target at angle
-U(0, 2 pi), radius U(0.05, 0.20): (x, y) = radius (sin angle, cos angle).
-
-The target is the only thing dm_control randomises in the model (`geom_pos`). The geom sits on
-the world body and contacts are off, so no physics reads it; the port keeps the per-episode
-target in the data's `geom_xpos` row of the target (where dm_control's observation reads it)
-and writes it back after every step, so one compiled model serves a batch of targets.
-`info["success"]` is `reward > 0` as a float (dm_control defines no success for reacher).
+One 0.02 s physics step per control step; contacts are off (the model's XML). Observation [6]:
+qpos [2], target - finger [2], qvel [2]. Sparse reward: 1 within 0.06 of the target centre, else
+0; `info["success"]` is reward > 0. A reset draws shoulder U(-pi, pi), wrist U(+-160 deg) and the
+target at angle U(0, 2 pi), radius U(0.05, 0.20); the port keeps the target in the data's
+`geom_xpos` row (rewritten after every step), so one compiled model serves a batch of targets.
 """
 
 from __future__ import annotations

@@ -1,15 +1,9 @@
 """walker-walk: dm_control's planar walker (suite/walker.py, task `walk`) on MJX.
 
-Physics: timestep 0.0025 s, control timestep 0.025 s (10 physics steps per control step).
-Observation [24] (dm_control's OrderedDict, flattened in order):
-  orientations [14]: xmat xx and xz of the 7 bodies after the world,
-  height [1]: torso z, velocity [9]: qvel.
-Reward: (3 standing + upright) / 4 * (5 move + 1) / 6 with
-  standing = tolerance(torso z, (1.2, inf), margin 0.6), upright = (1 + torso xmat zz) / 2,
-  move = tolerance(subtree linear velocity x, (1, inf), margin 0.5, linear, value_at_margin 0.5).
-Initial state: `randomize_limited_and_rotational_joints` (rooty U(-pi, pi), the six leg hinges
-U(range), the root slides unchanged), zero velocity. Never terminates (except on a physics error,
-see `common.DMCEnv.step`); success is 0.
+Ten 0.0025 s physics steps per control step. Observation [24]: orientations [14] (xmat xx, xz of
+the 7 bodies after the world), torso height [1], qvel [9]. Reward: (3 standing + upright) / 4 *
+(5 move + 1) / 6, dm_control's terms. A reset draws rooty U(-pi, pi) and the leg hinges U(range)
+at zero velocity; only a physics error ends an episode; success is 0.
 """
 
 from __future__ import annotations
