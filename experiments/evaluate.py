@@ -78,21 +78,14 @@ def _eval_keys(states, seed: int):
 
 def evaluate_states(trainer, states, iteration: int, seed: int = 0) -> dict:
     """`Trainer.evaluate` of every seed of `states` ([S]-stacked) after iteration `iteration`,
-    with the evaluation randomness of `seed`, from its episodes: host numpy arrays of returns
-    [S, E] and last-step success [S, E], and the first episode's action bins [S, T, N] and
-    observations [S, T+1, M] (what a video replays). One program, with or without a video: a
-    planner's episode on MJX follows how XLA compiled it, so the video's episode must be one
-    that this program evaluated, not a second program's."""
+    with the evaluation randomness of `seed` (the run's own evaluation program); host numpy
+    arrays [S, ...]."""
     import jax
     import jax.numpy as jnp
 
-    def episodes(state):
-        obs, acts, rewards, success, _ = trainer.evaluation_episodes(state, jnp.int32(iteration))
-        return dict(returns=jnp.sum(rewards, axis=-1), success=success, actions=acts[0],
-                    obs=obs[0])
-
     states = states.replace(key=_eval_keys(states, seed))
-    return jax.device_get(jax.jit(jax.vmap(episodes))(states))
+    fn = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None)))
+    return jax.device_get(fn(states, jnp.int32(iteration)))
 
 
 def _is_metaworld(trainer) -> bool:
@@ -264,10 +257,10 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
           f"evaluation seed {args.seed}")
     ev = evaluate_states(trainer, states, i, args.seed)
     for si, seed in enumerate(seeds):
-        r = ev["returns"][si]
-        line = f"seed {seed}: return {float(np.mean(r)):.3f} +- {float(np.std(r)):.3f}"
+        line = (f"seed {seed}: return {float(ev['eval_return_mean'][si]):.3f} +- "
+                f"{float(ev['eval_return_std'][si]):.3f}")
         if mw:
-            line += f", success {100 * float(np.mean(ev['success'][si])):.1f}%"
+            line += f", success {100 * float(ev['eval_success'][si]):.1f}%"
         print(line, flush=True)
     if video is None:
         return 0
@@ -285,8 +278,9 @@ def _record(trainer, states, i: int, ev: dict, episodes: int, seed: int, first_s
     # the evaluation key into episode keys, `_episode` each into reset and decision keys)
     key = jax.random.split(evaluation_key(_eval_keys(states, seed)[0], i), episodes)[0]
     k_reset = jax.random.split(key)[0]
-    actions = np.asarray(bins.from_bins(ev["actions"][0], trainer.config.agent.num_bins))
-    obs = ev["obs"][0][1:]
+    actions = np.asarray(bins.from_bins(ev["eval_first_actions"][0],
+                                        trainer.config.agent.num_bins))
+    obs = ev["eval_first_obs"][0][1:]
     env = trainer.env
     try:
         render = render_metaworld if _is_metaworld(trainer) else render_dmc
@@ -300,10 +294,10 @@ def _record(trainer, states, i: int, ev: dict, episodes: int, seed: int, first_s
         write_video(video, frames, fps)
     except OSError as e:
         return fail(f"cannot write --video {video}: {e.strerror or e}")
-    line = (f"video: seed {first_seed}, episode 0, return {float(ev['returns'][0][0]):.3f}, "
+    line = (f"video: seed {first_seed}, episode 0, return {float(ev['eval_returns'][0][0]):.3f}, "
             f"{len(frames)} frames (one per decision) at {fps:.3g} fps -> {video}")
     if _is_metaworld(trainer):
-        line += f" (success at the end: {bool(ev['success'][0][0] > 0)})"
+        line += f" (success at the end: {bool(ev['eval_successes'][0][0] > 0)})"
     print(line)
     return 0
 

@@ -188,22 +188,24 @@ class Trainer:
         )
         return state.replace(learner=learner, buffer=buffer, iteration=i + 1), metrics
 
-    def evaluation_episodes(self, state: RunState, i: jax.Array):
-        """The `eval_episodes` deterministic episodes with the current parameters after iteration
-        i that `evaluate` sums up: `_episode`'s outputs stacked [eval_episodes]."""
-        return self._collect(state.learner.acting_params, evaluation_key(state.key, i),
-                             self.config.train.eval_episodes, False)
-
     def evaluate(self, state: RunState, i: jax.Array) -> dict[str, jax.Array]:
-        """eval_return_mean, eval_return_std, eval_success (mean of the last step's success),
-        iteration and env_step of `evaluation_episodes(state, i)`."""
+        """`eval_episodes` deterministic episodes with the current parameters after iteration i:
+        eval_return_mean, eval_return_std, eval_success (mean of the last step's success),
+        iteration and env_step; each episode's return and success (eval_returns, eval_successes
+        [E]); the first episode's action bins [T, N] and observations [T+1, M]
+        (eval_first_actions, eval_first_obs), which `experiments.evaluate` replays for a video:
+        the video must come from this program, as a planner's episode on MJX follows how XLA
+        compiled it."""
         s = self.schedule
-        _, _, r, sc, _ = self.evaluation_episodes(state, i)
+        obs, acts, r, sc, _ = self._collect(state.learner.acting_params,
+                                            evaluation_key(state.key, i),
+                                            self.config.train.eval_episodes, False)
         ret = jnp.sum(r, axis=-1)
         return dict(iteration=jnp.asarray(i, jnp.int32),
                     env_step=(jnp.asarray(i, jnp.int32) + 1) * s.env_steps_per_iteration,
                     eval_return_mean=jnp.mean(ret), eval_return_std=jnp.std(ret),
-                    eval_success=jnp.mean(sc))
+                    eval_success=jnp.mean(sc), eval_returns=ret, eval_successes=sc,
+                    eval_first_actions=acts[0], eval_first_obs=obs[0])
 
     # -- drivers -----------------------------------------------------------------------------
     def run(self, state: RunState, start: jax.Array, num: int):
