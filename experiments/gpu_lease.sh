@@ -12,7 +12,8 @@
 # (carry .gpu-site.tar.gz, built by ../shared/gpu/make_gpu_site.sh). BENCH_ARG is passed to
 # gpu_benchmarks.sh ("full" for the long set, "none" to skip the benchmarks, "metaworld" for
 # the MetaWorld shard benchmark alone, "metaworld-run" for it and then the run, without the GPU set). The run's command
-# is LEASE_TRAIN_ARGS (default: the paper preset, qt-tdm, 3 seeds, 500K env steps).
+# is LEASE_TRAIN_ARGS (default: the paper preset, qt-tdm, 3 seeds, 500K env steps), the MetaWorld
+# benchmark's LEASE_MW_ARGS.
 # What comes back: $OUT/summary.txt (also printed) and $OUT/lease.tar.gz (benchmark JSONs and
 # logs, the run's config.json, metrics.csv, eval.csv and log).
 set -uo pipefail
@@ -59,15 +60,15 @@ start)
   python -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"
   bench=${2:-}
   train_args=${LEASE_TRAIN_ARGS:---task walker-walk --agent qt-tdm --seeds 3 --env-steps 500000}
+  mw_args=${LEASE_MW_ARGS:---task mw-hammer --batch 16,64 --steps 100 --workers 1,8,16 --repeats 2}
   cat > "$L/driver.sh" <<EOF
 cd "$PWD"
 mkdir -p $L/bench
 if [[ "$bench" != none ]]; then
   # CPU only and first, alone on the machine's cores: MetaWorld's host pool, serial vs shards
   echo metaworld > $L/phase
-  JAX_PLATFORMS=cpu timeout 200 python -m experiments.bench_metaworld --task mw-hammer --batch 16,64 --steps 100 \
-    --workers 1,8,16 --repeats 2 --json $L/bench/metaworld.json \
-    > $L/bench/metaworld.log 2>&1
+  JAX_PLATFORMS=cpu timeout 200 python -m experiments.bench_metaworld $mw_args \
+    --json $L/bench/metaworld.json > $L/bench/metaworld.log 2>&1
   [[ "$bench" == metaworld ]] && { echo "done rc=0" > $L/phase; exit 0; }
   if [[ "$bench" != metaworld-run ]]; then
     echo bench > $L/phase
