@@ -55,6 +55,8 @@ def evaluated(run):
     return out.getvalue(), err.getvalue()
 
 
+# The tests on the README's set-up run are slow (its compile takes minutes); CI runs them.
+@pytest.mark.slow
 def test_evaluation_repeats_the_runs_own_and_is_deterministic(run, evaluated, monkeypatch,
                                                               capsys):
     import jax
@@ -99,6 +101,7 @@ def _error(capsys) -> str:
     return err[-1]
 
 
+@pytest.mark.slow
 def test_clean_errors(run, tmp_path, capsys):
     assert evaluate.main(["--out", str(tmp_path)]) == 2
     assert "is not a run directory" in _error(capsys)

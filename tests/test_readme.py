@@ -2,8 +2,8 @@
 paths, only shrunk (a tiny budget and model) so that they finish in minutes.
 
 The commands are read out of the README's bash blocks, so a README that drifts from the code
-fails here. The set-up command runs in the default test session; every command of "Using it" in
-order (`-m slow`).
+fails here. The set-up command and every command of "Using it" take minutes to compile: they
+run with `-m slow` (CI runs the set-up command's test).
 """
 
 import re
@@ -24,6 +24,7 @@ def test_readme_has_the_two_set_up_commands():
     assert 'pip install -e ".[dev]"' in ci and "python -m pytest -q\n" in ci
 
 
+@pytest.mark.slow
 def test_set_up_command_runs_as_written(set_up_run):
     """The first set-up command from a fresh working directory, relative --out and all (the
     session's shared run, which test_evaluate evaluates)."""
