@@ -165,7 +165,6 @@ def render_metaworld(env, reset_key, actions, obs, say) -> list:
 
 def write_video(path: Path, frames, fps: float) -> None:
     """Frames [H, W, 3] uint8 as an H.264 .mp4 (PyAV) or a .gif (Pillow), written atomically."""
-
     tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
     try:
         if path.suffix.lower() == ".gif":
