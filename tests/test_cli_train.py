@@ -132,6 +132,7 @@ def run_cli_error(argv, capsys):
         (["planner.hrizon=3"], ["planner.hrizon", "horizon"]),
         (["tdm.n_head=3"], ["tdm.n_head", "divisors"]),
         (["train.replay_sampling=best"], ["train.replay_sampling", "uniform"]),
+        (["env.workers=2"], ["'workers'", "accepted keys are", "ls_iterations"]),  # DMC task
     ],
 )
 def test_bad_overrides_fail_before_compiling(sets, words, tmp_path, capsys):

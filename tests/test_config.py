@@ -85,6 +85,9 @@ def test_paper_presets_follow_the_authors_where_the_paper_is_silent():
     assert make_config("mw-hammer", overrides=["env.reward_scale=1"]).env.overrides()["reward_scale"] == 1.0
     with pytest.raises(ValueError, match="env.reward_scale"):
         make_config("mw-hammer", overrides=["env.reward_scale=-1"])
+    assert make_config("mw-hammer", overrides=["env.workers=8"]).env.overrides()["workers"] == 8
+    with pytest.raises(ValueError, match="env.workers"):
+        make_config("mw-hammer", overrides=["env.workers=0"])
 
 
 def test_overrides_of_one_section_are_checked_together():
