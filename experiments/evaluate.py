@@ -263,20 +263,13 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
         print(line, flush=True)
     if video is None:
         return 0
-    return _record(trainer, states, i, ev, episodes, args.seed, seeds[0], video)
+    return _record(trainer, states, i, ev, args.seed, seeds[0], video)
 
 
-def _record(trainer, states, i: int, ev: dict, episodes: int, seed: int, first_seed: int,
-            video: Path) -> int:
-    import jax
-
+def _record(trainer, states, i: int, ev: dict, seed: int, first_seed: int, video: Path) -> int:
     from qttdm_jax import bins
-    from qttdm_jax.train import evaluation_key
 
-    # the reset key of the first episode that Trainer.evaluate(state, i) runs (`_collect` splits
-    # the evaluation key into episode keys, `_episode` each into reset and decision keys)
-    key = jax.random.split(evaluation_key(_eval_keys(states, seed)[0], i), episodes)[0]
-    k_reset = jax.random.split(key)[0]
+    k_reset = trainer.evaluation_reset_key(_eval_keys(states, seed)[0], i)
     actions = np.asarray(bins.from_bins(ev["eval_first_actions"][0],
                                         trainer.config.agent.num_bins))
     obs = ev["eval_first_obs"][0][1:]

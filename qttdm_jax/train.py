@@ -112,7 +112,7 @@ class Trainer:
         observation with reward 0 until the episode ends).
         """
         cfg, env, K = self.config, self.env, self.config.agent.num_bins
-        k_reset, k_steps = jax.random.split(key)
+        k_reset, k_steps = _reset_and_steps(key)
         s0 = env.reset(k_reset)
         p0 = planner.init_state(cfg, self.action_size)
 
@@ -149,6 +149,12 @@ class Trainer:
                  decision0=0):
         keys = jax.random.split(key, count)
         return jax.vmap(lambda k: self._episode(params, k, explore, random_phase, decision0))(keys)
+
+    def evaluation_reset_key(self, run_key: jax.Array, i) -> jax.Array:
+        """The reset key of the first episode of `evaluate(state, i)` for `state.key == run_key`
+        (a video replays that episode's actions from this reset)."""
+        episodes = jax.random.split(evaluation_key(run_key, i), self.config.train.eval_episodes)
+        return _reset_and_steps(episodes[0])[0]
 
     # -- one iteration -----------------------------------------------------------------------
     def _iteration(self, state: RunState, i: jax.Array):
@@ -238,6 +244,11 @@ class Trainer:
 
 
 _EVAL_STREAM = 0x5EED  # separates evaluation randomness from the iteration's own
+
+
+def _reset_and_steps(episode_key: jax.Array) -> jax.Array:
+    """An episode's key -> (its reset key, the key its decisions fold their index into)."""
+    return jax.random.split(episode_key)
 
 
 def evaluation_key(run_key: jax.Array, iteration) -> jax.Array:
