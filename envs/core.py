@@ -8,6 +8,7 @@ action repeat, the episode limit and auto-reset are wrappers, so no task copies 
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import jax
@@ -45,9 +46,20 @@ STEP_FLAGS = ("invalid_action", "physics_error")
 
 def positive_int(name: str, value: Any, where: str = "") -> int:
     """`value` if it is an int >= 1 (not a bool); else ValueError naming `name` (and `where`)."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+    if not _is_a(value, int) or value < 1:
         raise ValueError(f"invalid {name}={value!r}{where}: accepted values are integers >= 1")
     return value
+
+
+def finite_number(name: str, value: Any) -> float:
+    """`value` as a float if it is a finite int or float (not a bool); else ValueError."""
+    if not _is_a(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"invalid {name}={value!r}: accepted values are finite numbers")
+    return float(value)
+
+
+def _is_a(value: Any, types) -> bool:
+    return isinstance(value, types) and not isinstance(value, bool)  # True is an int in Python
 
 
 def initial_info() -> dict[str, jax.Array]:

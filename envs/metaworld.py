@@ -10,14 +10,14 @@ replayed: never step lanes in a `lax.cond` or `lax.while_loop` whose predicate d
 from __future__ import annotations
 
 import functools
-import math
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 
 from envs import host_call
-from envs.core import BaseEnv, Env, State, initial_info, physics_guard, positive_int, wrap
+from envs.core import (BaseEnv, Env, State, finite_number, initial_info, physics_guard,
+                       positive_int, wrap)
 from envs import metaworld_host as host
 from envs.metaworld_host import ACTION_SIZE, OBS_SIZE, LanePool
 
@@ -141,11 +141,9 @@ def make(task: str, *, action_repeat: int, episode_env_steps: int, **overrides: 
     """The paper's protocol around MetaWorld `task` (e.g. "hammer"); built by `envs.make`
     ("mw-hammer"), which gives the paper's action repeat and episode length and checks them."""
     cfg = dict(_DEFAULTS, **overrides)
-    scale = cfg["reward_scale"]
-    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not math.isfinite(scale):
-        raise ValueError(f"invalid reward_scale={scale!r}: accepted values are finite numbers")
+    scale = finite_number("reward_scale", cfg["reward_scale"])
     positive_int("max_lanes", cfg["max_lanes"])
     positive_int("workers", cfg["workers"])
-    base = MetaWorldEnv(task, episode_env_steps=episode_env_steps, reward_scale=float(scale),
+    base = MetaWorldEnv(task, episode_env_steps=episode_env_steps, reward_scale=scale,
                         max_lanes=cfg["max_lanes"], workers=cfg["workers"])
     return wrap(base, action_repeat, episode_env_steps // action_repeat)

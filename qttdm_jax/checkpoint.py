@@ -25,6 +25,8 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from qttdm_jax import checks
+
 FORMAT_VERSION = 2
 
 
@@ -132,8 +134,7 @@ def save(directory, step: int, state, metadata: dict, keep: int = 2) -> pathlib.
     Checkpoints of this step or later ones are replaced (a resumed run overwrites the future it
     abandoned); afterwards the newest `keep` remain. Returns the checkpoint's path.
     """
-    if isinstance(keep, bool) or not isinstance(keep, int) or keep < 1:
-        raise ValueError(f"invalid keep={keep!r}: accepted values are integers >= 1")
+    checks.require(checks.is_int(keep) and keep >= 1, "keep", keep, "integers >= 1")
     leaves, paths = _leaves(state)
     manifest = []
     for leaf, where in zip(leaves, paths):
