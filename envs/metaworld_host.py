@@ -19,9 +19,8 @@ import mujoco
 import numpy as np
 
 from envs.metaworld_shards import ShardError, Shards, describe
-
-OBS_SIZE = 39
-ACTION_SIZE = 4
+from envs.registry import METAWORLD_ACTION_SIZE as ACTION_SIZE
+from envs.registry import METAWORLD_OBS_SIZE as OBS_SIZE
 _MAX_GEN = 2**31 - 1
 # MuJoCo C resets a simulation whose state went bad (NaN, inf or beyond 1e10) and counts a warning.
 _BAD_STATE = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,

@@ -32,8 +32,12 @@ class TaskSpec:
         return self.episode_env_steps // self.action_repeat
 
 
+METAWORLD_OBS_SIZE, METAWORLD_ACTION_SIZE = 39, 4  # every MetaWorld v3 task's
+
+
 def _mw(task: str) -> TaskSpec:
-    return TaskSpec("metaworld", 39, 4, 2, 200, "envs.metaworld", "make", (task,))
+    return TaskSpec("metaworld", METAWORLD_OBS_SIZE, METAWORLD_ACTION_SIZE, 2, 200,
+                    "envs.metaworld", "make", (task,))
 
 
 _TASKS: dict[str, TaskSpec] = {

@@ -16,6 +16,7 @@ import numpy as np
 from dm_control.suite import cheetah as dm_cheetah
 from mujoco import mjx
 
+from envs import registry
 from envs.dmc import common
 from envs.dmc.rewards import tolerance
 
@@ -24,7 +25,7 @@ SETTLE_STEPS = 200
 
 
 class CheetahRun(common.DMCEnv):
-    observation_size = 17
+    observation_size = registry.spec("cheetah-run").observation_size
     n_sub_steps = 1
 
     def __init__(self):

@@ -15,6 +15,7 @@ import numpy as np
 from dm_control.suite import reacher as dm_reacher
 from mujoco import mjx
 
+from envs import registry
 from envs.dmc import common
 from envs.dmc.rewards import tolerance
 
@@ -22,7 +23,7 @@ BIG_TARGET = 0.05  # dm_control.suite.reacher._BIG_TARGET (the easy task)
 
 
 class ReacherEasy(common.DMCEnv):
-    observation_size = 6
+    observation_size = registry.spec("reacher-easy").observation_size
     n_sub_steps = 1
 
     def __init__(self, target_size: float = BIG_TARGET):

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 from dm_control.suite import walker as dm_walker
 from mujoco import mjx
 
+from envs import registry
 from envs.dmc import common
 from envs.dmc.rewards import tolerance
 
@@ -22,7 +23,7 @@ WALK_SPEED = 1.0
 
 
 class WalkerWalk(common.DMCEnv):
-    observation_size = 24
+    observation_size = registry.spec("walker-walk").observation_size
 
     def __init__(self, move_speed: float = WALK_SPEED):
         mj_model = common.load_model(dm_walker)
