@@ -85,9 +85,7 @@ class _Simulators:
     def step(self, lanes, actions, repeat):
         n = len(lanes)
         obs = np.zeros((n, OBS_SIZE), np.float32)
-        reward = np.zeros((n,), np.float32)
-        success = np.zeros((n,), np.float32)
-        diverged = np.zeros((n,), np.float32)
+        reward, success, diverged = np.zeros((3, n), np.float32)
         errors = []
         for i, lane in enumerate(lanes):
             try:
@@ -335,9 +333,7 @@ class LanePool:
             actions = np.array(actions, np.float32).reshape(-1, ACTION_SIZE)
             n = len(lanes)
             obs = np.zeros((n, OBS_SIZE), np.float32)
-            reward = np.zeros((n,), np.float32)
-            success = np.zeros((n,), np.float32)
-            diverged = np.zeros((n,), np.float32)
+            reward, success, diverged = np.zeros((3, n), np.float32)
             args = lambda idx, rows: (idx, actions[rows], repeat)  # noqa: E731
             for rows, ((o, r, s, d), _) in self._execute("step", lanes, args, "step"):
                 obs[rows], reward[rows], success[rows], diverged[rows] = o, r, s, d

@@ -94,18 +94,13 @@ def bench(config, num_seeds: int, updates: int, decisions: int, loop: int, repea
         run = jax.jit(jax.vmap(trainer.run, in_axes=(0, None, None)), static_argnums=2)
         # Start past the seed phase so every iteration plans and updates.
         start = jnp.int32(-(-config.train.seed_steps // (s.episode_length * s.envs)))
-        states = states.replace(buffer=jax.vmap(lambda b: _fill(b, buffer))(states.buffer))
+        states = states.replace(buffer=jax.vmap(replay.add_batch, in_axes=(0, None, None, None))(
+            states.buffer, buffer.obs, buffer.action_bins, buffer.reward))
         first, t = _timed(lambda st: run(st, start, loop), states, repeats=1)
         agent_steps = loop * s.episode_length * s.envs
         row.update(loop_compile_s=first - t, ms_per_agent_step=1e3 * t / agent_steps,
                    env_steps_per_s=num_seeds * agent_steps * s.action_repeat / t)
     return row
-
-
-def _fill(target: replay.Buffer, source: replay.Buffer) -> replay.Buffer:
-    for e in range(int(replay.size(source))):
-        target = replay.add(target, source.obs[e], source.action_bins[e], source.reward[e])
-    return target
 
 
 COLUMNS = ("seeds", "precision", "ms_per_update", "updates_per_s", "update_tflops",

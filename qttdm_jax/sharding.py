@@ -17,11 +17,9 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 SEED_AXIS = "seed"
 
 
-def seed_mesh(num_seeds: int, devices: list | None = None) -> Mesh:
+def seed_mesh(num_seeds: int) -> Mesh:
     """A mesh over as many devices as evenly divide `num_seeds` (all of them when they do)."""
-    devices = list(jax.devices() if devices is None else devices)
-    if num_seeds < 1:
-        raise ValueError(f"invalid num_seeds={num_seeds}: accepted values are integers >= 1")
+    devices = jax.devices()
     used = math.gcd(num_seeds, len(devices))
     return Mesh(np.asarray(devices[:used]), (SEED_AXIS,))
 

@@ -120,7 +120,7 @@ class DMCEnv(BaseEnv):
     `init_high` [K]: `sample_init(key)` draws them, `reset_with(draws)` builds the first state,
     so a reset can be replayed from dm_control's own draws.
 
-    Subclasses set `name`, `n_sub_steps`, `observation_size`, `init_low`, `init_high`, and
+    Subclasses set `n_sub_steps`, `observation_size`, `init_low`, `init_high`, and
     implement `_initial_data(draws [K]) -> mjx.Data` (brought up to date), `_observe(data) ->
     [M]` and `_reward(data) -> []`; `_success(data, reward)` defaults to 0.
     """
