@@ -16,13 +16,14 @@ step() {  # name, time limit (s), command...
   echo "rc=$?"; grep -v -E "^(W|I|E)[0-9]{4}|warp|GLFW|warn" "$OUT/$name.log" | tail -12
 }
 python -c "import jax; print(jax.__version__, jax.devices())"
+# first the simulator, at batch 1 (one seed's env) and 1024, with two line-search caps
+step envs 150 python -m experiments.bench_envs --task walker-walk --batch 1,1024 --steps 50 \
+  --ls-iterations 50,8 --json "$OUT/envs.json"
 P="python -m experiments.bench_planning --task walker-walk --decisions 10 --repeats 5 --profile"
 step planning_bf16 240 $P --batch 1,64 --precision bfloat16 --json "$OUT/planning_bf16.json" --plot "$OUT/planning_bf16.png"
 step train 300 python -m experiments.bench_train --task walker-walk --seeds 1,8 --precision bfloat16 \
   --updates 20 --decisions 10 --profile --json "$OUT/train.json"
 step planning_f32 150 $P --batch 64,1 --precision float32 --json "$OUT/planning_f32.json"
-step envs 150 python -m experiments.bench_envs --task walker-walk --batch 1024,1 --steps 50 \
-  --ls-iterations 50,8 --json "$OUT/envs.json"
 if [[ $full == full ]]; then
   step planning_more 480 $P --batch 8,64,256 --precision float32,bfloat16 --horizons 3,9 --json "$OUT/planning_more.json"
   step planning_nocache 150 $P --batch 1,64 --precision bfloat16 --kv-cache off --json "$OUT/planning_nocache.json"

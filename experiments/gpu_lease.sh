@@ -10,9 +10,9 @@
 # First call of a lease:  bash experiments/gpu_lease.sh start && bash experiments/gpu_lease.sh poll 470
 # Every next call, at once after the last returns:  bash experiments/gpu_lease.sh poll 540
 # (carry .gpu-site.tar.gz, built by ../shared/gpu/make_gpu_site.sh). BENCH_ARG is passed to
-# gpu_benchmarks.sh ("full" for the long set, "none" to skip the benchmarks, "metaworld" for
-# the MetaWorld shard benchmark alone, "metaworld-run" for it and then the run, without the GPU
-# set). The run's command is LEASE_TRAIN_ARGS (default: the paper preset, qt-tdm, 3 seeds, 500K
+# gpu_benchmarks.sh ("full" for the long set, "none" to skip the benchmarks); "metaworld" runs
+# the MetaWorld worker-process benchmark on the CPU cores alone, "metaworld-run" it and then the
+# run, without the GPU set. The run's command is LEASE_TRAIN_ARGS (default: the paper preset, qt-tdm, 3 seeds, 500K
 # env steps), the MetaWorld benchmark's LEASE_MW_ARGS.
 # What comes back: $OUT/summary.txt (also printed) and $OUT/lease.tar.gz (benchmark JSONs and
 # logs, the run's config.json, metrics.csv, eval.csv and log).
@@ -64,16 +64,15 @@ start)
   cat > "$L/driver.sh" <<EOF
 cd "$PWD"
 mkdir -p $L/bench
-if [[ "$bench" != none ]]; then
-  # CPU only and first, alone on the machine's cores: MetaWorld's host pool, serial vs shards
+if [[ "$bench" == metaworld* ]]; then
+  # CPU only, alone on the machine's cores: MetaWorld's host pool, serial vs worker processes
   echo metaworld > $L/phase
   JAX_PLATFORMS=cpu timeout 200 python -m experiments.bench_metaworld $mw_args \
     --json $L/bench/metaworld.json > $L/bench/metaworld.log 2>&1
   [[ "$bench" == metaworld ]] && { echo "done rc=0" > $L/phase; exit 0; }
-  if [[ "$bench" != metaworld-run ]]; then
-    echo bench > $L/phase
-    OUT=$L/bench bash experiments/gpu_benchmarks.sh $bench > $L/bench.log 2>&1
-  fi
+elif [[ "$bench" != none ]]; then
+  echo bench > $L/phase
+  OUT=$L/bench bash experiments/gpu_benchmarks.sh $bench > $L/bench.log 2>&1
 fi
 echo run > $L/phase
 python -m experiments.train $train_args --out $L/run --no-progress --no-tensorboard --force > $L/run.log 2>&1
