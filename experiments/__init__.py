@@ -9,6 +9,7 @@ warp", MuJoCo's absl warning about cheetah.xml's `settotalmass`, and glfw's "DIS
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import importlib.abc
 import importlib.machinery
@@ -28,6 +29,23 @@ def fail(msg) -> int:
     """Print `error: msg` on stderr; returns 2, a command's exit status for a clean error."""
     print(f"error: {msg}", file=sys.stderr)
     return 2
+
+
+def positive_ints(text: str, *, many: bool = True) -> list[int]:
+    """An argparse type: comma-separated integers >= 1, e.g. 1,64,1024."""
+    try:
+        values = [int(v) for v in text.split(",")]
+    except ValueError:
+        values = [0]
+    if min(values) < 1 or (not many and len(values) > 1):
+        raise argparse.ArgumentTypeError(f"invalid value {text!r}: accepted values are integers "
+                                         ">= 1" + (", comma-separated" if many else ""))
+    return values
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: an integer >= 1."""
+    return positive_ints(text, many=False)[0]
 
 
 def inform(msg: str) -> None:

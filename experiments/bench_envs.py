@@ -21,6 +21,7 @@ import jax.numpy as jnp
 
 import envs
 from envs.core import AutoReset
+from experiments import positive_int, positive_ints
 from experiments.runlog import write_json_atomic
 
 
@@ -87,34 +88,18 @@ def _table(report: dict) -> str:
     return "\n".join(lines)
 
 
-def _positive(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        v = 0
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"invalid value {text!r}: accepted values are integers "
-                                         ">= 1")
-    return v
-
-
-def _positives(text: str) -> list[int]:
-    """Comma-separated integers >= 1, e.g. 1,64,1024 (an argparse type)."""
-    return [_positive(v) for v in text.split(",")]
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     which = p.add_mutually_exclusive_group(required=True)
     which.add_argument("--task", choices=envs.names())
     which.add_argument("--all-dmc", action="store_true",
                        help="walker-walk, cheetah-run and reacher-easy in turn")
-    p.add_argument("--batch", type=_positives, default=[1, 64], help="comma-separated batch sizes")
-    p.add_argument("--steps", type=_positive, default=100, help="decisions per timed scan")
-    p.add_argument("--repeats", type=_positive, default=2, help="timed runs; the best is kept")
+    p.add_argument("--batch", type=positive_ints, default=[1, 64], help="comma-separated batch sizes")
+    p.add_argument("--steps", type=positive_int, default=100, help="decisions per timed scan")
+    p.add_argument("--repeats", type=positive_int, default=2, help="timed runs; the best is kept")
     p.add_argument("--autoreset", action="store_true", help="wrap the env in AutoReset")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--ls-iterations", type=_positives,
+    p.add_argument("--ls-iterations", type=positive_ints,
                    help="comma-separated solver line-search caps to compare (default: the model's)")
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)

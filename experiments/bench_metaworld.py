@@ -19,6 +19,7 @@ import warnings
 
 import numpy as np
 
+from experiments import positive_int, positive_ints
 from experiments.runlog import write_json_atomic
 
 
@@ -88,11 +89,15 @@ def _callback_runner(task: str, batch: int, steps: int, repeat: int, workers: in
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--task", default="mw-hammer", help="registry name, e.g. mw-hammer")
-    p.add_argument("--batch", default="1,4,16", help="comma-separated batch sizes")
-    p.add_argument("--steps", type=int, default=200, help="env steps per env (one episode: 200)")
-    p.add_argument("--action-repeat", type=int, default=2)
-    p.add_argument("--workers", default="1,2", help="comma-separated shard counts to try")
-    p.add_argument("--repeats", type=int, default=3, help="timed runs per path (best is kept)")
+    p.add_argument("--batch", type=positive_ints, default=[1, 4, 16],
+                   help="comma-separated batch sizes")
+    p.add_argument("--steps", type=positive_int, default=200,
+                   help="env steps per env (one episode: 200)")
+    p.add_argument("--action-repeat", type=positive_int, default=2)
+    p.add_argument("--workers", type=positive_ints, default=[1, 2],
+                   help="comma-separated worker-process counts to try")
+    p.add_argument("--repeats", type=positive_int, default=3,
+                   help="timed runs per path (best is kept)")
     p.add_argument("--json", default=None, help="write the results here")
     args = p.parse_args(argv)
 
@@ -103,12 +108,10 @@ def main(argv=None) -> None:
     if args.steps % args.action_repeat:
         p.error("--steps must be a multiple of --action-repeat")
     task = args.task[len("mw-"):]
-    batches = [int(b) for b in args.batch.split(",")]
-    workers = [int(w) for w in args.workers.split(",")]
     warnings.simplefilter("ignore")
 
     results = []
-    for batch in batches:
+    for batch in args.batch:
         import jax
 
         rng = np.random.default_rng(batch)
@@ -123,7 +126,7 @@ def main(argv=None) -> None:
         # The same episodes (seeds) and actions as the callback path: the same physics work.
         paths["raw"] = lambda r: _time_plain(raw_envs, actions, seeds[r])
         closers = []
-        for w in workers:
+        for w in args.workers:
             env, timed = _callback_runner(task, batch, args.steps, args.action_repeat, w)
             timed(actions, -1)  # compile, create the lanes, start the workers
             paths[f"cb/{'serial' if w == 1 else 'process'}x{w}"] = lambda r, t=timed: t(actions, r)

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import fail
+from experiments import fail, positive_int, positive_ints
 from experiments.describe import task_sizes
 from experiments.gpuprofile import device_profile
 from experiments.runlog import format_table, write_json_atomic
@@ -133,8 +133,9 @@ def parser(module: str, doc: str, *, precision: str, decisions: int, repeats: in
                    help="compute dtypes (float32 and/or bfloat16), comma-separated")
     p.add_argument("--preset", default="paper", choices=tuple(SIZE_PRESETS))
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
-    p.add_argument("--decisions", type=int, default=decisions, help="decisions per timed call")
-    p.add_argument("--repeats", type=int, default=repeats)
+    p.add_argument("--decisions", type=positive_int, default=decisions,
+                   help="decisions per timed call")
+    p.add_argument("--repeats", type=positive_int, default=repeats)
     p.add_argument("--profile", action="store_true", help=profile)
     p.add_argument("--json", help="write the results here")
     return p
@@ -160,22 +161,20 @@ COLUMNS = ("batch", "horizon", "precision", "kv_cache", "ms_per_decision", "deci
 def main(argv=None) -> int:
     p = parser("experiments.bench_planning", __doc__, precision="float32", decisions=10, repeats=5,
                profile="also trace one call: kernels and GPU-busy time per decision")
-    p.add_argument("--batch", default="1,8,64,256", help="comma-separated agent counts")
+    p.add_argument("--batch", type=positive_ints, default=[1, 8, 64, 256],
+                   help="comma-separated agent counts")
     p.add_argument("--kv-cache", default="on", help="on and/or off, comma-separated")
-    p.add_argument("--horizons", default=None, help="comma-separated horizons (default: config's)")
+    p.add_argument("--horizons", type=positive_ints, help="comma-separated horizons (default: "
+                                                          "the config's)")
     p.add_argument("--plot", help="write decisions/s against batch here (png/pdf/svg)")
     args = p.parse_args(argv)
     try:
-        batches = [int(b) for b in args.batch.split(",")]
-        if min(batches) < 1:
-            raise ValueError(f"invalid --batch={args.batch}: accepted values are integers >= 1")
         caches = args.kv_cache.split(",")
         for c in caches:
             if c not in ("on", "off"):
                 raise ValueError(f"invalid --kv-cache={c!r}: accepted values are on, off")
         base = make_config(args.task, args.agent, args.preset, args.set)
-        horizons = ([int(h) for h in args.horizons.split(",")] if args.horizons
-                    else [base.planner.horizon])
+        horizons = args.horizons or [base.planner.horizon]
         configs = []
         for h, pr, kv in itertools.product(horizons, args.precision.split(","), caches):
             c = override(base, ("planner.horizon", h), ("agent.compute_dtype", pr),
@@ -186,7 +185,7 @@ def main(argv=None) -> int:
         return fail(e)
     results = []
     for c in configs:
-        for b in batches:
+        for b in args.batch:
             results.append(bench_one(c, b, args.decisions, args.repeats, args.profile))
             print(json.dumps(results[-1]), file=sys.stderr, flush=True)
     cols = COLUMNS + tuple(k for k in ("kernels_per_decision", "gpu_busy_ms_per_decision",

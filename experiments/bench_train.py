@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from experiments import fail
+from experiments import fail, positive_int, positive_ints
 from experiments.bench_planning import decision_scan, parser, report
 from experiments.gpuprofile import device_profile
 from qttdm_jax import flops, replay
@@ -111,12 +111,11 @@ def main(argv=None) -> int:
     p = parser("experiments.bench_train", __doc__, precision="float32,bfloat16", decisions=20,
                repeats=3, profile="also trace one update call: kernels, GPU-busy fraction, "
                                   "top kernels")
-    p.add_argument("--seeds", default="1,8", help="comma-separated seed counts")
-    p.add_argument("--updates", type=int, default=20)
+    p.add_argument("--seeds", type=positive_ints, default=[1, 8], help="comma-separated seed counts")
+    p.add_argument("--updates", type=positive_int, default=20)
     p.add_argument("--loop", type=int, default=0, help="training iterations to time (0: skip)")
     args = p.parse_args(argv)
     try:
-        seeds = [int(x) for x in args.seeds.split(",")]
         precisions = args.precision.split(",")
         configs = {pr: make_config(args.task, args.agent, args.preset,
                                    list(args.set) + [f"agent.compute_dtype={pr}"]) for pr in precisions}
@@ -124,7 +123,7 @@ def main(argv=None) -> int:
         return fail(e)
     results = []
     for pr in precisions:
-        for n in seeds:
+        for n in args.seeds:
             results.append(bench(configs[pr], n, args.updates, args.decisions, args.loop, args.repeats,
                                  args.profile))
             print(json.dumps(results[-1]), file=sys.stderr, flush=True)

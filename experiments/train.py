@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from experiments import fail, inform
-from qttdm_jax.config import (AGENTS, SIZE_PRESETS, TASKS, ExperimentConfig, make_config,
+from qttdm_jax.config import (AGENTS, SIZE_PRESETS, TASKS, ExperimentConfig, flat, make_config,
                               override)
 
 CACHE_ENV = "QTTDM_COMPILE_CACHE"
@@ -61,16 +61,6 @@ class Plan:
     command: dict  # preset and --set entries, kept in config.json for the next --resume
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[prefix + k] = v
-    return out
-
-
 def _resume_plan(args, out: Path, extra: list[str]) -> Plan:
     from experiments.runlog import read_run_config
 
@@ -90,7 +80,7 @@ def _resume_plan(args, out: Path, extra: list[str]) -> Plan:
     # The flags, applied as at the start, must rebuild the saved config (the budget aside).
     base = saved if args.preset is None else make_config(saved.task, saved.agent.kind, args.preset)
     given = override(base, *args.set, *extra)
-    old, new = _flat(saved.to_dict()), _flat(given.to_dict())
+    old, new = flat(saved.to_dict()), flat(given.to_dict())
     for key in old:
         if key != "train.env_steps" and old[key] != new[key]:
             raise ValueError(f"{key} is {old[key]!r} in the run being resumed but {new[key]!r} "

@@ -233,10 +233,18 @@ class ExperimentConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "ExperimentConfig":
         """The inverse of `to_dict`, with `override`'s checks of sections, keys and values."""
-        items = [(k, v) for k, v in d.items() if not isinstance(v, dict)]
-        items += [(f"{k}.{name}", x) for k, v in d.items() if isinstance(v, dict)
-                  for name, x in v.items()]
-        return override(cls(), *items)
+        return override(cls(), *flat(d).items())
+
+
+def flat(d: dict[str, Any]) -> dict[str, Any]:
+    """A `to_dict()` dict as {"task": ..., "section.key": value, ...}."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update({f"{k}.{name}": x for name, x in v.items()})
+        else:
+            out[k] = v
+    return out
 
 
 _SECTIONS = tuple(f.name for f in dataclasses.fields(ExperimentConfig) if f.name != "task")
