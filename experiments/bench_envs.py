@@ -94,7 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     which.add_argument("--task", choices=envs.names())
     which.add_argument("--all-dmc", action="store_true",
                        help="walker-walk, cheetah-run and reacher-easy in turn")
-    p.add_argument("--batch", type=positive_ints, default=[1, 64], help="comma-separated batch sizes")
+    p.add_argument("--batch", type=positive_ints, default=[1, 64],
+                   help="comma-separated batch sizes")
     p.add_argument("--steps", type=positive_int, default=100, help="decisions per timed scan")
     p.add_argument("--repeats", type=positive_int, default=2, help="timed runs; the best is kept")
     p.add_argument("--autoreset", action="store_true", help="wrap the env in AutoReset")

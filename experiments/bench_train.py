@@ -111,10 +111,13 @@ def main(argv=None) -> int:
     p = parser("experiments.bench_train", __doc__, precision="float32,bfloat16", decisions=20,
                repeats=3, profile="also trace one update call: kernels, GPU-busy fraction, "
                                   "top kernels")
-    p.add_argument("--seeds", type=positive_ints, default=[1, 8], help="comma-separated seed counts")
+    p.add_argument("--seeds", type=positive_ints, default=[1, 8],
+                   help="comma-separated seed counts")
     p.add_argument("--updates", type=positive_int, default=20)
     p.add_argument("--loop", type=int, default=0, help="training iterations to time (0: skip)")
     args = p.parse_args(argv)
+    if args.loop < 0:
+        p.error(f"argument --loop: invalid value {args.loop}: accepted values are integers >= 0")
     try:
         precisions = args.precision.split(",")
         configs = {pr: make_config(args.task, args.agent, args.preset,

@@ -82,16 +82,17 @@ def _resume_plan(args, out: Path, extra: list[str]) -> Plan:
     given = override(base, *args.set, *extra)
     old, new = flat(saved.to_dict()), flat(given.to_dict())
     for key in old:
-        if key != "train.env_steps" and old[key] != new[key]:
+        if key not in ("train.env_steps", "env.workers") and old[key] != new[key]:
             raise ValueError(f"{key} is {old[key]!r} in the run being resumed but {new[key]!r} "
                              "from the given --preset/--set/--envs-per-seed; a resumed run keeps "
-                             "its config (only --env-steps may grow)")
-    config = saved
+                             "its config (only --env-steps may grow, and env.workers, which "
+                             "changes no result, may be set for this machine)")
+    config = override(saved, ("env.workers", given.env.workers))
     if args.env_steps is not None:
         if args.env_steps < saved.train.env_steps:
             raise ValueError(f"--env-steps={args.env_steps} is smaller than the run's budget "
                              f"({saved.train.env_steps}): a resumed run can only be extended")
-        config = override(saved, ("train.env_steps", args.env_steps))
+        config = override(config, ("train.env_steps", args.env_steps))
     from qttdm_jax import checkpoint
 
     if checkpoint.latest_step(out / "checkpoints") is None:

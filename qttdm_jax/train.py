@@ -246,9 +246,10 @@ class Trainer:
 _EVAL_STREAM = 0x5EED  # separates evaluation randomness from the iteration's own
 
 
-def _reset_and_steps(episode_key: jax.Array) -> jax.Array:
+def _reset_and_steps(episode_key: jax.Array) -> tuple[jax.Array, jax.Array]:
     """An episode's key -> (its reset key, the key its decisions fold their index into)."""
-    return jax.random.split(episode_key)
+    k_reset, k_steps = jax.random.split(episode_key)
+    return k_reset, k_steps
 
 
 def evaluation_key(run_key: jax.Array, iteration) -> jax.Array:

@@ -179,6 +179,18 @@ def test_resume_accepts_the_same_command_line(full_run, capsys):
     assert "already complete" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # two MetaWorld compiles
+def test_resume_may_set_metaworld_workers_for_this_machine(tmp_path):
+    out = tmp_path / "mw"
+    assert cli.main(args_for(out, task="mw-reach-wall", steps=640)) == 0
+    # worker processes change no result (test_envs_metaworld), so a resume may choose them
+    assert cli.main(args_for(out, "--resume", "--set", "env.workers=2", task="mw-reach-wall",
+                             steps=960)) == 0
+    rows = read_csv(out / "metrics.csv")
+    assert sorted({int(r["iteration"]) for r in rows}) == list(range(6))
+    assert json.loads((out / "config.json").read_text())["config"]["env"]["workers"] == 2
+
+
 @pytest.mark.parametrize("change, words", [
     (["--set", "planner.horizon=2"], ["planner.horizon", "3", "2"]),
     (["--preset", "paper", "--set", "planner.num_elites=4"], ["agent.obs_norm", "True", "False"]),

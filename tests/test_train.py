@@ -138,6 +138,17 @@ def test_a_single_unbatched_run_matches_its_lane(trainer, runs):
     _agree(reference, jax.device_get(m), 1)
 
 
+def test_evaluation_reset_key_is_the_first_evaluation_episodes(trainer, runs):
+    # what evaluate's video replays from: the reset of episode 0 of Trainer.evaluate(state, i)
+    state, m = runs["01"]
+    i = [e for e in trainer.schedule.eval_iterations if e < ITERATIONS][-1]
+    obs0 = jax.vmap(lambda k: trainer.env.reset(trainer.evaluation_reset_key(k, i)).obs)(state.key)
+    np.testing.assert_array_equal(np.asarray(obs0), m["eval_first_obs"][:, -1, 0])
+    other = jax.vmap(lambda k: trainer.env.reset(trainer.evaluation_reset_key(k, i - 1)).obs)(
+        state.key)
+    assert not np.allclose(np.asarray(other), m["eval_first_obs"][:, -1, 0])
+
+
 def test_observation_statistics_cover_every_stored_observation(runs, trainer):
     """The tiny preset normalises observations: its running statistics after the run equal
     numpy's mean and std over all observations in the replay buffer."""
