@@ -147,13 +147,13 @@ class Trainer:
 
     def _collect(self, params, key: jax.Array, count: int, explore: bool, random_phase=False,
                  decision0=0):
-        keys = jax.random.split(key, count)
-        return jax.vmap(lambda k: self._episode(params, k, explore, random_phase, decision0))(keys)
+        return jax.vmap(lambda k: self._episode(params, k, explore, random_phase, decision0))(
+            _episode_keys(key, count))
 
     def evaluation_reset_key(self, run_key: jax.Array, i) -> jax.Array:
         """The reset key of the first episode of `evaluate(state, i)` for `state.key == run_key`
         (a video replays that episode's actions from this reset)."""
-        episodes = jax.random.split(evaluation_key(run_key, i), self.config.train.eval_episodes)
+        episodes = _episode_keys(evaluation_key(run_key, i), self.config.train.eval_episodes)
         return _reset_and_steps(episodes[0])[0]
 
     # -- one iteration -----------------------------------------------------------------------
@@ -244,6 +244,11 @@ class Trainer:
 
 
 _EVAL_STREAM = 0x5EED  # separates evaluation randomness from the iteration's own
+
+
+def _episode_keys(key: jax.Array, count: int) -> jax.Array:
+    """The keys [count] of the episodes `_collect` runs from `key`."""
+    return jax.random.split(key, count)
 
 
 def _reset_and_steps(episode_key: jax.Array) -> tuple[jax.Array, jax.Array]:
