@@ -26,8 +26,10 @@ from experiments.runlog import write_json_atomic
 
 
 def bench_task(task: str, batches: list[int], steps: int, repeats: int, autoreset: bool,
-               seed: int = 0, ls_iterations: int | None = None) -> dict:
-    env = envs.make(task, **({} if ls_iterations is None else {"ls_iterations": ls_iterations}))
+               seed: int = 0, ls_iterations: int | None = None,
+               iterations: int | None = None) -> dict:
+    caps = {"iterations": iterations, "ls_iterations": ls_iterations}
+    env = envs.make(task, **{k: v for k, v in caps.items() if v is not None})
     if autoreset:
         env = AutoReset(env)
     n = env.action_size
@@ -67,16 +69,17 @@ def bench_task(task: str, batches: list[int], steps: int, repeats: int, autorese
             "reset_compile_s": reset_compile_s, "finite": bool(jnp.isfinite(total)),
         })
         # each row as it is measured, so a run stopped by a time limit keeps what it had
-        print(json.dumps({"task": task, "ls_iterations": ls_iterations, **results[-1]}),
+        print(json.dumps({"task": task, **caps, **results[-1]}),
               file=sys.stderr, flush=True)
     d = jax.devices()[0]
     return {"device": f"{d.platform}:{getattr(d, 'device_kind', d.platform)}", "task": task,
             "action_repeat": env.action_repeat, "autoreset": autoreset,
-            "ls_iterations": ls_iterations, "results": results}
+            **caps, "results": results}
 
 
 def _table(report: dict) -> str:
     head = (f"{report['task']}  (action repeat {report['action_repeat']}, "
+            f"solver iterations {report.get('iterations') or 'model'}, "
             f"line search {report.get('ls_iterations') or 'model'}, "
             f"{'autoreset, ' if report['autoreset'] else ''}device {report['device']})")
     lines = [head, f"{'batch':>7} {'decisions/s':>13} {'env steps/s':>13} {'compile s':>10} "
@@ -102,18 +105,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ls-iterations", type=positive_ints,
                    help="comma-separated solver line-search caps to compare (default: the model's)")
+    p.add_argument("--iterations", type=positive_ints,
+                   help="comma-separated solver iteration caps to compare (default: the model's)")
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
 
     tasks = ["walker-walk", "cheetah-run", "reacher-easy"] if args.all_dmc else [args.task]
     reports = []
-    caps = args.ls_iterations or [None]
     for task in tasks:
-        for cap in caps:
-            report = bench_task(task, args.batch, args.steps, args.repeats, args.autoreset,
-                                args.seed, cap)
-            print(_table(report), flush=True)
-            reports.append(report)
+        for its in args.iterations or [None]:
+            for ls in args.ls_iterations or [None]:
+                report = bench_task(task, args.batch, args.steps, args.repeats, args.autoreset,
+                                    args.seed, ls, its)
+                print(_table(report), flush=True)
+                reports.append(report)
     if args.json:
         write_json_atomic(args.json, reports[0] if len(reports) == 1 else reports)
     return 0

@@ -197,20 +197,22 @@ class DMCEnv(BaseEnv):
                 & jnp.all(jnp.isfinite(data.act)))
 
 
-# What `envs.make` accepts for a DMC task: `ls_iterations` caps the Newton solver's line search
-# (the XML's own is 50). MJX runs it as a fixed-length loop that vmap turns into selects, so
-# every lane pays for every iteration (MuJoCo C stops early): fewer are a speed option.
-OVERRIDES = ("action_repeat", "episode_env_steps", "ls_iterations")
+# What `envs.make` accepts for a DMC task: `iterations` and `ls_iterations` cap the Newton
+# solver and its line search (the XML's own are 100 and 50). Under vmap MJX's loops run until
+# every lane has converged, and on a GPU each loop trip waits on the host for its predicate:
+# fewer are a speed option whose cost in fidelity tests/test_envs_dmc.py bounds.
+SOLVER_CAPS = ("iterations", "ls_iterations")
+OVERRIDES = ("action_repeat", "episode_env_steps") + SOLVER_CAPS
 
 
 def make_task(base_factory: Callable[[], DMCEnv], overrides: dict[str, Any]):
-    """The base env with `overrides` (checked by `envs.make`, bar ls_iterations), wrapped in the
-    paper's protocol."""
+    """The base env with `overrides` (checked by `envs.make`, bar the solver caps), wrapped in
+    the paper's protocol."""
     base = base_factory()
-    ls = overrides.get("ls_iterations")
-    if ls is not None:
-        base.mj_model.opt.ls_iterations = positive_int(
-            "ls_iterations", ls, " (None keeps the model's own)")
+    caps = {k: overrides[k] for k in SOLVER_CAPS if overrides.get(k) is not None}
+    for name, cap in caps.items():
+        setattr(base.mj_model.opt, name, positive_int(name, cap, " (None keeps the model's own)"))
+    if caps:
         base.mjx_model = put_model(base.mj_model)
     repeat = overrides["action_repeat"]
     return wrap(base, repeat, overrides["episode_env_steps"] // repeat)
