@@ -84,5 +84,5 @@ def make(name: str, **overrides: Any) -> Env:
         raise ValueError(f"episode_env_steps={env_steps} is not a multiple of action_repeat="
                          f"{repeat} for {name}: an episode must be a whole number of decisions")
     if s.suite == "dmc":
-        return suite.make_task(getattr(module, s.factory), kwargs)
+        return suite.make_task(name, getattr(module, s.factory), kwargs)
     return getattr(module, s.factory)(*s.args, **kwargs)

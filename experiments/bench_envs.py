@@ -21,15 +21,15 @@ import jax.numpy as jnp
 
 import envs
 from envs.core import AutoReset
+from envs.dmc.common import SIMULATORS
 from experiments import positive_int, positive_ints
 from experiments.runlog import write_json_atomic
 
 
 def bench_task(task: str, batches: list[int], steps: int, repeats: int, autoreset: bool,
-               seed: int = 0, ls_iterations: int | None = None,
-               iterations: int | None = None) -> dict:
-    caps = {"iterations": iterations, "ls_iterations": ls_iterations}
-    env = envs.make(task, **{k: v for k, v in caps.items() if v is not None})
+               seed: int = 0, ls_iterations: int | None = None, simulator: str = "mjx") -> dict:
+    caps = {"simulator": simulator, "ls_iterations": ls_iterations}
+    env = envs.make(task, **caps)
     if autoreset:
         env = AutoReset(env)
     n = env.action_size
@@ -79,7 +79,7 @@ def bench_task(task: str, batches: list[int], steps: int, repeats: int, autorese
 
 def _table(report: dict) -> str:
     head = (f"{report['task']}  (action repeat {report['action_repeat']}, "
-            f"solver iterations {report.get('iterations') or 'model'}, "
+            f"{report.get('simulator', 'mjx')}, "
             f"line search {report.get('ls_iterations') or 'model'}, "
             f"{'autoreset, ' if report['autoreset'] else ''}device {report['device']})")
     lines = [head, f"{'batch':>7} {'decisions/s':>13} {'env steps/s':>13} {'compile s':>10} "
@@ -89,6 +89,13 @@ def _table(report: dict) -> str:
                      f" {r['compile_s']:>10.1f} {r['run_s']:>8.3f}"
                      + ("" if r["finite"] else "  (non-finite rewards!)"))
     return "\n".join(lines)
+
+
+def _simulators(text: str) -> list[str]:
+    names = text.split(",")
+    if not set(names) <= set(SIMULATORS):
+        raise argparse.ArgumentTypeError(f"{text!r}: accepted values are {', '.join(SIMULATORS)}")
+    return names
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -105,18 +112,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ls-iterations", type=positive_ints,
                    help="comma-separated solver line-search caps to compare (default: the model's)")
-    p.add_argument("--iterations", type=positive_ints,
-                   help="comma-separated solver iteration caps to compare (default: the model's)")
+    p.add_argument("--simulator", type=_simulators, default=["mjx"],
+                   help="comma-separated DMC simulators to compare: mjx, mujoco (MuJoCo C)")
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
 
     tasks = ["walker-walk", "cheetah-run", "reacher-easy"] if args.all_dmc else [args.task]
     reports = []
     for task in tasks:
-        for its in args.iterations or [None]:
+        for simulator in args.simulator:
             for ls in args.ls_iterations or [None]:
                 report = bench_task(task, args.batch, args.steps, args.repeats, args.autoreset,
-                                    args.seed, ls, its)
+                                    args.seed, ls, simulator)
                 print(_table(report), flush=True)
                 reports.append(report)
     if args.json:

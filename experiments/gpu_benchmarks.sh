@@ -2,8 +2,8 @@
 # The GPU figures of BENCHMARKS.md in one command; each step's time limit is sized to the H100
 # compile times recorded there. Rows print as JSON lines to each step's log under $OUT (default
 # bench-out) as they finish (a run cut short keeps what it measured).
-#   bash experiments/gpu_benchmarks.sh [full]
-# `full` adds float32 planning at every batch, batch 8, horizon 9 and the no-cache variant.
+#   bash experiments/gpu_benchmarks.sh [full|envs]
+# `envs` stops after the simulator's steps; `full` adds float32 planning at every batch, batch 8, horizon 9 and the no-cache variant.
 set -uo pipefail
 OUT=${OUT:-bench-out}
 mkdir -p "$OUT"
@@ -16,13 +16,14 @@ step() {  # name, time limit (s), command...
   echo "rc=$?"; grep -v -E "^(W|I|E)[0-9]{4}|warp|GLFW|warn" "$OUT/$name.log" | tail -12
 }
 python -c "import jax; print(jax.__version__, jax.devices())"
-# first the simulator, at batch 1 (one seed's env), 16 and 1024, with two line-search caps; then
-# at batch 1 and 16 with XLA's while loops inside CUDA graphs, and on this machine's CPU
+# first the simulator: MJX at batch 1 (one seed's env), 16 and 1024, MuJoCo C on the host
+# (env.simulator=mujoco), and MJX at batch 1 with XLA's while loops inside CUDA graphs
 E="python -m experiments.bench_envs --task walker-walk --steps 50"
-step envs 300 $E --batch 1,16,1024 --ls-iterations 50,8 --json "$OUT/envs.json"
-step envs_graphs 150 env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE \
-  $E --batch 1,16 --ls-iterations 8 --json "$OUT/envs_graphs.json"
-step envs_cpu 150 env JAX_PLATFORMS=cpu $E --batch 1,16 --ls-iterations 8 --json "$OUT/envs_cpu.json"
+step envs 200 $E --batch 1,16,1024 --json "$OUT/envs.json"
+step envs_host 60 $E --batch 1,8,16 --simulator mujoco --json "$OUT/envs_host.json"
+step envs_graphs 120 env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE \
+  $E --batch 1 --json "$OUT/envs_graphs.json"
+[[ $full == envs ]] && exit 0
 P="python -m experiments.bench_planning --task walker-walk --decisions 10 --repeats 5 --profile"
 step planning_bf16 240 $P --batch 1,64 --precision bfloat16 --json "$OUT/planning_bf16.json" --plot "$OUT/planning_bf16.png"
 step train 300 python -m experiments.bench_train --task walker-walk --seeds 1,8 --precision bfloat16 \

@@ -179,14 +179,14 @@ class EnvConfig:
 
     action_repeat: int | None = None
     episode_env_steps: int | None = None  # env steps per episode (1000 DMC, 200 MetaWorld)
-    iterations: int | None = None  # DMC solver iteration cap (None: the model's 100)
     ls_iterations: int | None = None  # DMC solver line-search cap (None: the model's 50)
     reward_scale: float | None = None  # MetaWorld reward multiplier (authors' code: 0.5)
     workers: int | None = None  # MetaWorld simulator processes (None: 1, in this process)
+    simulator: str | None = None  # DMC physics: "mjx" (None) or "mujoco" (MuJoCo C on the host)
 
     def __post_init__(self):
-        checks.section(self, "env", positive="action_repeat episode_env_steps iterations "
-                       "ls_iterations workers",
+        checks.section(self, "env", positive="action_repeat episode_env_steps ls_iterations "
+                       "workers",
                        finite_positive="reward_scale")
 
     def overrides(self) -> dict[str, int]:

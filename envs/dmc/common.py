@@ -197,22 +197,30 @@ class DMCEnv(BaseEnv):
                 & jnp.all(jnp.isfinite(data.act)))
 
 
-# What `envs.make` accepts for a DMC task: `iterations` and `ls_iterations` cap the Newton
-# solver and its line search (the XML's own are 100 and 50). Under vmap MJX's loops run until
-# every lane has converged, and on a GPU each loop trip waits on the host for its predicate:
-# fewer are a speed option whose cost in fidelity tests/test_envs_dmc.py bounds.
-SOLVER_CAPS = ("iterations", "ls_iterations")
-OVERRIDES = ("action_repeat", "episode_env_steps") + SOLVER_CAPS
+# What `envs.make` accepts for a DMC task: `ls_iterations` caps the Newton solver's line search
+# (the XML's own is 50): under vmap MJX's loops run until every lane has converged, so fewer
+# are a speed option. `simulator` picks MJX (the ports) or MuJoCo C on the host (envs/dmc/host.py).
+SOLVER_CAPS = ("ls_iterations",)
+SIMULATORS = ("mjx", "mujoco")
+OVERRIDES = ("action_repeat", "episode_env_steps", "simulator") + SOLVER_CAPS
 
 
-def make_task(base_factory: Callable[[], DMCEnv], overrides: dict[str, Any]):
-    """The base env with `overrides` (checked by `envs.make`, bar the solver caps), wrapped in
-    the paper's protocol."""
+def make_task(name: str, base_factory: Callable[[], DMCEnv], overrides: dict[str, Any]):
+    """Task `name`'s base env with `overrides` (checked by `envs.make`, bar the solver caps and
+    the simulator), wrapped in the paper's protocol."""
     base = base_factory()
     caps = {k: overrides[k] for k in SOLVER_CAPS if overrides.get(k) is not None}
-    for name, cap in caps.items():
-        setattr(base.mj_model.opt, name, positive_int(name, cap, " (None keeps the model's own)"))
+    for key, cap in caps.items():
+        setattr(base.mj_model.opt, key, positive_int(key, cap, " (None keeps the model's own)"))
     if caps:
         base.mjx_model = put_model(base.mj_model)
+    simulator = overrides.get("simulator") or "mjx"
+    if simulator not in SIMULATORS:
+        raise ValueError(f"invalid simulator={simulator!r} for {name}: accepted values are "
+                         f"{', '.join(SIMULATORS)}")
+    if simulator == "mujoco":
+        from envs.dmc.host import HostDMCEnv
+
+        base = HostDMCEnv(base, *name.split("-"), caps)
     repeat = overrides["action_repeat"]
     return wrap(base, repeat, overrides["episode_env_steps"] // repeat)

@@ -1,0 +1,133 @@
+"""`env.simulator=mujoco` (envs/dmc/host.py) against dm_control itself and against the MJX ports.
+
+Reference: `dm_control.suite.load(domain, task)` stepping the same MuJoCo state with the same
+actions. Both run MuJoCo C in float64 through dm_control's task code, so observations agree
+exactly once rounded to float32 and rewards to the float32 sum of the repeat.
+"""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from dm_control import suite
+from dm_control.rl.control import flatten_observation
+
+import envs
+from envs.core import AutoReset
+from envs.dmc.host import _STATE, _from_bits
+from experiments import train as cli
+from helpers import args_for, read_csv
+
+NAMES = ["walker-walk", "cheetah-run", "reacher-easy"]
+
+
+def _flat(observation) -> np.ndarray:
+    return flatten_observation(observation)["observations"].astype(np.float32)
+
+
+def _dm_at(name: str, state) -> "suite.control.Environment":
+    """A dm_control env put in the MuJoCo state (and reacher target) of our `state.data`."""
+    dm = suite.load(*name.split("-"), task_kwargs={"random": 1})
+    dm.reset()
+    m, d = dm.physics.model.ptr, dm.physics.data.ptr
+    mujoco.mj_setState(m, d, _from_bits(np.asarray(state.data["state"])), _STATE)
+    if name == "reacher-easy":
+        dm.physics.named.model.geom_pos["target", :2] = _from_bits(np.asarray(state.data["model"]))
+    mujoco.mj_step1(m, d)  # the stage dm_control's legacy step keeps current
+    return dm
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_reset_replays_dm_control_from_its_draws(name):
+    base = envs.make(name, simulator="mujoco").unwrapped
+    dm = suite.load(*name.split("-"), task_kwargs={"random": 5})
+    rs = np.random.RandomState(5)  # the stream dm_control's reset draws from
+    reset = jax.jit(lambda d: base._reset_call(d, jnp.ones((), jnp.bool_)))
+    for _ in range(4):
+        draws = rs.uniform(base.port.init_low, base.port.init_high)
+        ref = _flat(dm.reset().observation)
+        obs = np.asarray(reset(jnp.asarray(draws, jnp.float32))[2])
+        # the only difference is the draws' rounding to float32
+        np.testing.assert_allclose(obs, ref, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_a_trajectory_equals_dm_control_stepping_the_same_state(name):
+    env = envs.make(name, simulator="mujoco")
+    state = env.reset(jax.random.key(0))
+    dm = _dm_at(name, state)
+    step = jax.jit(env.step)
+    rng = np.random.RandomState(0)
+    for _ in range(30):
+        action = rng.uniform(-1, 1, env.action_size).astype(np.float32)
+        state = step(state, action)
+        reward = 0.0
+        for _ in range(env.action_repeat):
+            ts = dm.step(action)
+            reward += ts.reward
+        np.testing.assert_array_equal(np.asarray(state.obs), _flat(ts.observation))
+        assert abs(float(state.reward) - reward) <= 1e-6 * env.action_repeat
+    if name == "reacher-easy":
+        assert float(state.info["success"]) == float(ts.reward > 0)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_same_key_same_episode_as_the_mjx_port(name):
+    host, port = envs.make(name, simulator="mujoco"), envs.make(name)
+    key = jax.random.key(3)
+    a, b = host.reset(key), jax.jit(port.reset)(key)
+    np.testing.assert_allclose(np.asarray(a.obs), np.asarray(b.obs), rtol=1e-5, atol=1e-5)
+    action = jnp.full((host.action_size,), 0.3)
+    a, b = host.step(a, action), jax.jit(port.step)(b, action)
+    # MJX runs in float32 (tests/test_envs_dmc.py bounds the ports against dm_control)
+    np.testing.assert_allclose(np.asarray(a.obs), np.asarray(b.obs), rtol=1e-3, atol=1e-3)
+
+
+def test_vmapped_autoreset_scan_equals_lanes_stepped_one_by_one():
+    """Batched, in a scan, through episode ends: each lane as if stepped alone."""
+    env = AutoReset(envs.make("cheetah-run", simulator="mujoco", episode_env_steps=24))
+    keys = jax.random.split(jax.random.key(1), 3)
+    actions = jax.random.uniform(jax.random.key(2), (10, 3, env.action_size), minval=-1, maxval=1)
+
+    def run(states, acts):
+        def body(s, a):
+            s = jax.vmap(env.step)(s, a)
+            return s, (s.obs, s.reward, s.done)
+        return jax.lax.scan(body, states, acts)[1]
+
+    obs, rewards, dones = jax.jit(run)(jax.vmap(env.reset)(keys), actions)
+    assert np.asarray(dones).sum() == 3 * 1  # one episode end per lane (6 decisions each)
+    for lane in range(3):
+        s = env.reset(keys[lane])
+        for t in range(10):
+            s = env.step(s, actions[t, lane])
+            np.testing.assert_array_equal(np.asarray(s.obs), np.asarray(obs[t, lane]))
+            assert float(s.reward) == float(rewards[t, lane])
+
+
+def test_diverged_physics_ends_the_episode():
+    env = envs.make("walker-walk", simulator="mujoco")
+    state = env.reset(jax.random.key(0))
+    bits = np.array(_from_bits(np.asarray(state.data["state"])))
+    nq = 9
+    bits[1 + nq:1 + 2 * nq] = 1e30  # qvel: MuJoCo's bad-acceleration check fires
+    state = state.replace(data=dict(state.data, state=jnp.asarray(bits.view(np.int32))))
+    nxt = env.step(state, jnp.zeros(env.action_size))
+    assert bool(nxt.info["physics_error"]) and bool(nxt.done) and not bool(nxt.truncated)
+    assert float(nxt.reward) == 0.0 and np.all(np.isfinite(np.asarray(nxt.obs)))
+
+
+def test_bad_simulator_names_the_accepted_values():
+    with pytest.raises(ValueError, match="simulator='gpu'.*accepted values are mjx, mujoco"):
+        envs.make("walker-walk", simulator="gpu")
+    with pytest.raises(ValueError, match="'simulator'.*accepted keys"):
+        envs.make("mw-hammer", simulator="mujoco")
+
+
+def test_a_run_trains_on_mujoco_c(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert cli.main(args_for(out, "--set", "env.simulator=mujoco", steps=480)) == 0
+    rows = read_csv(out / "metrics.csv")
+    assert len(rows) == 3 and all(float(r["tdm_loss"]) > 0 for r in rows[1:])
+    assert len(read_csv(out / "eval.csv")) == 1
