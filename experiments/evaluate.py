@@ -116,9 +116,12 @@ def render_dmc(env, reset_key, actions, obs, say) -> list:
 
     data, replayed = replay(reset_key, np.asarray(actions, np.float32))
     _drift_warning(float(np.max(np.abs(np.asarray(replayed) - obs), initial=0.0)), say)
-    model = env.unwrapped.mj_model
-    host = mjx.get_data(model, data)
-    host = host if isinstance(host, list) else [host]
+    if hasattr(env.unwrapped, "replayed"):  # env.simulator=mujoco: MuJoCo's own state
+        model, host = env.unwrapped.replayed(data)
+    else:
+        model = env.unwrapped.mj_model
+        host = mjx.get_data(model, data)
+        host = host if isinstance(host, list) else [host]
     camera = 0 if model.ncam > 0 else -1  # dm_control's tracking "side" / reacher's "fixed"
     frames = []
     renderer = mujoco.Renderer(model, FRAME_HEIGHT, FRAME_WIDTH)

@@ -240,3 +240,37 @@ def test_metaworld_video_replays_the_episode_exactly(tmp_path):
     p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=subprocess_env(MUJOCO_GL="egl"),
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0 and p.stdout.strip().endswith("ok"), p.stderr
+
+
+def test_mujoco_simulator_video_draws_what_the_mjx_port_draws(tmp_path):
+    """With env.simulator=mujoco the frames come from MuJoCo's own state: the bodies drawn (the
+    geoms' positions, reacher's target included) are where the MJX port puts them for the same
+    key and actions, and the frames show the arm moving."""
+    why = _egl_unavailable()
+    if why is not None:
+        pytest.skip(f"EGL rendering is unavailable here: {why}")
+    code = "\n".join([
+        "import jax, numpy as np, envs",
+        "from mujoco import mjx",
+        "from experiments import evaluate",
+        "key = jax.random.key(4)",
+        "acts = np.asarray(jax.random.uniform(jax.random.key(5), (6, 2), minval=-1, maxval=1))",
+        "def episode(env):",
+        "    step = lambda s, a: (env.step(s, a),) * 2",
+        "    return jax.lax.scan(step, env.reset(key), acts)[1].data",
+        "host = envs.make('reacher-easy', simulator='mujoco', episode_env_steps=24)",
+        "port = envs.make('reacher-easy', episode_env_steps=24)",
+        "_, ours = host.unwrapped.replayed(episode(host))",
+        "ref = mjx.get_data(port.unwrapped.mj_model, jax.jit(episode, static_argnums=0)(port))",
+        "for a, b in zip(ours, ref):",
+        "    np.testing.assert_allclose(a.geom_xpos, b.geom_xpos, atol=1e-4)",
+        "said = []",
+        "obs = np.zeros((6, host.observation_size), np.float32)",
+        "f = np.stack(evaluate.render_dmc(host, key, acts, obs, said.append)).astype(np.int16)",
+        "assert f.shape == (6, evaluate.FRAME_HEIGHT, evaluate.FRAME_WIDTH, 3)",
+        "assert f.mean() > 10 and np.abs(f - f[:1]).max() > 50  # drawn, and the arm moves",
+        "print('ok')",
+    ])
+    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=subprocess_env(MUJOCO_GL="egl"),
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0 and p.stdout.strip().endswith("ok"), p.stderr

@@ -12,6 +12,8 @@ a reset replays the MJX port's draws (`sample_init`, dm_control's order) through
 
 from __future__ import annotations
 
+import copy
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -140,6 +142,20 @@ class HostDMCEnv(BaseEnv):
             reward[i] = total
         return (_as_bits(out).reshape(*lanes, -1), obs.reshape(*lanes, -1),
                 reward.reshape(lanes), last.reshape(lanes), error.reshape(lanes))
+
+    def replayed(self, data: dict) -> tuple[mujoco.MjModel, list[mujoco.MjData]]:
+        """For drawing: a model holding the episode's model values and one MjData per state of
+        `data` (leading axis: steps of one episode), each brought up to date by `mj_forward`."""
+        states, values = _from_bits(np.asarray(data["state"])), _from_bits(np.asarray(data["model"]))
+        self._model_values(values[0])
+        model = copy.copy(self._m)
+        frames = []
+        for state in states:
+            d = mujoco.MjData(model)
+            mujoco.mj_setState(model, d, state, _STATE)
+            mujoco.mj_forward(model, d)
+            frames.append(d)
+        return model, frames
 
     # -- JAX side ---------------------------------------------------------------------------
     def _reset_call(self, draws: jax.Array, mask: jax.Array):
