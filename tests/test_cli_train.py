@@ -133,6 +133,7 @@ def run_cli_error(argv, capsys):
         (["tdm.n_head=3"], ["tdm.n_head", "divisors"]),
         (["train.replay_sampling=best"], ["train.replay_sampling", "uniform"]),
         (["env.workers=2"], ["'workers'", "accepted keys are", "ls_iterations"]),  # DMC task
+        (["env.simulator=gpu"], ["simulator='gpu'", "accepted values are mjx, mujoco"]),
     ],
 )
 def test_bad_overrides_fail_before_compiling(sets, words, tmp_path, capsys):
