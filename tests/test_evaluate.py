@@ -176,6 +176,16 @@ def _egl_unavailable() -> str | None:
     return None if p.returncode == 0 else (p.stderr.strip().splitlines() or ["?"])[-1]
 
 
+def _run_with_egl(code: str, cwd) -> None:
+    """Runs `code` in a fresh Python with EGL rendering; it must print "ok" last."""
+    why = _egl_unavailable()
+    if why is not None:
+        pytest.skip(f"EGL rendering is unavailable here: {why}")
+    p = subprocess.run([sys.executable, "-c", code], cwd=cwd, env=subprocess_env(MUJOCO_GL="egl"),
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0 and p.stdout.strip().endswith("ok"), p.stderr
+
+
 @pytest.mark.slow  # rendering 40 frames on a CPU; the MetaWorld replay test checks the recording
 def test_video_of_the_first_episode(run, evaluated):
     why = _egl_unavailable()
@@ -210,9 +220,6 @@ def test_video_of_the_first_episode(run, evaluated):
 def test_metaworld_video_replays_the_episode_exactly(tmp_path):
     """MetaWorld's frames come from a separate host simulator replaying the episode's actions
     from the same reset seed: the replay must give the episode's own observations."""
-    why = _egl_unavailable()
-    if why is not None:
-        pytest.skip(f"EGL rendering is unavailable here: {why}")
     code = "\n".join([
         "import jax, jax.numpy as jnp, numpy as np, envs",
         "from experiments import evaluate",
@@ -237,18 +244,13 @@ def test_metaworld_video_replays_the_episode_exactly(tmp_path):
         "assert np.abs(f.astype(np.int16) - f[:1]).max() > 20  # the arm moves",
         "print('ok')",
     ])
-    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=subprocess_env(MUJOCO_GL="egl"),
-                       capture_output=True, text=True, timeout=600)
-    assert p.returncode == 0 and p.stdout.strip().endswith("ok"), p.stderr
+    _run_with_egl(code, tmp_path)
 
 
 def test_mujoco_simulator_video_draws_what_the_mjx_port_draws(tmp_path):
     """With env.simulator=mujoco the frames come from MuJoCo's own state: the bodies drawn (the
     geoms' positions, reacher's target included) are where the MJX port puts them for the same
     key and actions, and the frames show the arm moving."""
-    why = _egl_unavailable()
-    if why is not None:
-        pytest.skip(f"EGL rendering is unavailable here: {why}")
     code = "\n".join([
         "import jax, numpy as np, envs",
         "from mujoco import mjx",
@@ -271,6 +273,4 @@ def test_mujoco_simulator_video_draws_what_the_mjx_port_draws(tmp_path):
         "assert f.mean() > 10 and np.abs(f - f[:1]).max() > 50  # drawn, and the arm moves",
         "print('ok')",
     ])
-    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=subprocess_env(MUJOCO_GL="egl"),
-                       capture_output=True, text=True, timeout=600)
-    assert p.returncode == 0 and p.stdout.strip().endswith("ok"), p.stderr
+    _run_with_egl(code, tmp_path)
