@@ -13,6 +13,8 @@ a reset replays the MJX port's draws (`sample_init`, dm_control's order) through
 from __future__ import annotations
 
 import copy
+import functools
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -50,6 +52,18 @@ def _rows(x, n: int) -> np.ndarray:
     return x.reshape(n, x.shape[-1])
 
 
+def _serialized(method):
+    """One host call at a time per env: XLA may run independent callbacks concurrently, and
+    they share one scratch MjData."""
+
+    @functools.wraps(method)
+    def call(self, *args):
+        with self._lock:
+            return method(self, *args)
+
+    return call
+
+
 def _as_bits(x: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(x, np.float64).view(np.int32)
 
@@ -75,6 +89,7 @@ class HostDMCEnv(BaseEnv):
         for name, cap in solver_caps.items():
             setattr(self._physics.model.opt, name, cap)
         self._m, self._d = self._physics.model.ptr, self._physics.data.ptr
+        self._lock = threading.Lock()
         self._state_size = mujoco.mj_stateSize(self._m, _STATE)
         self._episode_model = _EPISODE_MODEL.get(domain)
         self._model_size = 0
@@ -98,6 +113,7 @@ class HostDMCEnv(BaseEnv):
         return state, np.asarray(flatten_observation(self._task.get_observation(self._physics))
                                  ["observations"], np.float32)
 
+    @_serialized
     def _host_reset(self, draws, mask):
         lanes = draws.shape[:-1]
         draws, mask = _rows(draws, int(np.prod(lanes))), np.asarray(mask).reshape(-1)
@@ -113,6 +129,7 @@ class HostDMCEnv(BaseEnv):
         return (_as_bits(state).reshape(*lanes, -1), _as_bits(model).reshape(*lanes, -1),
                 obs.reshape(*lanes, -1))
 
+    @_serialized
     def _host_step(self, repeat, state, model, action):
         lanes = action.shape[:-1]
         n = int(np.prod(lanes))
@@ -143,6 +160,7 @@ class HostDMCEnv(BaseEnv):
         return (_as_bits(out).reshape(*lanes, -1), obs.reshape(*lanes, -1),
                 reward.reshape(lanes), last.reshape(lanes), error.reshape(lanes))
 
+    @_serialized
     def replayed(self, data: dict) -> tuple[mujoco.MjModel, list[mujoco.MjData]]:
         """For drawing: a model holding the episode's model values and one MjData per state of
         `data` (leading axis: steps of one episode), each brought up to date by `mj_forward`."""
