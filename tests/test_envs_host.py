@@ -72,7 +72,9 @@ def test_a_trajectory_equals_dm_control_stepping_the_same_state(name):
         assert float(state.info["success"]) == float(ts.reward > 0)
 
 
-@pytest.mark.parametrize("name", NAMES)
+# compiling each MJX port costs 15-35 s on 2 cores: the default run checks the cheapest one
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n != "reacher-easy"
+                                  else n for n in NAMES])
 def test_same_key_same_episode_as_the_mjx_port(name):
     host, port = envs.make(name, simulator="mujoco"), envs.make(name)
     key = jax.random.key(3)
@@ -125,9 +127,16 @@ def test_bad_simulator_names_the_accepted_values():
         envs.make("mw-hammer", simulator="mujoco")
 
 
-def test_a_run_trains_on_mujoco_c(tmp_path, capsys):
-    out = tmp_path / "run"
-    assert cli.main(args_for(out, "--set", "env.simulator=mujoco", steps=480)) == 0
-    rows = read_csv(out / "metrics.csv")
-    assert len(rows) == 3 and all(float(r["tdm_loss"]) > 0 for r in rows[1:])
-    assert len(read_csv(out / "eval.csv")) == 1
+@pytest.mark.slow  # three small training runs, about 2 minutes
+def test_a_run_on_mujoco_c_trains_and_resumes_exactly(tmp_path):
+    """The simulator's state travels in the checkpoint: a run stopped at 480 env steps and
+    resumed to 960 equals one run of 960."""
+    sets = ("--set", "env.simulator=mujoco")
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    assert cli.main(args_for(whole, *sets, steps=960)) == 0
+    assert cli.main(args_for(parts, *sets, steps=480)) == 0
+    assert cli.main(["--out", str(parts), "--resume", "--env-steps", "960", "--no-progress"]) == 0
+    rows = read_csv(whole / "metrics.csv")
+    assert len(rows) == 6 and all(float(r["tdm_loss"]) > 0 for r in rows[1:])
+    assert read_csv(parts / "metrics.csv") == rows
+    assert read_csv(parts / "eval.csv") == read_csv(whole / "eval.csv") != []
