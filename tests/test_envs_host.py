@@ -14,6 +14,7 @@ from dm_control import suite
 from dm_control.rl.control import flatten_observation
 
 import envs
+from envs import registry
 from envs.core import AutoReset
 from envs.dmc.host import _STATE, _from_bits
 from experiments import train as cli
@@ -50,6 +51,27 @@ def test_reset_replays_dm_control_from_its_draws(name):
         obs = np.asarray(reset(jnp.asarray(draws, jnp.float32))[2])
         # the only difference is the draws' rounding to float32
         np.testing.assert_allclose(obs, ref, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_reset_and_steps_equal_dm_controls_own_episode(name):
+    """From dm_control's reset draws (float64, on the host side) on: the same float64 MuJoCo
+    state as dm_control's own environment after every decision, which never sets a state."""
+    base = envs.make(name, simulator="mujoco").unwrapped
+    dm = suite.load(*name.split("-"), task_kwargs={"random": 9})
+    draws = np.random.RandomState(9).uniform(base.port.init_low, base.port.init_high)
+    dm.reset()
+    state, model, _ = base._host_reset(draws[None], np.ones(1, bool))
+    rng = np.random.RandomState(2)
+    repeat = registry.spec(name).action_repeat
+    ref = np.empty(mujoco.mj_stateSize(dm.physics.model.ptr, _STATE))
+    for _ in range(40):
+        action = rng.uniform(-1, 1, (1, base.action_size)).astype(np.float32)
+        state, obs, reward, *_ = base._host_step(repeat, state, model, action)
+        total = sum(dm.step(action[0]).reward for _ in range(repeat))
+        mujoco.mj_getState(dm.physics.model.ptr, dm.physics.data.ptr, ref, _STATE)
+        np.testing.assert_array_equal(_from_bits(state[0]), ref)
+        assert abs(float(reward[0]) - total) <= 1e-6 * repeat
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -108,16 +130,31 @@ def test_vmapped_autoreset_scan_equals_lanes_stepped_one_by_one():
             assert float(s.reward) == float(rewards[t, lane])
 
 
-def test_diverged_physics_ends_the_episode():
+def _diverged(state, lane=None):
+    """`state` with a huge velocity (in `lane` of a batch): MuJoCo's bad-acceleration check fires."""
+    bits = np.array(np.asarray(state.data["state"]))
+    row = bits if lane is None else bits[lane]
+    values = _from_bits(row).copy()
+    values[1 + 9:1 + 18] = 1e30  # walker: time, qpos [9], qvel [9], ...
+    row[:] = values.view(np.int32)
+    return state.replace(data=dict(state.data, state=jnp.asarray(bits)))
+
+
+def test_diverged_physics_ends_the_episode_and_stays_flagged_until_a_reset():
     env = envs.make("walker-walk", simulator="mujoco")
-    state = env.reset(jax.random.key(0))
-    bits = np.array(_from_bits(np.asarray(state.data["state"])))
-    nq = 9
-    bits[1 + nq:1 + 2 * nq] = 1e30  # qvel: MuJoCo's bad-acceleration check fires
-    state = state.replace(data=dict(state.data, state=jnp.asarray(bits.view(np.int32))))
-    nxt = env.step(state, jnp.zeros(env.action_size))
+    start = env.reset(jax.random.key(0))
+    nxt = env.step(_diverged(start), jnp.zeros(env.action_size))
     assert bool(nxt.info["physics_error"]) and bool(nxt.done) and not bool(nxt.truncated)
-    assert float(nxt.reward) == 0.0 and np.all(np.isfinite(np.asarray(nxt.obs)))
+    assert float(nxt.reward) == 0.0
+    np.testing.assert_array_equal(np.asarray(nxt.obs), np.asarray(start.obs))  # the last finite
+    again = env.step(nxt, jnp.zeros(env.action_size))  # as MJX: flagged until a reset
+    assert bool(again.info["physics_error"]) and float(again.reward) == 0.0
+    # two lanes diverging in one call are both flagged; the healthy lane is not
+    lanes = jax.vmap(env.reset)(jax.random.split(jax.random.key(1), 3))
+    bad = _diverged(_diverged(lanes, 0), 2)
+    out = jax.vmap(env.step)(bad, jnp.zeros((3, env.action_size)))
+    assert np.asarray(out.info["physics_error"]).tolist() == [True, False, True]
+    assert float(out.reward[1]) > 0 and float(out.reward[0]) == float(out.reward[2]) == 0.0
 
 
 def test_bad_simulator_names_the_accepted_values():

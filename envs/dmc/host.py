@@ -45,6 +45,11 @@ class _Replay:
         self._next += n
         return out.reshape(shape) if shape else float(out[0])
 
+    def check_all_used(self) -> None:
+        if self._next != len(self._draws):
+            raise RuntimeError(f"the reset drew {self._next} numbers, the MJX port's sample_init "
+                               f"{len(self._draws)}")
+
 
 def _rows(x, n: int) -> np.ndarray:
     """`x` [..., W] as n rows (the callback's lanes flattened; W may be 0)."""
@@ -77,7 +82,8 @@ class HostDMCEnv(BaseEnv):
 
     `State.data` is {"state": int32 [2 S] (MuJoCo's FULLPHYSICS + WARMSTART, float64 bits),
     "model": int32 [2 E] (the episode's model values, float64 bits)}. A physics error (dm_control's
-    PhysicsError, after which MuJoCo has reset the data) ends the episode through `physics_guard`.
+    PhysicsError) ends the episode as on MJX: the state is left non-finite, so it is flagged again
+    until a reset, and the decision keeps the reward and last observation of its earlier steps.
     """
 
     def __init__(self, port, domain: str, task: str, solver_caps: dict[str, int]):
@@ -121,9 +127,10 @@ class HostDMCEnv(BaseEnv):
         model = np.zeros((len(mask), self._model_size))
         obs = np.zeros((len(mask), self.observation_size), np.float32)
         for i in np.flatnonzero(mask):
-            self._task._random = _Replay(np.asarray(draws[i], np.float64))
+            self._task._random = replay = _Replay(np.asarray(draws[i], np.float64))
             with self._physics.reset_context():
                 self._task.initialize_episode(self._physics)
+            replay.check_all_used()
             state[i], obs[i] = self._read()
             model[i] = self._model_values()
         return (_as_bits(state).reshape(*lanes, -1), _as_bits(model).reshape(*lanes, -1),
@@ -137,12 +144,15 @@ class HostDMCEnv(BaseEnv):
             action, n)
         obs = np.zeros((len(action), self.observation_size), np.float32)
         reward, last = np.zeros(len(action), np.float32), np.zeros(len(action), np.float32)
-        error = np.zeros(len(action), np.bool_)
-        out = np.empty_like(state)
+        error, partial = np.zeros(len(action), np.bool_), np.zeros(len(action), np.bool_)
+        out, kept = np.empty_like(state), np.empty(self._state_size)
         for i in range(len(action)):
             mujoco.mj_setState(self._m, self._d, state[i], _STATE)
             self._model_values(model[i])
-            total = 0.0
+            # dm_control flags an error when a warning count rises; MuJoCo's reset after an
+            # error leaves the count raised, which would hide the next one
+            self._physics.data.warning.number[:] = 0
+            total, done_steps = 0.0, 0
             try:
                 # dm_control's legacy step expects the position/velocity stage of the state
                 with self._physics.check_invalid_state():
@@ -153,12 +163,22 @@ class HostDMCEnv(BaseEnv):
                     self._task.after_step(self._physics)
                     last[i] = self._task.get_reward(self._physics)
                     total += last[i]
+                    done_steps += 1
+                    mujoco.mj_getState(self._m, self._d, kept, _STATE)
+                out[i], obs[i] = self._read()
             except PhysicsError:
-                error[i] = True
-            out[i], obs[i] = self._read()
+                # as on MJX: the decision keeps its earlier control steps' reward and the last
+                # finite observation, and the state stays bad so that it is flagged until a reset
+                error[i], partial[i] = True, done_steps > 0
+                if partial[i]:
+                    mujoco.mj_setState(self._m, self._d, kept, _STATE)
+                    mujoco.mj_step1(self._m, self._d)
+                    obs[i] = self._read()[1]
+                out[i] = np.nan
             reward[i] = total
         return (_as_bits(out).reshape(*lanes, -1), obs.reshape(*lanes, -1),
-                reward.reshape(lanes), last.reshape(lanes), error.reshape(lanes))
+                reward.reshape(lanes), last.reshape(lanes), error.reshape(lanes),
+                partial.reshape(lanes))
 
     @_serialized
     def replayed(self, data: dict) -> tuple[mujoco.MjModel, list[mujoco.MjData]]:
@@ -210,11 +230,15 @@ class HostDMCEnv(BaseEnv):
         shapes = (jax.ShapeDtypeStruct(state.data["state"].shape[-1:], jnp.int32),
                   jax.ShapeDtypeStruct((self.observation_size,), jnp.float32),
                   jax.ShapeDtypeStruct((), jnp.float32), jax.ShapeDtypeStruct((), jnp.float32),
-                  jax.ShapeDtypeStruct((), jnp.bool_))
-        s, obs, reward, last, error = jax.pure_callback(
+                  jax.ShapeDtypeStruct((), jnp.bool_), jax.ShapeDtypeStruct((), jnp.bool_))
+        s, obs, reward, last, error, partial = jax.pure_callback(
             lambda *a: self._host_step(repeat, *a), shapes, state.data["state"],
             state.data["model"], jnp.asarray(action, jnp.float32), vmap_method="broadcast_all")
         nxt = self._state(dict(state.data, state=s), obs, reward, last)
         nxt = nxt.replace(info=dict(state.info, **{k: nxt.info[k] for k in
                                                    ("success", "invalid_action", "physics_error")}))
-        return physics_guard(state, nxt, ~error)
+        guarded = physics_guard(state, nxt, ~error)
+        # an error after some control steps keeps their reward and observation (physics_guard
+        # alone would give the decision 0 and the previous decision's observation)
+        return guarded.replace(reward=jnp.where(error, reward, guarded.reward),
+                               obs=jnp.where(partial, obs, guarded.obs))
