@@ -247,6 +247,7 @@ def test_metaworld_video_replays_the_episode_exactly(tmp_path):
     _run_with_egl(code, tmp_path)
 
 
+@pytest.mark.slow  # about 20 s; in CI's slow subset with the other video tests
 def test_mujoco_simulator_video_draws_what_the_mjx_port_draws(tmp_path):
     """With env.simulator=mujoco the frames come from MuJoCo's own state: the bodies drawn (the
     geoms' positions, reacher's target included) are where the MJX port puts them for the same
