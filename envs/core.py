@@ -71,6 +71,12 @@ def initial_info() -> dict[str, jax.Array]:
     }
 
 
+def carried_info(before: State, after: State) -> dict[str, Any]:
+    """`before`'s info (the wrappers' counters, so the structure is unchanged through lax.scan)
+    with `after`'s entries of this step: `success` and the `STEP_FLAGS`."""
+    return dict(before.info, **{k: after.info[k] for k in ("success", *STEP_FLAGS)})
+
+
 def _cleared_flags(info: dict[str, Any]) -> dict[str, Any]:
     return dict(info, **{k: jnp.zeros((), jnp.bool_) for k in STEP_FLAGS})
 

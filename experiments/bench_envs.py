@@ -28,8 +28,8 @@ from experiments.runlog import write_json_atomic
 
 def bench_task(task: str, batches: list[int], steps: int, repeats: int, autoreset: bool,
                seed: int = 0, ls_iterations: int | None = None, simulator: str = "mjx") -> dict:
-    caps = {"simulator": simulator, "ls_iterations": ls_iterations}
-    env = envs.make(task, **caps)
+    overrides = {"simulator": simulator, "ls_iterations": ls_iterations}
+    env = envs.make(task, **overrides)
     if autoreset:
         env = AutoReset(env)
     n = env.action_size
@@ -69,12 +69,12 @@ def bench_task(task: str, batches: list[int], steps: int, repeats: int, autorese
             "reset_compile_s": reset_compile_s, "finite": bool(jnp.isfinite(total)),
         })
         # each row as it is measured, so a run stopped by a time limit keeps what it had
-        print(json.dumps({"task": task, **caps, **results[-1]}),
+        print(json.dumps({"task": task, **overrides, **results[-1]}),
               file=sys.stderr, flush=True)
     d = jax.devices()[0]
     return {"device": f"{d.platform}:{getattr(d, 'device_kind', d.platform)}", "task": task,
             "action_repeat": env.action_repeat, "autoreset": autoreset,
-            **caps, "results": results}
+            **overrides, "results": results}
 
 
 def _table(report: dict) -> str:

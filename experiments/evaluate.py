@@ -100,12 +100,11 @@ def _drift_warning(drift: float, say) -> None:
 
 
 def render_dmc(env, reset_key, actions, obs, say) -> list:
-    """Frames [H, W, 3] uint8 of a DMC episode, replayed on the MJX env: its reset from
-    `reset_key`, then `actions` [T, N]. Says so when the replay's observations drift from
+    """Frames [H, W, 3] uint8 of a DMC episode, replayed on its env (MJX or MuJoCo C): its reset
+    from `reset_key`, then `actions` [T, N]. Says so when the replay's observations drift from
     `obs` [T, M]."""
     import jax
     import mujoco
-    from mujoco import mjx
 
     @jax.jit
     def replay(key, acts):
@@ -116,20 +115,12 @@ def render_dmc(env, reset_key, actions, obs, say) -> list:
 
     data, replayed = replay(reset_key, np.asarray(actions, np.float32))
     _drift_warning(float(np.max(np.abs(np.asarray(replayed) - obs), initial=0.0)), say)
-    if hasattr(env.unwrapped, "replayed"):  # env.simulator=mujoco: MuJoCo's own state
-        model, host = env.unwrapped.replayed(data)
-    else:
-        model = env.unwrapped.mj_model
-        host = mjx.get_data(model, data)
-        host = host if isinstance(host, list) else [host]
+    model, host = env.unwrapped.replayed(data)
     camera = 0 if model.ncam > 0 else -1  # dm_control's tracking "side" / reacher's "fixed"
     frames = []
     renderer = mujoco.Renderer(model, FRAME_HEIGHT, FRAME_WIDTH)
     try:
-        for d in host:
-            # drawn as the env holds it: MJX's position stage (kinematics, cameras, lights) is up
-            # to date after every step, and a port may keep episode state there (reacher's target
-            # in geom_xpos), which recomputing from the model (mj_forward) would lose
+        for d in host:  # each state as the env's `replayed` gives it
             renderer.update_scene(d, camera=camera)
             frames.append(renderer.render().copy())
     finally:

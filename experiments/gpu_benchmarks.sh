@@ -3,7 +3,8 @@
 # compile times recorded there. Rows print as JSON lines to each step's log under $OUT (default
 # bench-out) as they finish (a run cut short keeps what it measured).
 #   bash experiments/gpu_benchmarks.sh [full|envs]
-# `envs` stops after the simulator's steps; `full` adds float32 planning at every batch, batch 8, horizon 9 and the no-cache variant.
+# `envs` stops after the simulator's steps; `full` adds float32 planning at every batch, batch 8,
+# horizon 9 and the no-cache variant.
 set -uo pipefail
 OUT=${OUT:-bench-out}
 mkdir -p "$OUT"

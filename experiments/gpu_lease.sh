@@ -10,9 +10,9 @@
 # First call of a lease:  bash experiments/gpu_lease.sh start && bash experiments/gpu_lease.sh poll 470
 # Every next call, at once after the last returns:  bash experiments/gpu_lease.sh poll 540
 # (carry .gpu-site.tar.gz, built by ../shared/gpu/make_gpu_site.sh). BENCH_ARG: "full" or "envs"
-# passes to gpu_benchmarks.sh for the long set or the simulator's steps alone, "none" skips the benchmarks, "metaworld" runs the
-# MetaWorld worker-process benchmark on the CPU cores alone, "metaworld-run" it and then the
-# run, without the GPU set. The run's command is LEASE_TRAIN_ARGS (default: the paper preset,
+# passes to gpu_benchmarks.sh for the long set or the simulator's steps alone, "none" skips the
+# benchmarks, "metaworld" runs the MetaWorld worker-process benchmark on the CPU cores alone,
+# "metaworld-run" it and then the run, without the GPU set. The run's command is LEASE_TRAIN_ARGS (default: the paper preset,
 # qt-tdm, 3 seeds, 500K env steps, on MuJoCo C: MJX's seed phase alone took 58 ms per decision),
 # the MetaWorld benchmark's LEASE_MW_ARGS.
 # What comes back: $OUT/summary.txt (also printed) and $OUT/lease.tar.gz (benchmark JSONs and

@@ -78,11 +78,11 @@ def section(obj: Any, prefix: str, choices: dict[str, Iterable[str]] | None = No
     hints = type_hints(type(obj))
     for f in dataclasses.fields(obj):
         name, v = f"{prefix}.{f.name}", getattr(obj, f.name)
-        tp, optional = optional_type(hints[f.name])
-        if optional and v is None:
-            continue
         if f.name in choices:
             choice(name, v, choices[f.name])
+            continue
+        tp, optional = optional_type(hints[f.name])
+        if optional and v is None:
             continue
         is_type, noun = TYPES[tp]
         test, accepted = in_range.get(f.name, (None, "{}"))

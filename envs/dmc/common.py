@@ -17,7 +17,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs.core import BaseEnv, State, initial_info, physics_guard, positive_int, wrap
+from envs.core import (BaseEnv, State, carried_info, initial_info, physics_guard,
+                       positive_int, wrap)
 
 
 def load_model(domain_module: Any) -> mujoco.MjModel:
@@ -184,11 +185,15 @@ class DMCEnv(BaseEnv):
         data = self._advance(state.data, action)
         reward = self._reward(data)
         nxt = self._state(data, reward, self._success(data, reward))
-        # Keep the caller's info entries (the wrappers' counters) so that the structure is
-        # unchanged through lax.scan; this step's own entries are fresh.
-        nxt = nxt.replace(info=dict(state.info, **{k: nxt.info[k] for k in
-                                                   ("success", "invalid_action", "physics_error")}))
-        return physics_guard(state, nxt, self._physics_finite(data))
+        return physics_guard(state, nxt.replace(info=carried_info(state, nxt)),
+                             self._physics_finite(data))
+
+    def replayed(self, data: mjx.Data) -> tuple[mujoco.MjModel, list[mujoco.MjData]]:
+        """For drawing: the model and one MjData per state of `data` (leading axis: steps), as
+        the env holds them (MJX's position stage is current after every step, and a port may
+        keep episode state there, e.g. reacher's target in geom_xpos)."""
+        frames = mjx.get_data(self.mj_model, data)
+        return self.mj_model, frames if isinstance(frames, list) else [frames]
 
     @staticmethod
     def _physics_finite(data: mjx.Data) -> jax.Array:

@@ -23,7 +23,7 @@ import numpy as np
 from dm_control import suite
 from dm_control.rl.control import PhysicsError, flatten_observation
 
-from envs.core import BaseEnv, State, initial_info, physics_guard
+from envs.core import BaseEnv, State, carried_info, initial_info, physics_guard
 
 _STATE = int(mujoco.mjtState.mjSTATE_FULLPHYSICS) | int(mujoco.mjtState.mjSTATE_WARMSTART)
 # Model values that a task's reset draws and that must travel with each lane's state.
@@ -164,7 +164,8 @@ class HostDMCEnv(BaseEnv):
                     last[i] = self._task.get_reward(self._physics)
                     total += last[i]
                     done_steps += 1
-                    mujoco.mj_getState(self._m, self._d, kept, _STATE)
+                    if done_steps < repeat:  # what an error in the next step falls back to
+                        mujoco.mj_getState(self._m, self._d, kept, _STATE)
                 out[i], obs[i] = self._read()
             except PhysicsError:
                 # as on MJX: the decision keeps its earlier control steps' reward and the last
@@ -211,11 +212,9 @@ class HostDMCEnv(BaseEnv):
 
     def reset(self, key: jax.Array) -> State:
         """A new episode from the MJX port's draws of `key`, on dm_control's reset; reward 0."""
-        state, model, obs = self._reset_call(self.port.sample_init(key), jnp.ones((), jnp.bool_))
-        zero = jnp.zeros((), jnp.float32)
-        return self._state({"state": state, "model": model}, obs, zero, zero)
+        return self.masked_reset(None, jnp.ones((), jnp.bool_), key)
 
-    def masked_reset(self, state: State, done: jax.Array, key: jax.Array) -> State:
+    def masked_reset(self, state: State | None, done: jax.Array, key: jax.Array) -> State:
         """`reset(key)` where `done` ([] bool); elsewhere zeros (the caller selects by `done`),
         so that only the episodes that ended pay for a reset."""
         s, model, obs = self._reset_call(self.port.sample_init(key), done)
@@ -235,9 +234,7 @@ class HostDMCEnv(BaseEnv):
             lambda *a: self._host_step(repeat, *a), shapes, state.data["state"],
             state.data["model"], jnp.asarray(action, jnp.float32), vmap_method="broadcast_all")
         nxt = self._state(dict(state.data, state=s), obs, reward, last)
-        nxt = nxt.replace(info=dict(state.info, **{k: nxt.info[k] for k in
-                                                   ("success", "invalid_action", "physics_error")}))
-        guarded = physics_guard(state, nxt, ~error)
+        guarded = physics_guard(state, nxt.replace(info=carried_info(state, nxt)), ~error)
         # an error after some control steps keeps their reward and observation (physics_guard
         # alone would give the decision 0 and the previous decision's observation)
         return guarded.replace(reward=jnp.where(error, reward, guarded.reward),
