@@ -62,43 +62,39 @@ def _is_a(value: Any, types) -> bool:
     return isinstance(value, types) and not isinstance(value, bool)  # True is an int in Python
 
 
-def initial_info() -> dict[str, jax.Array]:
-    return {
-        "success": jnp.zeros((), jnp.float32),
-        "invalid_action": jnp.zeros((), jnp.bool_),
-        "physics_error": jnp.zeros((), jnp.bool_),
-        "steps": jnp.zeros((), jnp.int32),
-    }
-
-
-def carried_info(before: State, after: State) -> dict[str, Any]:
-    """`before`'s info (the wrappers' counters, so the structure is unchanged through lax.scan)
-    with `after`'s entries of this step: `success` and the `STEP_FLAGS`."""
-    return dict(before.info, **{k: after.info[k] for k in ("success", *STEP_FLAGS)})
+def initial_state(data: Any, obs: jax.Array) -> State:
+    """A reset's State: `obs` as float32, reward 0, not done, success 0 and no step flag set."""
+    no = jnp.zeros((), jnp.bool_)
+    info = dict(success=jnp.zeros((), jnp.float32), steps=jnp.zeros((), jnp.int32),
+                **{k: no for k in STEP_FLAGS})
+    return State(data=data, obs=jnp.asarray(obs, jnp.float32), reward=jnp.zeros((), jnp.float32),
+                 done=no, truncated=no, info=info)
 
 
 def _cleared_flags(info: dict[str, Any]) -> dict[str, Any]:
     return dict(info, **{k: jnp.zeros((), jnp.bool_) for k in STEP_FLAGS})
 
 
-def physics_guard(before: State, after: State, physics_ok: jax.Array) -> State:
-    """`after`, the result of one step from `before`, made safe if the step went non-finite.
+def stepped(before: State, data: Any, obs: jax.Array, reward: jax.Array, success: jax.Array,
+            physics_ok: jax.Array) -> State:
+    """The State after one task step from `before`: `data`, `obs`, `reward` and `success` (all
+    of this step), made safe if the step went non-finite.
 
-    When `physics_ok` ([] bool, the task's check of its simulator state) is false, or `after`'s
-    observation or reward is not finite, the episode ends (`done`, not truncated),
-    `info["physics_error"]` is set, reward and success are 0 and the observation is the last
-    finite one (`before.obs`, zeros where that is not finite either). Otherwise `after` is
-    returned with `physics_error` false.
+    `before`'s info is kept (the wrappers' counters, so the structure is unchanged through
+    lax.scan) with this step's `success` and `STEP_FLAGS`. When `physics_ok` ([] bool, the task's
+    check of its simulator state) is false, or `obs` or `reward` is not finite, the episode ends
+    (`done`, not truncated), `info["physics_error"]` is set, reward and success are 0 and the
+    observation is the last finite one (`before.obs`, zeros where that is not finite either).
     """
-    bad = ~(jnp.asarray(physics_ok, jnp.bool_) & jnp.all(jnp.isfinite(after.obs))
-            & jnp.isfinite(after.reward))
-    last = jnp.where(jnp.isfinite(before.obs), before.obs, 0.0).astype(after.obs.dtype)
+    obs, reward = jnp.asarray(obs, jnp.float32), jnp.asarray(reward, jnp.float32)
+    bad = ~(jnp.asarray(physics_ok, jnp.bool_) & jnp.all(jnp.isfinite(obs))
+            & jnp.isfinite(reward))
+    last = jnp.where(jnp.isfinite(before.obs), before.obs, 0.0).astype(jnp.float32)
     zero = jnp.zeros((), jnp.float32)
-    info = dict(after.info, physics_error=bad,
-                success=jnp.where(bad, zero, after.info["success"]))
-    return after.replace(obs=jnp.where(bad, last, after.obs),
-                         reward=jnp.where(bad, zero, after.reward).astype(after.reward.dtype),
-                         done=after.done | bad, truncated=after.truncated & ~bad, info=info)
+    info = dict(_cleared_flags(before.info), physics_error=bad,
+                success=jnp.where(bad, zero, jnp.asarray(success, jnp.float32)))
+    return State(data=data, obs=jnp.where(bad, last, obs), reward=jnp.where(bad, zero, reward),
+                 done=bad, truncated=jnp.zeros((), jnp.bool_), info=info)
 
 
 class Env:

@@ -16,8 +16,8 @@ import jax
 import jax.numpy as jnp
 
 from envs import host_call
-from envs.core import (BaseEnv, Env, State, finite_number, initial_info, physics_guard,
-                       positive_int, wrap)
+from envs.core import (BaseEnv, Env, State, finite_number, initial_state, positive_int,
+                       stepped, wrap)
 from envs import metaworld_host as host
 from envs.metaworld_host import ACTION_SIZE, OBS_SIZE, LanePool
 
@@ -58,12 +58,11 @@ class MetaWorldEnv(BaseEnv):
         host_call.kind()  # decide the host-call path here, outside any trace
         self.pool = LanePool(task, max_path_length=episode_env_steps, max_lanes=max_lanes,
                              workers=workers)
-        pool = self.pool
-        self._reset_op = host_call.host_op(functools.partial(host.packed_reset, pool),
+        self._reset_op = host_call.host_op(functools.partial(host.packed_reset, self.pool),
                                            host.RESET_IN, host.RESET_OUT, jnp.int32)
         self._masked_reset_op = host_call.host_op(
-            functools.partial(host.packed_masked_reset, pool), host.MASKED_IN, host.MASKED_OUT,
-            jnp.int32, skip=_nothing_done)
+            functools.partial(host.packed_masked_reset, self.pool), host.MASKED_IN,
+            host.MASKED_OUT, jnp.int32, skip=_nothing_done)
         self._step_ops: dict[int, Callable] = {}
 
     def _step_op(self, repeat: int) -> Callable:
@@ -84,10 +83,7 @@ class MetaWorldEnv(BaseEnv):
     def reset(self, key: jax.Array) -> State:
         out = self._reset_op(_bits(self._seeds(key)))
         data = {"lane": out[..., 0], "gen": out[..., 1], "t": jnp.zeros((), jnp.int32)}
-        zero = jnp.zeros((), jnp.float32)
-        return State(data=data, obs=_floats(out[..., 2:]), reward=zero,
-                     done=jnp.zeros((), jnp.bool_), truncated=jnp.zeros((), jnp.bool_),
-                     info=initial_info())
+        return initial_state(data, _floats(out[..., 2:]))
 
     def step(self, state: State, action: jax.Array) -> State:
         return self.step_repeat(state, action, 1)
@@ -99,18 +95,10 @@ class MetaWorldEnv(BaseEnv):
         packed = jnp.concatenate([_column(d["lane"]), _column(d["gen"]), _column(d["t"]),
                                   _bits(action)], axis=-1)
         out = self._step_op(repeat)(packed)
-        data = dict(d, t=d["t"] + repeat)
-        # This step's own flags: the caller's info would carry an earlier step's into this one.
-        info = dict(state.info, success=out[..., OBS_SIZE + 1], invalid_action=jnp.bool_(False))
-        nxt = state.replace(data=data, obs=out[..., :OBS_SIZE],
-                            reward=self._scaled(out[..., OBS_SIZE]),
-                            done=jnp.zeros((), jnp.bool_), truncated=jnp.zeros((), jnp.bool_),
-                            info=info)
         # MuJoCo resets a diverged simulation itself; the host reports it (obs look healthy).
-        return physics_guard(state, nxt, out[..., OBS_SIZE + 2] == 0)
-
-    def _scaled(self, reward: jax.Array) -> jax.Array:
-        return reward if self.reward_scale == 1.0 else reward * self.reward_scale
+        return stepped(state, dict(d, t=d["t"] + repeat), out[..., :OBS_SIZE],
+                       out[..., OBS_SIZE] * self.reward_scale, out[..., OBS_SIZE + 1],
+                       out[..., OBS_SIZE + 2] == 0)
 
     def masked_reset(self, state: State, done: jax.Array, key: jax.Array) -> State:
         """A new episode (seeded by `key`) in the lanes where `done`; other lanes are untouched.

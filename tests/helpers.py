@@ -62,6 +62,7 @@ def state_from_physics(env, qpos, qvel, *, time=0.0, qacc_warmstart=None, act=No
     import jax.numpy as jnp
     from mujoco import mjx
 
+    from envs.core import initial_state
     from envs.dmc.common import step1
 
     m = env.mjx_model
@@ -76,8 +77,7 @@ def state_from_physics(env, qpos, qvel, *, time=0.0, qacc_warmstart=None, act=No
     if target is not None:  # the reacher's target lives in the model part of its data
         xy = jnp.asarray(target, jnp.float32)[:2]
         d = env._with_target(d, jnp.concatenate([xy, jnp.full((1,), env._target_z)]))
-    zero = jnp.zeros((), jnp.float32)
-    return env._state(d, zero, zero)
+    return initial_state(d, env._observe(d))
 
 
 # ---- the README's commands --------------------------------------------------------------

@@ -17,8 +17,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs.core import (BaseEnv, State, carried_info, initial_info, physics_guard,
-                       positive_int, wrap)
+from envs.core import BaseEnv, State, initial_state, positive_int, stepped, wrap
 
 
 def load_model(domain_module: Any) -> mujoco.MjModel:
@@ -150,12 +149,6 @@ class DMCEnv(BaseEnv):
         return jnp.zeros((), jnp.float32)
 
     # -- protocol --------------------------------------------------------------------------
-    def _state(self, data: mjx.Data, reward: jax.Array, success: jax.Array) -> State:
-        info = dict(initial_info(), success=jnp.asarray(success, jnp.float32))
-        return State(data=data, obs=self._observe(data).astype(jnp.float32),
-                     reward=jnp.asarray(reward, jnp.float32), done=jnp.zeros((), jnp.bool_),
-                     truncated=jnp.zeros((), jnp.bool_), info=info)
-
     def sample_init(self, key: jax.Array) -> jax.Array:
         """The random numbers of one reset [K], U(init_low, init_high)."""
         return jax.random.uniform(key, self.init_low.shape, jnp.float32,
@@ -164,8 +157,8 @@ class DMCEnv(BaseEnv):
 
     def reset_with(self, draws: jax.Array) -> State:
         """The first state of the episode that `draws` [K] (dm_control's order) define."""
-        zero = jnp.zeros((), jnp.float32)
-        return self._state(self._initial_data(jnp.asarray(draws, jnp.float32)), zero, zero)
+        data = self._initial_data(jnp.asarray(draws, jnp.float32))
+        return initial_state(data, self._observe(data))
 
     def reset(self, key: jax.Array) -> State:
         """A new episode from dm_control's initial-state distribution; reward 0."""
@@ -178,15 +171,14 @@ class DMCEnv(BaseEnv):
         """One control step (`n_sub_steps` physics steps) with `action` [N] as the controls.
 
         Reads the physics only from `state.data`. Ends the episode only when the physics goes
-        non-finite (`envs.core.physics_guard`: `info["physics_error"]`, reward 0, the last
+        non-finite (`envs.core.stepped`: `info["physics_error"]`, reward 0, the last
         finite observation; `data` keeps the non-finite state, so stepping it again is flagged
         again until a reset). `info["steps"]` is left to the episode-limit wrapper.
         """
         data = self._advance(state.data, action)
         reward = self._reward(data)
-        nxt = self._state(data, reward, self._success(data, reward))
-        return physics_guard(state, nxt.replace(info=carried_info(state, nxt)),
-                             self._physics_finite(data))
+        return stepped(state, data, self._observe(data), reward, self._success(data, reward),
+                       self._physics_finite(data))
 
     def replayed(self, data: mjx.Data) -> tuple[mujoco.MjModel, list[mujoco.MjData]]:
         """For drawing: the model and one MjData per state of `data` (leading axis: steps), as

@@ -23,7 +23,7 @@ import numpy as np
 from dm_control import suite
 from dm_control.rl.control import PhysicsError, flatten_observation
 
-from envs.core import BaseEnv, State, carried_info, initial_info, physics_guard
+from envs.core import BaseEnv, State, initial_state, stepped
 
 _STATE = int(mujoco.mjtState.mjSTATE_FULLPHYSICS) | int(mujoco.mjtState.mjSTATE_WARMSTART)
 # Model values that a task's reset draws and that must travel with each lane's state.
@@ -204,12 +204,6 @@ class HostDMCEnv(BaseEnv):
         return jax.pure_callback(self._host_reset, shapes, draws, mask,
                                  vmap_method="broadcast_all")
 
-    def _state(self, data, obs, reward, last) -> State:
-        # success is the last control step's, as ActionRepeat defines it
-        info = dict(initial_info(), success=self.port._success(None, last))
-        no = jnp.zeros((), jnp.bool_)
-        return State(data=data, obs=obs, reward=reward, done=no, truncated=no, info=info)
-
     def reset(self, key: jax.Array) -> State:
         """A new episode from the MJX port's draws of `key`, on dm_control's reset; reward 0."""
         return self.masked_reset(None, jnp.ones((), jnp.bool_), key)
@@ -218,8 +212,7 @@ class HostDMCEnv(BaseEnv):
         """`reset(key)` where `done` ([] bool); elsewhere zeros (the caller selects by `done`),
         so that only the episodes that ended pay for a reset."""
         s, model, obs = self._reset_call(self.port.sample_init(key), done)
-        zero = jnp.zeros((), jnp.float32)
-        return self._state({"state": s, "model": model}, obs, zero, zero)
+        return initial_state({"state": s, "model": model}, obs)
 
     def step(self, state: State, action: jax.Array) -> State:
         return self.step_repeat(state, action, 1)
@@ -233,9 +226,10 @@ class HostDMCEnv(BaseEnv):
         s, obs, reward, last, error, partial = jax.pure_callback(
             lambda *a: self._host_step(repeat, *a), shapes, state.data["state"],
             state.data["model"], jnp.asarray(action, jnp.float32), vmap_method="broadcast_all")
-        nxt = self._state(dict(state.data, state=s), obs, reward, last)
-        guarded = physics_guard(state, nxt.replace(info=carried_info(state, nxt)), ~error)
-        # an error after some control steps keeps their reward and observation (physics_guard
+        # success is the last control step's, as ActionRepeat defines it
+        guarded = stepped(state, dict(state.data, state=s), obs, reward,
+                          self.port._success(None, last), ~error)
+        # an error after some control steps keeps their reward and observation (stepped
         # alone would give the decision 0 and the previous decision's observation)
         return guarded.replace(reward=jnp.where(error, reward, guarded.reward),
                                obs=jnp.where(partial, obs, guarded.obs))
