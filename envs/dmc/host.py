@@ -98,10 +98,7 @@ class HostDMCEnv(BaseEnv):
         self._lock = threading.Lock()
         self._state_size = mujoco.mj_stateSize(self._m, _STATE)
         self._episode_model = _EPISODE_MODEL.get(domain)
-        self._model_size = 0
-        if self._episode_model:
-            field, name, index = self._episode_model
-            self._model_size = getattr(self._physics.named.model, field)[name, index].size
+        self._model_size = self._model_values().size
 
     # -- host side (numpy, lanes flattened) -------------------------------------------------
     def _model_values(self, values: np.ndarray | None = None) -> np.ndarray:
@@ -185,7 +182,7 @@ class HostDMCEnv(BaseEnv):
     def replayed(self, data: dict) -> tuple[mujoco.MjModel, list[mujoco.MjData]]:
         """For drawing: a model holding the episode's model values and one MjData per state of
         `data` (leading axis: steps of one episode), each brought up to date by `mj_forward`."""
-        states, values = _from_bits(np.asarray(data["state"])), _from_bits(np.asarray(data["model"]))
+        states, values = _from_bits(data["state"]), _from_bits(data["model"])
         self._model_values(values[0])
         model = copy.copy(self._m)
         frames = []
