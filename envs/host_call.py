@@ -9,6 +9,7 @@ Never call JAX inside a callback: it deadlocks.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Callable
 
@@ -151,10 +152,7 @@ def host_op(callback: Callable, in_width: int, out_width: int, out_dtype,
         lead = x.shape[:-1]
         flat = x.reshape(math.prod(lead), in_width)
         spec = jax.ShapeDtypeStruct((flat.shape[0], out_width), dtype)
-
-        def call():
-            return _call(checked, spec, flat)
-
+        call = functools.partial(_call, checked, spec, flat)
         if skip is None:
             out = call()
         else:
