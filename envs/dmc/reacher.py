@@ -26,15 +26,14 @@ class ReacherEasy(common.DMCEnv):
     observation_size = registry.spec("reacher-easy").observation_size
     n_sub_steps = 1
 
-    def __init__(self, target_size: float = BIG_TARGET):
+    def __init__(self):
         mj_model = common.load_model(dm_reacher)
         self._target = mj_model.geom("target").id
         self._finger = mj_model.geom("finger").id
         # dm_control sets the size on the model in every initialize_episode; it is a constant
         # of the task, so it is set once here (before the MJX copy is made).
-        mj_model.geom_size[self._target, 0] = target_size
+        mj_model.geom_size[self._target, 0] = BIG_TARGET
         super().__init__(mj_model)
-        self.target_size = target_size
         self._radii = float(mj_model.geom_size[self._target, 0]
                             + mj_model.geom_size[self._finger, 0])
         self._target_z = float(mj_model.geom_pos[self._target, 2])

@@ -25,11 +25,10 @@ WALK_SPEED = 1.0
 class WalkerWalk(common.DMCEnv):
     observation_size = registry.spec("walker-walk").observation_size
 
-    def __init__(self, move_speed: float = WALK_SPEED):
+    def __init__(self):
         mj_model = common.load_model(dm_walker)
         self.n_sub_steps = round(CONTROL_TIMESTEP / mj_model.opt.timestep)
         super().__init__(mj_model)
-        self.move_speed = move_speed
         self._torso = mj_model.body("torso").id
         self._subtreelinvel_x = int(mj_model.sensor("torso_subtreelinvel").adr[0])
         self._random_qpos, self.init_low, self.init_high = common.randomized_joints(mj_model)
@@ -48,9 +47,7 @@ class WalkerWalk(common.DMCEnv):
         standing = tolerance(height, bounds=(STAND_HEIGHT, float("inf")), margin=STAND_HEIGHT / 2)
         upright = (1.0 + data.xmat[self._torso, 2, 2]) / 2.0
         stand_reward = (3.0 * standing + upright) / 4.0
-        if self.move_speed == 0:
-            return stand_reward
         move = tolerance(data.sensordata[self._subtreelinvel_x],
-                         bounds=(self.move_speed, float("inf")), margin=self.move_speed / 2,
+                         bounds=(WALK_SPEED, float("inf")), margin=WALK_SPEED / 2,
                          value_at_margin=0.5, sigmoid="linear")
         return stand_reward * (5.0 * move + 1.0) / 6.0
