@@ -76,8 +76,7 @@ class _Simulators:
             try:
                 env = self._env(int(lane))
                 seed_simulator(env, seeds[i])
-                o, _ = env.reset()
-                obs[i] = o
+                obs[i] = env.reset()[0]
             except Exception as exc:  # reported with the lane by the pool
                 errors.append((i, describe(exc)))
         return obs, errors
@@ -119,10 +118,6 @@ class _Lane:
     failure: str = ""  # why the current generation is not alive
 
 
-def _row(rows, i: int) -> int:
-    return i if isinstance(rows, slice) else int(rows[i])
-
-
 class LanePool:
     """The lanes of one Env object. All arrays are batched over lanes: `[B]`, `[B, 2]`, `[B, 39]`.
 
@@ -135,7 +130,7 @@ class LanePool:
     lane of that batch then needs a reset (stepping it says why); `reset` takes them first.
     """
 
-    def __init__(self, task: str, max_path_length: int, max_lanes: int = 128, workers: int = 1):
+    def __init__(self, task: str, max_path_length: int, max_lanes: int, workers: int):
         self.task = task
         self.name = f"mw-{task}"
         self.max_path_length = max_path_length
@@ -162,28 +157,42 @@ class LanePool:
                 self._shards = None
             self._lanes = []
 
-    def _run(self, op: str, index: np.ndarray, shard_args) -> list:
-        """Runs `op` on lanes `index`, every shard's part at once -> [(rows, result)] per shard.
+    def _execute(self, op: str, lanes: np.ndarray, shard_args, what: str) -> list:
+        """Runs `op` on `lanes`, every shard's part at once -> [(rows, result)] per shard.
 
         `shard_args(lanes, rows)` builds one shard's arguments from its lanes and their rows.
+        Raises on any failure. The jitted caller then gets no State back, so no lane of the batch
+        can go on: all of them are left needing a reset (failed ones say why).
         """
         shards = self._start()
-        if len(shards) == 1:
-            return [(slice(None), getattr(shards.local, op)(*shard_args(index, slice(None))))]
-        owner = np.array([self._lanes[i].shard for i in index], np.int64)
+        owner = np.array([self._lanes[i].shard for i in lanes], np.int64)
         groups = [(k, np.nonzero(owner == k)[0]) for k in range(len(shards))]
         groups = [(k, rows) for k, rows in groups if rows.size]
         try:
-            results = shards.run(op, [(k, shard_args(index[rows], rows)) for k, rows in groups])
+            results = shards.run(op, [(k, shard_args(lanes[rows], rows)) for k, rows in groups])
         except ShardError as exc:
             for k in shards.replace_dead():
                 for lane in self._lanes:
                     if lane.shard == k:
                         lane.alive = False
                         lane.failure = f"its worker process {k} died"
+            self._abandon(lanes, f"another part of its batch failed in {what}")
             self.last_error = MetaWorldError(f"{self.name}: {exc}")
             raise self.last_error from None
-        return [(rows, result) for (_, rows), result in zip(groups, results)]
+        results = [(rows, result) for (_, rows), result in zip(groups, results)]
+        errors = [(int(rows[i]), text) for rows, (_, errs) in results for i, text in errs]
+        if not errors:
+            return results
+        i, text = min(errors)
+        rec = self._lanes[lanes[i]]
+        more = f" ({len(errors) - 1} more lanes of the batch failed too)" if len(errors) > 1 else ""
+        msg = (f"MetaWorld {self.task}-v3 raised in {what} of lane {lanes[i]} (generation "
+               f"{rec.gen}, at env step {rec.t} of {self.max_path_length}){more}: {text}")
+        for j, _ in errors:
+            self._lanes[lanes[j]].alive = False
+            self._lanes[lanes[j]].failure = f"MetaWorld raised in its {what}"
+        self._abandon(lanes, f"another lane of its batch failed in {what}")
+        self._fail(msg)
 
     # ---- receipts -----------------------------------------------------------------------------
     def _fail(self, msg: str):
@@ -223,28 +232,6 @@ class LanePool:
                            "simulator cannot branch or rewind")
         return lanes
 
-    def _execute(self, op: str, lanes: np.ndarray, shard_args, what: str) -> list:
-        """`_run`, raising on any failure. The jitted caller then gets no State back, so no lane of
-        the batch can go on: all of them are left needing a reset (failed ones say why)."""
-        try:
-            results = self._run(op, lanes, shard_args)
-        except MetaWorldError:
-            self._abandon(lanes, f"another part of its batch failed in {what}")
-            raise
-        errors = [(_row(rows, i), text) for rows, (_, errs) in results for i, text in errs]
-        if not errors:
-            return results
-        i, text = min(errors)
-        rec = self._lanes[lanes[i]]
-        more = f" ({len(errors) - 1} more lanes of the batch failed too)" if len(errors) > 1 else ""
-        msg = (f"MetaWorld {self.task}-v3 raised in {what} of lane {lanes[i]} (generation "
-               f"{rec.gen}, at env step {rec.t} of {self.max_path_length}){more}: {text}")
-        for j, _ in errors:
-            self._lanes[lanes[j]].alive = False
-            self._lanes[lanes[j]].failure = f"MetaWorld raised in its {what}"
-        self._abandon(lanes, f"another lane of its batch failed in {what}")
-        self._fail(msg)
-
     def _abandon(self, lanes, why: str) -> None:
         for i in lanes:
             rec = self._lanes[i]
@@ -264,7 +251,7 @@ class LanePool:
                        "max_lanes override")
         taken: list[int] = []
         chosen: set[int] = set()
-        load = np.zeros(max(self.workers, 1), np.int64)
+        load = np.zeros(self.workers, np.int64)
 
         def pick(candidates, ended):
             # Spread one batch over the shards, so that every shard steps its part in parallel.
