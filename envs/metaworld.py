@@ -50,8 +50,8 @@ class MetaWorldEnv(BaseEnv):
     action_size = ACTION_SIZE
     control_timestep = _CONTROL_TIMESTEP
 
-    def __init__(self, task: str, *, episode_env_steps: int = 200, reward_scale: float = 1.0,
-                 max_lanes: int = 128, workers: int = 1):
+    def __init__(self, task: str, *, episode_env_steps: int, reward_scale: float, max_lanes: int,
+                 workers: int):
         self.task = task
         self.episode_env_steps = episode_env_steps
         self.reward_scale = float(reward_scale)
