@@ -63,7 +63,8 @@ def _is_a(value: Any, types) -> bool:
 
 
 def initial_state(data: Any, obs: jax.Array) -> State:
-    """A reset's State: `obs` as float32, reward 0, not done, success 0 and no step flag set."""
+    """A reset's State: `obs` as float32, reward 0, not done, success 0, no step flag set and
+    `steps` 0 (EpisodeLimit counts from there)."""
     no = jnp.zeros((), jnp.bool_)
     info = dict(success=jnp.zeros((), jnp.float32), steps=jnp.zeros((), jnp.int32),
                 **{k: no for k in STEP_FLAGS})
@@ -230,10 +231,6 @@ class EpisodeLimit(Wrapper):
     def __init__(self, env: Env, episode_length: int):
         super().__init__(env)
         self.episode_length = positive_int("episode_length", episode_length)
-
-    def reset(self, key: jax.Array) -> State:
-        state = self.env.reset(key)
-        return state.replace(info=dict(state.info, steps=jnp.zeros((), jnp.int32)))
 
     def step(self, state: State, action: jax.Array) -> State:
         nxt = self.env.step(state, action)
