@@ -54,7 +54,7 @@ class MetaWorldEnv(BaseEnv):
                  workers: int):
         self.task = task
         self.episode_env_steps = episode_env_steps
-        self.reward_scale = float(reward_scale)
+        self.reward_scale = reward_scale
         host_call.kind()  # decide the host-call path here, outside any trace
         self.pool = LanePool(task, max_path_length=episode_env_steps, max_lanes=max_lanes,
                              workers=workers)
@@ -129,9 +129,8 @@ def make(task: str, *, action_repeat: int, episode_env_steps: int, **overrides: 
     """The paper's protocol around MetaWorld `task` (e.g. "hammer"); built by `envs.make`
     ("mw-hammer"), which gives the paper's action repeat and episode length and checks them."""
     cfg = dict(_DEFAULTS, **overrides)
-    scale = finite_number("reward_scale", cfg["reward_scale"])
-    positive_int("max_lanes", cfg["max_lanes"])
-    positive_int("workers", cfg["workers"])
-    base = MetaWorldEnv(task, episode_env_steps=episode_env_steps, reward_scale=scale,
-                        max_lanes=cfg["max_lanes"], workers=cfg["workers"])
+    base = MetaWorldEnv(task, episode_env_steps=episode_env_steps,
+                        reward_scale=finite_number("reward_scale", cfg["reward_scale"]),
+                        max_lanes=positive_int("max_lanes", cfg["max_lanes"]),
+                        workers=positive_int("workers", cfg["workers"]))
     return wrap(base, action_repeat, episode_env_steps // action_repeat)
