@@ -82,10 +82,11 @@ def stepped(before: State, data: Any, obs: jax.Array, reward: jax.Array, success
     of this step), made safe if the step went non-finite.
 
     `before`'s info is kept (the wrappers' counters, so the structure is unchanged through
-    lax.scan) with this step's `success` and `STEP_FLAGS`. When `physics_ok` ([] bool, the task's
-    check of its simulator state) is false, or `obs` or `reward` is not finite, the episode ends
-    (`done`, not truncated), `info["physics_error"]` is set, reward and success are 0 and the
-    observation is the last finite one (`before.obs`, zeros where that is not finite either).
+    lax.scan) with this step's `success` and `STEP_FLAGS` (`before`'s describe an earlier
+    step). When `physics_ok` ([] bool, the task's check of its simulator state) is false, or
+    `obs` or `reward` is not finite, the episode ends (`done`, not truncated),
+    `info["physics_error"]` is set, reward and success are 0 and the observation is the last
+    finite one (`before.obs`, zeros where that is not finite either).
     """
     obs, reward = jnp.asarray(obs, jnp.float32), jnp.asarray(reward, jnp.float32)
     bad = ~(jnp.asarray(physics_ok, jnp.bool_) & jnp.all(jnp.isfinite(obs))
