@@ -137,13 +137,13 @@ class HostDMCEnv(BaseEnv):
     def _host_step(self, repeat, state, model, action):
         lanes = action.shape[:-1]
         n = int(np.prod(lanes))
-        state, model, action = _from_bits(_rows(state, n)), _from_bits(_rows(model, n)), _rows(
-            action, n)
-        obs = np.zeros((len(action), self.observation_size), np.float32)
-        reward, last = np.zeros(len(action), np.float32), np.zeros(len(action), np.float32)
-        error, partial = np.zeros(len(action), np.bool_), np.zeros(len(action), np.bool_)
+        state, model = _from_bits(_rows(state, n)), _from_bits(_rows(model, n))
+        action = _rows(action, n)
+        obs = np.zeros((n, self.observation_size), np.float32)
+        reward, last = np.zeros((2, n), np.float32)
+        error, partial = np.zeros((2, n), np.bool_)
         out, kept = np.empty_like(state), np.empty(self._state_size)
-        for i in range(len(action)):
+        for i in range(n):
             mujoco.mj_setState(self._m, self._d, state[i], _STATE)
             self._model_values(model[i])
             # dm_control flags an error when a warning count rises; MuJoCo's reset after an
