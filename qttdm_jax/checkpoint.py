@@ -13,7 +13,6 @@ import contextlib
 import functools
 import gc
 import logging
-import os
 import pathlib
 import shutil
 import sys
@@ -42,25 +41,15 @@ class Restored(NamedTuple):
     skipped: list[tuple[int, str]]  # newer checkpoints that did not restore, and why
 
 
-def _manager(directory) -> ocp.CheckpointManager:
-    options = ocp.CheckpointManagerOptions(create=True, enable_async_checkpointing=False)
+# Orbax removes a step by renaming it into this folder (not a step's name, so never listed);
+# `save` empties it.
+_TRASH = ".removing"
+
+
+def _manager(directory, keep: int | None = None) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(create=True, enable_async_checkpointing=False,
+                                           max_to_keep=keep, todelete_subdir=_TRASH)
     return ocp.CheckpointManager(pathlib.Path(directory).absolute(), options=options)
-
-
-_TRASH = ".removing-"  # not a step's name, so orbax never lists it
-
-
-def _remove(directory: pathlib.Path, step: int) -> None:
-    """Remove checkpoint `step` atomically as far as readers see: rename, then delete."""
-    trash = directory / f"{_TRASH}{step}-{os.getpid()}"
-    os.rename(directory / str(step), trash)
-    shutil.rmtree(trash)
-
-
-def _empty_trash(directory: pathlib.Path) -> None:
-    """Leftovers of a removal that a kill interrupted."""
-    for p in directory.glob(f"{_TRASH}*"):
-        shutil.rmtree(p, ignore_errors=True)
 
 
 def _orbax_leftover(unraisable) -> bool:
@@ -146,16 +135,15 @@ def save(directory, step: int, state, metadata: dict, keep: int = 2) -> pathlib.
         manifest.append([where, list(host.shape), str(host.dtype), _crc32(host)])
     meta = {"format_version": FORMAT_VERSION, "leaves": manifest, "metadata": metadata}
     directory = pathlib.Path(directory).absolute()
-    _empty_trash(directory)
-    for s in all_steps(directory):
-        if s >= step:
-            _remove(directory, s)
-    with _manager(directory) as m:
+    shutil.rmtree(directory / _TRASH, ignore_errors=True)  # a removal that a kill interrupted
+    with _manager(directory, keep) as m:
+        for s in m.all_steps():
+            if s >= step:
+                m.delete(s)
         m.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
                                              meta=ocp.args.JsonSave(meta)), force=True)
         m.wait_until_finished()
-    for s in all_steps(directory)[:-keep]:
-        _remove(directory, s)
+    shutil.rmtree(directory / _TRASH, ignore_errors=True)
     return directory / str(step)
 
 
