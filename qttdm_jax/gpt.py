@@ -9,6 +9,7 @@ dtype at each matmul; the residual stream, LayerNorm statistics and softmax are 
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -93,11 +94,8 @@ def fill_normal(template, key):
 
 def _split(flat, shapes) -> list:
     """Consecutive slices of the 1-D `flat`, reshaped to `shapes`."""
-    out, i = [], 0
-    for shape in shapes:
-        out.append(flat[i:i + math.prod(shape)].reshape(shape))
-        i += math.prod(shape)
-    return out
+    ends = list(itertools.accumulate(math.prod(shape) for shape in shapes))
+    return [x.reshape(shape) for x, shape in zip(jnp.split(flat, ends[:-1]), shapes)]
 
 
 def _ln_params(*lead, d):
