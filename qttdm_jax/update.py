@@ -78,8 +78,7 @@ def model_inputs(config: ExperimentConfig, stats, batch: dict, keys: tuple[str, 
 
 
 def _all_finite(*trees) -> jax.Array:
-    leaves = [x for t in trees for x in jax.tree.leaves(t)]
-    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(trees)]))
 
 
 def make_learner(config: ExperimentConfig, tdm_spec, qt_spec, total_updates: int) -> LearnerFns:
