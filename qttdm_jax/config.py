@@ -60,10 +60,7 @@ class AgentConfig:
         """Trains the QT; "tdm" does not."""
         return AGENT_KINDS[self.kind][1]
 
-    @property
-    def plans(self) -> bool:
-        """Acts by planning through the TDM; otherwise greedily with the QT (model-free)."""
-        return self.uses_tdm
+    plans = uses_tdm  # acts by planning through the TDM; otherwise greedily with the QT
 
     @property
     def terminal_value(self) -> bool:
