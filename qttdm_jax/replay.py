@@ -56,12 +56,9 @@ def add(buffer: Buffer, obs, action_bins, reward) -> Buffer:
 
     obs: [T+1, M] (s_0 .. s_T), action_bins: [T, N] ints in [0, K), reward: [T].
     """
-    c, t1, m = buffer.obs.shape[-3:]
-    n = buffer.action_bins.shape[-1]
-    t = t1 - 1
-    checks.shape("obs", obs, (t1, m))
-    checks.shape("action_bins", action_bins, (t, n))
-    checks.shape("reward", reward, (t,))
+    checks.shape("obs", obs, buffer.obs.shape[-2:])
+    checks.shape("action_bins", action_bins, buffer.action_bins.shape[-2:])
+    checks.shape("reward", reward, buffer.reward.shape[-1:])
     reward = jnp.asarray(reward, jnp.float32)
     p = buffer.pointer
     return buffer.replace(
@@ -71,7 +68,7 @@ def add(buffer: Buffer, obs, action_bins, reward) -> Buffer:
         reward=buffer.reward.at[p].set(reward),
         episode_return=buffer.episode_return.at[p].set(jnp.sum(reward)),
         count=buffer.count + 1,
-        pointer=(p + 1) % c,
+        pointer=(p + 1) % buffer.capacity,
     )
 
 
