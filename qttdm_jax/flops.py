@@ -103,18 +103,16 @@ def planning(planner: PlannerConfig, tdm_spec: TDMSpec, qt_spec: QTSpec | None =
             "rollouts": I * J + jq}
 
 
-def update(tdm_spec: TDMSpec | None, qt_spec: QTSpec | None, tdm_batch: int | None = None,
-           qt_batch: int | None = None) -> dict:
+def update(tdm_spec: TDMSpec | None, qt_spec: QTSpec | None, tdm_batch: int | None = None) -> dict:
     """One training update: TDM and/or QT forward + backward (~3x forward), plus the QT's two
     target forwards (all N tokens at s_t, the state token at s_{t+n}) without backward; batches
-    default to the specs' configs, the TDM segment has `context_steps` steps."""
+    of the specs' configs (the TDM's: `tdm_batch` if given), TDM segments of `context_steps`."""
     out = {"tdm_flops": 0, "qt_flops": 0}
     if tdm_spec is not None:
         B = tdm_spec.cfg.batch_size if tdm_batch is None else tdm_batch
         out["tdm_flops"] = 3 * B * tdm_forward(tdm_spec, tdm_spec.cfg.context_steps)
     if qt_spec is not None:
-        B = qt_spec.cfg.batch_size if qt_batch is None else qt_batch
-        out["qt_flops"] = B * (3 * qt_forward(qt_spec) + qt_forward(qt_spec)
-                               + qt_forward(qt_spec, 1))
+        out["qt_flops"] = qt_spec.cfg.batch_size * (3 * qt_forward(qt_spec) + qt_forward(qt_spec)
+                                                    + qt_forward(qt_spec, 1))
     out["flops"] = out["tdm_flops"] + out["qt_flops"]
     return out
