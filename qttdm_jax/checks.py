@@ -53,10 +53,8 @@ def choice(name: str, value: Any, choices: Iterable[str]) -> None:
     require(value in choices, name, value, "one of " + ", ".join(choices))
 
 
-@functools.cache
-def type_hints(cls: type) -> dict[str, Any]:
-    """The resolved field annotations of a class (strings under postponed evaluation)."""
-    return typing.get_type_hints(cls)
+# The resolved field annotations of a class (strings under postponed evaluation), once a class.
+type_hints = functools.cache(typing.get_type_hints)
 
 
 def optional_type(tp: Any) -> tuple[Any, bool]:
