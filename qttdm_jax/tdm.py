@@ -122,8 +122,7 @@ def heads(spec: TDMSpec, params, h, *, key=None, train=False):
     bits = (None, None)
     if train and rate > 0:
         # Both heads' dropout masks from one draw (one random site to compile).
-        hidden = len(params["state_head"]) - 1
-        shape = (2, hidden) + h.shape[:-1] + (spec.cfg.head_hidden,)
+        shape = (2, spec.cfg.head_layers) + h.shape[:-1] + (spec.cfg.head_hidden,)
         bits = jax.random.bits(key, shape, jnp.uint16)
     next_obs = _mlp(params["state_head"], h, dt, rate, bits[0])
     reward = _mlp(params["reward_head"], h, dt, rate, bits[1])[..., 0]
