@@ -48,14 +48,11 @@ def tdm_rollout(spec: TDMSpec, horizon: int, use_cache: bool = True) -> int:
     """`tdm.rollout` of one sequence: H calls of N+1 tokens after t(N+1) cached ones, or (no cache)
     H calls over the whole (t+1)(N+1)-token prefix; heads once per step either way."""
     n, emb = spec.tokens_per_step, 2 * spec.obs_size * spec.cfg.d_model
-    total = 0
-    for t in range(horizon):
-        if use_cache:
-            total += emb + gpt_forward(spec.gpt_spec, n, t * n)
-        else:
-            total += (t + 1) * emb + gpt_forward(spec.gpt_spec, (t + 1) * n)
-        total += tdm_heads(spec)
-    return total
+    if use_cache:
+        calls = (emb + gpt_forward(spec.gpt_spec, n, t * n) for t in range(horizon))
+    else:
+        calls = ((t + 1) * emb + gpt_forward(spec.gpt_spec, (t + 1) * n) for t in range(horizon))
+    return sum(calls) + horizon * tdm_heads(spec)
 
 
 def qt_heads(spec: QTSpec) -> int:
