@@ -101,11 +101,10 @@ class CsvLog:
         self._f = open(self.path, "a", newline="")
 
     def append(self, rows: Iterable[dict[str, Any]]) -> None:
+        """Append whole rows and flush them to disk."""
         w = csv.writer(self._f, lineterminator="\n")
         for r in rows:
             w.writerow([_fmt(r[c]) for c in self.columns])
-
-    def flush(self) -> None:
         self._f.flush()
         os.fsync(self._f.fileno())
 
@@ -173,7 +172,6 @@ class TensorBoard:
             with open(path, newline="") as f:
                 return [{k: _number(v) for k, v in r.items()} for r in csv.DictReader(f)]
         self.write(read(metrics_csv), read(eval_csv))
-        self.flush()
 
     def write(self, rows: list[dict[str, Any]], evals: list[dict[str, Any]]) -> None:
         for r in rows:
@@ -186,8 +184,6 @@ class TensorBoard:
             w, step = self.writers[r["seed"]], r["env_step"]
             w.add_scalar("eval/return_mean", r["return_mean"], step)
             w.add_scalar("eval/success_rate", r["success_rate"], step)
-
-    def flush(self) -> None:
         for w in self.writers.values():
             w.flush()
 

@@ -102,17 +102,13 @@ class _Logs:
     def write(self, rows, evals) -> None:
         self.metrics.append(rows)
         self.evals.append(evals)
-        self.metrics.flush()
-        self.evals.flush()
         if self.tb is not None:
             self.tb.write(rows, evals)
-            self.tb.flush()
 
     def close(self) -> None:
-        self.metrics.close()
-        self.evals.close()
-        if self.tb is not None:
-            self.tb.close()
+        for log in (self.metrics, self.evals, self.tb):
+            if log is not None:
+                log.close()
 
 
 class _Progress:
