@@ -159,8 +159,9 @@ def render_metaworld(env, reset_key, actions, obs, say) -> list:
 
 def write_video(path: Path, frames, fps: float) -> None:
     """Frames [H, W, 3] uint8 as an H.264 .mp4 (PyAV) or a .gif (Pillow), written atomically."""
-    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
-    try:
+    from experiments.runlog import replacing
+
+    with replacing(path) as tmp:
         if path.suffix.lower() == ".gif":
             from PIL import Image
 
@@ -179,10 +180,6 @@ def write_video(path: Path, frames, fps: float) -> None:
                     frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")
                     container.mux(stream.encode(frame))
                 container.mux(stream.encode())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 # ---- the command ------------------------------------------------------------------------------

@@ -14,7 +14,6 @@ import argparse
 import csv
 import json
 import math
-import os
 import sys
 from collections import defaultdict
 from dataclasses import dataclass
@@ -23,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments import fail, inform
-from experiments.runlog import EVAL_COLUMNS, METRICS_COLUMNS
+from experiments.runlog import EVAL_COLUMNS, METRICS_COLUMNS, replacing
 
 _KEYS = ("seed", "iteration", "env", "env_step")
 EVAL_METRICS = tuple(c for c in EVAL_COLUMNS if c not in _KEYS)
@@ -194,13 +193,8 @@ def save(fig, out: Path) -> None:
         raise ValueError(f"invalid --out {out}: accepted file types are "
                          f"{', '.join('.' + k for k in sorted(supported))}")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    try:
+    with replacing(out) as tmp:
         fig.savefig(tmp, dpi=120, format=fmt)
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def plot(run_dirs: list[Path], out: Path, metric: str | None = None) -> None:

@@ -7,6 +7,7 @@ and resumed run ends with exactly the rows of an uninterrupted one.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -25,14 +26,24 @@ METRICS_COLUMNS = ("seed", "iteration", "env", "env_step") + EPISODE_COLUMNS + t
 EVAL_COLUMNS = ("seed", "iteration", "env_step", "return_mean", "return_std", "success_rate")
 
 
+@contextlib.contextmanager
+def replacing(path: Path):
+    """A temporary path beside `path` to write to: it replaces `path` when the block ends without
+    an error, so that `path` holds either its old content or the whole new one; else it is
+    deleted."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def _write_atomic(path: Path, text: str) -> None:
-    """Write `text` so that `path` holds either its old content or the whole new one."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
+    with replacing(path) as tmp, open(tmp, "w", newline="") as f:
         f.write(text)
         f.flush()
         os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def write_json_atomic(path: Path | str, obj: Any) -> None:
