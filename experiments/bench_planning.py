@@ -45,6 +45,19 @@ def _params(config, tdm_spec, qt_spec, batch: int):
     return jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(0), batch))
 
 
+def timed(fn, *args, repeats: int = 3):
+    """(compile+first-call seconds, median seconds of `repeats` further calls)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return first, float(np.median(times))
+
+
 def decision_scan(config, bundle, action_size: int, decisions: int):
     """(params, obs, key) -> the actions of `decisions` planning decisions from one state."""
     def run(params, obs, key):
@@ -68,14 +81,7 @@ def bench_one(config, batch: int, decisions: int, repeats: int, profile: bool = 
     t0 = time.perf_counter()
     compiled = fn.lower(params, obs, keys).compile()
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(params, obs, keys))  # warm-up
-    times = []
-    for r in range(repeats):
-        k = jax.random.split(jax.random.PRNGKey(3 + r), batch)
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(params, obs, k))
-        times.append(time.perf_counter() - t0)
-    t = float(np.median(times)) / decisions
+    t = timed(compiled, params, obs, keys, repeats=repeats)[1] / decisions  # after a warm-up
     if not config.agent.plans:
         per_decision = flops.qt_greedy(qt_spec)
     else:

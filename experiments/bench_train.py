@@ -13,37 +13,22 @@ from __future__ import annotations
 
 import json
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 import envs
 from experiments import fail, positive_int, positive_ints
-from experiments.bench_planning import decision_scan, parser, report
+from experiments.bench_planning import decision_scan, parser, report, timed
 from experiments.gpuprofile import device_profile
 from qttdm_jax import flops, replay
 from qttdm_jax import train as train_lib
 from qttdm_jax.config import make_config
 
 
-def _timed(fn, *args, repeats: int = 3):
-    """(compile+first-call seconds, median seconds of `repeats` further calls)."""
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return first, float(np.median(times))
-
-
 def _random_buffer(trainer, key, episodes: int):
     s, M, N, K = trainer.schedule, trainer.obs_size, trainer.action_size, trainer.config.agent.num_bins
-    buf = replay.init(max(episodes, 1), s.episode_length, M, N)
+    buf = replay.init(episodes, s.episode_length, M, N)
     for e in range(episodes):
         k1, k2, k3 = jax.random.split(jax.random.fold_in(key, e), 3)
         buf = replay.add(buf, jax.random.normal(k1, (s.episode_length + 1, M)),
@@ -69,7 +54,7 @@ def bench(config, num_seeds: int, updates: int, decisions: int, loop: int, repea
         return jax.lax.scan(one, learner, jnp.arange(updates))
 
     f_upd = jax.jit(jax.vmap(many_updates))
-    first, t = _timed(f_upd, states.learner, buffers, keys, repeats=repeats)
+    first, t = timed(f_upd, states.learner, buffers, keys, repeats=repeats)
     row.update(update_compile_s=first - t, ms_per_update=1e3 * t / updates,
                updates_per_s=num_seeds * updates / t,
                update_tflops=num_seeds * updates * flops.update(
@@ -86,7 +71,7 @@ def bench(config, num_seeds: int, updates: int, decisions: int, loop: int, repea
 
     f_act = jax.jit(jax.vmap(decision_scan(config, trainer.models, trainer.action_size,
                                            decisions)))
-    first, t = _timed(f_act, states.learner.acting_params, obs, keys, repeats=repeats)
+    first, t = timed(f_act, states.learner.acting_params, obs, keys, repeats=repeats)
     row.update(decision_compile_s=first - t, ms_per_decision=1e3 * t / decisions,
                decisions_per_s=num_seeds * decisions / t)
 
@@ -96,7 +81,7 @@ def bench(config, num_seeds: int, updates: int, decisions: int, loop: int, repea
         start = jnp.int32(-(-config.train.seed_steps // (s.episode_length * s.envs)))
         states = states.replace(buffer=jax.vmap(replay.add_batch, in_axes=(0, None, None, None))(
             states.buffer, buffer.obs, buffer.action_bins, buffer.reward))
-        first, t = _timed(lambda st: run(st, start, loop), states, repeats=1)
+        first, t = timed(lambda st: run(st, start, loop), states, repeats=1)
         agent_steps = loop * s.episode_length * s.envs
         row.update(loop_compile_s=first - t, ms_per_agent_step=1e3 * t / agent_steps,
                    env_steps_per_s=num_seeds * agent_steps * s.action_repeat / t)
