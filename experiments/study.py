@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import fail
+from experiments import fail, positive_int
 from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS
 
 # Env steps per task sized to a short CPU run of the `tiny` preset with 2 seeds (BENCHMARKS.md):
@@ -176,9 +176,10 @@ def main(argv=None) -> int:
     p.add_argument("--tasks", default="all", help="all, none, or comma-separated task names")
     p.add_argument("--agents", default="qt-tdm", help="comma-separated agents (qt-tdm, tdm, qt)")
     p.add_argument("--preset", default="tiny", choices=tuple(SIZE_PRESETS))
-    p.add_argument("--seeds", type=int, default=2)
-    p.add_argument("--env-steps", type=int, help="budget for every task (default: BUDGETS)")
-    p.add_argument("--random-episodes", type=int, default=16)
+    p.add_argument("--seeds", type=positive_int, default=2)
+    p.add_argument("--env-steps", type=positive_int,
+                   help="budget for every task (default: BUDGETS)")
+    p.add_argument("--random-episodes", type=positive_int, default=16)
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     p.add_argument("--out", type=Path, required=True, help="study directory")
     p.add_argument("--report", type=Path, help="write the markdown table here")
@@ -187,10 +188,6 @@ def main(argv=None) -> int:
     try:
         tasks = _names(args.tasks, TASKS, "--tasks")
         agents = _names(args.agents, AGENTS, "--agents")
-        if args.seeds < 1 or args.random_episodes < 1:
-            raise ValueError("invalid --seeds/--random-episodes: accepted values are integers >= 1")
-        if args.env_steps is not None and args.env_steps < 1:
-            raise ValueError(f"invalid --env-steps={args.env_steps}: accepted values are integers >= 1")
     except ValueError as e:
         return fail(e)
     out = args.out.expanduser().absolute()
