@@ -29,17 +29,6 @@ def _keys(rep: int, batch: int):
     return jax.random.split(jax.random.key(rep), batch)
 
 
-def _plain_envs(task: str, batch: int, kind: str):
-    if kind == "gym":
-        import gymnasium as gym
-        import metaworld  # noqa: F401  (registers Meta-World/MT1)
-
-        return [gym.make("Meta-World/MT1", env_name=f"{task}-v3", seed=i) for i in range(batch)]
-    from envs.metaworld_host import make_simulator
-
-    return [make_simulator(task, 10**9) for _ in range(batch)]
-
-
 def _time_plain(envs, actions: np.ndarray, seeds=None) -> tuple[float, float]:
     """actions [steps, B, 4]; steps every env once per env step, as a sequential loop does.
 
@@ -109,22 +98,25 @@ def main(argv=None) -> None:
         p.error("--steps must be a multiple of --action-repeat")
     task = args.task[len("mw-"):]
     warnings.simplefilter("ignore")
+    import gymnasium as gym
+    import jax
+    import metaworld  # noqa: F401  (registers Meta-World/MT1)
+
+    from envs.metaworld_host import make_simulator
 
     results = []
     for batch in args.batch:
-        import jax
-
         rng = np.random.default_rng(batch)
         held = rng.uniform(-1, 1, (args.steps // args.action_repeat, batch, 4)).astype(np.float32)
         actions = np.repeat(held, args.action_repeat, axis=0)  # [steps, B, 4], each held `repeat`
         seeds = {r: np.asarray(jax.vmap(lambda k: jax.random.bits(k, (2,), jax.numpy.uint32))(
             _keys(r, batch))) for r in range(-1, args.repeats)}
-        paths = {}
-        gym_envs = _plain_envs(task, batch, "gym")
-        raw_envs = _plain_envs(task, batch, "raw")
-        paths["gym"] = lambda r: _time_plain(gym_envs, actions)
-        # The same episodes (seeds) and actions as the callback path: the same physics work.
-        paths["raw"] = lambda r: _time_plain(raw_envs, actions, seeds[r])
+        gym_envs = [gym.make("Meta-World/MT1", env_name=f"{task}-v3", seed=i)
+                    for i in range(batch)]
+        raw_envs = [make_simulator(task, 10**9) for _ in range(batch)]
+        # raw: the same episodes (seeds) and actions as the callback path, the same physics work
+        paths = {"gym": lambda r: _time_plain(gym_envs, actions),
+                 "raw": lambda r: _time_plain(raw_envs, actions, seeds[r])}
         closers = []
         for w in args.workers:
             env, timed = _callback_runner(task, batch, args.steps, args.action_repeat, w)
