@@ -160,7 +160,6 @@ def figure(run_dirs: list[Path], metric: str | None = None):
     rows = math.ceil(len(tasks) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
     for ax, task in zip(axes.flat, tasks):
-        shown = set()
         for agent in sorted(groups[task]):
             labelled = group_curves(groups[task][agent])
             for label, curves in labelled:
@@ -173,10 +172,10 @@ def figure(run_dirs: list[Path], metric: str | None = None):
                     (line,) = ax.plot(steps, mean, color=c, label=label)
                     ax.fill_between(steps, mean - std, mean + std, color=line.get_color(),
                                     alpha=0.2)
-                shown.add(groups[task][agent][0].metric)
         ax.set_title(task)
         ax.set_xlabel("env steps")
-        ax.set_ylabel(" / ".join(_LABELS.get(m, m) for m in sorted(shown)))
+        shown = metric or default_metric(task)  # load_run's choice: one metric per task
+        ax.set_ylabel(_LABELS.get(shown, shown))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     for ax in list(axes.flat)[len(tasks):]:
