@@ -48,6 +48,17 @@ def positive_int(text: str) -> int:
     return positive_ints(text, many=False)[0]
 
 
+def names_of(*accepted: str):
+    """An argparse type: comma-separated names, each one of `accepted`."""
+    def names(text: str) -> list[str]:
+        values = text.split(",")
+        if not set(values) <= set(accepted):
+            raise argparse.ArgumentTypeError(f"invalid value {text!r}: accepted values are "
+                                             + ", ".join(accepted))
+        return values
+    return names
+
+
 def inform(msg: str) -> None:
     """A progress or warning line on stderr, flushed at once."""
     print(msg, file=sys.stderr, flush=True)

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import envs
 from envs.core import AutoReset
 from envs.dmc.common import SIMULATORS
-from experiments import positive_int, positive_ints
+from experiments import names_of, positive_int, positive_ints
 from experiments.runlog import write_json_atomic
 
 
@@ -91,13 +91,6 @@ def _table(report: dict) -> str:
     return "\n".join(lines)
 
 
-def _simulators(text: str) -> list[str]:
-    names = text.split(",")
-    if not set(names) <= set(SIMULATORS):
-        raise argparse.ArgumentTypeError(f"{text!r}: accepted values are {', '.join(SIMULATORS)}")
-    return names
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     which = p.add_mutually_exclusive_group(required=True)
@@ -112,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ls-iterations", type=positive_ints,
                    help="comma-separated solver line-search caps to compare (default: the model's)")
-    p.add_argument("--simulator", type=_simulators, default=["mjx"],
+    p.add_argument("--simulator", type=names_of(*SIMULATORS), default=["mjx"],
                    help="comma-separated DMC simulators to compare: mjx, mujoco (MuJoCo C)")
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import fail, positive_int, positive_ints
+from experiments import fail, names_of, positive_int, positive_ints
 from experiments.describe import task_sizes
 from experiments.gpuprofile import device_profile
 from experiments.runlog import format_table, write_json_atomic
@@ -169,20 +169,17 @@ def main(argv=None) -> int:
                profile="also trace one call: kernels and GPU-busy time per decision")
     p.add_argument("--batch", type=positive_ints, default=[1, 8, 64, 256],
                    help="comma-separated agent counts")
-    p.add_argument("--kv-cache", default="on", help="on and/or off, comma-separated")
+    p.add_argument("--kv-cache", type=names_of("on", "off"), default="on",
+                   help="on and/or off, comma-separated")
     p.add_argument("--horizons", type=positive_ints, help="comma-separated horizons (default: "
                                                           "the config's)")
     p.add_argument("--plot", help="write decisions/s against batch here (png/pdf/svg)")
     args = p.parse_args(argv)
     try:
-        caches = args.kv_cache.split(",")
-        for c in caches:
-            if c not in ("on", "off"):
-                raise ValueError(f"invalid --kv-cache={c!r}: accepted values are on, off")
         base = make_config(args.task, args.agent, args.preset, args.set)
         horizons = args.horizons or [base.planner.horizon]
         configs = []
-        for h, pr, kv in itertools.product(horizons, args.precision.split(","), caches):
+        for h, pr, kv in itertools.product(horizons, args.precision.split(","), args.kv_cache):
             c = override(base, ("planner.horizon", h), ("agent.compute_dtype", pr),
                          ("planner.use_kv_cache", kv == "on"))
             tdm.check_horizon(tdm.TDMSpec.from_config(c, *task_sizes(c.task)), h)
