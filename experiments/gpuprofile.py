@@ -17,7 +17,7 @@ import jax
 
 
 def device_profile(fn, *args) -> dict:
-    """{"wall_ms", "kernels", "busy_ms", "kernel_ms_sum", "mean_kernel_us", "top_kernels"}; empty off-GPU."""
+    """{"wall_ms", "kernels", "busy_ms", "mean_kernel_us", "top_kernels"}; empty off-GPU."""
     jax.block_until_ready(fn(*args))  # compiled and warm
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d):
@@ -46,8 +46,7 @@ def device_profile(fn, *args) -> dict:
     for s, e in spans:  # the length of the union of the spans
         busy += max(0, e - max(s, end))
         end = max(end, e)
-    total = sum(e - s for s, e in spans)
     return {"wall_ms": 1e3 * wall, "kernels": len(spans), "busy_ms": busy / 1e6,
-            "kernel_ms_sum": total / 1e6, "mean_kernel_us": total / 1e3 / len(spans),
-            "top_kernels": [{"name": k[:120], "count": n, "ms": t / 1e6}
-                            for k, (n, t) in sorted(by_name.items(), key=lambda kv: -kv[1][1])[:20]]}
+            "mean_kernel_us": sum(e - s for s, e in spans) / 1e3 / len(spans),
+            "top_kernels": [{"name": k[:120], "count": n, "ms": t / 1e6} for k, (n, t)
+                            in sorted(by_name.items(), key=lambda kv: -kv[1][1])[:20]]}
