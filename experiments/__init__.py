@@ -17,6 +17,7 @@ import io
 import logging
 import re
 import sys
+import tempfile
 import warnings
 
 _WARP_MODULE = "mujoco.mjx.warp"
@@ -57,6 +58,17 @@ def names_of(*accepted: str):
                                              + ", ".join(accepted))
         return values
     return names
+
+
+def check_writable(folder, what: str) -> None:
+    """Create `folder` if missing and write a file in it; ValueError `cannot write {what}: ...`
+    when either fails."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".write-test-"):
+            pass
+    except OSError as e:
+        raise ValueError(f"cannot write {what}: {e.strerror or e}") from None
 
 
 def inform(msg: str) -> None:

@@ -17,12 +17,11 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from experiments import fail, inform
+from experiments import check_writable, fail, inform
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 FRAME_HEIGHT, FRAME_WIDTH = 240, 320  # dm_control's default render size
@@ -58,12 +57,7 @@ def check_video_path(video: Path) -> None:
         except ImportError:
             raise ValueError("--video .mp4 needs PyAV: pip install -e \".[video]\" (or give a "
                              ".gif path)") from None
-    try:
-        video.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=video.parent, prefix=".write-test-"):
-            pass
-    except OSError as e:
-        raise ValueError(f"cannot write --video {video}: {e.strerror or e}") from None
+    check_writable(video.parent, f"--video {video}")
 
 
 # ---- evaluation -------------------------------------------------------------------------------

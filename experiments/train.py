@@ -17,7 +17,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from experiments import fail, inform
+from experiments import check_writable, fail, inform
 from qttdm_jax.config import (AGENTS, SIZE_PRESETS, TASKS, ExperimentConfig, flat, make_config,
                               override)
 
@@ -136,13 +136,7 @@ def prepare_out(args) -> Path:
             raise ValueError(f"{out} already holds a run: use --resume to continue it or --force "
                              "to delete it and start again")
         shutil.rmtree(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write-test"
-        probe.write_text("ok")
-        probe.unlink()
-    except OSError as e:
-        raise ValueError(f"cannot write to --out {out}: {e.strerror or e}") from None
+    check_writable(out, f"to --out {out}")
     return out
 
 
