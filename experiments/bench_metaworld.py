@@ -19,6 +19,7 @@ import warnings
 
 import numpy as np
 
+from envs.registry import names
 from experiments import positive_int, positive_ints
 from experiments.runlog import write_json_atomic
 
@@ -77,7 +78,7 @@ def _callback_runner(task: str, batch: int, steps: int, repeat: int, workers: in
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--task", default="mw-hammer", help="registry name, e.g. mw-hammer")
+    p.add_argument("--task", default="mw-hammer", choices=names("metaworld"))
     p.add_argument("--batch", type=positive_ints, default=[1, 4, 16],
                    help="comma-separated batch sizes")
     p.add_argument("--steps", type=positive_int, default=200,
@@ -89,11 +90,6 @@ def main(argv=None) -> None:
                    help="timed runs per path (best is kept)")
     p.add_argument("--json", default=None, help="write the results here")
     args = p.parse_args(argv)
-
-    from envs.registry import names
-
-    if args.task not in names("metaworld"):
-        p.error(f"--task must be one of {', '.join(names('metaworld'))}")
     if args.steps % args.action_repeat:
         p.error("--steps must be a multiple of --action-repeat")
     task = args.task[len("mw-"):]
