@@ -104,15 +104,15 @@ def main(argv=None) -> int:
     if args.loop < 0:
         p.error(f"argument --loop: invalid value {args.loop}: accepted values are integers >= 0")
     try:
-        precisions = args.precision.split(",")
-        configs = {pr: make_config(args.task, args.agent, args.preset,
-                                   list(args.set) + [f"agent.compute_dtype={pr}"]) for pr in precisions}
+        configs = [make_config(args.task, args.agent, args.preset,
+                               list(args.set) + [f"agent.compute_dtype={pr}"])
+                   for pr in args.precision.split(",")]
     except ValueError as e:
         return fail(e)
     results = []
-    for pr in precisions:
+    for config in configs:
         for n in args.seeds:
-            results.append(bench(configs[pr], n, args.updates, args.decisions, args.loop, args.repeats,
+            results.append(bench(config, n, args.updates, args.decisions, args.loop, args.repeats,
                                  args.profile))
             print(json.dumps(results[-1]), file=sys.stderr, flush=True)
     report(args, results, COLUMNS)
