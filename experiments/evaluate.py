@@ -190,13 +190,12 @@ def main(argv=None) -> int:
         _, config, seeds = read_run_config(out)
         if video is not None:
             check_video_path(video)
+            os.environ.setdefault("MUJOCO_GL", "egl")  # headless; read once, at MuJoCo's import
         from qttdm_jax import checkpoint
 
         if checkpoint.latest_step(out / "checkpoints") is None:
             raise ValueError(f"no checkpoint in {out / 'checkpoints'}: the run stopped before its "
                              "first one")
-        if video is not None and "MUJOCO_GL" not in os.environ:
-            os.environ["MUJOCO_GL"] = "egl"  # headless; read once, when MuJoCo is imported
         import envs
 
         env = envs.make(config.task, **config.env.overrides())

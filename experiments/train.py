@@ -11,6 +11,7 @@ anything compiles; README.md describes the run directory, `--resume` and the com
 from __future__ import annotations
 
 import argparse
+import collections
 import os
 import shutil
 import sys
@@ -161,20 +162,16 @@ class CacheHits:
     def __init__(self):
         import jax
 
-        self.hits = self.misses = 0
-
-        def listen(event, **kwargs):
-            if event == "/jax/compilation_cache/cache_hits":
-                self.hits += 1
-            elif event == "/jax/compilation_cache/cache_misses":
-                self.misses += 1
-        jax.monitoring.register_event_listener(listen)
+        self.events = collections.Counter()
+        jax.monitoring.register_event_listener(lambda event, **_: self.events.update([event]))
 
     def summary(self) -> str:
-        if self.hits and not self.misses:
+        hits = self.events["/jax/compilation_cache/cache_hits"]
+        misses = self.events["/jax/compilation_cache/cache_misses"]
+        if hits and not misses:
             return "from the compilation cache"
-        if self.hits:
-            return f"partly from the compilation cache ({self.hits} hit(s), {self.misses} miss(es))"
+        if hits:
+            return f"partly from the compilation cache ({hits} hit(s), {misses} miss(es))"
         return "compiled afresh (now cached)"
 
 
