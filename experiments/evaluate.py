@@ -112,13 +112,10 @@ def render_dmc(env, reset_key, actions, obs, say) -> list:
     model, host = env.unwrapped.replayed(data)
     camera = 0 if model.ncam > 0 else -1  # dm_control's tracking "side" / reacher's "fixed"
     frames = []
-    renderer = mujoco.Renderer(model, FRAME_HEIGHT, FRAME_WIDTH)
-    try:
+    with mujoco.Renderer(model, FRAME_HEIGHT, FRAME_WIDTH) as renderer:
         for d in host:  # each state as the env's `replayed` gives it
             renderer.update_scene(d, camera=camera)
             frames.append(renderer.render().copy())
-    finally:
-        renderer.close()
     return frames
 
 
@@ -136,16 +133,15 @@ def render_metaworld(env, reset_key, actions, obs, say) -> list:
     seed_simulator(sim, np.asarray(jax.device_get(base._seeds(reset_key))))
     sim.reset()
     frames, drift = [], 0.0
-    renderer = mujoco.Renderer(sim.model, FRAME_HEIGHT, FRAME_WIDTH)
     try:
-        for t, action in enumerate(np.asarray(actions, np.float32)):
-            for _ in range(env.action_repeat):
-                o, *_ = sim.step(np.clip(action, -1.0, 1.0))
-            drift = max(drift, float(np.max(np.abs(np.asarray(o, np.float32) - obs[t]))))
-            renderer.update_scene(sim.data, camera=METAWORLD_CAMERA)
-            frames.append(renderer.render()[::-1, ::-1].copy())
+        with mujoco.Renderer(sim.model, FRAME_HEIGHT, FRAME_WIDTH) as renderer:
+            for t, action in enumerate(np.asarray(actions, np.float32)):
+                for _ in range(env.action_repeat):
+                    o, *_ = sim.step(np.clip(action, -1.0, 1.0))
+                drift = max(drift, float(np.max(np.abs(np.asarray(o, np.float32) - obs[t]))))
+                renderer.update_scene(sim.data, camera=METAWORLD_CAMERA)
+                frames.append(renderer.render()[::-1, ::-1].copy())
     finally:
-        renderer.close()
         sim.close()
     _drift_warning(drift, say)
     return frames
