@@ -32,6 +32,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 from dm_control import suite
@@ -248,6 +249,22 @@ def test_one_control_step_matches_dm_control(cases, name):
     # The step did something (no lag, no frozen physics): the observation changed.
     assert np.abs(c.samples["obs1"] - c.samples["obs0"]).max() > 1e-2
     assert not np.asarray(c.stepped.done).any() and not np.asarray(c.stepped.truncated).any()
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_frames_for_drawing_have_mujocos_lights_and_cameras(cases, name):
+    """`replayed` (the video's frames): the lights' and cameras' poses MuJoCo's own forward pass
+    computes from the same joint state (MJX leaves the lights at zero: a darker scene)."""
+    c = cases(name)
+    model, frames = c.base.replayed(c.stepped.data)
+    assert len(frames) == len(c.samples["obs1"]) and model.nlight >= 1
+    for d in frames:
+        ref = mujoco.MjData(model)
+        ref.qpos[:], ref.qvel[:] = d.qpos, d.qvel
+        mujoco.mj_forward(model, ref)
+        for f in ("light_xpos", "light_xdir", "cam_xpos", "cam_xmat"):
+            np.testing.assert_allclose(getattr(d, f), getattr(ref, f), rtol=1e-5, atol=1e-5,
+                                       err_msg=f)
 
 
 @pytest.mark.parametrize("name", NAMES)

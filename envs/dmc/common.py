@@ -183,9 +183,14 @@ class DMCEnv(BaseEnv):
     def replayed(self, data: mjx.Data) -> tuple[mujoco.MjModel, list[mujoco.MjData]]:
         """For drawing: the model and one MjData per state of `data` (leading axis: steps), as
         the env holds them (MJX's position stage is current after every step, and a port may
-        keep episode state there, e.g. reacher's target in geom_xpos)."""
+        keep episode state there, e.g. reacher's target in geom_xpos). MJX leaves the lights'
+        and cameras' poses at zero, which the scene would light from the origin: they are
+        computed here from the bodies' poses, as MuJoCo's own forward pass does."""
         frames = mjx.get_data(self.mj_model, data)
-        return self.mj_model, frames if isinstance(frames, list) else [frames]
+        frames = frames if isinstance(frames, list) else [frames]
+        for d in frames:
+            mujoco.mj_camlight(self.mj_model, d)
+        return self.mj_model, frames
 
     @staticmethod
     def _physics_finite(data: mjx.Data) -> jax.Array:
