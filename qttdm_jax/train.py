@@ -112,7 +112,7 @@ class Trainer:
         observation with reward 0 until the episode ends).
         """
         cfg, env, K = self.config, self.env, self.config.agent.num_bins
-        k_reset, k_steps = jax.random.split(key)
+        k_reset, k_steps = _reset_and_steps(key)
         s0 = env.reset(k_reset)
         p0 = planner.init_state(cfg, self.action_size)
 
@@ -148,13 +148,13 @@ class Trainer:
     def _collect(self, params, key: jax.Array, count: int, explore: bool, random_phase=False,
                  decision0=0):
         return jax.vmap(lambda k: self._episode(params, k, explore, random_phase, decision0))(
-            jax.random.split(key, count))
+            _episode_keys(key, count))
 
     def evaluation_reset_key(self, run_key: jax.Array, i) -> jax.Array:
         """The reset key of the first episode of `evaluate(state, i)` for `state.key == run_key`
         (a video replays that episode's actions from this reset)."""
-        episodes = jax.random.split(evaluation_key(run_key, i), self.config.train.eval_episodes)
-        return jax.random.split(episodes[0])[0]  # as `_episode` splits its key
+        episodes = _episode_keys(evaluation_key(run_key, i), self.config.train.eval_episodes)
+        return _reset_and_steps(episodes[0])[0]
 
     # -- one iteration -----------------------------------------------------------------------
     def _iteration(self, state: RunState, i: jax.Array):
@@ -244,6 +244,17 @@ class Trainer:
 
 
 _EVAL_STREAM = 0x5EED  # separates evaluation randomness from the iteration's own
+
+
+def _episode_keys(key: jax.Array, count: int) -> jax.Array:
+    """The keys [count] of the episodes `_collect` runs from `key`."""
+    return jax.random.split(key, count)
+
+
+def _reset_and_steps(episode_key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """An episode's key -> (its reset key, the key its decisions fold their index into)."""
+    k_reset, k_steps = jax.random.split(episode_key)
+    return k_reset, k_steps
 
 
 def evaluation_key(run_key: jax.Array, iteration) -> jax.Array:
