@@ -15,10 +15,12 @@ import importlib.abc
 import importlib.machinery
 import io
 import logging
+import os
 import re
 import sys
 import tempfile
 import warnings
+from pathlib import Path
 
 _WARP_MODULE = "mujoco.mjx.warp"
 _WARP_MISSING = re.compile(r"^Failed to import (warp|mujoco_warp): No module named 'warp'$")
@@ -58,6 +60,19 @@ def names_of(*accepted: str):
                                              + ", ".join(accepted))
         return values
     return names
+
+
+@contextlib.contextmanager
+def replacing(path: Path):
+    """A temporary path beside `path` to write to: it replaces `path` when the block ends without
+    an error, so that `path` holds either its old content or the whole new one; else it is
+    deleted."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def check_writable(folder, what: str) -> None:

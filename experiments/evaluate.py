@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import check_writable, fail, inform
+from experiments import check_writable, fail, inform, replacing
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 FRAME_HEIGHT, FRAME_WIDTH = 240, 320  # dm_control's default render size
@@ -149,8 +149,6 @@ def render_metaworld(env, reset_key, actions, obs, say) -> list:
 
 def write_video(path: Path, frames, fps: float) -> None:
     """Frames [H, W, 3] uint8 as an H.264 .mp4 (PyAV) or a .gif (Pillow), written atomically."""
-    from experiments.runlog import replacing
-
     with replacing(path) as tmp:
         if path.suffix.lower() == ".gif":
             from PIL import Image

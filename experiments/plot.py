@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import fail, inform
-from experiments.runlog import EVAL_COLUMNS, METRICS_COLUMNS, replacing
+from experiments import fail, inform, replacing
+from experiments.runlog import EVAL_COLUMNS, METRICS_COLUMNS
 
 _KEYS = ("seed", "iteration", "env", "env_step")
 EVAL_METRICS = tuple(c for c in EVAL_COLUMNS if c not in _KEYS)

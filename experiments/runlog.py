@@ -7,7 +7,6 @@ and resumed run ends with exactly the rows of an uninterrupted one.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import json
 import math
@@ -17,6 +16,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from experiments import replacing
 from qttdm_jax.update import COUNTS, METRIC_COLUMNS
 
 # per episode (one per env), then per iteration (the learning step's, named in update.py)
@@ -24,19 +24,6 @@ EPISODE_COLUMNS = ("episode_return", "success", "physics_errors")
 METRICS_COLUMNS = ("seed", "iteration", "env", "env_step") + EPISODE_COLUMNS + tuple(
     METRIC_COLUMNS.values())
 EVAL_COLUMNS = ("seed", "iteration", "env_step", "return_mean", "return_std", "success_rate")
-
-
-@contextlib.contextmanager
-def replacing(path: Path):
-    """A temporary path beside `path` to write to: it replaces `path` when the block ends without
-    an error, so that `path` holds either its old content or the whole new one; else it is
-    deleted."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _write_atomic(path: Path, text: str) -> None:
