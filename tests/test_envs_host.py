@@ -157,6 +157,46 @@ def test_diverged_physics_ends_the_episode_and_stays_flagged_until_a_reset():
     assert float(out.reward[1]) > 0 and float(out.reward[0]) == float(out.reward[2]) == 0.0
 
 
+def _moving(state, speed):
+    """`state` with the walker's joint velocities set along a fixed direction, times `speed`."""
+    values = _from_bits(np.asarray(state.data["state"])).copy()
+    values[1 + 9:1 + 18] = np.random.RandomState(0).standard_normal(9) * speed
+    return state.replace(data=dict(state.data, state=jnp.asarray(values.view(np.int32))))
+
+
+def test_an_error_inside_a_fused_repeat_keeps_the_earlier_steps_as_the_loop_does():
+    """`step_repeat` (one host call per decision) against ActionRepeat's loop of single steps,
+    on walker states whose physics fails at the second or third control step: the decision
+    keeps the reward of the steps before the error and their last observation, and is flagged."""
+    base = envs.make("walker-walk", simulator="mujoco").unwrapped
+    start = base.reset(jax.random.key(0))
+    action = jnp.asarray(np.random.RandomState(1).uniform(-1, 1, base.action_size), jnp.float32)
+    # the first failing control step falls as the speed rises (none at 100, the first at 1000)
+    first_error = {}
+    for speed in np.geomspace(100, 1000, 25):
+        s = _moving(start, speed)
+        for t in range(4):
+            s = base.step(s, action)
+            if bool(s.info["physics_error"]):
+                first_error.setdefault(t, speed)
+                break
+    assert {1, 2} <= set(first_error), first_error
+    for t in (1, 2):
+        state = _moving(start, first_error[t])
+        for repeat in (t + 1, t + 2):  # the error at the last control step, and before it
+            s, total = state, 0.0
+            for _ in range(repeat):
+                s = base.step(s, action)
+                total += float(s.reward)
+            fused = base.step_repeat(state, action, repeat)
+            assert bool(fused.info["physics_error"]) and bool(fused.done)
+            assert float(fused.reward) > 0 and abs(float(fused.reward) - total) <= 1e-6 * repeat
+            np.testing.assert_array_equal(np.asarray(fused.obs), np.asarray(s.obs))
+            assert np.all(np.isfinite(np.asarray(fused.obs)))
+            again = base.step(fused, action)  # the state stays bad until a reset
+            assert bool(again.info["physics_error"]) and float(again.reward) == 0.0
+
+
 def test_bad_simulator_names_the_accepted_values():
     with pytest.raises(ValueError, match="simulator='gpu'.*accepted values are mjx, mujoco"):
         envs.make("walker-walk", simulator="gpu")
