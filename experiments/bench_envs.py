@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
 
-    tasks = ["walker-walk", "cheetah-run", "reacher-easy"] if args.all_dmc else [args.task]
+    tasks = envs.names("dmc") if args.all_dmc else [args.task]
     reports = []
     for task in tasks:
         for simulator in args.simulator:
