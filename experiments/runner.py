@@ -53,18 +53,27 @@ class _Stop:
 def restore_run(trainer, saved_trainer, seeds, ckpt_dir: Path, say=inform):
     """(states, iteration) of the newest intact checkpoint in `ckpt_dir`, made to fit `trainer`.
 
-    `saved_trainer` is the run as it was saved (its buffer capacity fixes the checkpoint's
-    shapes); a larger budget grows the replay buffer, keeping every stored episode.
+    `saved_trainer` is the run as its config.json describes it. Each checkpoint records the
+    buffer capacity it was saved with: config.json already holds a resumed run's larger budget
+    while its last checkpoints still hold the smaller buffer (a run killed before its first
+    checkpoint at the new budget, or a fallback past a damaged one). A larger budget grows the
+    replay buffer, keeping every stored episode.
     """
-    keys = train_lib.seed_keys(seeds)
-    template = jax.eval_shape(jax.vmap(saved_trainer.init), keys)
-    got = checkpoint.restore_newest(ckpt_dir, template)
+    template = jax.eval_shape(jax.vmap(saved_trainer.init), train_lib.seed_keys(seeds))
+
+    def fitting(metadata):  # leaves with an episode axis: [seeds, capacity, ...]
+        capacity = metadata.get("buffer_episodes", saved_trainer.schedule.buffer_episodes)
+        return template.replace(buffer=jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct(x.shape[:1] + (capacity,) + x.shape[2:], x.dtype)
+            if x.ndim > 1 else x, template.buffer))
+
+    got = checkpoint.restore_newest(ckpt_dir, fitting)
     for step, reason in got.skipped:
         say(f"skipped checkpoint {step}: {reason}")
     say(f"resuming from checkpoint {got.step} (iteration {got.metadata['iteration']})")
     states = got.state
     want = trainer.schedule.buffer_episodes
-    if saved_trainer.schedule.buffer_episodes != want:
+    if states.buffer.capacity != want:
         states = states.replace(buffer=jax.vmap(lambda b: replay.grow(b, want))(states.buffer))
     return states, int(got.metadata["iteration"])
 
@@ -216,7 +225,8 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
                         every > 0 and it // every > (it - n) // every):
                     checkpoint.save(ckpt_dir, it, states, {
                         "format": FORMAT, "iteration": it, "seeds": list(seeds),
-                        "env_steps": it * s.env_steps_per_iteration, "config": cfg.to_dict()})
+                        "env_steps": it * s.env_steps_per_iteration, "config": cfg.to_dict(),
+                        "buffer_episodes": s.buffer_episodes})
                     last_ckpt = it
                 if stop.signal is not None:
                     say(f"stopped at iteration {it}; checkpoint saved: continue with --resume")

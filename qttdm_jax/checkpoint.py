@@ -170,6 +170,8 @@ def _restore_step(m: ocp.CheckpointManager, path: pathlib.Path, step: int, templ
                               f"{meta.get('format_version') if isinstance(meta, dict) else '?'}; "
                               f"this code reads format {FORMAT_VERSION}")
     saved = meta["leaves"]
+    if callable(template):
+        template = template(meta["metadata"])
     leaves, paths = _leaves(template)
     if [s[0] for s in saved] != paths:
         missing = [s[0] for s in saved if s[0] not in paths][:5]
@@ -198,8 +200,10 @@ def _restore_step(m: ocp.CheckpointManager, path: pathlib.Path, step: int, templ
 
 def restore(directory, template, step: int | None = None) -> tuple[Any, dict]:
     """Load `<directory>/<step>` (the newest if None) into the structure of `template`, a pytree
-    whose leaves (arrays or `jax.ShapeDtypeStruct`s) fix shapes, dtypes and placement. Returns
-    (state, metadata), bitwise what `save` wrote, or raises `CheckpointError`."""
+    whose leaves (arrays or `jax.ShapeDtypeStruct`s) fix shapes, dtypes and placement, or a
+    function of the checkpoint's metadata returning one (for shapes that vary between a run's
+    checkpoints). Returns (state, metadata), bitwise what `save` wrote, or raises
+    `CheckpointError`."""
     directory = pathlib.Path(directory).absolute()
     steps = all_steps(directory)
     if not steps:

@@ -104,6 +104,25 @@ def test_restore_into_abstract_template(tmp_path):
     assert_bitwise_equal(restored, state)
 
 
+def test_template_chosen_from_each_checkpoints_metadata(tmp_path):
+    """A callable template gets the checkpoint's metadata: checkpoints of other shapes in one
+    directory (a buffer grown between them) each restore, and the newest's shapes win."""
+    small, large = run_state(num_seeds=2), run_state(seed=3, num_seeds=3)
+    ckpt.save(tmp_path, 1, small, {"seeds": 2})
+    ckpt.save(tmp_path, 2, large, {"seeds": 3})
+    shapes = {n: jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype), x)
+              for n, x in ((2, small), (3, large))}
+    seen = []
+
+    def template(metadata):
+        seen.append(metadata)
+        return shapes[metadata["seeds"]]
+
+    assert_bitwise_equal(ckpt.restore(tmp_path, template, step=1)[0], small)
+    assert_bitwise_equal(ckpt.restore_newest(tmp_path, template).state, large)
+    assert seen == [{"seeds": 2}, {"seeds": 3}]
+
+
 def test_resave_same_step_replaces_it_and_later_ones(tmp_path):
     ckpt.save(tmp_path, 3, {"x": jnp.zeros(3)}, {"n": 1})
     ckpt.save(tmp_path, 3, {"x": jnp.ones(3)}, {"n": 2})

@@ -57,6 +57,35 @@ def test_resume_of_finished_run_extends_it_exactly(full_run, tmp_path):
 
 
 @pytest.mark.slow
+def test_a_grown_resume_killed_before_its_first_checkpoint_resumes_again(full_run, tmp_path):
+    """`--resume --env-steps` rewrites config.json with the larger budget before it compiles;
+    killed then, the run's checkpoints still hold the smaller replay buffer. The next `--resume`
+    must restore them, and the finished run equal the larger budget run at once."""
+    import shutil
+
+    grown = tmp_path / "grown"
+    shutil.copytree(full_run, grown)
+    saved = sorted(p.name for p in (grown / "checkpoints").iterdir())
+    cmd = [sys.executable, "-m", "experiments.train", "--out", str(grown), "--resume",
+           "--env-steps", "1280", "--no-progress"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=subprocess_env(), stderr=subprocess.PIPE, text=True)
+    config = grown / "config.json"
+    deadline = time.time() + 600
+    while (json.loads(config.read_text())["config"]["train"]["env_steps"] != 1280
+           and proc.poll() is None and time.time() < deadline):
+        time.sleep(0.05)
+    proc.kill()
+    proc.communicate(timeout=60)
+    assert json.loads(config.read_text())["config"]["train"]["env_steps"] == 1280
+    assert sorted(p.name for p in (grown / "checkpoints").iterdir()) == saved
+    assert cli.main(["--out", str(grown), "--resume", "--no-progress"]) == 0
+    direct = tmp_path / "direct"
+    assert cli.main(args_for(direct, "--seeds", "2", steps=1280)) == 0
+    assert read_csv(grown / "metrics.csv") == read_csv(direct / "metrics.csv")
+    assert read_csv(grown / "eval.csv") == read_csv(direct / "eval.csv")
+
+
+@pytest.mark.slow
 def test_interrupt_and_resume_equals_uninterrupted(full_run, tmp_path):
     out = tmp_path / "interrupted"
     cmd = [sys.executable, "-m", "experiments.train"] + args_for(out, "--seeds", "2")
