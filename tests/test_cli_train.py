@@ -19,6 +19,19 @@ def full_run(tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="module")
+def direct_1280(tmp_path_factory):
+    """`full_run`'s command with the larger budget that the resume tests grow it to."""
+    out = tmp_path_factory.mktemp("runs") / "direct"
+    assert cli.main(args_for(out, "--seeds", "2", steps=1280)) == 0
+    return out
+
+
+def _assert_same_logs(a, b):
+    assert read_csv(a / "metrics.csv") == read_csv(b / "metrics.csv")
+    assert read_csv(a / "eval.csv") == read_csv(b / "eval.csv")
+
+
 def test_run_directory_contents(full_run):
     config = json.loads((full_run / "config.json").read_text())
     assert config["config"]["task"] == "reacher-easy" and config["seeds"] == [0, 1]
@@ -43,21 +56,19 @@ def test_existing_run_is_never_overwritten(full_run, capsys):
 
 
 @pytest.mark.slow
-def test_resume_of_finished_run_extends_it_exactly(full_run, tmp_path):
+def test_resume_of_finished_run_extends_it_exactly(full_run, direct_1280, tmp_path):
     """Resuming a finished run with a larger budget equals running the larger budget at once."""
     import shutil
 
     grown = tmp_path / "grown"
     shutil.copytree(full_run, grown)
     assert cli.main(["--out", str(grown), "--resume", "--env-steps", "1280", "--no-progress"]) == 0
-    direct = tmp_path / "direct"
-    assert cli.main(args_for(direct, "--seeds", "2", steps=1280)) == 0
-    assert read_csv(grown / "metrics.csv") == read_csv(direct / "metrics.csv")
-    assert read_csv(grown / "eval.csv") == read_csv(direct / "eval.csv")
+    _assert_same_logs(grown, direct_1280)
 
 
 @pytest.mark.slow
-def test_a_grown_resume_killed_before_its_first_checkpoint_resumes_again(full_run, tmp_path):
+def test_a_grown_resume_killed_before_its_first_checkpoint_resumes_again(full_run, direct_1280,
+                                                                        tmp_path):
     """`--resume --env-steps` rewrites config.json with the larger budget before it compiles;
     killed then, the run's checkpoints still hold the smaller replay buffer. The next `--resume`
     must restore them, and the finished run equal the larger budget run at once."""
@@ -79,10 +90,7 @@ def test_a_grown_resume_killed_before_its_first_checkpoint_resumes_again(full_ru
     assert json.loads(config.read_text())["config"]["train"]["env_steps"] == 1280
     assert sorted(p.name for p in (grown / "checkpoints").iterdir()) == saved
     assert cli.main(["--out", str(grown), "--resume", "--no-progress"]) == 0
-    direct = tmp_path / "direct"
-    assert cli.main(args_for(direct, "--seeds", "2", steps=1280)) == 0
-    assert read_csv(grown / "metrics.csv") == read_csv(direct / "metrics.csv")
-    assert read_csv(grown / "eval.csv") == read_csv(direct / "eval.csv")
+    _assert_same_logs(grown, direct_1280)
 
 
 @pytest.mark.slow
