@@ -85,11 +85,13 @@ EOF
   ;;
 poll)
   limit=${2:-540}
-  t0=$SECONDS
+  t0=$SECONDS i=0
   while (( SECONDS - t0 < limit )); do
     phase=$(cat $L/phase 2>/dev/null)
     [[ $phase == done* ]] && break
     sleep 10
+    # a call cut short by the device's time limit still returns what $OUT holds
+    (( i++ % 6 == 0 )) && summary > /dev/null
   done
   summary
   ;;
