@@ -9,7 +9,9 @@ threads: MetaWorld's Python reward code holds the GIL). A dead or failing worker
 
 from __future__ import annotations
 
+import atexit
 import multiprocessing
+import signal
 import traceback
 import weakref
 from typing import Any, Callable
@@ -25,6 +27,11 @@ def describe(exc: BaseException) -> str:
 
 
 def _worker_main(conn, factory: Callable[[], Any]) -> None:
+    # A terminal's Ctrl-C (and a batch system's SIGTERM) reaches the whole process group; the
+    # main process then checkpoints after its chunk, which needs the workers until the chunk
+    # ends. They stop when the parent closes them (`close`, also at its exit) or dies (EOF).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     obj = factory()
     while True:
         try:
@@ -66,6 +73,9 @@ class _ProcessShard:
             finally:
                 child.close()
             self.conn, self.proc = conn, proc
+            # before multiprocessing's own exit hook (registered earlier, so run later), whose
+            # SIGTERM the worker ignores and whose join would then wait forever
+            atexit.register(self.close)
 
     def _died(self) -> ShardError:
         self.proc.join(timeout=1)

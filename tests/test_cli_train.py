@@ -113,6 +113,27 @@ def test_interrupt_and_resume_equals_uninterrupted(full_run, tmp_path):
 
 
 @pytest.mark.slow
+def test_ctrl_c_to_the_process_group_checkpoints_a_run_with_worker_processes(tmp_path):
+    """A terminal's Ctrl-C reaches every process of the group, MetaWorld's workers too: they
+    must keep serving until the chunk ends, so that the run checkpoints and can resume."""
+    out = tmp_path / "mw-workers"
+    cmd = [sys.executable, "-m", "experiments.train"] + args_for(
+        out, "--seeds", "2", "--set", "env.workers=2", "--set", "train.checkpoint_every=1000",
+        task="mw-reach-wall", steps=32000)
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=subprocess_env(), stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    deadline = time.time() + 600
+    while (not (out / "metrics.csv").is_file() or len(read_csv(out / "metrics.csv")) < 4) and (
+            proc.poll() is None and time.time() < deadline):
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 128 + signal.SIGINT, err
+    assert "checkpoint saved: continue with --resume" in err
+    assert any((out / "checkpoints").iterdir())
+
+
+@pytest.mark.slow
 def test_sharded_over_two_devices_equals_unsharded(full_run, tmp_path):
     """4 seeds sharded over 2 devices (2 a device) against unsharded 2-seed runs of the same
     seeds: the same rows, exact while actions are random (the seed phase), the first updates'
