@@ -67,8 +67,8 @@ def load_run(path: Path, metric: str | None = None) -> Run:
         raise ValueError(f"{cfg_path} is not a run's config ({type(e).__name__}: {e})") from None
     metric = metric or default_metric(task)
     table = path / ("eval.csv" if metric in EVAL_METRICS else "metrics.csv")
-    if not table.is_file():
-        raise ValueError(f"{path} has no {table.name} (needed for --metric {metric})")
+    if not table.is_file():  # still compiling, or stopped before its first rows
+        return Run(path, task, agent, metric, {})
     scale = 100.0 if metric in _PERCENT else 1.0
     values: dict[int, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
     try:

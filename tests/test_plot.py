@@ -146,6 +146,18 @@ def test_a_run_without_values_is_left_out_with_a_warning(tmp_path, capsys):
     assert (tmp_path / "f.png").stat().st_size > 0
 
 
+def test_a_run_still_compiling_is_left_out_with_a_warning(tmp_path, capsys):
+    """train writes config.json before it compiles and its CSVs after: such a run has no
+    eval.csv yet, which must not keep the other runs from being drawn."""
+    a = make_run(tmp_path, "a", evals=[(0, 400, 1.0, 0), (0, 800, 2.0, 0)])
+    b = make_run(tmp_path, "b")
+    (b / "eval.csv").unlink()
+    (b / "metrics.csv").unlink()
+    assert plot.main([str(a), str(b), "--out", str(tmp_path / "f.png")]) == 0
+    assert f"warning: {b} has no return_mean values yet" in capsys.readouterr().err
+    assert (tmp_path / "f.png").stat().st_size > 0
+
+
 def test_unwritable_out_is_a_clean_error(tmp_path, capsys):
     d = make_run(tmp_path, "r", evals=[(0, 400, 1.0, 0), (0, 800, 2.0, 0)])
     (tmp_path / "a-file").write_text("x")
