@@ -101,6 +101,15 @@ def _error(capsys) -> str:
     return err[-1]
 
 
+@pytest.mark.parametrize("seed", ["-1", str(2**32), "x"])
+def test_a_seed_out_of_range_is_refused_before_anything_loads(seed, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        evaluate.main(["--out", str(tmp_path), "--seed", seed])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "--seed" in err and "accepted values are integers 0 to 4294967295" in err
+
+
 @pytest.mark.slow
 def test_clean_errors(run, tmp_path, capsys):
     assert evaluate.main(["--out", str(tmp_path)]) == 2
