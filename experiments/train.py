@@ -88,6 +88,10 @@ def _resume_plan(args, out: Path, extra: list[str]) -> Plan:
                              "from the given --preset/--set/--envs-per-seed; a resumed run keeps "
                              "its config (only --env-steps may grow, and env.workers, which "
                              "changes no result, may be set for this machine)")
+    budget = [item for item in args.set if item.split("=")[0].strip() == "train.env_steps"]
+    if budget and override(saved, *budget).train.env_steps != saved.train.env_steps:
+        raise ValueError(f"--set {budget[-1]} on --resume: a resumed run's budget is given as "
+                         f"--env-steps N (it is {saved.train.env_steps}; only larger values)")
     config = override(saved, ("env.workers", given.env.workers))
     if args.env_steps is not None:
         if args.env_steps < saved.train.env_steps:
@@ -133,10 +137,18 @@ def prepare_out(args) -> Path:
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file, not a directory: give a directory path")
     if not args.resume and out.exists() and any(out.iterdir()):
+        if not (out / "config.json").is_file():
+            raise ValueError(f"--out {out} is not empty and holds no run (no config.json), so "
+                             "neither --force nor a new run may use it: give a new or empty "
+                             "directory")
         if not args.force:
             raise ValueError(f"{out} already holds a run: use --resume to continue it or --force "
                              "to delete it and start again")
-        shutil.rmtree(out)
+        for entry in out.iterdir():  # the contents: `out` may be a link to another disk
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
     check_writable(out, f"to --out {out}")
     return out
 

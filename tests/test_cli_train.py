@@ -351,6 +351,36 @@ def test_resume_without_run_and_corrupt_checkpoint(full_run, tmp_path, capsys):
     assert code == 2 and "checkpoint" in err.lower()
 
 
+def test_force_deletes_only_a_run(tmp_path, capsys):
+    """--out given a folder of other files: refused with or without --force, nothing deleted.
+    A run reached through a symbolic link (runs kept on another disk): --force empties the
+    target and keeps the link."""
+    notes = tmp_path / "thesis" / "notes.txt"
+    notes.parent.mkdir()
+    notes.write_text("keep me")
+    for extra in ([], ["--force"]):
+        code, err = run_cli_error(args_for(tmp_path, *extra), capsys)
+        assert code == 2 and "holds no run (no config.json)" in err and notes.is_file()
+    target, link = tmp_path / "disk" / "run", tmp_path / "run-link"
+    (target / "checkpoints").mkdir(parents=True)
+    (target / "config.json").write_text("{}")
+    link.symlink_to(target)
+    args = cli.parse_args(args_for(link, "--force"))
+    assert cli.prepare_out(args) == link
+    assert link.is_symlink() and target.is_dir() and not any(target.iterdir())
+
+
+def test_resume_refuses_a_budget_given_as_set(full_run, capsys):
+    before = (full_run / "config.json").read_text()
+    code, err = run_cli_error(["--out", str(full_run), "--resume", "--set",
+                               "train.env_steps=1280"], capsys)
+    assert code == 2 and "--env-steps" in err and "960" in err
+    assert (full_run / "config.json").read_text() == before
+    # the saved budget, restated, changes nothing and is accepted as before
+    assert cli.resolve(cli.parse_args(["--out", str(full_run), "--resume", "--set",
+                                       "train.env_steps=960"])).config.train.env_steps == 960
+
+
 def test_list_tasks_prints_the_task_table(capsys):
     assert cli.main(["--list-tasks"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
