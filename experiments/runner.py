@@ -165,8 +165,9 @@ def _check_skipped(metrics, seeds, it: int, limit: int, last_ckpt: int) -> None:
         seed = seeds[int(np.argmax(bad))]
         raise FloatingPointError(
             f"stopped: seed {seed} had {int(bad.max())} consecutive non-finite updates at "
-            f"iteration {it - 1} (train.max_skipped_updates={limit}); the last checkpoint is "
-            f"iteration {last_ckpt}")
+            f"iteration {it - 1} (train.max_skipped_updates={limit}); "
+            + (f"the last checkpoint is iteration {last_ckpt}" if last_ckpt else
+               "no checkpoint was saved"))
 
 
 def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: int = 1,

@@ -239,7 +239,7 @@ def main(argv=None) -> int:
         return run_training(trainer, plan.seeds, out, states, start, chunk=args.chunk,
                             resume=plan.saved is not None, tensorboard=not args.no_tensorboard,
                             progress=not args.no_progress, command=plan.command, say=say)
-    except checkpoint.CheckpointError as e:
+    except (checkpoint.CheckpointError, FloatingPointError) as e:  # the latter: diverged
         return fail(e)
 
 

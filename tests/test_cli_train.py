@@ -381,6 +381,17 @@ def test_resume_refuses_a_budget_given_as_set(full_run, capsys):
                                        "train.env_steps=960"])).config.train.env_steps == 960
 
 
+@pytest.mark.slow
+def test_a_diverged_run_stops_with_a_clean_error(tmp_path, capsys):
+    """Learning rates of 1e30 make every update non-finite: the run stops at
+    train.max_skipped_updates with one error line, not a traceback."""
+    code, err = run_cli_error(args_for(tmp_path / "diverged", "--set", "tdm.lr=1e30", "--set",
+                                       "qt.lr=1e30", "--set", "train.max_skipped_updates=3"),
+                              capsys)
+    assert code == 2 and "Traceback" not in err
+    assert "error: stopped: seed 0 had" in err and "no checkpoint was saved" in err
+
+
 def test_list_tasks_prints_the_task_table(capsys):
     assert cli.main(["--list-tasks"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
