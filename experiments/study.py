@@ -17,6 +17,7 @@ import csv
 import json
 import os
 import resource
+import signal
 import subprocess
 import sys
 import time
@@ -24,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import fail, positive_int
+from experiments import check_writable, fail, inform, positive_int, replacing
 from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS
 
 # Env steps per task sized to a short CPU run of the `tiny` preset with 2 seeds (BENCHMARKS.md):
@@ -85,32 +86,101 @@ def _run_done(run: Path) -> bool:
     return info.is_file() and json.loads(info.read_text()).get("rc") == 0
 
 
+def _resumable(run_dir: Path) -> bool:
+    """Whether the train run in `run_dir` saved a checkpoint to continue from with --resume."""
+    from qttdm_jax import checkpoint  # imports jax: only when a run was interrupted
+
+    return ((run_dir / "config.json").is_file()
+            and bool(checkpoint.all_steps(run_dir / "checkpoints")))
+
+
+def _check_same(path: Path, stored: dict, requested: dict, delete: Path) -> None:
+    """ValueError when `path` (a record this study would reuse) was made with other flags.
+
+    study.json files of older studies lack some fields (the --set entries): a missing field is
+    unknown and accepted, so that their study directories still resume."""
+    for key, want in requested.items():
+        if key in stored and stored[key] != want:
+            raise ValueError(f"{path} was made with {key} {stored[key]!r}, but this study asks for "
+                             f"{want!r}: use another --out (or delete {delete})")
+
+
+class Stopped(Exception):
+    """A SIGINT/SIGTERM stopped the study while a run trained; the run recorded its rc."""
+
+    def __init__(self, signum: int, record: dict):
+        super().__init__(signum, record)
+        self.signum, self.record = signum, record
+
+
+def _wait_forwarding(cmd: list[str], log) -> tuple[int, int | None]:
+    """(rc, first signal received) of `cmd` run to its end in its own session.
+
+    A terminal's Ctrl-C then reaches only the study, which passes SIGINT/SIGTERM on and waits:
+    the run checkpoints after its chunk (a second signal stops it at once), where
+    subprocess.run would kill it 0.25 s after the first signal."""
+    got, proc = [], None
+
+    def forward(signum, frame):
+        got.append(signum)
+        if proc is not None:
+            proc.send_signal(signum)
+
+    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        if got:  # a signal that came before the child existed
+            proc.send_signal(got[0])
+        rc = proc.wait()
+    finally:
+        for s, handler in old.items():
+            signal.signal(s, handler)
+    return rc, (got[0] if got else None)
+
+
 def train_one(out: Path, task: str, agent: str, preset: str, seeds: int, env_steps: int,
               extra: list[str]) -> dict:
-    """One `experiments.train` subprocess; returns its study.json record."""
+    """One `experiments.train` subprocess; returns its study.json record.
+
+    A run that saved a checkpoint (an interrupted study) is continued with --resume; one without
+    is started afresh. Raises Stopped after recording the run when a signal stopped the study.
+    """
     from experiments.runlog import write_json_atomic  # imports jax: only when something trains
 
     run = out / task / agent
     if _run_done(run):
         return json.loads((run / "study.json").read_text())
+    resume = _resumable(run / "run")
     cmd = [sys.executable, "-m", "experiments.train", "--task", task, "--agent", agent,
            "--preset", preset, "--seeds", str(seeds), "--env-steps", str(env_steps),
-           "--out", str(run / "run"), "--force", "--no-progress", "--no-tensorboard"]
+           "--out", str(run / "run"), "--resume" if resume else "--force", "--no-progress",
+           "--no-tensorboard"]
     for item in EVAL + extra:
         cmd += ["--set", item]
     run.mkdir(parents=True, exist_ok=True)
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    # a resumed run's time so far counts in the table's wall-clock and CPU time
+    info = run / "study.json"
+    before = json.loads(info.read_text()) if resume and info.is_file() else {}
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    with open(run / "train.log", "w") as log:
-        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT).returncode
-    wall = time.perf_counter() - t0
+    with open(run / "train.log", "a" if resume else "w") as log:
+        rc, signum = _wait_forwarding(cmd, log)
+    wall = time.perf_counter() - t0 + before.get("wall_s", 0.0)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    record = {"task": task, "agent": agent, "preset": preset, "seeds": seeds,
-              "env_steps": env_steps, "rc": rc, "wall_s": wall, "cpu_s": cpu,
-              "load_avg_end": os.getloadavg()[0], "command": " ".join(cmd[1:])}
-    write_json_atomic(run / "study.json", record)
+    cpu = ((after.ru_utime - usage.ru_utime) + (after.ru_stime - usage.ru_stime)
+           + before.get("cpu_s", 0.0))
+    record = {"task": task, "agent": agent, **_request(preset, seeds, env_steps, extra),
+              "rc": rc, "wall_s": wall, "cpu_s": cpu, "load_avg_end": os.getloadavg()[0],
+              "command": " ".join(cmd[1:])}
+    write_json_atomic(info, record)
+    if signum is not None:
+        raise Stopped(signum, record)
     return record
+
+
+def _request(preset: str, seeds: int, env_steps: int, extra: list[str]) -> dict:
+    """The fields of study.json that a reused or resumed run must share with the request."""
+    return {"preset": preset, "seeds": seeds, "env_steps": env_steps, "set": list(extra)}
 
 
 def _final_evals(run_dir: Path) -> tuple[int, list[dict]]:
@@ -191,15 +261,63 @@ def main(argv=None) -> int:
     except ValueError as e:
         return fail(e)
     out = args.out.expanduser().absolute()
+    try:
+        references = check_request(args, tasks, agents, out)
+        return study(args, tasks, agents, out, references)
+    except Stopped as e:
+        rec = e.record
+        inform(f"stopped by {signal.Signals(e.signum).name}: {rec['task']} / {rec['agent']} ended "
+               f"with rc {rec['rc']}; run the same command again to continue it")
+        return 128 + e.signum
+    except ValueError as e:
+        return fail(e)
+    except OSError as e:
+        return fail(f"cannot write {e.filename or ''}: {e.strerror or e}")
+
+
+def check_request(args, tasks: list[str], agents: list[str], out: Path) -> dict[str, dict]:
+    """Everything checkable before anything trains: the --set entries of every run, the
+    --report and --figure paths, and the stored records this study would reuse against the
+    request. Returns each task's random.json request (its env overrides and episodes)."""
+    from qttdm_jax.config import make_config
+
+    for flag, path in (("--report", args.report), ("--figure", args.figure)):
+        if path is not None:
+            check_writable(path.expanduser().absolute().parent, f"{flag} {path}")
+    if args.figure is not None:
+        from matplotlib.figure import Figure
+
+        supported = Figure().canvas.get_supported_filetypes()  # what experiments.plot saves
+        if args.figure.suffix.lower().lstrip(".") not in supported:
+            raise ValueError(f"invalid --figure {args.figure}: accepted file types are "
+                             f"{', '.join('.' + k for k in sorted(supported))}")
+    references = {}
+    for task in tasks:
+        env = make_config(task, preset=args.preset, overrides=args.set).env.overrides()
+        references[task] = {"env": json.loads(json.dumps(env)), "episodes": args.random_episodes}
+        ref_path = out / task / "random.json"
+        if ref_path.is_file():
+            _check_same(ref_path, json.loads(ref_path.read_text()), references[task], ref_path)
+        for agent in agents:
+            make_config(task, agent, args.preset, EVAL + args.set)
+            run = out / task / agent
+            if _run_done(run) or (run / "study.json").is_file() and _resumable(run / "run"):
+                request = _request(args.preset, args.seeds, args.env_steps or BUDGETS[task],
+                                   args.set)
+                _check_same(run / "study.json", json.loads((run / "study.json").read_text()),
+                            request, run)
+    return references
+
+
+def study(args, tasks: list[str], agents: list[str], out: Path, references: dict) -> int:
+    """Train what is missing, print the table, write --report and --figure."""
     for task in tasks:
         ref_path = out / task / "random.json"
         if not ref_path.is_file():
-            from qttdm_jax.config import make_config
-
-            env_overrides = make_config(task, preset=args.preset, overrides=args.set).env.overrides()
-            ref = random_reference(task, args.random_episodes, **env_overrides)
+            ref = random_reference(task, args.random_episodes, **references[task]["env"])
             ref_path.parent.mkdir(parents=True, exist_ok=True)
-            ref_path.write_text(json.dumps(ref))
+            with replacing(ref_path) as tmp:
+                tmp.write_text(json.dumps(ref))
         for agent in agents:
             rec = train_one(out, task, agent, args.preset, args.seeds,
                             args.env_steps or BUDGETS[task], args.set)
@@ -207,12 +325,12 @@ def main(argv=None) -> int:
     table = report(out)
     print(table)
     if args.report:
-        args.report.write_text(table)
+        args.report.expanduser().write_text(table)
     if args.figure:
         from experiments.plot import plot
 
         runs = [d / "run" for d in sorted(out.glob("*/*")) if _run_done(d)]
-        plot(runs, args.figure)
+        plot(runs, args.figure.expanduser())
     return 0
 
 

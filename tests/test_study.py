@@ -44,3 +44,177 @@ def test_random_reference_matches_a_python_loop_with_and_without_a_held_dimensio
 def test_bad_hold_names_the_field_and_the_accepted_values(hold):
     with pytest.raises(ValueError, match=r"hold=.*dim in 0\.\.1 and value in \[-1, 1\]"):
         random_reference(TASK, 1, hold=hold, **OVERRIDES)
+
+
+# ---- the command line: flags checked before anything trains, records reused only as asked ----
+import json  # noqa: E402
+import os  # noqa: E402
+import shutil  # noqa: E402
+import signal  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+from experiments import study  # noqa: E402
+from helpers import ROOT, SMALL, read_csv, subprocess_env  # noqa: E402
+
+ENV_SET = ["--set", "env.episode_env_steps=40"]
+
+
+def nothing_trains(monkeypatch):
+    """Makes the study fail the test if it computes a random reference or starts a run."""
+    def trained(*a, **k):
+        raise AssertionError("the study started work before refusing")
+
+    monkeypatch.setattr(study, "random_reference", trained)
+    monkeypatch.setattr(study.subprocess, "Popen", trained)
+    monkeypatch.setattr(study.subprocess, "run", trained)
+
+
+def test_an_unknown_set_key_is_an_error_line_before_anything_trains(tmp_path, monkeypatch, capsys):
+    nothing_trains(monkeypatch)
+    argv = ["--tasks", "reacher-easy", "--out", str(tmp_path / "s"), "--set", "planner.horizn=9"]
+    assert study.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "planner.horizn" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("flag, name", [("--report", "file/table.md"),
+                                        ("--figure", "file/fig.png"), ("--figure", "fig.xyz")])
+def test_an_unwritable_report_or_figure_is_an_error_line_before_anything_trains(
+        tmp_path, monkeypatch, capsys, flag, name):
+    nothing_trains(monkeypatch)
+    (tmp_path / "file").write_text("a file, not a folder")
+    argv = ["--tasks", "reacher-easy", "--out", str(tmp_path / "s"), flag, str(tmp_path / name)]
+    assert study.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: ") and flag in err
+
+
+def test_a_report_into_a_missing_folder_is_written(tmp_path, capsys):
+    table = tmp_path / "new" / "table.md"
+    assert study.main(["--tasks", "none", "--out", str(tmp_path / "s"), "--report", str(table)]) == 0
+    assert table.read_text().startswith("| task | agent |")
+
+
+def test_a_figure_with_nothing_to_plot_is_an_error_line(tmp_path, capsys):
+    argv = ["--tasks", "none", "--out", str(tmp_path / "s"), "--figure", str(tmp_path / "f.png")]
+    assert study.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: nothing to plot") and "Traceback" not in err
+
+
+@pytest.fixture(scope="module")
+def reference_only(tmp_path_factory):
+    """A study directory holding reacher-easy's random.json only (2 episodes of 40 env steps)."""
+    out = tmp_path_factory.mktemp("study") / "s"
+    argv = ["--tasks", "reacher-easy", "--agents", "none", "--random-episodes", "2", *ENV_SET]
+    assert study.main(argv + ["--out", str(out)]) == 0
+    return out, argv
+
+
+@pytest.mark.parametrize("change, field", [(["--random-episodes", "3"], "episodes"),
+                                           (["--set", "env.episode_env_steps=80"], "env")])
+def test_random_json_is_reused_only_for_the_same_episodes_and_env(
+        reference_only, monkeypatch, capsys, change, field):
+    out, argv = reference_only
+    before = (out / "reacher-easy" / "random.json").read_text()
+    nothing_trains(monkeypatch)
+    assert study.main(argv + ["--out", str(out)]) == 0  # the same request: reused
+    capsys.readouterr()
+    assert study.main(argv + change + ["--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and f"with {field} " in err and "--out" in err
+    assert (out / "reacher-easy" / "random.json").read_text() == before
+
+
+def finished_run(out, **record):
+    """A finished run's study.json (as an earlier study wrote it) and eval.csv."""
+    run = out / "reacher-easy" / "qt-tdm"
+    (run / "run").mkdir(parents=True)
+    (run / "run" / "eval.csv").write_text(
+        "seed,iteration,env_step,return_mean,return_std,success_rate\n0,5,960,3.5,0.0,0.0\n")
+    (run / "study.json").write_text(json.dumps({
+        "task": "reacher-easy", "agent": "qt-tdm", "preset": "tiny", "seeds": 1, "env_steps": 960,
+        "rc": 0, "wall_s": 60.0, "cpu_s": 120.0, **record}))
+    return run
+
+
+@pytest.mark.parametrize("change, field, stored, asked", [
+    (["--seeds", "2"], "seeds", "1", "2"), (["--env-steps", "1920"], "env_steps", "960", "1920"),
+    (["--preset", "paper"], "preset", "'tiny'", "'paper'"),
+    (["--set", "planner.horizon=3"], "set", "['env.episode_env_steps=40']",
+     "['env.episode_env_steps=40', 'planner.horizon=3']")])
+def test_a_finished_run_is_reused_only_for_the_same_flags(
+        reference_only, tmp_path, monkeypatch, capsys, change, field, stored, asked):
+    out = tmp_path / "s"
+    shutil.copytree(reference_only[0], out)
+    finished_run(out, set=["env.episode_env_steps=40"])
+    nothing_trains(monkeypatch)
+    argv = ["--tasks", "reacher-easy", "--seeds", "1", "--env-steps", "960", "--random-episodes",
+            "2", *ENV_SET, "--out", str(out)]
+    assert study.main(argv) == 0  # the same request: reused
+    assert "| reacher-easy | qt-tdm | 960 | 3.5 |" in capsys.readouterr().out
+    assert study.main(argv + change) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and f"with {field} {stored}, but this study asks for {asked}" in err
+    assert "use another --out" in err
+
+
+def test_a_finished_run_of_an_older_study_without_its_set_entries_is_reused(
+        reference_only, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "s"
+    shutil.copytree(reference_only[0], out)
+    finished_run(out)
+    nothing_trains(monkeypatch)
+    argv = ["--tasks", "reacher-easy", "--seeds", "1", "--env-steps", "960", "--random-episodes",
+            "2", *ENV_SET, "--out", str(out)]
+    assert study.main(argv) == 0
+    assert "| reacher-easy | qt-tdm | 960 | 3.5 |" in capsys.readouterr().out
+
+
+STUDY = [sys.executable, "-m", "experiments.study", "--tasks", "reacher-easy", "--agents", "qt-tdm",
+         "--seeds", "1", "--env-steps", "1920", "--random-episodes", "2",
+         *[a for s in SMALL for a in ("--set", s)]]
+
+
+@pytest.fixture(scope="module")
+def interrupted_study(tmp_path_factory):
+    """A study sent SIGINT (as a terminal's Ctrl-C) once its run has compiled and trains: its
+    stderr, exit status and directory. 12 iterations of 160 env steps, checkpoints every 2."""
+    out = tmp_path_factory.mktemp("interrupted") / "s"
+    log = out / "reacher-easy" / "qt-tdm" / "train.log"
+    proc = subprocess.Popen(STUDY + ["--out", str(out)], cwd=ROOT, env=subprocess_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 900
+    while not (log.is_file() and "compiled in" in log.read_text()):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.5)
+    time.sleep(1.0)
+    os.kill(proc.pid, signal.SIGINT)  # the study only: its run is in a session of its own
+    _, err = proc.communicate(timeout=600)
+    return out, proc.returncode, err
+
+
+@pytest.mark.slow
+def test_an_interrupted_study_lets_its_run_checkpoint_and_exits_with_130(interrupted_study):
+    out, rc, err = interrupted_study
+    assert rc == 130, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("stopped by SIGINT")
+    run = out / "reacher-easy" / "qt-tdm"
+    assert json.loads((run / "study.json").read_text())["rc"] == 130
+    steps = [int(p.name) for p in (run / "run" / "checkpoints").iterdir() if p.name.isdigit()]
+    assert steps and max(steps) < 12  # stopped mid-run, after a checkpoint
+
+
+@pytest.mark.slow
+def test_an_interrupted_study_run_again_resumes_its_run(interrupted_study):
+    out, _, _ = interrupted_study
+    run = out / "reacher-easy" / "qt-tdm"
+    res = subprocess.run(STUDY + ["--out", str(out)], cwd=ROOT, env=subprocess_env(),
+                         capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr
+    assert "resuming from checkpoint" in (run / "train.log").read_text()
+    assert json.loads((run / "study.json").read_text())["rc"] == 0
+    # every evaluation once: the interrupted part kept, the rest trained after it
+    assert [int(r["env_step"]) for r in read_csv(run / "run" / "eval.csv")] == [480, 960, 1440, 1920]
