@@ -5,9 +5,10 @@
     python -m experiments.study --out runs/study --report RESULTS-table.md --figure fig.png
 
 Each (task, agent) is one `python -m experiments.train` subprocess into `OUT/<task>/<agent>/`
-(`train.log`; wall-clock and CPU seconds in `study.json`); finished runs are kept, so an
-interrupted study resumes. A task's random reference is `OUT/<task>/random.json`. `--report` and
-`--figure` summarise every run under OUT (with `--tasks none` nothing is trained).
+(`train.log`; wall-clock and CPU seconds in `study.json`); finished runs are kept and a run
+stopped by Ctrl-C continues from its checkpoint, so an interrupted study resumes (with the same
+flags: a changed one is refused). A task's random reference is `OUT/<task>/random.json`.
+`--report` and `--figure` summarise every run under OUT (with `--tasks none` nothing is trained).
 """
 
 from __future__ import annotations

@@ -88,12 +88,13 @@ def test_an_unwritable_report_or_figure_is_an_error_line_before_anything_trains(
     argv = ["--tasks", "reacher-easy", "--out", str(tmp_path / "s"), flag, str(tmp_path / name)]
     assert study.main(argv) == 2
     err = capsys.readouterr().err
-    assert err.startswith(f"error: ") and flag in err
+    assert err.startswith("error: ") and flag in err
 
 
 def test_a_report_into_a_missing_folder_is_written(tmp_path, capsys):
     table = tmp_path / "new" / "table.md"
-    assert study.main(["--tasks", "none", "--out", str(tmp_path / "s"), "--report", str(table)]) == 0
+    argv = ["--tasks", "none", "--out", str(tmp_path / "s"), "--report", str(table)]
+    assert study.main(argv) == 0
     assert table.read_text().startswith("| task | agent |")
 
 
@@ -157,7 +158,8 @@ def test_a_finished_run_is_reused_only_for_the_same_flags(
     assert "| reacher-easy | qt-tdm | 960 | 3.5 |" in capsys.readouterr().out
     assert study.main(argv + change) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: ") and f"with {field} {stored}, but this study asks for {asked}" in err
+    assert err.startswith("error: ")
+    assert f"with {field} {stored}, but this study asks for {asked}" in err
     assert "use another --out" in err
 
 
@@ -217,4 +219,5 @@ def test_an_interrupted_study_run_again_resumes_its_run(interrupted_study):
     assert "resuming from checkpoint" in (run / "train.log").read_text()
     assert json.loads((run / "study.json").read_text())["rc"] == 0
     # every evaluation once: the interrupted part kept, the rest trained after it
-    assert [int(r["env_step"]) for r in read_csv(run / "run" / "eval.csv")] == [480, 960, 1440, 1920]
+    evals = read_csv(run / "run" / "eval.csv")
+    assert [int(r["env_step"]) for r in evals] == [480, 960, 1440, 1920]
