@@ -256,13 +256,12 @@ def main(argv=None) -> int:
     p.add_argument("--report", type=Path, help="write the markdown table here")
     p.add_argument("--figure", type=Path, help="write the learning curves here (experiments.plot)")
     args = p.parse_args(argv)
+    out = args.out.expanduser().absolute()
+    args.report, args.figure = (None if a is None else a.expanduser()
+                                for a in (args.report, args.figure))
     try:
         tasks = _names(args.tasks, TASKS, "--tasks")
         agents = _names(args.agents, AGENTS, "--agents")
-    except ValueError as e:
-        return fail(e)
-    out = args.out.expanduser().absolute()
-    try:
         references = check_request(args, tasks, agents, out)
         return study(args, tasks, agents, out, references)
     except Stopped as e:
@@ -270,10 +269,8 @@ def main(argv=None) -> int:
         inform(f"stopped by {signal.Signals(e.signum).name}: {rec['task']} / {rec['agent']} ended "
                f"with rc {rec['rc']}; run the same command again to continue it")
         return 128 + e.signum
-    except ValueError as e:
+    except (ValueError, OSError) as e:  # OSError: a file of OUT, --report or --figure
         return fail(e)
-    except OSError as e:
-        return fail(f"cannot write {e.filename or ''}: {e.strerror or e}")
 
 
 def check_request(args, tasks: list[str], agents: list[str], out: Path) -> dict[str, dict]:
@@ -284,7 +281,7 @@ def check_request(args, tasks: list[str], agents: list[str], out: Path) -> dict[
 
     for flag, path in (("--report", args.report), ("--figure", args.figure)):
         if path is not None:
-            check_writable(path.expanduser().absolute().parent, f"{flag} {path}")
+            check_writable(path.absolute().parent, f"{flag} {path}")
     if args.figure is not None:
         from matplotlib.figure import Figure
 
@@ -326,12 +323,15 @@ def study(args, tasks: list[str], agents: list[str], out: Path, references: dict
     table = report(out)
     print(table)
     if args.report:
-        args.report.expanduser().write_text(table)
+        args.report.write_text(table)
     if args.figure:
         from experiments.plot import plot
 
         runs = [d / "run" for d in sorted(out.glob("*/*")) if _run_done(d)]
-        plot(runs, args.figure.expanduser())
+        if not runs:  # plot's own message would name no run
+            raise ValueError(f"nothing to plot for --figure {args.figure}: no finished run in "
+                             f"{out}")
+        plot(runs, args.figure)
     return 0
 
 
