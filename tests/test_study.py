@@ -1,11 +1,22 @@
-"""`experiments.study.random_reference` against a Python loop over the same env and keys."""
+"""`experiments.study`: random_reference against a Python loop over the same env and keys; the
+command line's checks before anything trains, its reuse of stored records, its Ctrl-C."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
 
 import jax
 import numpy as np
 import pytest
 
 import envs
+from experiments import study
 from experiments.study import random_reference
+from helpers import ROOT, SMALL, read_csv, subprocess_env
 
 TASK, OVERRIDES = "reacher-easy", {"episode_env_steps": 40}  # 10 decisions of 4 env steps
 
@@ -47,16 +58,6 @@ def test_bad_hold_names_the_field_and_the_accepted_values(hold):
 
 
 # ---- the command line: flags checked before anything trains, records reused only as asked ----
-import json  # noqa: E402
-import os  # noqa: E402
-import shutil  # noqa: E402
-import signal  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-
-from experiments import study  # noqa: E402
-from helpers import ROOT, SMALL, read_csv, subprocess_env  # noqa: E402
 
 ENV_SET = ["--set", "env.episode_env_steps=40"]
 
@@ -129,6 +130,12 @@ def test_random_json_is_reused_only_for_the_same_episodes_and_env(
     assert (out / "reacher-easy" / "random.json").read_text() == before
 
 
+def finished_argv(out):
+    """The study command that made `finished_run`'s run (and reference_only's random.json)."""
+    return ["--tasks", "reacher-easy", "--seeds", "1", "--env-steps", "960", "--random-episodes",
+            "2", *ENV_SET, "--out", str(out)]
+
+
 def finished_run(out, **record):
     """A finished run's study.json (as an earlier study wrote it) and eval.csv."""
     run = out / "reacher-easy" / "qt-tdm"
@@ -152,8 +159,7 @@ def test_a_finished_run_is_reused_only_for_the_same_flags(
     shutil.copytree(reference_only[0], out)
     finished_run(out, set=["env.episode_env_steps=40"])
     nothing_trains(monkeypatch)
-    argv = ["--tasks", "reacher-easy", "--seeds", "1", "--env-steps", "960", "--random-episodes",
-            "2", *ENV_SET, "--out", str(out)]
+    argv = finished_argv(out)
     assert study.main(argv) == 0  # the same request: reused
     assert "| reacher-easy | qt-tdm | 960 | 3.5 |" in capsys.readouterr().out
     assert study.main(argv + change) == 2
@@ -169,8 +175,7 @@ def test_a_finished_run_of_an_older_study_without_its_set_entries_is_reused(
     shutil.copytree(reference_only[0], out)
     finished_run(out)
     nothing_trains(monkeypatch)
-    argv = ["--tasks", "reacher-easy", "--seeds", "1", "--env-steps", "960", "--random-episodes",
-            "2", *ENV_SET, "--out", str(out)]
+    argv = finished_argv(out)
     assert study.main(argv) == 0
     assert "| reacher-easy | qt-tdm | 960 | 3.5 |" in capsys.readouterr().out
 
