@@ -241,6 +241,9 @@ def main(argv=None) -> int:
                             progress=not args.no_progress, command=plan.command, say=say)
     except (checkpoint.CheckpointError, FloatingPointError) as e:  # the latter: diverged
         return fail(e)
+    except OSError as e:  # a log or checkpoint write (disk full): what was saved is intact
+        return fail(f"{e}; the checkpoints saved so far are intact: continue with --resume "
+                    "once it is fixed")
 
 
 if __name__ == "__main__":

@@ -94,6 +94,37 @@ def test_a_grown_resume_killed_before_its_first_checkpoint_resumes_again(full_ru
 
 
 @pytest.mark.slow
+def test_a_full_disk_while_logging_is_one_error_line_and_the_run_resumes(
+        full_run, direct_1280, tmp_path, capsys, monkeypatch):
+    """An OSError from a log write (a full disk, simulated at metrics.csv's second write of a
+    grown resume) stops the run with one error line; what was saved stays intact, so
+    `--resume` afterwards finishes it as if nothing had happened."""
+    import errno
+    import shutil
+
+    from experiments import runlog
+
+    grown = tmp_path / "grown"
+    shutil.copytree(full_run, grown)
+    append, calls = runlog.CsvLog.append, []
+
+    def full_disk(self, rows):
+        calls.append(self.path.name)
+        if calls.count("metrics.csv") == 2:
+            raise OSError(errno.ENOSPC, "No space left on device", str(self.path))
+        return append(self, rows)
+
+    monkeypatch.setattr(runlog.CsvLog, "append", full_disk)
+    code, err = run_cli_error(["--out", str(grown), "--resume", "--env-steps", "1280",
+                               "--no-progress"], capsys)
+    assert code == 2 and "No space left on device" in err and "--resume" in err
+    assert "Traceback" not in err
+    monkeypatch.setattr(runlog.CsvLog, "append", append)
+    assert cli.main(["--out", str(grown), "--resume", "--no-progress"]) == 0
+    _assert_same_logs(grown, direct_1280)
+
+
+@pytest.mark.slow
 def test_interrupt_and_resume_equals_uninterrupted(full_run, tmp_path):
     out = tmp_path / "interrupted"
     cmd = [sys.executable, "-m", "experiments.train"] + args_for(out, "--seeds", "2")
