@@ -269,6 +269,9 @@ def main(argv=None) -> int:
         inform(f"stopped by {signal.Signals(e.signum).name}: {rec['task']} / {rec['agent']} ended "
                f"with rc {rec['rc']}; run the same command again to continue it")
         return 128 + e.signum
+    except KeyboardInterrupt:  # Ctrl-C outside a run: a random reference, the report
+        inform("stopped by SIGINT between runs; run the same command again to continue")
+        return 128 + signal.SIGINT
     except (ValueError, OSError) as e:  # OSError: a file of OUT, --report or --figure
         return fail(e)
 

@@ -80,6 +80,18 @@ def test_an_unknown_set_key_is_an_error_line_before_anything_trains(tmp_path, mo
     assert err.startswith("error: ") and "planner.horizn" in err and "Traceback" not in err
 
 
+def test_ctrl_c_outside_a_run_is_one_line_and_exit_130(tmp_path, monkeypatch, capsys):
+    """A Ctrl-C while the study itself works (here: computing the random reference, where
+    Python raises KeyboardInterrupt) stops it with one line, as one during a run does."""
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(study, "random_reference", interrupted)
+    assert study.main(["--tasks", "reacher-easy", "--out", str(tmp_path / "s")]) == 130
+    err = capsys.readouterr().err
+    assert err.startswith("stopped by SIGINT") and "Traceback" not in err
+
+
 @pytest.mark.parametrize("flag, name", [("--report", "file/table.md"),
                                         ("--figure", "file/fig.png"), ("--figure", "fig.xyz")])
 def test_an_unwritable_report_or_figure_is_an_error_line_before_anything_trains(
