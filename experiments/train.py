@@ -88,10 +88,12 @@ def _resume_plan(args, out: Path, extra: list[str]) -> Plan:
                              "from the given --preset/--set/--envs-per-seed; a resumed run keeps "
                              "its config (only --env-steps may grow, and env.workers, which "
                              "changes no result, may be set for this machine)")
-    budget = [item for item in args.set if item.split("=")[0].strip() == "train.env_steps"]
-    if budget and override(saved, *budget).train.env_steps != saved.train.env_steps:
-        raise ValueError(f"--set {budget[-1]} on --resume: a resumed run's budget is given as "
-                         f"--env-steps N (it is {saved.train.env_steps}; only larger values)")
+    # every other field agrees (above), so the --set entries can change only the budget
+    budget = override(saved, *args.set).train.env_steps
+    if budget != saved.train.env_steps:
+        raise ValueError(f"--set train.env_steps={budget} on --resume: a resumed run's budget is "
+                         f"given as --env-steps N (it is {saved.train.env_steps}; only larger "
+                         "values)")
     config = override(saved, ("env.workers", given.env.workers))
     if args.env_steps is not None:
         if args.env_steps < saved.train.env_steps:
