@@ -34,21 +34,27 @@ def fail(msg) -> int:
     return 2
 
 
-def positive_ints(text: str, *, many: bool = True) -> list[int]:
-    """An argparse type: comma-separated integers >= 1, e.g. 1,64,1024."""
-    try:
-        values = [int(v) for v in text.split(",")]
-    except ValueError:
-        values = [0]
-    if min(values) < 1 or (not many and len(values) > 1):
-        raise argparse.ArgumentTypeError(f"invalid value {text!r}: accepted values are integers "
-                                         ">= 1" + (", comma-separated" if many else ""))
-    return values
+def int_in(least: int, most: int | None = None, *, many: bool = False):
+    """An argparse type: an integer from `least` to `most` (no bound if None), or with `many`
+    comma-separated ones, e.g. 1,64,1024."""
+    accepted = f"integers {least} to {most}" if most is not None else f"integers >= {least}"
+    accepted += ", comma-separated" if many else ""
+
+    def parse(text: str):
+        try:
+            values = [int(v) for v in text.split(",")]
+        except ValueError:
+            values = []
+        if not values or (len(values) > 1 and not many) or not all(
+                least <= v and (most is None or v <= most) for v in values):
+            raise argparse.ArgumentTypeError(f"invalid value {text!r}: accepted values are "
+                                             + accepted)
+        return values if many else values[0]
+    return parse
 
 
-def positive_int(text: str) -> int:
-    """An argparse type: an integer >= 1."""
-    return positive_ints(text, many=False)[0]
+positive_int = int_in(1)
+positive_ints = int_in(1, many=True)
 
 
 def names_of(*accepted: str):

@@ -21,23 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import check_writable, fail, inform, replacing
+from experiments import check_writable, fail, inform, int_in, replacing
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 FRAME_HEIGHT, FRAME_WIDTH = 240, 320  # dm_control's default render size
 METAWORLD_CAMERA = "corner2"  # MetaWorld's corner cameras are rolled by 180 degrees: turned back
-
-
-def _seed(text: str) -> int:
-    """An argparse type: a seed that `jax.random.fold_in` takes, 0 .. 2^32 - 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if not 0 <= value < 2**32:
-        raise argparse.ArgumentTypeError(f"invalid value {text!r}: accepted values are integers "
-                                         f"0 to {2**32 - 1}")
-    return value
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -46,7 +34,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", required=True, help="run directory (from experiments.train)")
     p.add_argument("--episodes", type=int, help="episodes per trained seed (default: the run's "
                                                  "train.eval_episodes)")
-    p.add_argument("--seed", type=_seed, default=0,
+    p.add_argument("--seed", type=int_in(0, 2**32 - 1), default=0,
                    help="evaluation randomness (default 0: the run's own evaluation stream)")
     p.add_argument("--video", help="also record the first episode of the first seed (.mp4 or .gif)")
     p.add_argument("--no-compile-cache", action="store_true",
