@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import envs
 from envs.core import AutoReset
 from envs.dmc.common import SIMULATORS
-from experiments import names_of, positive_int, positive_ints
+from experiments import int_in, names_of, positive_int, positive_ints
 from experiments.runlog import write_json_atomic
 
 
@@ -92,7 +92,8 @@ def _table(report: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m experiments.bench_envs",
+                                description=__doc__.split("\n")[0])
     which = p.add_mutually_exclusive_group(required=True)
     which.add_argument("--task", choices=envs.names())
     which.add_argument("--all-dmc", action="store_true",
@@ -102,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=positive_int, default=100, help="decisions per timed scan")
     p.add_argument("--repeats", type=positive_int, default=2, help="timed runs; the best is kept")
     p.add_argument("--autoreset", action="store_true", help="wrap the env in AutoReset")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int_in(0, 2**32 - 1), default=0)
     p.add_argument("--ls-iterations", type=positive_ints,
                    help="comma-separated solver line-search caps to compare (default: the model's)")
     p.add_argument("--simulator", type=names_of(*SIMULATORS), default=["mjx"],

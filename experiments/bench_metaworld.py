@@ -77,7 +77,8 @@ def _callback_runner(task: str, batch: int, steps: int, repeat: int, workers: in
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m experiments.bench_metaworld",
+                                description=__doc__.split("\n\n")[0])
     p.add_argument("--task", default="mw-hammer", choices=names("metaworld"))
     p.add_argument("--batch", type=positive_ints, default=[1, 4, 16],
                    help="comma-separated batch sizes")

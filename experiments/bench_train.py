@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 import envs
-from experiments import fail, positive_int, positive_ints
+from experiments import fail, int_in, positive_int, positive_ints
 from experiments.bench_planning import decision_scan, parser, report, timed
 from experiments.gpuprofile import device_profile
 from qttdm_jax import flops, replay
@@ -99,10 +99,9 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=positive_ints, default=[1, 8],
                    help="comma-separated seed counts")
     p.add_argument("--updates", type=positive_int, default=20)
-    p.add_argument("--loop", type=int, default=0, help="training iterations to time (0: skip)")
+    p.add_argument("--loop", type=int_in(0), default=0,
+                   help="training iterations to time (0: skip)")
     args = p.parse_args(argv)
-    if args.loop < 0:
-        p.error(f"argument --loop: invalid value {args.loop}: accepted values are integers >= 0")
     try:
         configs = [make_config(args.task, args.agent, args.preset,
                                list(args.set) + [f"agent.compute_dtype={pr}"])
