@@ -5,7 +5,8 @@
 Loads the run's newest checkpoint (seed 0) and prints, from its replay buffer: how well the TDM
 predicts the rewards of 4096 sampled segments (R^2), whether the TDM and the QT tell the gripper
 action apart (predicted next gripper opening, Q over the gripper's bins), and what the agent did
-(gripper action, hand-to-button distance) in its first and last episodes. A probe for one study,
+(gripper action, hand-to-button distance) in its first and last episodes, and how close the
+hand came to the button in each block of 125 episodes. A probe for one study,
 kept beside its results; not part of the package.
 """
 
@@ -65,6 +66,13 @@ def main(out: Path) -> None:
               f"action mean {float(grip.mean()):+.2f}, hand-button distance at start "
               f"{float(dist[:, 0].mean()):.3f} m, closest {float(dist.min(-1).mean()):.3f} m, at end "
               f"{float(dist[:, -1].mean()):.3f} m")
+    # how often the hand reaches the button, in blocks of 125 episodes (25K env steps)
+    closest = jnp.linalg.norm(buf.obs[:n, :, 0:3] - buf.obs[:n, :, 4:7], axis=-1).min(-1)
+    for lo in range(0, n, 125):
+        c, ret = closest[lo:lo + 125], buf.episode_return[lo:lo + 125]
+        print(f"episodes {lo}-{lo + len(c)}: closest approach within 5 cm in "
+              f"{float((c < 0.05).mean()):.0%}, within 10 cm in {float((c < 0.10).mean()):.0%}, "
+              f"median {float(jnp.median(c)):.3f} m; return {float(ret.mean()):.1f}")
 
 
 if __name__ == "__main__":
