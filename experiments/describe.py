@@ -51,7 +51,6 @@ def describe(task: str, agent: str = "qt-tdm", preset: str = "paper", overrides=
         "qt_tokens": N,
     }
     if cfg.agent.plans:
-        tdm.check_horizon(tdm_spec, p.horizon)
         value = qt_spec if cfg.agent.terminal_value else None
         cost = flops.planning(p, tdm_spec, value)
         other = flops.planning(p, tdm_spec, value, use_cache=not p.use_kv_cache)

@@ -18,12 +18,13 @@ RANGES = {
     "prob": (lambda v: 0 <= v < 1, "{} in [0, 1)"),
     "unit": (lambda v: 0 <= v <= 1, "{} in [0, 1]"),
     "fraction": (lambda v: 0 < v <= 1, "{} in (0, 1]"),
-    "finite_positive": (lambda v: 0 < v < math.inf, "finite {} > 0"),
 }
 TYPES = {  # annotation -> (test, name of its values)
     bool: (lambda v: isinstance(v, bool), "true or false"),
     int: (lambda v: is_int(v), "integers"),
-    float: (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool), "numbers"),
+    # inf passes every range test but breaks what it sizes (updates per step, learning rates)
+    float: (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v),
+            "finite numbers"),
     str: (lambda v: isinstance(v, str), "strings"),
 }
 

@@ -183,8 +183,7 @@ class EnvConfig:
 
     def __post_init__(self):
         checks.section(self, "env", positive="action_repeat episode_env_steps ls_iterations "
-                       "workers",
-                       finite_positive="reward_scale")
+                       "workers reward_scale")
 
     def overrides(self) -> dict[str, int]:
         return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
@@ -224,6 +223,11 @@ class ExperimentConfig:
 
     def __post_init__(self):
         checks.choice("config.task", self.task, TASKS)
+        if self.agent.uses_tdm:  # a rollout's positions must fit in the TDM's context
+            c = self.tdm.context_steps
+            checks.require(self.planner.horizon <= c, "planner.horizon", self.planner.horizon,
+                           f"integers in [1, tdm.context_steps={c}] (raise tdm.context_steps "
+                           "with it)")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -323,8 +327,8 @@ def _assignment(config: ExperimentConfig, assignment: str | tuple[str, Any]):
         return None, key, value
     section, _, name = key.partition(".")
     if section not in _SECTIONS:
-        raise ValueError(f"unknown config section {section!r} in {key!r}: accepted keys are task "
-                         f"or section.key with section one of {', '.join(_SECTIONS)}")
+        raise ValueError(f"unknown config section {section!r} in {key!r}: accepted keys are "
+                         f"section.key with section one of {', '.join(_SECTIONS)}")
     sub = getattr(config, section)
     fields = {f.name for f in dataclasses.fields(sub)}
     if name not in fields:
@@ -362,8 +366,16 @@ def make_config(
     preset: str = "paper",
     overrides: Iterable[str | tuple[str, Any]] = (),
 ) -> ExperimentConfig:
-    """The paper's configuration for `task`, then the size preset, then user overrides."""
+    """The paper's configuration for `task`, then the size preset, then user overrides (which
+    cannot change the task or the agent: their presets would be left behind)."""
     checks.choice("config.preset", preset, SIZE_PRESETS)
+    overrides = list(overrides)
+    for a in overrides:
+        key = (a.split("=", 1)[0] if isinstance(a, str) else a[0]).strip()
+        for fixed, flag, names in (("task", "--task", TASKS), ("agent.kind", "--agent", AGENTS)):
+            if key == fixed:
+                raise ValueError(f"{fixed} cannot be overridden (its preset would not follow): "
+                                 f"choose it with {flag}, one of {', '.join(names)}")
     config = ExperimentConfig(task=task, agent=AgentConfig(kind=agent))  # checks task and agent
     config = override(config, *TASK_PRESETS[task].items(), *AGENT_PRESETS[agent].items(),
                       *SIZE_PRESETS[preset].items())

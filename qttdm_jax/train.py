@@ -61,6 +61,11 @@ def make_schedule(config: ExperimentConfig, env: Env) -> Schedule:
     checks.require(iterations > random_iterations, "train.env_steps", t.env_steps,
                    f"> {random_iterations * per_iteration} (train.seed_steps={t.seed_steps} "
                    "decisions: the run would otherwise end inside the random seed phase)")
+    if config.agent.uses_tdm:
+        checks.require(config.tdm.context_steps <= T, "tdm.context_steps",
+                       config.tdm.context_steps, f"integers in [1, {T}] (the TDM trains on "
+                       f"segments of one episode, which has {T} decisions: "
+                       "env.episode_env_steps / action repeat)")
     updates = max(1, round(t.updates_per_step * T * E))
     update_iterations = iterations - max(random_iterations - 1, 0)
     capacity = t.buffer_episodes or iterations * E
@@ -81,6 +86,10 @@ class Trainer:
         for n in ("observation_size", "action_size"):
             v = getattr(env, n)
             checks.require(checks.is_int(v) and v > 0, f"env.{n}", v, "integers > 0")
+        if config.agent.attention == "cudnn":  # else a RuntimeError deep inside the first trace
+            checks.require(jax.default_backend() == "gpu", "agent.attention", "cudnn",
+                           f"einsum or xla on this {jax.default_backend()} backend (cudnn needs an "
+                           "NVIDIA GPU)")
         self.schedule = make_schedule(config, env)
         self.obs_size, self.action_size = env.observation_size, env.action_size
         self.tdm_spec, self.qt_spec = models.make_specs(config, self.obs_size, self.action_size)

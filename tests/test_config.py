@@ -98,3 +98,29 @@ def test_overrides_of_one_section_are_checked_together():
     with pytest.raises(ValueError, match="planner.num_elites"):
         make_config("walker-walk", overrides=["planner.num_samples=16", "planner.num_qt_samples=2"])
     assert override(make_config("walker-walk"), "planner.horizon=4", "planner.horizon=5").planner.horizon == 5
+
+
+def test_a_horizon_beyond_the_tdms_context_is_refused_unless_nothing_rolls_out():
+    """A rollout of H steps needs H*(N+1) of the TDM's context_steps*(N+1) positions."""
+    with pytest.raises(ValueError, match=r"planner.horizon=5.*tdm.context_steps=4"):
+        make_config("walker-walk", preset="tiny", overrides=["planner.horizon=5"])
+    both = make_config("walker-walk", preset="tiny",
+                       overrides=["planner.horizon=5", "tdm.context_steps=5"])
+    assert (both.planner.horizon, both.tdm.context_steps) == (5, 5)
+    assert make_config("walker-walk", "qt", "tiny", ["planner.horizon=5"]).planner.horizon == 5
+
+
+@pytest.mark.parametrize("value", ["inf", "-inf", "nan"])
+def test_a_number_field_takes_finite_numbers_only(value):
+    with pytest.raises(ValueError, match=f"train.updates_per_step={value}.*finite numbers"):
+        make_config("walker-walk", overrides=[f"train.updates_per_step={value}"])
+
+
+@pytest.mark.parametrize("assignment, flag", [("task=cheetah-run", "--task"),
+                                              (" agent.kind =qt", "--agent"),
+                                              (("agent.kind", "tdm"), "--agent")])
+def test_the_task_and_agent_are_not_overrides(assignment, flag):
+    """Their presets would stay the first task's and agent's: reacher's mc_lower_bound on
+    cheetah, the QT-TDM's epsilon and Adam beta2 on the model-free QT."""
+    with pytest.raises(ValueError, match=f"cannot be overridden.*{flag}"):
+        make_config("reacher-easy", overrides=[assignment])
