@@ -193,7 +193,11 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
     def chunk_at(it: int) -> int:  # chunks end at evaluation points
         return min(chunk, min(e for e in s.eval_iterations if e >= it) - it + 1)
 
-    say(f"{cfg.task} / {cfg.agent.kind}: {len(seeds)} seed(s) on {mesh.devices.size} device(s) "
+    used, present = mesh.devices.size, len(jax.devices())
+    if used < present:
+        say(f"warning: {used} of {present} devices used: the seeds are split evenly, and "
+            f"{len(seeds)} seeds divide evenly over {used}; a multiple of {present} uses them all")
+    say(f"{cfg.task} / {cfg.agent.kind}: {len(seeds)} seed(s) on {used} device(s) "
         f"[{jax.devices()[0].platform}], {s.iterations} iterations of "
         f"{s.env_steps_per_iteration} env steps, {s.updates_per_iteration} updates each; "
         f"starting at iteration {start}")

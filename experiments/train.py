@@ -127,6 +127,9 @@ def resolve(args) -> Plan:
     if args.env_steps is not None:
         extra.append(f"train.env_steps={args.env_steps}")
     offset, n = args.seed_offset or 0, args.seeds or 1
+    if offset + n > 2**32:  # a seed is a PRNGKey's 32 bits: larger ones would repeat others
+        raise ValueError(f"invalid --seed-offset={offset} with --seeds={n}: the seeds must be "
+                         f"integers 0 to {2**32 - 1}")
     preset = args.preset or "paper"
     config = make_config(args.task, args.agent or "qt-tdm", preset, list(args.set) + extra)
     return Plan(config, list(range(offset, offset + n)), None,

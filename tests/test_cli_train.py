@@ -164,6 +164,28 @@ def test_ctrl_c_to_the_process_group_checkpoints_a_run_with_worker_processes(tmp
     assert any((out / "checkpoints").iterdir())
 
 
+def test_seeds_that_do_not_divide_the_devices_say_so(tmp_path):
+    """3 seeds on 2 devices run on 1 (an even split): the run says so before compiling."""
+    code = ("import jax, sys; from experiments import train; assert jax.device_count() == 2; "
+            f"sys.exit(train.main({args_for(tmp_path / 'x', '--seeds', '3')!r}))")
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    env = subprocess_env(XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env, text=True,
+                            stderr=subprocess.PIPE, stdout=subprocess.DEVNULL)
+    try:
+        lines = []
+        for line in proc.stderr:  # up to the start line, printed before the compile
+            lines.append(line)
+            if "seed(s) on" in line:
+                break
+    finally:
+        proc.kill()
+        proc.wait()
+    assert "3 seed(s) on 1 device(s)" in lines[-1], lines
+    assert any(ln.startswith("warning: 1 of 2 devices used") and "a multiple of 2" in ln
+               for ln in lines), lines
+
+
 @pytest.mark.slow
 def test_sharded_over_two_devices_equals_unsharded(full_run, tmp_path):
     """4 seeds sharded over 2 devices (2 a device) against unsharded 2-seed runs of the same
@@ -223,11 +245,29 @@ def run_cli_error(argv, capsys):
         (["train.replay_sampling=best"], ["train.replay_sampling", "uniform"]),
         (["env.workers=2"], ["'workers'", "accepted keys are", "ls_iterations"]),  # DMC task
         (["env.simulator=gpu"], ["simulator='gpu'", "accepted values are mjx, mujoco"]),
+        # values each field accepts alone, refused together or on this machine (they failed
+        # inside the first trace, after config.json was written)
+        (SMALL + ["planner.horizon=5"], ["planner.horizon=5", "tdm.context_steps=4"]),
+        (SMALL + ["env.episode_env_steps=12"], ["tdm.context_steps=4", "[1, 3]"]),
+        (["agent.attention=cudnn"], ["agent.attention='cudnn'", "einsum or xla", "GPU"]),
+        (["train.updates_per_step=inf"], ["train.updates_per_step=inf", "finite numbers"]),
+        # the presets of --task and --agent would not follow (the run trained reacher's presets
+        # on another task, and could not be resumed by its own command)
+        (["task=cheetah-run"], ["task", "--task", "cheetah-run"]),
+        (["agent.kind=qt"], ["agent.kind", "--agent", "qt-tdm"]),
     ],
 )
 def test_bad_overrides_fail_before_compiling(sets, words, tmp_path, capsys):
     code, err = run_cli_error(args_for(tmp_path / "x", sets=sets), capsys)
     assert code == 2 and all(w in err for w in words)
+    assert not (tmp_path / "x").exists()
+
+
+def test_seeds_beyond_32_bits_are_refused(tmp_path, capsys):
+    """A PRNGKey keeps a seed's low 32 bits: seed 2^32 would silently repeat seed 0."""
+    code, err = run_cli_error(args_for(tmp_path / "x", "--seed-offset", str(2**32 - 1),
+                                       seeds=2), capsys)
+    assert code == 2 and "--seed-offset=4294967295" in err and "0 to 4294967295" in err
     assert not (tmp_path / "x").exists()
 
 
