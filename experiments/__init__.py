@@ -92,6 +92,23 @@ def check_writable(folder, what: str) -> None:
         raise ValueError(f"cannot write {what}: {e.strerror or e}") from None
 
 
+def check_output(path, flag: str, *, image: bool = False) -> None:
+    """Before any work: the file an output flag names is not a directory, is of a type matplotlib
+    writes (if `image`), and its folder is writable (created if missing); else ValueError naming
+    `flag`."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{flag} {path} is a directory: give a file path")
+    if image:
+        from matplotlib.figure import Figure
+
+        supported = Figure().canvas.get_supported_filetypes()
+        if path.suffix.lower().lstrip(".") not in supported:
+            raise ValueError(f"invalid {flag} {path}: accepted file types are "
+                             f"{', '.join('.' + k for k in sorted(supported))}")
+    check_writable(path.absolute().parent, f"{flag} {path}")
+
+
 def inform(msg: str) -> None:
     """A progress or warning line on stderr, flushed at once."""
     print(msg, file=sys.stderr, flush=True)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import os
 import resource
@@ -26,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import check_writable, fail, inform, positive_int, replacing
+from experiments import check_output, fail, inform, positive_int, replacing
 from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS
 
 # Env steps per task sized to a short CPU run of the `tiny` preset with 2 seeds (BENCHMARKS.md):
@@ -280,18 +281,13 @@ def check_request(args, tasks: list[str], agents: list[str], out: Path) -> dict[
     """Everything checkable before anything trains: the --set entries of every run, the
     --report and --figure paths, and the stored records this study would reuse against the
     request. Returns each task's random.json request (its env overrides and episodes)."""
-    from qttdm_jax.config import make_config
+    from envs import registry
+    from qttdm_jax.config import make_config, override
+    from qttdm_jax.train import make_schedule
 
     for flag, path in (("--report", args.report), ("--figure", args.figure)):
         if path is not None:
-            check_writable(path.absolute().parent, f"{flag} {path}")
-    if args.figure is not None:
-        from matplotlib.figure import Figure
-
-        supported = Figure().canvas.get_supported_filetypes()  # what experiments.plot saves
-        if args.figure.suffix.lower().lstrip(".") not in supported:
-            raise ValueError(f"invalid --figure {args.figure}: accepted file types are "
-                             f"{', '.join('.' + k for k in sorted(supported))}")
+            check_output(path, flag, image=flag == "--figure")
     references = {}
     for task in tasks:
         env = make_config(task, preset=args.preset, overrides=args.set).env.overrides()
@@ -299,9 +295,16 @@ def check_request(args, tasks: list[str], agents: list[str], out: Path) -> dict[
         ref_path = out / task / "random.json"
         if ref_path.is_file():
             _check_same(ref_path, json.loads(ref_path.read_text()), references[task], ref_path)
+        # the task's sizes with the env overrides, all that make_schedule reads of an env
+        sized = dataclasses.replace(registry.spec(task), **{
+            k: v for k, v in env.items()
+            if k in ("action_repeat", "episode_env_steps") and v is not None})
         for agent in agents:
-            make_config(task, agent, args.preset, EVAL + args.set)
+            config = make_config(task, agent, args.preset, EVAL + args.set)
             run = out / task / agent
+            if not _run_done(run):  # what will train: its budget, its TDM's segments
+                make_schedule(override(config, ("train.env_steps",
+                                                args.env_steps or BUDGETS[task])), sized)
             if _run_done(run) or (run / "study.json").is_file() and _resumable(run / "run"):
                 request = _request(args.preset, args.seeds, args.env_steps or BUDGETS[task],
                                    args.set)
@@ -311,7 +314,8 @@ def check_request(args, tasks: list[str], agents: list[str], out: Path) -> dict[
 
 
 def study(args, tasks: list[str], agents: list[str], out: Path, references: dict) -> int:
-    """Train what is missing, print the table, write --report and --figure."""
+    """Train what is missing, print the table, write --report and --figure; 1 if a run failed."""
+    failed = []
     for task in tasks:
         ref_path = out / task / "random.json"
         if not ref_path.is_file():
@@ -323,6 +327,11 @@ def study(args, tasks: list[str], agents: list[str], out: Path, references: dict
             rec = train_one(out, task, agent, args.preset, args.seeds,
                             args.env_steps or BUDGETS[task], args.set)
             print(f"{task} / {agent}: rc {rec['rc']}, {rec['wall_s'] / 60:.1f} min", flush=True)
+            if rec["rc"] != 0:
+                log = out / task / agent / "train.log"
+                errors = [ln for ln in log.read_text().splitlines() if ln.startswith("error:")]
+                failed.append(f"{task} / {agent} failed (rc {rec['rc']}; {log}): "
+                              + (errors[-1].removeprefix("error: ") if errors else "see the log"))
     table = report(out)
     print(table)
     if args.report:
@@ -335,7 +344,9 @@ def study(args, tasks: list[str], agents: list[str], out: Path, references: dict
             raise ValueError(f"nothing to plot for --figure {args.figure}: no finished run in "
                              f"{out}")
         plot(runs, args.figure)
-    return 0
+    for line in failed:
+        inform("error: " + line)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -80,6 +80,32 @@ def test_an_unknown_set_key_is_an_error_line_before_anything_trains(tmp_path, mo
     assert err.startswith("error: ") and "planner.horizn" in err and "Traceback" not in err
 
 
+def test_a_budget_inside_the_seed_phase_is_an_error_line_before_anything_trains(
+        tmp_path, monkeypatch, capsys):
+    """train refuses this budget; the study asked it only after computing the reference and
+    starting the run, printed "rc 2" and exited 0."""
+    nothing_trains(monkeypatch)
+    argv = ["--tasks", "reacher-easy", "--out", str(tmp_path / "s"), "--env-steps", "640"]
+    assert study.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: invalid train.env_steps=640") and "seed_steps" in err
+
+
+def test_a_failed_run_makes_the_study_fail_with_the_runs_error(tmp_path, capsys):
+    """A run that stops with an error (here one only `make_train` sees: cuDNN attention on a
+    CPU) is a failed study, with the run's own error line and its log, not exit 0."""
+    out = tmp_path / "s"
+    argv = ["--tasks", "reacher-easy", "--seeds", "1", "--env-steps", "960", "--random-episodes",
+            "2", *ENV_SET, "--set", "train.seed_steps=40", "--set", "agent.attention=cudnn",
+            "--out", str(out)]
+    assert study.main(argv) == 1
+    captured = capsys.readouterr()
+    assert "reacher-easy / qt-tdm: rc 2" in captured.out
+    log = out / "reacher-easy" / "qt-tdm" / "train.log"
+    assert (f"error: reacher-easy / qt-tdm failed (rc 2; {log}): invalid agent.attention='cudnn'"
+            in captured.err), captured.err
+
+
 def test_ctrl_c_outside_a_run_is_one_line_and_exit_130(tmp_path, monkeypatch, capsys):
     """A Ctrl-C while the study itself works (here: computing the random reference, where
     Python raises KeyboardInterrupt) stops it with one line, as one during a run does."""
@@ -92,7 +118,7 @@ def test_ctrl_c_outside_a_run_is_one_line_and_exit_130(tmp_path, monkeypatch, ca
     assert err.startswith("stopped by SIGINT") and "Traceback" not in err
 
 
-@pytest.mark.parametrize("flag, name", [("--report", "file/table.md"),
+@pytest.mark.parametrize("flag, name", [("--report", "file/table.md"), ("--report", "."),
                                         ("--figure", "file/fig.png"), ("--figure", "fig.xyz")])
 def test_an_unwritable_report_or_figure_is_an_error_line_before_anything_trains(
         tmp_path, monkeypatch, capsys, flag, name):
