@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import envs
 from envs.core import AutoReset
 from envs.dmc.common import SIMULATORS
-from experiments import int_in, names_of, positive_int, positive_ints
+from experiments import check_output, fail, int_in, names_of, positive_int, positive_ints
 from experiments.runlog import write_json_atomic
 
 
@@ -95,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.bench_envs",
                                 description=__doc__.split("\n")[0])
     which = p.add_mutually_exclusive_group(required=True)
-    which.add_argument("--task", choices=envs.names())
+    which.add_argument("--task", choices=envs.names("dmc"),
+                       help="a DMC task (MetaWorld's benchmark is experiments.bench_metaworld)")
     which.add_argument("--all-dmc", action="store_true",
                        help="walker-walk, cheetah-run and reacher-easy in turn")
     p.add_argument("--batch", type=positive_ints, default=[1, 64],
@@ -110,6 +111,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="comma-separated DMC simulators to compare: mjx, mujoco (MuJoCo C)")
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
+    try:
+        if args.json is not None:
+            check_output(args.json, "--json")
+    except ValueError as e:
+        return fail(e)
 
     tasks = envs.names("dmc") if args.all_dmc else [args.task]
     reports = []
@@ -120,8 +126,8 @@ def main(argv: list[str] | None = None) -> int:
                                     args.seed, ls, simulator)
                 print(_table(report), flush=True)
                 reports.append(report)
-    if args.json:
-        write_json_atomic(args.json, reports[0] if len(reports) == 1 else reports)
+                if args.json:  # after each, so that a run cut short keeps what it measured
+                    write_json_atomic(args.json, reports[0] if len(reports) == 1 else reports)
     return 0
 
 

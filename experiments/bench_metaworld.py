@@ -20,7 +20,7 @@ import warnings
 import numpy as np
 
 from envs.registry import names
-from experiments import positive_int, positive_ints
+from experiments import check_output, positive_int, positive_ints
 from experiments.runlog import write_json_atomic
 
 
@@ -93,6 +93,11 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     if args.steps % args.action_repeat:
         p.error("--steps must be a multiple of --action-repeat")
+    if args.json is not None:
+        try:
+            check_output(args.json, "--json")
+        except ValueError as e:
+            p.error(str(e))
     task = args.task[len("mw-"):]
     warnings.simplefilter("ignore")
     import gymnasium as gym
@@ -142,14 +147,19 @@ def main(argv=None) -> None:
                              for n in times)
         print(f"  CPU us per env step in this process (worker processes not counted): {cpu_line}",
               flush=True)
+        meta = save(args, results)  # after each batch, so that a run cut short keeps it
+    print("env steps/s per path; (x) relative to the plain gymnasium loop; "
+          f"load average {meta['load_avg_1min']:.1f} on {meta['cpu_count']} CPUs")
 
+
+def save(args, results: list[dict]) -> dict:
+    """Write --json (if given) with the machine's description; returns that description."""
     meta = {"task": args.task, "steps": args.steps, "action_repeat": args.action_repeat,
             "repeats": args.repeats, "cpu_count": os.cpu_count(), "machine": platform.processor()
             or platform.machine(), "load_avg_1min": os.getloadavg()[0]}
-    print("env steps/s per path; (x) relative to the plain gymnasium loop; "
-          f"load average {meta['load_avg_1min']:.1f} on {meta['cpu_count']} CPUs")
     if args.json:
         write_json_atomic(args.json, {"meta": meta, "results": results})
+    return meta
 
 
 if __name__ == "__main__":

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import fail, names_of, positive_int, positive_ints
+from experiments import check_output, fail, names_of, positive_int, positive_ints
 from experiments.describe import task_sizes
 from experiments.gpuprofile import device_profile
 from experiments.runlog import format_table, write_json_atomic
@@ -147,16 +147,22 @@ def parser(module: str, doc: str, *, precision: str, decisions: int, repeats: in
     return p
 
 
+def dump(args, results: list[dict], **extra) -> None:
+    """Write `--json` (the common keys and `extra`), if given: after each row, so that a run cut
+    short (a lease's time limit) keeps what it measured."""
+    if args.json:
+        write_json_atomic(args.json, {"device": jax.devices()[0].device_kind, "task": args.task,
+                                      "agent": args.agent, "preset": args.preset,
+                                      "overrides": args.set, "results": results, **extra})
+
+
 def report(args, results: list[dict], columns, **extra) -> str:
-    """Print the device line and the table of `results`, write `--json` (the common keys and
-    `extra`) when given; returns the device's name."""
+    """Print the device line and the table of `results`, write `--json`; returns the device's
+    name."""
     device = jax.devices()[0].device_kind
     print(f"device: {device}; task {args.task}, agent {args.agent}, preset {args.preset}")
     print(format_table(results, columns))
-    if args.json:
-        write_json_atomic(args.json, {"device": device, "task": args.task, "agent": args.agent,
-                                      "preset": args.preset, "overrides": args.set,
-                                      "results": results, **extra})
+    dump(args, results, **extra)
     return device
 
 
@@ -182,8 +188,10 @@ def main(argv=None) -> int:
         for h, pr, kv in itertools.product(horizons, args.precision.split(","), args.kv_cache):
             c = override(base, ("planner.horizon", h), ("agent.compute_dtype", pr),
                          ("planner.use_kv_cache", kv == "on"))
-            tdm.check_horizon(tdm.TDMSpec.from_config(c, *task_sizes(c.task)), h)
             configs.append(c)
+        for flag, path in (("--json", args.json), ("--plot", args.plot)):
+            if path is not None:
+                check_output(path, flag, image=flag == "--plot")
     except ValueError as e:
         return fail(e)
     results = []
@@ -191,6 +199,7 @@ def main(argv=None) -> int:
         for b in args.batch:
             results.append(bench_one(c, b, args.decisions, args.repeats, args.profile))
             print(json.dumps(results[-1]), file=sys.stderr, flush=True)
+            dump(args, results, precision=args.precision, config=configs[0].to_dict())
     cols = COLUMNS + tuple(k for k in ("kernels_per_decision", "gpu_busy_ms_per_decision",
                                        "gpu_busy_fraction") if any(k in r for r in results))
     device = report(args, results, cols, precision=args.precision,

@@ -18,8 +18,8 @@ import jax
 import jax.numpy as jnp
 
 import envs
-from experiments import fail, int_in, positive_int, positive_ints
-from experiments.bench_planning import decision_scan, parser, report, timed
+from experiments import check_output, fail, int_in, positive_int, positive_ints
+from experiments.bench_planning import decision_scan, dump, parser, report, timed
 from experiments.gpuprofile import device_profile
 from qttdm_jax import flops, replay
 from qttdm_jax import train as train_lib
@@ -37,10 +37,9 @@ def _random_buffer(trainer, key, episodes: int):
     return buf
 
 
-def bench(config, num_seeds: int, updates: int, decisions: int, loop: int, repeats: int,
+def bench(trainer, num_seeds: int, updates: int, decisions: int, loop: int, repeats: int,
           profile: bool = False):
-    env = envs.make(config.task, **config.env.overrides())
-    trainer = train_lib.make_train(config, env)
+    config, env = trainer.config, trainer.env
     keys = train_lib.seed_keys(range(num_seeds))
     states = jax.jit(jax.vmap(trainer.init))(keys)
     buffer = _random_buffer(trainer, jax.random.PRNGKey(1), 4)
@@ -106,14 +105,19 @@ def main(argv=None) -> int:
         configs = [make_config(args.task, args.agent, args.preset,
                                list(args.set) + [f"agent.compute_dtype={pr}"])
                    for pr in args.precision.split(",")]
+        env = envs.make(args.task, **configs[0].env.overrides())
+        trainers = [train_lib.make_train(c, env) for c in configs]  # the budget, the backend
+        if args.json is not None:
+            check_output(args.json, "--json")
     except ValueError as e:
         return fail(e)
     results = []
-    for config in configs:
+    for trainer in trainers:
         for n in args.seeds:
-            results.append(bench(config, n, args.updates, args.decisions, args.loop, args.repeats,
+            results.append(bench(trainer, n, args.updates, args.decisions, args.loop, args.repeats,
                                  args.profile))
             print(json.dumps(results[-1]), file=sys.stderr, flush=True)
+            dump(args, results)
     report(args, results, COLUMNS)
     return 0
 

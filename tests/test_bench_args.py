@@ -21,3 +21,32 @@ def test_bad_counts_are_usage_errors(main, argv, capsys):
     err = capsys.readouterr().err
     option = [a for a in argv if a.startswith("--") and a != "--task"][0]
     assert f"argument {option}" in err and "accepted values are integers >= 1" in err, err
+
+
+@pytest.mark.parametrize("main, argv, words", [
+    (bench_envs.main, ["--task", "walker-walk", "--json", "{tmp}"], ["--json", "is a directory"]),
+    (bench_planning.main, ["--json", "{tmp}/file/x.json"], ["--json", "cannot write"]),
+    (bench_planning.main, ["--plot", "{tmp}/x.bmp"], ["--plot", "accepted file types", ".png"]),
+    (bench_train.main, ["--json", "{tmp}"], ["--json", "is a directory"]),
+    (bench_metaworld.main, ["--json", "{tmp}"], ["--json", "is a directory"]),
+])
+def test_an_unwritable_output_is_refused_before_measuring(main, argv, words, tmp_path, capsys):
+    """The --json/--plot files were written only after the whole benchmark (a lease's minutes),
+    as a traceback when the path was bad."""
+    (tmp_path / "file").write_text("a file, not a folder")
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    try:
+        code = main(argv)
+    except SystemExit as e:  # bench_metaworld reports through argparse
+        code = e.code
+    assert code == 2
+    err = capsys.readouterr().err
+    assert all(w in err for w in words) and "Traceback" not in err, err
+
+
+def test_bench_envs_offers_the_dmc_tasks_only(capsys):
+    """MetaWorld has its own benchmark; bench_envs passed it a DMC-only override (a traceback)."""
+    with pytest.raises(SystemExit) as e:
+        bench_envs.main(["--task", "mw-hammer"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "invalid choice: 'mw-hammer'" in err and "walker-walk" in err
