@@ -52,6 +52,7 @@ class Run:
     agent: str
     metric: str
     curves: dict[int, list[tuple[int, float]]]  # seed -> [(env_step, value)], steps ascending
+    setting: str = ""  # the config but for the budget and env.workers: runs pool only if equal
 
 
 def load_run(path: Path, metric: str | None = None) -> Run:
@@ -63,12 +64,16 @@ def load_run(path: Path, metric: str | None = None) -> Run:
     try:
         config = json.loads(cfg_path.read_text())["config"]
         task, agent = config["task"], config["agent"]["kind"]
+        setting = json.dumps({f"{k}.{n}": v for k, sec in config.items() if isinstance(sec, dict)
+                              for n, v in sec.items()
+                              if f"{k}.{n}" not in ("train.env_steps", "env.workers")},
+                             sort_keys=True)
     except (OSError, KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{cfg_path} is not a run's config ({type(e).__name__}: {e})") from None
     metric = metric or default_metric(task)
     table = path / ("eval.csv" if metric in EVAL_METRICS else "metrics.csv")
     if not table.is_file():  # still compiling, or stopped before its first rows
-        return Run(path, task, agent, metric, {})
+        return Run(path, task, agent, metric, {}, setting)
     scale = 100.0 if metric in _PERCENT else 1.0
     values: dict[int, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
     try:
@@ -91,7 +96,7 @@ def load_run(path: Path, metric: str | None = None) -> Run:
     # several envs per seed (metrics.csv): their mean per env step
     curves = {seed: [(step, float(np.mean(vs))) for step, vs in sorted(by_step.items())]
               for seed, by_step in values.items()}
-    return Run(path, task, agent, metric, curves)
+    return Run(path, task, agent, metric, curves, setting)
 
 
 def aggregate(curves: dict):
@@ -111,18 +116,23 @@ def _steps(points) -> tuple[int, ...]:
     return tuple(s for s, _ in points)
 
 
+def _seeds(n: int) -> str:
+    return f"{n} seed" + ("s" if n != 1 else "")
+
+
 def group_curves(runs: list[Run]) -> list[tuple[str, dict]]:
-    """[(label, {seed key: points})] for the runs of one task and agent: pooled when every seed
-    of every run has the same steps, else one entry per run (per seed within a run whose seeds'
-    steps differ), so that no curve loses points to another's steps."""
+    """[(label, {seed key: points})] for the runs of one task and agent: pooled when every run has
+    the same setting and every seed the same steps, else one entry per run (per seed within a
+    run whose seeds' steps differ), so that no curve averages two settings or loses points to
+    another's steps."""
     agent = runs[0].agent
     everything = {(str(r.path), s): pts for r in runs for s, pts in r.curves.items()}
-    if len({_steps(p) for p in everything.values()}) == 1:
-        return [(f"{agent} ({len(everything)} seeds)", everything)]
+    if len({_steps(p) for p in everything.values()}) == 1 and len({r.setting for r in runs}) == 1:
+        return [(f"{agent} ({_seeds(len(everything))})", everything)]
     out = []
     for r in runs:
         if len({_steps(p) for p in r.curves.values()}) == 1:
-            out.append((f"{agent}: {r.path} ({len(r.curves)} seeds)", dict(r.curves)))
+            out.append((f"{agent}: {r.path} ({_seeds(len(r.curves))})", dict(r.curves)))
         else:
             out += [(f"{agent}: {r.path} seed {s}", {s: p}) for s, p in sorted(r.curves.items())]
     return out

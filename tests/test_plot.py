@@ -15,12 +15,13 @@ METRICS_HEADER = ["seed", "iteration", "env", "env_step", "episode_return", "suc
                   "skipped_updates"]
 
 
-def make_run(root, name, task="cheetah-run", agent="qt-tdm", evals=(), metrics=()):
+def make_run(root, name, task="cheetah-run", agent="qt-tdm", evals=(), metrics=(), sections=None):
     """A run directory: evals are (seed, env_step, return_mean, success_rate), metrics are
-    (seed, env, env_step, episode_return)."""
+    (seed, env, env_step, episode_return); `sections` adds config sections."""
     d = root / name
     d.mkdir(parents=True)
-    (d / "config.json").write_text(json.dumps({"config": {"task": task, "agent": {"kind": agent}}}))
+    config = {"task": task, "agent": {"kind": agent}, **(sections or {})}
+    (d / "config.json").write_text(json.dumps({"config": config}))
     with open(d / "eval.csv", "w", newline="") as f:
         w = csv.DictWriter(f, EVAL_HEADER)
         w.writeheader()
@@ -94,6 +95,24 @@ def test_runs_with_the_same_steps_are_pooled(tmp_path, close_figures):
     b = make_run(tmp_path, "b", evals=[(0, 500, 3.0, 0), (0, 1000, 6.0, 0)])
     ((label, (x, y, _)),) = curves(plot.figure([a, b]).axes[0]).items()
     assert "2 seeds" in label and list(x) == [500, 1000] and list(y) == [2.0, 4.0]
+
+
+def test_runs_of_different_settings_are_not_pooled(tmp_path, close_figures):
+    """The README's horizon-9 run beside a default one: two curves, each named by its run, not
+    one mean labelled "qt-tdm (2 seeds)"; a larger budget alone is the same setting."""
+    evals = [(0, 500, 1.0, 0), (0, 1000, 2.0, 0)]
+    a = make_run(tmp_path, "a", evals=evals, sections={"planner": {"horizon": 3}})
+    h9 = make_run(tmp_path, "h9", evals=[(0, 500, 3.0, 0), (0, 1000, 6.0, 0)],
+                  sections={"planner": {"horizon": 9}})
+    drawn = curves(plot.figure([a, h9]).axes[0])
+    assert sorted(drawn) == [f"qt-tdm: {a} (1 seed)", f"qt-tdm: {h9} (1 seed)"]
+    assert list(drawn[f"qt-tdm: {h9} (1 seed)"][1]) == [3.0, 6.0]
+    longer = make_run(tmp_path, "longer", evals=[(1, 500, 3.0, 0), (1, 1000, 4.0, 0)],
+                      sections={"planner": {"horizon": 3}, "train": {"env_steps": 2000}})
+    shorter = make_run(tmp_path, "shorter", evals=[(0, 500, 1.0, 0), (0, 1000, 2.0, 0)],
+                       sections={"planner": {"horizon": 3}, "train": {"env_steps": 1000}})
+    ((label, (x, y, _)),) = curves(plot.figure([shorter, longer]).axes[0]).items()
+    assert label == "qt-tdm (2 seeds)" and list(y) == [2.0, 3.0]
 
 
 def test_metric_episode_return_plots_training_returns(tmp_path, saved, close_figures):
