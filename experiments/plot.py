@@ -225,7 +225,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     out = args.out.expanduser()
     try:
-        plot(args.runs, out, args.metric)
+        plot([r.expanduser() for r in args.runs], out, args.metric)
     except ValueError as e:
         return fail(e)
     except OSError as e:

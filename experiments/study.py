@@ -235,7 +235,7 @@ def _names(text: str, valid: tuple[str, ...], flag: str) -> list[str]:
         return list(valid)
     if text == "none":
         return []
-    names = [t for t in text.split(",") if t]
+    names = list(dict.fromkeys(t for t in text.split(",") if t))  # each once, in order
     bad = [t for t in names if t not in valid]
     if bad:
         raise ValueError(f"invalid {flag} {', '.join(bad)}: accepted values are all, none or "

@@ -51,6 +51,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if not args.list_tasks and args.out is None:
         p.error("the following arguments are required: --out")
+    if args.out is not None and not args.out.strip():  # "" would be the working directory
+        p.error("argument --out: an empty path: give the run directory")
     return args
 
 

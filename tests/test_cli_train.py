@@ -263,6 +263,13 @@ def test_bad_overrides_fail_before_compiling(sets, words, tmp_path, capsys):
     assert not (tmp_path / "x").exists()
 
 
+def test_an_empty_out_is_refused(capsys):
+    """Path("") is the working directory: a run would have trained into it."""
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--task", "reacher-easy", "--out", ""])
+    assert e.value.code == 2 and "--out" in capsys.readouterr().err
+
+
 def test_seeds_beyond_32_bits_are_refused(tmp_path, capsys):
     """A PRNGKey keeps a seed's low 32 bits: seed 2^32 would silently repeat seed 0."""
     code, err = run_cli_error(args_for(tmp_path / "x", "--seed-offset", str(2**32 - 1),

@@ -203,3 +203,11 @@ def test_relative_paths(tmp_path, monkeypatch, capsys):
     assert plot.main(["runs/r", "--out", "figs/fig.png"]) == 0
     assert (tmp_path / "figs" / "fig.png").stat().st_size > 0
     assert not list((tmp_path / "figs").glob(".*"))  # no temporary file left behind
+
+
+def test_home_relative_run_paths(tmp_path, monkeypatch):
+    """A quoted "~/runs/r" reaches plot unexpanded by the shell, as --out and train's paths do."""
+    make_run(tmp_path, "runs/r", evals=[(0, 400, 1.0, 0), (0, 800, 2.0, 0)])
+    monkeypatch.setenv("HOME", str(tmp_path))
+    assert plot.main(["~/runs/r", "--out", "~/fig.png"]) == 0
+    assert (tmp_path / "fig.png").stat().st_size > 0

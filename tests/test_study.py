@@ -16,6 +16,7 @@ import pytest
 import envs
 from experiments import study
 from experiments.study import random_reference
+from qttdm_jax.config import TASKS
 from helpers import ROOT, SMALL, read_csv, subprocess_env
 
 TASK, OVERRIDES = "reacher-easy", {"episode_env_steps": 40}  # 10 decisions of 4 env steps
@@ -104,6 +105,12 @@ def test_a_failed_run_makes_the_study_fail_with_the_runs_error(tmp_path, capsys)
     log = out / "reacher-easy" / "qt-tdm" / "train.log"
     assert (f"error: reacher-easy / qt-tdm failed (rc 2; {log}): invalid agent.attention='cudnn'"
             in captured.err), captured.err
+
+
+def test_a_name_given_twice_is_one_task():
+    """--tasks reacher-easy,reacher-easy listed and 'trained' the same run twice."""
+    assert study._names("reacher-easy,walker-walk,reacher-easy", TASKS, "--tasks") == [
+        "reacher-easy", "walker-walk"]
 
 
 def test_ctrl_c_outside_a_run_is_one_line_and_exit_130(tmp_path, monkeypatch, capsys):
