@@ -147,6 +147,14 @@ def render_metaworld(env, reset_key, actions, obs, say) -> list:
     return frames
 
 
+def gif_durations(n: int, fps: float) -> list[int]:
+    """Per-frame durations in ms for a GIF, which stores whole centiseconds: each frame ends at
+    its true time rounded, so that 40 fps (2.5 cs) alternates 2 and 3 cs instead of playing at
+    50; at most 50 fps, as players slow frames under 2 cs down to 10."""
+    cs = 100 / min(fps, 50.0)
+    return [10 * (round((i + 1) * cs) - round(i * cs)) for i in range(n)]
+
+
 def write_video(path: Path, frames, fps: float) -> None:
     """Frames [H, W, 3] uint8 as an H.264 .mp4 (PyAV) or a .gif (Pillow), written atomically."""
     with replacing(path) as tmp:
@@ -155,7 +163,7 @@ def write_video(path: Path, frames, fps: float) -> None:
 
             images = [Image.fromarray(np.asarray(f)) for f in frames]
             images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
-                           duration=max(20, round(1000 / fps)), loop=0)
+                           duration=gif_durations(len(images), fps), loop=0)
         else:
             import av
             from fractions import Fraction

@@ -284,3 +284,14 @@ def test_mujoco_simulator_video_draws_what_the_mjx_port_draws(tmp_path):
         "print('ok')",
     ])
     _run_with_egl(code, tmp_path)
+
+
+@pytest.mark.parametrize("fps, first, total_ms", [(40, [20, 30, 30, 20], 1000),  # MetaWorld
+                                                  (20, [50, 50, 50, 50], 2000),  # walker
+                                                  (12.5, [80, 80, 80, 80], 3200),  # reacher
+                                                  (100, [20, 20, 20, 20], 800)])  # capped at 50
+def test_gif_frames_keep_the_episodes_time(fps, first, total_ms):
+    """GIF durations are whole centiseconds: 25 ms frames stored as 2 cs played MetaWorld at 50
+    fps. Hand-computed: frame i ends at round((i + 1) * 100 / fps) cs."""
+    d = evaluate.gif_durations(40, fps)
+    assert d[:4] == first and sum(d) == total_ms and all(x % 10 == 0 and x >= 20 for x in d)
