@@ -105,10 +105,10 @@ def main(argv=None) -> int:
         configs = [make_config(args.task, args.agent, args.preset,
                                list(args.set) + [f"agent.compute_dtype={pr}"])
                    for pr in args.precision.split(",")]
-        env = envs.make(args.task, **configs[0].env.overrides())
-        trainers = [train_lib.make_train(c, env) for c in configs]  # the budget, the backend
         if args.json is not None:
             check_output(args.json, "--json")
+        env = envs.make(args.task, **configs[0].env.overrides())
+        trainers = [train_lib.make_train(c, env) for c in configs]  # the budget, the backend
     except ValueError as e:
         return fail(e)
     results = []

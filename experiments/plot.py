@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import fail, inform, replacing
+from experiments import check_output, fail, inform, replacing
 from experiments.runlog import EVAL_COLUMNS, METRICS_COLUMNS
 
 _KEYS = ("seed", "iteration", "env", "env_step")
@@ -196,14 +196,9 @@ def figure(run_dirs: list[Path], metric: str | None = None):
 
 def save(fig, out: Path) -> None:
     """Write `fig` to `out` (its folder created), atomically; OSError/ValueError on failure."""
-    fmt = out.suffix.lower().lstrip(".")
-    supported = fig.canvas.get_supported_filetypes()
-    if fmt not in supported:
-        raise ValueError(f"invalid --out {out}: accepted file types are "
-                         f"{', '.join('.' + k for k in sorted(supported))}")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    check_output(out, "--out", image=True)
     with replacing(out) as tmp:
-        fig.savefig(tmp, dpi=120, format=fmt)
+        fig.savefig(tmp, dpi=120, format=out.suffix.lower().lstrip("."))
 
 
 def plot(run_dirs: list[Path], out: Path, metric: str | None = None) -> None:

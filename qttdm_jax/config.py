@@ -370,13 +370,15 @@ def make_config(
     cannot change the task or the agent: their presets would be left behind)."""
     checks.choice("config.preset", preset, SIZE_PRESETS)
     overrides = list(overrides)
-    for a in overrides:
-        key = (a.split("=", 1)[0] if isinstance(a, str) else a[0]).strip()
-        for fixed, flag, names in (("task", "--task", TASKS), ("agent.kind", "--agent", AGENTS)):
-            if key == fixed:
-                raise ValueError(f"{fixed} cannot be overridden (its preset would not follow): "
-                                 f"choose it with {flag}, one of {', '.join(names)}")
     config = ExperimentConfig(task=task, agent=AgentConfig(kind=agent))  # checks task and agent
+    fixed = {(None, "task"): ("task", "--task", TASKS),
+             ("agent", "kind"): ("agent.kind", "--agent", AGENTS)}
+    for a in overrides:
+        section, name, _ = _assignment(config, a)
+        if (section, name) in fixed:
+            key, flag, names = fixed[section, name]
+            raise ValueError(f"{key} cannot be overridden (its preset would not follow): choose "
+                             f"it with {flag}, one of {', '.join(names)}")
     config = override(config, *TASK_PRESETS[task].items(), *AGENT_PRESETS[agent].items(),
                       *SIZE_PRESETS[preset].items())
     return override(config, *overrides)
