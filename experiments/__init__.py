@@ -21,6 +21,9 @@ import sys
 import tempfile
 import warnings
 from pathlib import Path
+from typing import NoReturn
+
+from qttdm_jax.checks import parse_int
 
 _WARP_MODULE = "mujoco.mjx.warp"
 _WARP_MISSING = re.compile(r"^Failed to import (warp|mujoco_warp): No module named 'warp'$")
@@ -34,19 +37,21 @@ def fail(msg) -> int:
     return 2
 
 
-def int_in(least: int, most: int | None = None, *, many: bool = False):
-    """An argparse type: an integer from `least` to `most` (no bound if None), or with `many`
-    comma-separated ones, e.g. 1,64,1024."""
-    accepted = f"integers {least} to {most}" if most is not None else f"integers >= {least}"
+def int_in(least: int | None, most: int | None = None, *, many: bool = False):
+    """An argparse type: an integer from `least` to `most` (no bound where None), written as
+    `checks.parse_int` reads it (5e5 too), or with `many` comma-separated ones, e.g. 1,64,1024."""
+    accepted = ("integers" + (f" {least} to {most}" if None not in (least, most)
+                              else f" >= {least}" if least is not None
+                              else f" <= {most}" if most is not None else ""))
     accepted += ", comma-separated" if many else ""
 
     def parse(text: str):
         try:
-            values = [int(v) for v in text.split(",")]
+            values = [parse_int(v) for v in text.split(",")]
         except ValueError:
             values = []
         if not values or (len(values) > 1 and not many) or not all(
-                least <= v and (most is None or v <= most) for v in values):
+                (least is None or least <= v) and (most is None or v <= most) for v in values):
             raise argparse.ArgumentTypeError(f"invalid value {text!r}: accepted values are "
                                              + accepted)
         return values if many else values[0]
@@ -55,6 +60,7 @@ def int_in(least: int, most: int | None = None, *, many: bool = False):
 
 positive_int = int_in(1)
 positive_ints = int_in(1, many=True)
+integer = int_in(None)
 
 
 def names_of(*accepted: str):
@@ -107,6 +113,19 @@ def check_output(path, flag: str, *, image: bool = False) -> None:
             raise ValueError(f"invalid {flag} {path}: accepted file types are "
                              f"{', '.join('.' + k for k in sorted(supported))}")
     check_writable(path.absolute().parent, f"{flag} {path}")
+
+
+def run_main(main) -> NoReturn:
+    """Exit with `main()`'s status. A reader that closes the pipe early (`| head`) ends the
+    command quietly with a shell's SIGPIPE status, 141, as `cat` would, not with a traceback."""
+    try:
+        status = main()
+        sys.stdout.flush()  # here, not at exit, where a closed pipe can no longer be caught
+    except BrokenPipeError:
+        # stdout's buffer still holds what did not fit: give it somewhere to go at exit
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        status = 141
+    sys.exit(status)
 
 
 def inform(msg: str) -> None:

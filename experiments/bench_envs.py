@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import envs
 from envs.core import AutoReset
 from envs.dmc.common import SIMULATORS
-from experiments import check_output, fail, int_in, names_of, positive_int, positive_ints
+from experiments import check_output, fail, int_in, names_of, positive_int, positive_ints, run_main
 from experiments.runlog import write_json_atomic
 
 
@@ -132,4 +132,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

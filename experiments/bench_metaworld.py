@@ -20,7 +20,7 @@ import warnings
 import numpy as np
 
 from envs.registry import names
-from experiments import check_output, positive_int, positive_ints
+from experiments import check_output, positive_int, positive_ints, run_main
 from experiments.runlog import write_json_atomic
 
 
@@ -163,4 +163,4 @@ def save(args, results: list[dict]) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

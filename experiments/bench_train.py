@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 import envs
-from experiments import check_output, fail, int_in, positive_int, positive_ints
+from experiments import check_output, fail, int_in, positive_int, positive_ints, run_main
 from experiments.bench_planning import decision_scan, dump, parser, report, timed
 from experiments.gpuprofile import device_profile
 from qttdm_jax import flops, replay
@@ -123,4 +123,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

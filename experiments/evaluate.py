@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from pathlib import Path
 
 import numpy as np
 
-from experiments import check_writable, fail, inform, int_in, replacing
+from experiments import check_writable, fail, inform, int_in, integer, replacing, run_main
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 FRAME_HEIGHT, FRAME_WIDTH = 240, 320  # dm_control's default render size
@@ -32,7 +31,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m experiments.evaluate",
                                 description=__doc__.split("\n")[0])
     p.add_argument("--out", required=True, help="run directory (from experiments.train)")
-    p.add_argument("--episodes", type=int, help="episodes per trained seed (default: the run's "
+    p.add_argument("--episodes", type=integer, help="episodes per trained seed (default: the run's "
                                                  "train.eval_episodes)")
     p.add_argument("--seed", type=int_in(0, 2**32 - 1), default=0,
                    help="evaluation randomness (default 0: the run's own evaluation stream)")
@@ -46,11 +45,11 @@ def parse_args(argv=None) -> argparse.Namespace:
 def check_video_path(video: Path) -> None:
     """The video path has an accepted suffix, its writer is installed and its folder is writable
     (created if missing)."""
+    if video.is_dir():  # first: a folder's name has no file type to name
+        raise ValueError(f"invalid --video {video}: it is a directory; give a file path")
     if video.suffix.lower() not in VIDEO_SUFFIXES:
         raise ValueError(f"invalid --video {video}: accepted file types are "
                          f"{', '.join(VIDEO_SUFFIXES)}")
-    if video.is_dir():
-        raise ValueError(f"invalid --video {video}: it is a directory; give a file path")
     if video.suffix.lower() == ".mp4":
         try:
             import av  # noqa: F401
@@ -281,4 +280,4 @@ def _record(trainer, states, i: int, ev: dict, seed: int, first_seed: int, video
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

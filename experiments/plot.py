@@ -14,14 +14,13 @@ import argparse
 import csv
 import json
 import math
-import sys
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from experiments import check_output, fail, inform, replacing
+from experiments import check_output, fail, inform, replacing, run_main
 from experiments.runlog import EVAL_COLUMNS, METRICS_COLUMNS
 
 _KEYS = ("seed", "iteration", "env", "env_step")
@@ -230,4 +229,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import check_output, fail, inform, positive_int, replacing
+from experiments import check_output, fail, inform, positive_int, replacing, run_main
 from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS
 
 # Env steps per task sized to a short CPU run of the `tiny` preset with 2 seeds (BENCHMARKS.md):
@@ -350,4 +350,4 @@ def study(args, tasks: list[str], agents: list[str], out: Path, references: dict
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

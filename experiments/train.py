@@ -14,11 +14,10 @@ import argparse
 import collections
 import os
 import shutil
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from experiments import check_writable, fail, inform
+from experiments import check_writable, fail, inform, integer, run_main
 from qttdm_jax.config import (AGENTS, SIZE_PRESETS, TASKS, ExperimentConfig, flat, make_config,
                               override)
 
@@ -29,15 +28,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__.split("\n")[0])
     p.add_argument("--task", choices=TASKS, help="one of the paper's nine tasks")
     p.add_argument("--agent", choices=AGENTS, help="qt-tdm (default), tdm or qt")
-    p.add_argument("--seeds", type=int, help="number of seeds (0 .. seeds-1 + --seed-offset); default 1")
-    p.add_argument("--seed-offset", type=int, default=None, help="first seed (default 0)")
-    p.add_argument("--env-steps", type=int, help="budget in env steps (default: the paper's)")
+    p.add_argument("--seeds", type=integer, help="number of seeds (0 .. seeds-1 + --seed-offset); default 1")
+    p.add_argument("--seed-offset", type=integer, default=None, help="first seed (default 0)")
+    p.add_argument("--env-steps", type=integer, help="budget in env steps (default: the paper's)")
     p.add_argument("--out", help="run directory")
     p.add_argument("--preset", choices=tuple(SIZE_PRESETS), help="paper (default) or tiny")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config field; repeatable")
-    p.add_argument("--envs-per-seed", type=int, help="parallel envs per seed (paper: 1)")
-    p.add_argument("--chunk", type=int, default=1, help="iterations (episodes per env) per device call")
+    p.add_argument("--envs-per-seed", type=integer, help="parallel envs per seed (paper: 1)")
+    p.add_argument("--chunk", type=integer, default=1, help="iterations (episodes per env) per device call")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--force", action="store_true", help="delete an existing --out and start afresh")
     p.add_argument("--no-tensorboard", action="store_true")
@@ -254,4 +253,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

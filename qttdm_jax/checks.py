@@ -6,6 +6,7 @@ arguments and checks only shapes, at trace time.
 from __future__ import annotations
 
 import dataclasses
+import decimal
 import functools
 import math
 import typing
@@ -47,6 +48,19 @@ def shape(name: str, x: Any, expected: tuple) -> None:
 def is_int(v: Any) -> bool:
     """A Python int that is not a bool."""
     return isinstance(v, int) and not isinstance(v, bool)
+
+
+def parse_int(text: str) -> int:
+    """The integer a text names: "500000", or in exponent form "5e5" (exactly: not through a float,
+    which rounds past 2**53); ValueError for anything else, "1.5" and "inf" included."""
+    try:
+        d = decimal.Decimal(text.strip())
+    except decimal.InvalidOperation:
+        raise ValueError(f"not an integer: {text!r}") from None
+    # adjusted() is the power of ten: "1e999999999" would take minutes to build as an int
+    if not d.is_finite() or d.adjusted() > 100 or d != d.to_integral_value():
+        raise ValueError(f"not an integer: {text!r}")
+    return int(d)
 
 
 def choice(name: str, value: Any, choices: Iterable[str]) -> None:

@@ -302,10 +302,7 @@ def _parse_value(key: str, raw: str, tp: Any) -> Any:
         if tp is bool:
             return _BOOLS[raw.lower()]
         if tp is int:
-            f = float(raw)
-            if not f.is_integer():
-                raise ValueError
-            return int(f)
+            return checks.parse_int(raw)
         if tp is float:
             return float(raw)
         return str(raw)

@@ -345,6 +345,16 @@ def test_resume_refuses_a_real_change(full_run, capsys, change, words):
     assert (full_run / "metrics.csv").read_text() == before
 
 
+def test_integer_flags_read_what_the_config_reads(tmp_path):
+    base = ["--task", "reacher-easy", "--out", str(tmp_path / "r")]
+    flag = cli.resolve(cli.parse_args(base + ["--env-steps", "1e5", "--seeds", "2E0"]))
+    via_set = cli.resolve(cli.parse_args(base + ["--set", "train.env_steps=1e5", "--seeds", "2"]))
+    assert flag.config.train.env_steps == via_set.config.train.env_steps == 100_000
+    assert flag.seeds == via_set.seeds == [0, 1]
+    with pytest.raises(SystemExit):
+        cli.parse_args(base + ["--env-steps", "1.5e0"])
+
+
 def test_clean_errors_touch_nothing(tmp_path, capsys):
     # a run that stopped before its first checkpoint
     started = tmp_path / "started"

@@ -44,6 +44,20 @@ def test_bad_overrides_name_the_field(assignment, words):
         assert w in str(err.value)
 
 
+@pytest.mark.parametrize("raw, value", [("5e5", 500_000), ("2E3", 2000), ("500_000", 500_000),
+                                        ("123456789012345678", 123456789012345678),
+                                        ("1.23456789012345678e17", 123456789012345678)])
+def test_an_integer_field_reads_exponent_form_exactly(raw, value):
+    # a float in between would round the last two (past 2**53)
+    assert override(make_config("walker-walk"), f"train.env_steps={raw}").train.env_steps == value
+
+
+@pytest.mark.parametrize("raw", ["1.5", "1e-1", "inf", "nan", "1e999999999", "0x10", ""])
+def test_an_integer_field_refuses_what_is_not_one(raw):
+    with pytest.raises(ValueError, match=r"for train\.env_steps: accepted values are integers"):
+        override(make_config("walker-walk"), f"train.env_steps={raw}")
+
+
 def test_speed_options_reach_the_models():
     from qttdm_jax import qt, tdm
 

@@ -110,6 +110,13 @@ def test_a_seed_out_of_range_is_refused_before_anything_loads(seed, tmp_path, ca
     assert "--seed" in err and "accepted values are integers 0 to 4294967295" in err
 
 
+def test_a_video_path_that_is_a_folder_is_named_as_one(tmp_path):
+    for folder in (tmp_path, tmp_path / "clips.gif"):  # with and without a video's suffix
+        folder.mkdir(exist_ok=True)
+        with pytest.raises(ValueError, match="it is a directory; give a file path"):
+            evaluate.check_video_path(folder)
+
+
 @pytest.mark.slow
 def test_clean_errors(run, tmp_path, capsys):
     assert evaluate.main(["--out", str(tmp_path)]) == 2

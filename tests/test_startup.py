@@ -58,3 +58,16 @@ def test_filters_are_exact(tmp_path):
     assert p.stdout.splitlines() == ["Failed to import warp: No module named 'warp'",
                                      "after warp"]
     assert "DISPLAY environment variable is missing" in p.stderr
+
+
+@pytest.mark.parametrize("args", [["experiments.describe", "--task", "walker-walk"],
+                                  ["experiments.train", "--list-tasks"]])
+def test_a_reader_that_stops_early_ends_the_command_quietly(args, tmp_path):
+    # `python -m experiments.describe ... | head -1`: the reader is gone before the first write
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.Popen([sys.executable, "-m", *args], cwd=tmp_path, env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p.stdout.close()
+    err = p.stderr.read()
+    assert p.wait(timeout=300) == 141, err  # a shell's status for a command ended by SIGPIPE
+    assert err == ""
