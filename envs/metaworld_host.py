@@ -122,9 +122,9 @@ class LanePool:
     """The lanes of one Env object. All arrays are batched over lanes: `[B]`, `[B, 2]`, `[B, 39]`.
 
     task: MetaWorld task name without version ("hammer"); max_path_length: env steps per episode
-    (MetaWorld raises when a lane is stepped past it); max_lanes: most simulators alive at once;
-    workers: shards stepped in parallel, all but the first in worker processes (1: all in the
-    calling thread; `envs/metaworld_shards.py`).
+    (MetaWorld raises when a lane is stepped past it); max_lanes: most simulators kept (a reset of
+    more lanes at once creates as many); workers: shards stepped in parallel, all but the first
+    in worker processes (1: all in the calling thread; `envs/metaworld_shards.py`).
 
     A failed host call (MetaWorld raised, a receipt was invalid, a worker died) raises, and every
     lane of that batch then needs a reset (stepping it says why); `reset` takes them first.
@@ -243,12 +243,11 @@ class LanePool:
     def _allocate(self, n: int) -> np.ndarray:
         """Lanes for a reset of `n`: failed lanes first, then lanes whose episode is over (t at
         `max_path_length`; AutoReset resets such a lane in place within the same jitted step), new
-        lanes while fewer than `max_lanes` exist, and last the least recently used live lanes
-        (their holders then get the stale-receipt error). So two programs sharing one Env get
-        disjoint lanes, and repeated evaluations reuse the previous one's finished lanes."""
-        if n > self.max_lanes:
-            self._fail(f"reset of {n} lanes exceeds max_lanes={self.max_lanes}: raise the "
-                       "max_lanes override")
+        lanes while fewer than `max_lanes` exist (or `n`: a batch's episodes all run at once, so
+        16 vmapped seeds evaluating 10 episodes each get their 160 lanes), and last the least
+        recently used live lanes (their holders then get the stale-receipt error). So two
+        programs sharing one Env get disjoint lanes, and repeated evaluations reuse the previous
+        one's finished lanes."""
         taken: list[int] = []
         chosen: set[int] = set()
         load = np.zeros(self.workers, np.int64)
@@ -269,7 +268,7 @@ class LanePool:
              "its lane failed and another reset took it")
         pick([i for i, l in enumerate(lanes) if l.t >= self.max_path_length],
              "its episode was over and another reset took the lane")
-        while len(taken) < n and len(lanes) < self.max_lanes:
+        while len(taken) < n and len(lanes) < max(self.max_lanes, n):
             shard = int(np.argmin(load))
             lanes.append(_Lane(shard=shard))
             taken.append(len(lanes) - 1)

@@ -276,6 +276,23 @@ def test_repeated_episodes_reuse_lanes_and_the_pool_is_bounded():
         jax.block_until_ready(jax.jit(jax.vmap(small.step))(first, zeros).obs)
 
 
+def test_a_reset_of_more_lanes_than_max_lanes_runs_them_all():
+    # 13 vmapped seeds evaluating 10 episodes each reset 130 lanes at once (past the default
+    # 128): the run died at its first evaluation. Here 5 lanes at once with max_lanes=2.
+    env = envs.make("mw-reach-wall", episode_env_steps=10, max_lanes=2)
+    keys = jax.random.split(jax.random.key(21), 5)
+    actions = jax.random.uniform(jax.random.key(22), (5, 4), minval=-1.0, maxval=1.0)
+    s0 = jax.jit(jax.vmap(env.reset))(keys)
+    s1 = jax.jit(jax.vmap(env.step))(s0, actions)
+    assert env.unwrapped.pool.num_lanes == 5
+    ref = Reference("reach-wall", 10)
+    for lane in range(5):
+        np.testing.assert_allclose(np.asarray(s0.obs[lane]), ref.reset(keys[lane]), rtol=1e-6)
+        obs, reward, _ = ref.decision(actions[lane], env.action_repeat)
+        np.testing.assert_allclose(np.asarray(s1.obs[lane]), obs, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(float(s1.reward[lane]), reward, rtol=1e-5)
+
+
 def test_auto_reset_resets_only_done_lanes():
     env = AutoReset(envs.make("mw-button-press-wall"))
     keys = jax.random.split(jax.random.key(13), 2)
