@@ -16,8 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from envs import host_call
-from envs.core import (BaseEnv, Env, State, finite_number, initial_state, positive_int,
-                       stepped, wrap)
+from envs.core import BaseEnv, Env, State, initial_state, stepped, wrap
 from envs import metaworld_host as host
 from envs.metaworld_host import ACTION_SIZE, OBS_SIZE, LanePool
 
@@ -122,15 +121,11 @@ def _nothing_done(flat):
 
 
 _DEFAULTS = dict(reward_scale=1.0, max_lanes=128, workers=1)
-OVERRIDES = ("action_repeat", "episode_env_steps", *_DEFAULTS)  # what `envs.make` accepts
 
 
 def make(task: str, *, action_repeat: int, episode_env_steps: int, **overrides: Any) -> Env:
     """The paper's protocol around MetaWorld `task` (e.g. "hammer"); built by `envs.make`
-    ("mw-hammer"), which gives the paper's action repeat and episode length and checks them."""
-    cfg = dict(_DEFAULTS, **overrides)
-    base = MetaWorldEnv(task, episode_env_steps=episode_env_steps,
-                        reward_scale=finite_number("reward_scale", cfg["reward_scale"]),
-                        max_lanes=positive_int("max_lanes", cfg["max_lanes"]),
-                        workers=positive_int("workers", cfg["workers"]))
+    ("mw-hammer"), which gives the paper's action repeat and episode length and checks them and
+    the `overrides` (`envs.registry.SUITE_OVERRIDES`)."""
+    base = MetaWorldEnv(task, episode_env_steps=episode_env_steps, **dict(_DEFAULTS, **overrides))
     return wrap(base, action_repeat, episode_env_steps // action_repeat)

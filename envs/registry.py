@@ -1,4 +1,5 @@
-"""The paper's nine tasks (Table 1), in one table: `make(name, **overrides)`, `names()`, `spec(name)`.
+"""The paper's nine tasks (Table 1), in one table: `make(name, **overrides)`, `names()`, `spec(name)`,
+and the overrides each suite takes, checked once here (`settings`) for `make` and the config.
 
 Every other list of tasks (the config's, the command lines', the benchmarks') reads this one.
 Constructors are imported lazily, so that `import envs` pulls in neither MJX nor MetaWorld.
@@ -6,11 +7,12 @@ Constructors are imported lazily, so that `import envs` pulls in neither MJX nor
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 from dataclasses import dataclass
 from typing import Any
 
-from envs.core import Env, positive_int
+from envs.core import Env, finite_number, positive_int
 
 
 @dataclass(frozen=True)
@@ -49,40 +51,76 @@ _TASKS: dict[str, TaskSpec] = {
 }
 
 
+# What `make` accepts beyond action_repeat and episode_env_steps. DMC: the physics (MJX, or
+# MuJoCo C on the host: envs/dmc/host.py) and a cap on the Newton solver's line search (the XML's
+# own is 50; under vmap MJX's loops run until every lane has converged, so fewer are a speed
+# option). MetaWorld: a reward multiplier, the simulators kept for reuse, worker processes.
+SUITE_OVERRIDES = {"dmc": ("simulator", "ls_iterations"),
+                   "metaworld": ("reward_scale", "max_lanes", "workers")}
+SIMULATORS = ("mjx", "mujoco")
+
+
 def names(suite: str | None = None) -> tuple[str, ...]:
     """Task names in the paper's order (of one suite, "dmc" or "metaworld", if given)."""
     return tuple(n for n, s in _TASKS.items() if suite is None or s.suite == suite)
 
 
-def spec(name: str) -> TaskSpec:
+def spec(name: str, **overrides: Any) -> TaskSpec:
+    """Task `name`'s spec; with `overrides` (checked by `settings`), the action repeat and
+    episode length they give (what a schedule is sized from, without building the env)."""
     if name not in _TASKS:
         raise ValueError(f"unknown environment {name!r}: valid names are {', '.join(_TASKS)}")
-    return _TASKS[name]
+    if not overrides:
+        return _TASKS[name]
+    kw = settings(name, overrides)
+    return dataclasses.replace(_TASKS[name], action_repeat=kw["action_repeat"],
+                               episode_env_steps=kw["episode_env_steps"])
+
+
+def overrides_of(name: str) -> tuple[str, ...]:
+    """The override keys `make(name, ...)` accepts."""
+    return ("action_repeat", "episode_env_steps") + SUITE_OVERRIDES[spec(name).suite]
+
+
+def settings(name: str, overrides: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Task `name`'s paper action_repeat and episode_env_steps changed by `overrides` (None keeps
+    a value), with the other overrides given: what `make` builds it from. ValueError for an
+    unknown key or a value the key does not take, naming the key as `prefix + key` (the config
+    says "env.workers")."""
+    s = spec(name)
+    given = {k: v for k, v in overrides.items() if v is not None}
+    accepted = overrides_of(name)
+    unknown = sorted(set(given) - set(accepted))
+    if unknown:
+        raise ValueError(f"unknown override(s) {', '.join(repr(prefix + k) for k in unknown)} "
+                         f"for {name}: accepted keys are "
+                         f"{', '.join(prefix + k for k in accepted)}")
+    kw = {"action_repeat": s.action_repeat, "episode_env_steps": s.episode_env_steps, **given}
+    for key in ("action_repeat", "episode_env_steps", "ls_iterations", "max_lanes", "workers"):
+        if key in kw:
+            positive_int(prefix + key, kw[key], f" for {name}")
+    if "reward_scale" in kw:
+        finite_number(prefix + "reward_scale", kw["reward_scale"])
+    if kw.get("simulator", "mjx") not in SIMULATORS:
+        raise ValueError(f"invalid {prefix}simulator={kw['simulator']!r} for {name}: accepted "
+                         f"values are {', '.join(SIMULATORS)}")
+    repeat, env_steps = kw["action_repeat"], kw["episode_env_steps"]
+    if env_steps % repeat:
+        raise ValueError(f"{prefix}episode_env_steps={env_steps} is not a multiple of "
+                         f"{prefix}action_repeat={repeat} for {name}: an episode must be a whole "
+                         "number of decisions")
+    return kw
 
 
 def make(name: str, **overrides: Any) -> Env:
-    """Build task `name` with the paper's settings, changed by `overrides`.
-
-    Accepted overrides are the suite's `OVERRIDES` (at least `action_repeat` and
-    `episode_env_steps`; None keeps the paper's value); an unknown name or override key raises
-    ValueError listing the valid ones. The episode is `episode_env_steps // action_repeat`
-    decisions; the suite's factory checks its own overrides.
-    """
+    """Build task `name` with the paper's settings, changed by `overrides` (`settings` lists and
+    checks them; an unknown name or key raises ValueError listing the valid ones). The episode is
+    `episode_env_steps // action_repeat` decisions."""
     s = spec(name)
+    kwargs = settings(name, overrides)
     module = importlib.import_module(s.module)
-    suite = importlib.import_module("envs.dmc.common") if s.suite == "dmc" else module
-    overrides = {k: v for k, v in overrides.items() if v is not None}
-    unknown = sorted(set(overrides) - set(suite.OVERRIDES))
-    if unknown:
-        raise ValueError(f"unknown override(s) {', '.join(map(repr, unknown))} for {name}: "
-                         f"accepted keys are {', '.join(suite.OVERRIDES)}")
-    kwargs = {"action_repeat": s.action_repeat, "episode_env_steps": s.episode_env_steps}
-    kwargs.update(overrides)
-    repeat = positive_int("action_repeat", kwargs["action_repeat"], f" for {name}")
-    env_steps = positive_int("episode_env_steps", kwargs["episode_env_steps"], f" for {name}")
-    if env_steps % repeat:
-        raise ValueError(f"episode_env_steps={env_steps} is not a multiple of action_repeat="
-                         f"{repeat} for {name}: an episode must be a whole number of decisions")
     if s.suite == "dmc":
-        return suite.make_task(name, getattr(module, s.factory), kwargs)
+        from envs.dmc.common import make_task
+
+        return make_task(name, getattr(module, s.factory), kwargs)
     return getattr(module, s.factory)(*s.args, **kwargs)

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 
 import envs
 from envs.core import AutoReset
-from envs.dmc.common import SIMULATORS
+from envs.registry import SIMULATORS
 from experiments import check_output, fail, int_in, names_of, positive_int, positive_ints, run_main
 from experiments.runlog import write_json_atomic
 

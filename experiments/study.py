@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import json
 import os
 import resource
@@ -295,10 +294,7 @@ def check_request(args, tasks: list[str], agents: list[str], out: Path) -> dict[
         ref_path = out / task / "random.json"
         if ref_path.is_file():
             _check_same(ref_path, json.loads(ref_path.read_text()), references[task], ref_path)
-        # the task's sizes with the env overrides, all that make_schedule reads of an env
-        sized = dataclasses.replace(registry.spec(task), **{
-            k: v for k, v in env.items()
-            if k in ("action_repeat", "episode_env_steps") and v is not None})
+        sized = registry.spec(task, **env)  # all that make_schedule reads of an env
         for agent in agents:
             config = make_config(task, agent, args.preset, EVAL + args.set)
             run = out / task / agent

@@ -189,6 +189,9 @@ class EnvConfig:
         return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
 
 
+_ENV_KEYS = tuple(f.name for f in dataclasses.fields(EnvConfig))
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Paper Algorithm 1 and the run around it."""
@@ -223,6 +226,13 @@ class ExperimentConfig:
 
     def __post_init__(self):
         checks.choice("config.task", self.task, TASKS)
+        env = self.env.overrides()
+        offered = [k for k in registry.overrides_of(self.task) if k in _ENV_KEYS]
+        for key in env:  # a MetaWorld option on a DMC task, or the reverse
+            if key not in offered:
+                raise ValueError(f"key {key!r} of section 'env' does not apply to {self.task}: "
+                                 f"accepted keys are {', '.join(offered)}")
+        registry.settings(self.task, env, prefix="env.")
         if self.agent.uses_tdm:  # a rollout's positions must fit in the TDM's context
             c = self.tdm.context_steps
             checks.require(self.planner.horizon <= c, "planner.horizon", self.planner.horizon,
@@ -346,13 +356,14 @@ def override(config: ExperimentConfig, *assignments: str | tuple[str, Any]) -> E
     values raise the section's own ValueError.
     """
     changes: dict[str, dict[str, Any]] = {}
+    task = {}  # applied with the sections: the task's checks see its env section
     for a in assignments:
         section, name, value = _assignment(config, a)
         if section is None:
-            config = dataclasses.replace(config, task=value)
+            task = {"task": value}
         else:
             changes.setdefault(section, {})[name] = value
-    return dataclasses.replace(config, **{
+    return dataclasses.replace(config, **task, **{
         section: dataclasses.replace(getattr(config, section), **kv)
         for section, kv in changes.items()})
 

@@ -58,6 +58,24 @@ def test_an_integer_field_refuses_what_is_not_one(raw):
         override(make_config("walker-walk"), f"train.env_steps={raw}")
 
 
+@pytest.mark.parametrize("task, assignment, words", [
+    ("walker-walk", "env.workers=2", ["'workers' of section 'env'", "walker-walk",
+                                      "accepted keys are action_repeat, episode_env_steps, "
+                                      "simulator, ls_iterations"]),
+    ("mw-hammer", "env.ls_iterations=2", ["'ls_iterations'", "reward_scale, workers"]),
+    ("mw-hammer", "env.episode_env_steps=201", ["env.episode_env_steps=201",
+                                                "env.action_repeat=2"]),
+    ("cheetah-run", "env.simulator=gpu", ["invalid env.simulator='gpu'", "mjx, mujoco"]),
+])
+def test_env_overrides_are_checked_against_the_task_by_their_config_names(task, assignment,
+                                                                           words):
+    with pytest.raises(ValueError) as err:
+        make_config(task, overrides=[assignment])
+    for w in words:
+        assert w in str(err.value)
+    assert "max_lanes" not in str(err.value)  # the library's option, not the config's
+
+
 def test_speed_options_reach_the_models():
     from qttdm_jax import qt, tdm
 

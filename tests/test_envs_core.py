@@ -211,6 +211,21 @@ def test_registry_names_and_errors():
     assert "action_repeat" in str(err.value) and "episode_env_steps" in str(err.value)
 
 
+def test_a_spec_with_overrides_sizes_the_episode_as_the_env_does():
+    from envs import registry
+
+    # 1000 env steps at repeat 4 (paper: 2) are 250 decisions; 480 at MetaWorld's 2, 240
+    assert registry.spec("walker-walk", action_repeat=4).episode_length == 250
+    assert registry.spec("mw-hammer", episode_env_steps=480, workers=2).episode_length == 240
+    assert registry.spec("walker-walk", action_repeat=None) == registry.spec("walker-walk")
+    assert envs.make("cheetah-run", action_repeat=2).episode_length == 500
+    with pytest.raises(ValueError, match="episode_env_steps=1000 is not a multiple of "
+                                         "action_repeat=3 for walker-walk"):
+        registry.spec("walker-walk", action_repeat=3)
+    with pytest.raises(ValueError, match="'workers'.*accepted keys are .*ls_iterations"):
+        registry.spec("walker-walk", workers=2)
+
+
 def test_task_table_matches_the_simulators():
     """The one task table (envs/registry.py) against dm_control, MetaWorld and our envs."""
     from dm_control import suite

@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs.core import BaseEnv, State, initial_state, positive_int, stepped, wrap
+from envs.core import BaseEnv, State, initial_state, stepped, wrap
 
 
 def load_model(domain_module: Any) -> mujoco.MjModel:
@@ -199,28 +199,16 @@ class DMCEnv(BaseEnv):
                 & jnp.all(jnp.isfinite(data.act)))
 
 
-# What `envs.make` accepts for a DMC task: `ls_iterations` caps the Newton solver's line search
-# (the XML's own is 50): under vmap MJX's loops run until every lane has converged, so fewer
-# are a speed option. `simulator` picks MJX (the ports) or MuJoCo C on the host (envs/dmc/host.py).
-SOLVER_CAPS = ("ls_iterations",)
-SIMULATORS = ("mjx", "mujoco")
-OVERRIDES = ("action_repeat", "episode_env_steps", "simulator") + SOLVER_CAPS
-
-
 def make_task(name: str, base_factory: Callable[[], DMCEnv], overrides: dict[str, Any]):
-    """Task `name`'s base env with `overrides` (checked by `envs.make`, bar the solver caps and
-    the simulator), wrapped in the paper's protocol."""
+    """Task `name`'s base env with `overrides` (checked by `envs.registry.settings`), wrapped in
+    the paper's protocol."""
     base = base_factory()
-    caps = {k: overrides[k] for k in SOLVER_CAPS if overrides.get(k) is not None}
+    caps = {k: overrides[k] for k in ("ls_iterations",) if k in overrides}
     for key, cap in caps.items():
-        setattr(base.mj_model.opt, key, positive_int(key, cap, " (None keeps the model's own)"))
+        setattr(base.mj_model.opt, key, cap)
     if caps:
         base.mjx_model = put_model(base.mj_model)
-    simulator = overrides.get("simulator") or "mjx"
-    if simulator not in SIMULATORS:
-        raise ValueError(f"invalid simulator={simulator!r} for {name}: accepted values are "
-                         f"{', '.join(SIMULATORS)}")
-    if simulator == "mujoco":
+    if overrides.get("simulator", "mjx") == "mujoco":
         from envs.dmc.host import HostDMCEnv
 
         base = HostDMCEnv(base, *name.split("-"), caps)
