@@ -127,6 +127,9 @@ class BaseEnv(Env):
     """One control step of a simulator; wrap it with `wrap` to get the paper's protocol."""
 
     control_timestep: float  # seconds of simulated time per control step
+    # Whether a program stepping it may be split over devices (seeds sharded): not with ordered
+    # host calls, which XLA's SPMD partitioner refuses to replicate (a compile-time error).
+    shardable: bool = True
 
 
 class Wrapper(Env):

@@ -48,6 +48,7 @@ class MetaWorldEnv(BaseEnv):
     observation_size = OBS_SIZE
     action_size = ACTION_SIZE
     control_timestep = _CONTROL_TIMESTEP
+    shardable = False  # its host calls are ordered (envs/host_call.py)
 
     def __init__(self, task: str, *, episode_env_steps: int, reward_scale: float, max_lanes: int,
                  workers: int):

@@ -183,7 +183,8 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
         say(f"run already complete: {start} of {s.iterations} iterations done; give a larger "
             "--env-steps to continue it")
         return 0
-    mesh = sharding.seed_mesh(len(seeds))
+    shardable = trainer.env.unwrapped.shardable
+    mesh = sharding.seed_mesh(len(seeds), shardable)
     if mesh.devices.size > 1:  # one device: leave placement alone (same program as a test's)
         states = sharding.shard_seeds(states, mesh)
     run_fn = jax.jit(jax.vmap(trainer.run, in_axes=(0, None, None)), static_argnums=2)
@@ -194,7 +195,10 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
         return min(chunk, min(e for e in s.eval_iterations if e >= it) - it + 1)
 
     used, present = mesh.devices.size, len(jax.devices())
-    if used < present:
+    if used < present and not shardable:
+        say(f"warning: 1 of {present} devices used: {cfg.task} steps its simulators through "
+            "ordered host calls, which XLA cannot split over devices")
+    elif used < present:
         say(f"warning: {used} of {present} devices used: the seeds are split evenly, and "
             f"{len(seeds)} seeds divide evenly over {used}; a multiple of {present} uses them all")
     say(f"{cfg.task} / {cfg.agent.kind}: {len(seeds)} seed(s) on {used} device(s) "

@@ -17,10 +17,11 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 SEED_AXIS = "seed"
 
 
-def seed_mesh(num_seeds: int) -> Mesh:
-    """A mesh over as many devices as evenly divide `num_seeds` (all of them when they do)."""
+def seed_mesh(num_seeds: int, shardable: bool = True) -> Mesh:
+    """A mesh over as many devices as evenly divide `num_seeds` (all of them when they do), or
+    over one device when the program must not be split (`envs.core.BaseEnv.shardable`)."""
     devices = jax.devices()
-    used = math.gcd(num_seeds, len(devices))
+    used = math.gcd(num_seeds, len(devices)) if shardable else 1
     return Mesh(np.asarray(devices[:used]), (SEED_AXIS,))
 
 

@@ -164,26 +164,52 @@ def test_ctrl_c_to_the_process_group_checkpoints_a_run_with_worker_processes(tmp
     assert any((out / "checkpoints").iterdir())
 
 
-def test_seeds_that_do_not_divide_the_devices_say_so(tmp_path):
-    """3 seeds on 2 devices run on 1 (an even split): the run says so before compiling."""
+def _on_two_devices(argv, until=None):
+    """`train.main(argv)` in a process with 2 CPU devices: its stderr lines, up to the first
+    holding `until` (the process is then killed), or all of them and the exit status."""
     code = ("import jax, sys; from experiments import train; assert jax.device_count() == 2; "
-            f"sys.exit(train.main({args_for(tmp_path / 'x', '--seeds', '3')!r}))")
+            f"sys.exit(train.main({argv!r}))")
     flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     env = subprocess_env(XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env, text=True,
                             stderr=subprocess.PIPE, stdout=subprocess.DEVNULL)
     try:
         lines = []
-        for line in proc.stderr:  # up to the start line, printed before the compile
+        for line in proc.stderr:
             lines.append(line)
-            if "seed(s) on" in line:
+            if until is not None and until in line:
                 break
     finally:
-        proc.kill()
-        proc.wait()
+        if until is not None:
+            proc.kill()
+        code = proc.wait(timeout=1200)
+    return lines, code
+
+
+def test_seeds_that_do_not_divide_the_devices_say_so(tmp_path):
+    """3 seeds on 2 devices run on 1 (an even split): the run says so before compiling."""
+    # up to the start line, printed before the compile
+    lines, _ = _on_two_devices(args_for(tmp_path / "x", "--seeds", "3"), until="seed(s) on")
     assert "3 seed(s) on 1 device(s)" in lines[-1], lines
     assert any(ln.startswith("warning: 1 of 2 devices used") and "a multiple of 2" in ln
                for ln in lines), lines
+
+
+@pytest.mark.slow
+def test_metaworld_seeds_stay_on_one_device_and_train(tmp_path):
+    """MetaWorld's ordered host calls cannot be split over devices (the SPMD partitioner refused
+    them while compiling): its seeds run on one device, the run says why, and its rows are a
+    one-device run's."""
+    argv = args_for(tmp_path / "two", "--seeds", "2", task="mw-reach-wall", steps=480)
+    lines, code = _on_two_devices(argv)
+    assert code == 0, "".join(lines)
+    assert any("2 seed(s) on 1 device(s)" in ln for ln in lines), lines
+    assert any(ln.startswith("warning: 1 of 2 devices used: mw-reach-wall") and "host calls" in ln
+               for ln in lines), lines
+    assert cli.main(args_for(tmp_path / "one", "--seeds", "2", task="mw-reach-wall",
+                             steps=480)) == 0
+    assert read_csv(tmp_path / "two" / "metrics.csv") == read_csv(tmp_path / "one" / "metrics.csv")
+    assert read_csv(tmp_path / "two" / "eval.csv") == read_csv(tmp_path / "one" / "eval.csv")
 
 
 @pytest.mark.slow
