@@ -163,9 +163,6 @@ class PlannerConfig:
                        "temperature init_std min_std max_std", nonneg="num_qt_samples",
                        prob="qt_random_prob explore_prob",
                        unit="epsilon_start epsilon_end epsilon_decay")
-        candidates = self.num_samples + self.num_qt_samples
-        checks.require(self.num_elites <= candidates, "planner.num_elites", self.num_elites,
-                       f"integers <= num_samples + num_qt_samples = {candidates}")
         checks.require(self.min_std <= self.max_std, "planner.min_std", self.min_std,
                        f"numbers <= planner.max_std={self.max_std}")
 
@@ -233,6 +230,13 @@ class ExperimentConfig:
                 raise ValueError(f"key {key!r} of section 'env' does not apply to {self.task}: "
                                  f"accepted keys are {', '.join(offered)}")
         registry.settings(self.task, env, prefix="env.")
+        p = self.planner
+        if self.agent.plans:  # the elites are drawn from the sequences scored per iteration
+            candidates = p.num_samples + (p.num_qt_samples if self.agent.terminal_value else 0)
+            checks.require(p.num_elites <= candidates, "planner.num_elites", p.num_elites,
+                           f"integers <= {candidates}, the sequences agent.kind="
+                           f"{self.agent.kind!r} scores per iteration (planner.num_samples"
+                           + (" + planner.num_qt_samples)" if self.agent.terminal_value else ")"))
         if self.agent.uses_tdm:  # a rollout's positions must fit in the TDM's context
             c = self.tdm.context_steps
             checks.require(self.planner.horizon <= c, "planner.horizon", self.planner.horizon,

@@ -230,10 +230,6 @@ def _validate(cfg: ExperimentConfig, models: Models, pstate: PlannerState, obs: 
     if pstate.mean.ndim != 2 or pstate.mean.shape[0] != p.horizon:
         raise ValueError(f"pstate.mean has shape {tuple(pstate.mean.shape)}: expected "
                          f"[planner.horizon={p.horizon}, N] (build it with init_state(cfg, N))")
-    candidates = p.num_samples + (p.num_qt_samples if agent.terminal_value else 0)
-    checks.require(p.num_elites <= candidates, "planner.num_elites", p.num_elites,
-                   f"integers <= {candidates}, the sequences agent.kind={agent.kind!r} scores "
-                   "per iteration")
 
 
 # One decision.

@@ -76,6 +76,22 @@ def test_env_overrides_are_checked_against_the_task_by_their_config_names(task, 
     assert "max_lanes" not in str(err.value)  # the library's option, not the config's
 
 
+@pytest.mark.parametrize("agent, samples, elites, accepted", [
+    ("tdm", 4, 8, "integers <= 4"),  # the TDM alone scores only the sampled sequences
+    ("qt-tdm", 4, 8, None),  # 4 sampled + 24 from the QT
+    ("qt-tdm", 4, 30, "integers <= 28"),
+    ("qt", 2, 8, None),  # the model-free QT never plans
+])
+def test_the_elites_are_checked_against_what_the_agent_scores(agent, samples, elites, accepted):
+    over = [f"planner.num_samples={samples}", f"planner.num_elites={elites}"]
+    if accepted is None:
+        assert make_config("reacher-easy", agent, overrides=over).planner.num_elites == elites
+    else:
+        with pytest.raises(ValueError, match=f"invalid planner.num_elites={elites}: accepted "
+                                             f"values are {accepted}"):
+            make_config("reacher-easy", agent, overrides=over)
+
+
 def test_speed_options_reach_the_models():
     from qttdm_jax import qt, tdm
 

@@ -481,23 +481,23 @@ def test_non_finite_returns_are_never_chosen():
 def test_bad_input_raises_clear_value_error(case, words):
     cfg, m, ps, obs, explore = config("qt-tdm"), models_for(32), P.init_state(config(), N), \
         jnp.zeros(N), False
-    if case == "num_bins":
-        m = models_for(16)
-    elif case == "horizon":
-        ps = P.init_state(config(horizon=4), N)
-    elif case == "elites":
-        cfg = config("tdm", num_samples=16, num_qt_samples=24, num_elites=32)
-    elif case == "greedy":
-        m = dataclasses.replace(m, greedy=None)
-    elif case == "explore":
-        explore = "yes"
-    elif case == "obs":
-        obs = jnp.zeros((2, N))
-    elif case == "rollout_shape":
-        cfg = config("tdm", num_samples=16, num_elites=4)
-        m = dataclasses.replace(m, rollout=lambda p, s, b: (jnp.zeros(b.shape[:2] + (N,)),
-                                                            jnp.zeros(b.shape[:1])))
-    with pytest.raises(ValueError) as err:
+    with pytest.raises(ValueError) as err:  # the elites: already when the config is built
+        if case == "num_bins":
+            m = models_for(16)
+        elif case == "horizon":
+            ps = P.init_state(config(horizon=4), N)
+        elif case == "elites":
+            cfg = config("tdm", num_samples=16, num_qt_samples=24, num_elites=32)
+        elif case == "greedy":
+            m = dataclasses.replace(m, greedy=None)
+        elif case == "explore":
+            explore = "yes"
+        elif case == "obs":
+            obs = jnp.zeros((2, N))
+        elif case == "rollout_shape":
+            cfg = config("tdm", num_samples=16, num_elites=4)
+            m = dataclasses.replace(m, rollout=lambda p, s, b: (jnp.zeros(b.shape[:2] + (N,)),
+                                                                jnp.zeros(b.shape[:1])))
         P.act(cfg, m, make_params(), ps, obs, jax.random.key(0), explore)
     for w in words:
         assert w in str(err.value), (w, str(err.value))
