@@ -82,8 +82,9 @@ class CsvLog:
                 f.write(",".join(self.columns) + "\n")
         self._f = open(self.path, "a", newline="")
 
-    def truncate_to(self, iterations: int) -> None:
-        """Keep only whole rows of iterations < `iterations` (a torn last line is dropped too)."""
+    def truncate_to(self, iterations: int, among: Iterable[int] | None = None) -> None:
+        """Keep only whole rows of iterations < `iterations` (a torn last line is dropped too),
+        and, if given, `among` them."""
         self._f.close()
         with open(self.path, newline="") as f:
             text = f.read()
@@ -93,8 +94,10 @@ class CsvLog:
         if lines and lines[0] != header:
             raise ValueError(f"{self.path} has columns {lines[0]!r}, expected {header!r}")
         col = self.columns.index("iteration")
-        keep = [ln for ln in lines[1:]
-                if len(ln.split(",")) == len(self.columns) and int(ln.split(",")[col]) < iterations]
+        among = None if among is None else set(among)
+        keep = [ln for ln in lines[1:] if len(ln.split(",")) == len(self.columns)
+                and int(ln.split(",")[col]) < iterations
+                and (among is None or int(ln.split(",")[col]) in among)]
         _write_atomic(self.path, "\n".join([header] + keep) + "\n")
         self._f = open(self.path, "a", newline="")
 

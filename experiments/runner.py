@@ -96,12 +96,14 @@ def write_config(out: Path, trainer, seeds, command: dict) -> None:
 class _Logs:
     """The run directory's logs, cut back to `start` iterations when a run is resumed."""
 
-    def __init__(self, out: Path, seeds, start: int, resume: bool, tensorboard: bool):
+    def __init__(self, out: Path, seeds, start: int, resume: bool, tensorboard: bool, evals_at):
         self.metrics = CsvLog(out / "metrics.csv", METRICS_COLUMNS)
         self.evals = CsvLog(out / "eval.csv", EVAL_COLUMNS)
         if resume:
             self.metrics.truncate_to(start)
-            self.evals.truncate_to(start)
+            # an extended run drops the old budget's final evaluation where the new budget has
+            # none: its eval.csv is then the larger run's from the start
+            self.evals.truncate_to(start, among=evals_at)
         self.tb = None
         if tensorboard:
             self.tb = TensorBoard(out, seeds)
@@ -210,7 +212,7 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
     eval_compiled = eval_fn.lower(states, jnp.int32(start)).compile()
     say(f"compiled in {time.perf_counter() - t0:.1f} s")
 
-    logs = _Logs(out, seeds, start, resume, tensorboard)
+    logs = _Logs(out, seeds, start, resume, tensorboard, evals_at)
     bar = _Progress(s, start, progress, say)
     it, last_ckpt = start, start
     every = cfg.train.checkpoint_every

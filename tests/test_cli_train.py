@@ -67,6 +67,18 @@ def test_resume_of_finished_run_extends_it_exactly(full_run, direct_1280, tmp_pa
 
 
 @pytest.mark.slow
+def test_extending_a_run_whose_budget_is_off_the_evaluation_grid_equals_the_larger_run(
+        full_run, tmp_path):
+    """640 env steps end with an evaluation (the final one) where a 960-step run has none: the
+    extension to 960 drops it, so that its logs are `full_run`'s (plot pools the two)."""
+    short = tmp_path / "short"
+    assert cli.main(args_for(short, "--seeds", "2", steps=640)) == 0
+    assert [r["env_step"] for r in read_csv(short / "eval.csv")] == ["480", "480", "640", "640"]
+    assert cli.main(["--out", str(short), "--resume", "--env-steps", "960", "--no-progress"]) == 0
+    _assert_same_logs(short, full_run)
+
+
+@pytest.mark.slow
 def test_a_grown_resume_killed_before_its_first_checkpoint_resumes_again(full_run, direct_1280,
                                                                         tmp_path):
     """`--resume --env-steps` rewrites config.json with the larger budget before it compiles;
