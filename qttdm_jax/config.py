@@ -201,7 +201,8 @@ class TrainConfig:
     eval_every: int = 10_000  # env steps between evaluations
     eval_episodes: int = 10
     envs_per_seed: int = 1
-    checkpoint_every: int = 10  # episodes between checkpoints (0: only at the end / on signal)
+    # iterations (an episode of each env) between checkpoints (0: at the end and on signal only)
+    checkpoint_every: int = 10
     max_skipped_updates: int = 5  # consecutive non-finite updates that stop the run
 
     def __post_init__(self):
