@@ -44,7 +44,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--no-compile-cache", action="store_true",
                    help=f"do not use the persistent compilation cache (${CACHE_ENV} or "
                         "~/.cache/qttdm-jax/xla)")
-    p.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize()")
+    p.add_argument("--distributed", action="store_true",
+                   help="call jax.distributed.initialize() (one process only, for now)")
     p.add_argument("--list-tasks", action="store_true",
                    help="print the tasks with their sizes and exit")
     args = p.parse_args(argv)
@@ -212,6 +213,16 @@ def main(argv=None) -> int:
     args.out = str(Path(args.out).expanduser().absolute())
     try:
         plan = resolve(args)
+        if args.distributed:  # before anything touches a device (building an MJX env does)
+            import jax
+
+            jax.distributed.initialize()
+            if jax.process_count() > 1:
+                # the logs, checkpoints and metrics read arrays as one process's whole values
+                raise ValueError(
+                    f"--distributed over {jax.process_count()} processes is not supported: run "
+                    "one command per host instead, each with its own --out and --seed-offset "
+                    "(plot pools runs of one config)")
         import envs  # after the flags are checked: importing the simulators takes seconds
         from qttdm_jax.train import make_train
 
@@ -229,8 +240,6 @@ def main(argv=None) -> int:
 
     cache = compile_cache(not args.no_compile_cache)
     hits = CacheHits()
-    if args.distributed:
-        jax.distributed.initialize()
     try:
         if plan.saved is not None:
             states, start = restore_run(trainer, saved_trainer, plan.seeds, out / "checkpoints")

@@ -2,6 +2,7 @@
 
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -196,6 +197,28 @@ def _on_two_devices(argv, until=None):
             proc.kill()
         code = proc.wait(timeout=1200)
     return lines, code
+
+
+def test_distributed_over_several_processes_is_refused_before_anything_is_written(tmp_path):
+    """Two processes of one job (as Slurm would start them): each says what to run instead and
+    leaves --out alone. Before, the first failed as initialize() came after the env was built,
+    and past that the program closed over arrays of the other process's devices."""
+    job = str(random.randrange(1000, 4000))  # Slurm's coordinator port derives from the job id
+    procs = []
+    for rank in range(2):
+        env = subprocess_env(JAX_PLATFORMS="cpu", SLURM_JOB_ID=job, SLURM_NTASKS="2",
+                             SLURM_PROCID=str(rank), SLURM_LOCALID="0",
+                             SLURM_STEP_NODELIST="localhost")
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "experiments.train", *args_for(tmp_path / f"r{rank}"),
+             "--distributed"], cwd=ROOT, env=env, text=True, stderr=subprocess.PIPE,
+            stdout=subprocess.DEVNULL))
+    for rank, proc in enumerate(procs):
+        err = proc.communicate(timeout=600)[1]
+        assert proc.returncode == 2, err
+        assert err.strip().splitlines()[-1].startswith(
+            "error: --distributed over 2 processes is not supported: run one command per host"), err
+        assert not (tmp_path / f"r{rank}").exists()
 
 
 def test_seeds_that_do_not_divide_the_devices_say_so(tmp_path):
