@@ -93,6 +93,9 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     if args.steps % args.action_repeat:
         p.error("--steps must be a multiple of --action-repeat")
+    if args.steps > 500:  # the plain-gymnasium reference is one episode, which MetaWorld caps
+        p.error(f"--steps {args.steps}: accepted values are integers up to 500, MetaWorld's "
+                "episode length, which the plain-gymnasium reference steps without a reset")
     if args.json is not None:
         try:
             check_output(args.json, "--json")

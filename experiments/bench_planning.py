@@ -183,6 +183,10 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     try:
         base = make_config(args.task, args.agent, args.preset, args.set)
+        if not base.agent.plans and (args.horizons or args.kv_cache != ["on"]):
+            raise ValueError(f"--horizons and --kv-cache do not apply to --agent {args.agent}, "
+                             "which acts greedily without planning: every row would time the "
+                             "same program")
         horizons = args.horizons or [base.planner.horizon]
         configs = []
         for h, pr, kv in itertools.product(horizons, args.precision.split(","), args.kv_cache):

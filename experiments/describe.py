@@ -19,6 +19,7 @@ from envs import registry
 from experiments import fail, run_main
 from qttdm_jax import flops, models, qt, tdm
 from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS, make_config
+from qttdm_jax.train import make_schedule
 
 def task_sizes(task: str) -> tuple[int, int]:
     """(observation size M, action size N) of a task, from the task table."""
@@ -34,6 +35,7 @@ def count_params(init_fn, spec) -> int:
 def describe(task: str, agent: str = "qt-tdm", preset: str = "paper", overrides=()) -> dict:
     """The description as a dict (see the module docstring). Unknown names raise ValueError."""
     cfg = make_config(task, agent=agent, preset=preset, overrides=list(overrides))
+    make_schedule(cfg, registry.spec(task, **cfg.env.overrides()))  # what train would refuse
     M, N = task_sizes(task)
     uses_tdm, uses_qt = cfg.agent.uses_tdm, cfg.agent.uses_qt
     tdm_spec, qt_spec = models.make_specs(cfg, M, N)

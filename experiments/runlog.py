@@ -175,12 +175,17 @@ class TensorBoard:
         self.write(read(metrics_csv), read(eval_csv))
 
     def write(self, rows: list[dict[str, Any]], evals: list[dict[str, Any]]) -> None:
+        """One point per (seed, tag, env step): an iteration's rows (one per env) give the mean
+        of their episodes' columns and the update metrics they share."""
+        iterations: dict[tuple, list[dict[str, Any]]] = {}
         for r in rows:
-            w, step = self.writers[r["seed"]], r["env_step"]
-            for k in EPISODE_COLUMNS + tuple(METRIC_COLUMNS.values()):
-                v = r[k]
-                if not (isinstance(v, float) and math.isnan(v)):
-                    w.add_scalar(f"train/{k}", v, step)
+            iterations.setdefault((r["seed"], r["env_step"]), []).append(r)
+        for (seed, step), envs in iterations.items():
+            points = {k: np.mean([r[k] for r in envs]) for k in EPISODE_COLUMNS}
+            points.update({k: envs[0][k] for k in METRIC_COLUMNS.values()})
+            for k, v in points.items():
+                if not math.isnan(v):
+                    self.writers[seed].add_scalar(f"train/{k}", v, step)
         for r in evals:
             w, step = self.writers[r["seed"]], r["env_step"]
             w.add_scalar("eval/return_mean", r["return_mean"], step)

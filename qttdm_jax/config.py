@@ -210,6 +210,11 @@ class TrainConfig:
                        positive="env_steps eval_every eval_episodes envs_per_seed "
                        "max_skipped_updates updates_per_step",
                        nonneg="seed_steps buffer_episodes checkpoint_every")
+        # an iteration stores its envs' episodes before any update: fewer slots lose some unseen
+        if self.buffer_episodes:
+            checks.require(self.buffer_episodes >= self.envs_per_seed, "train.buffer_episodes",
+                           self.buffer_episodes, f"0 (the whole budget) or integers >= "
+                           f"train.envs_per_seed={self.envs_per_seed}")
 
 
 @dataclass(frozen=True)

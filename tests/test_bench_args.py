@@ -50,3 +50,22 @@ def test_bench_envs_offers_the_dmc_tasks_only(capsys):
         bench_envs.main(["--task", "mw-hammer"])
     err = capsys.readouterr().err
     assert e.value.code == 2 and "invalid choice: 'mw-hammer'" in err and "walker-walk" in err
+
+
+def test_bench_metaworld_steps_stay_within_one_episode(capsys):
+    """The plain-gymnasium reference steps one MetaWorld episode (500 steps) without a reset: past
+    it, MetaWorld raised before the first row."""
+    with pytest.raises(SystemExit) as e:
+        bench_metaworld.main(["--task", "mw-reach-wall", "--steps", "520"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "--steps 520" in err and "up to 500" in err, err
+
+
+@pytest.mark.parametrize("flags", [["--horizons", "3,9"], ["--kv-cache", "on,off"]])
+def test_bench_planning_refuses_planning_options_for_the_model_free_agent(flags, capsys):
+    """The QT acts greedily: the rows of other horizons or caches timed one program, and their
+    noise read as an effect."""
+    assert bench_planning.main(["--task", "reacher-easy", "--agent", "qt", "--preset", "tiny",
+                                *flags]) == 2
+    err = capsys.readouterr().err
+    assert "do not apply to --agent qt" in err, err

@@ -451,8 +451,9 @@ def test_resume_falls_back_past_a_truncated_checkpoint(full_run, tmp_path):
     assert read_csv(broken / "metrics.csv") == read_csv(full_run / "metrics.csv")
 
 
-def tensorboard_points(run):
-    """(seed dir, tag, step) of every scalar in the run's event files (a TFRecord reader)."""
+def tensorboard_scalars(run):
+    """(seed dir, tag, step, value) of every scalar in the run's event files (a TFRecord
+    reader)."""
     import struct
 
     from tensorboardX.proto import event_pb2
@@ -465,8 +466,32 @@ def tensorboard_points(run):
             event = event_pb2.Event.FromString(data[pos + 12:pos + 12 + n])
             pos += 12 + n + 4
             for v in event.summary.value:
-                points.append((f.parent.name, v.tag, event.step))
+                points.append((f.parent.name, v.tag, event.step, v.simple_value))
     return points
+
+
+def tensorboard_points(run):
+    """(seed dir, tag, step) of every scalar in the run's event files."""
+    return [p[:3] for p in tensorboard_scalars(run)]
+
+
+def test_tensorboard_writes_one_point_per_iteration_with_several_envs(tmp_path):
+    """Two envs of one iteration are two metrics.csv rows at one env step: TensorBoard gets
+    their mean return once (it plotted one env's of two clashing points) and the shared losses
+    once."""
+    from experiments.runlog import METRICS_COLUMNS, TensorBoard
+
+    row = dict.fromkeys(METRICS_COLUMNS, float("nan"))
+    rows = [dict(row, seed=0, iteration=1, env=e, env_step=320, episode_return=ret, success=0,
+                 physics_errors=0, tdm_loss=2.5) for e, ret in ((0, 38.0), (1, 0.0))]
+    tb = TensorBoard(tmp_path, [0])
+    tb.write(rows, [])
+    tb.close()
+    got = {(tag, step): v for _, tag, step, v in tensorboard_scalars(tmp_path)}
+    assert len(tensorboard_points(tmp_path)) == len(got)  # no (tag, step) twice
+    assert got[("train/episode_return", 320)] == 19.0
+    assert got[("train/tdm_loss", 320)] == 2.5
+    assert ("train/qt_loss", 320) not in got  # NaN: no update of that model
 
 
 @pytest.mark.slow

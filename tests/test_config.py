@@ -92,6 +92,19 @@ def test_the_elites_are_checked_against_what_the_agent_scores(agent, samples, el
             make_config("reacher-easy", agent, overrides=over)
 
 
+def test_a_buffer_holds_at_least_one_iterations_episodes():
+    # an iteration stores envs_per_seed episodes before any update: a smaller buffer overwrote
+    # some of them unseen, without a word
+    over = ["train.envs_per_seed=3"]
+    with pytest.raises(ValueError, match=r"invalid train.buffer_episodes=2: accepted values are "
+                                         r"0 \(the whole budget\) or integers >= "
+                                         r"train.envs_per_seed=3"):
+        make_config("reacher-easy", overrides=over + ["train.buffer_episodes=2"])
+    for ok in (0, 3):
+        c = make_config("reacher-easy", overrides=over + [f"train.buffer_episodes={ok}"])
+        assert c.train.buffer_episodes == ok
+
+
 def test_speed_options_reach_the_models():
     from qttdm_jax import qt, tdm
 

@@ -301,3 +301,12 @@ def test_describe_command(capsys):
     assert "config.task" in capsys.readouterr().err
     with pytest.raises(ValueError, match="config.task.*walker-walk"):
         describe.describe("walker-run")
+
+
+def test_describe_refuses_what_train_refuses(capsys):
+    # a 2-decision episode cannot hold the 4-step segments the TDM trains on: describe printed
+    # their FLOPs
+    assert describe.main(["--task", "reacher-easy", "--preset", "tiny", "--set",
+                          "env.episode_env_steps=8"]) == 2
+    err = capsys.readouterr().err
+    assert "invalid tdm.context_steps=4" in err and "2 decisions" in err, err
