@@ -95,9 +95,12 @@ class CsvLog:
             raise ValueError(f"{self.path} has columns {lines[0]!r}, expected {header!r}")
         col = self.columns.index("iteration")
         among = None if among is None else set(among)
-        keep = [ln for ln in lines[1:] if len(ln.split(",")) == len(self.columns)
-                and int(ln.split(",")[col]) < iterations
-                and (among is None or int(ln.split(",")[col]) in among)]
+        keep = []
+        for ln in lines[1:]:
+            fields = ln.split(",")
+            if len(fields) == len(self.columns) and int(fields[col]) < iterations and (
+                    among is None or int(fields[col]) in among):
+                keep.append(ln)
         _write_atomic(self.path, "\n".join([header] + keep) + "\n")
         self._f = open(self.path, "a", newline="")
 

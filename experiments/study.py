@@ -280,7 +280,6 @@ def check_request(args, tasks: list[str], agents: list[str], out: Path) -> dict[
     """Everything checkable before anything trains: the --set entries of every run, the
     --report and --figure paths, and the stored records this study would reuse against the
     request. Returns each task's random.json request (its env overrides and episodes)."""
-    from envs import registry
     from qttdm_jax.config import make_config, override
     from qttdm_jax.train import make_schedule
 
@@ -294,13 +293,12 @@ def check_request(args, tasks: list[str], agents: list[str], out: Path) -> dict[
         ref_path = out / task / "random.json"
         if ref_path.is_file():
             _check_same(ref_path, json.loads(ref_path.read_text()), references[task], ref_path)
-        sized = registry.spec(task, **env)  # all that make_schedule reads of an env
         for agent in agents:
             config = make_config(task, agent, args.preset, EVAL + args.set)
             run = out / task / agent
             if not _run_done(run):  # what will train: its budget, its TDM's segments
                 make_schedule(override(config, ("train.env_steps",
-                                                args.env_steps or BUDGETS[task])), sized)
+                                                args.env_steps or BUDGETS[task])))
             if _run_done(run) or (run / "study.json").is_file() and _resumable(run / "run"):
                 request = _request(args.preset, args.seeds, args.env_steps or BUDGETS[task],
                                    args.set)

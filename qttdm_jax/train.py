@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from envs import registry
 from envs.core import Env
 from qttdm_jax import bins, checks, models, planner, replay
 from qttdm_jax.config import ExperimentConfig
@@ -52,7 +53,11 @@ class Schedule:
         return self.episode_length * self.envs * self.action_repeat
 
 
-def make_schedule(config: ExperimentConfig, env: Env) -> Schedule:
+def make_schedule(config: ExperimentConfig, env: Env | None = None) -> Schedule:
+    """The run's iteration plan on `env`; without one, on the task table's sizes under the
+    config's env overrides (nothing is built: what the command lines check before a run)."""
+    if env is None:
+        env = registry.spec(config.task, **config.env.overrides())
     t = config.train
     T, E, repeat = env.episode_length, t.envs_per_seed, env.action_repeat
     per_iteration = T * E * repeat

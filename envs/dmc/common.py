@@ -203,10 +203,9 @@ def make_task(name: str, base_factory: Callable[[], DMCEnv], overrides: dict[str
     """Task `name`'s base env with `overrides` (checked by `envs.registry.settings`), wrapped in
     the paper's protocol."""
     base = base_factory()
-    caps = {k: overrides[k] for k in ("ls_iterations",) if k in overrides}
-    for key, cap in caps.items():
-        setattr(base.mj_model.opt, key, cap)
+    caps = {"ls_iterations": overrides["ls_iterations"]} if "ls_iterations" in overrides else {}
     if caps:
+        base.mj_model.opt.ls_iterations = caps["ls_iterations"]
         base.mjx_model = put_model(base.mj_model)
     if overrides.get("simulator", "mjx") == "mujoco":
         from envs.dmc.host import HostDMCEnv
