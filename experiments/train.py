@@ -213,6 +213,9 @@ def main(argv=None) -> int:
     args.out = str(Path(args.out).expanduser().absolute())
     try:
         plan = resolve(args)
+        for key in dict.fromkeys(a.partition("=")[0].strip() for a in args.set):
+            if (why := plan.config.agent.unused(key)) is not None:
+                inform(f"note: --set {key} has no effect: {why}")
         if args.distributed:  # before anything touches a device (building an MJX env does)
             import jax
 

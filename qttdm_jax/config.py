@@ -67,6 +67,17 @@ class AgentConfig:
         """Plans with the QT's terminal value (eq. 10) and QT-sampled sequences: "qt-tdm"."""
         return self.uses_tdm and self.uses_qt
 
+    def unused(self, key: str) -> str | None:
+        """Why the field `key` ("section.name") has no effect with this agent, or None."""
+        section = key.partition(".")[0]
+        if section == "qt" and not self.uses_qt:
+            return f"agent {self.kind} has no Q-Transformer"
+        if section in ("tdm", "planner") and not self.uses_tdm:
+            return f"agent {self.kind} has no TDM and does not plan"
+        if key == "planner.num_qt_samples" and not self.terminal_value:
+            return f"agent {self.kind} samples no action sequences from a Q-Transformer"
+        return None
+
 
 @dataclass(frozen=True)
 class TDMConfig:

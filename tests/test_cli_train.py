@@ -432,6 +432,17 @@ def test_clean_errors_touch_nothing(tmp_path, capsys):
     assert code == 2 and "--seed-offset" in err and not (tmp_path / "neg").exists()
 
 
+def test_a_set_entry_the_agent_never_reads_is_noted(tmp_path, capsys):
+    # --out names a file: the run stops after the notes, before anything trains
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    code, err = run_cli_error(args_for(blocker, "--set", "qt.lr=3e-4", agent="tdm"), capsys)
+    assert code == 2 and "is a file" in err
+    assert "note: --set qt.lr has no effect: agent tdm has no Q-Transformer" in err
+    assert "note: --set planner.num_qt_samples has no effect" in err
+    assert "tdm.batch_size" not in err and "planner.num_samples " not in err
+
+
 @pytest.mark.slow
 def test_resume_falls_back_past_a_truncated_checkpoint(full_run, tmp_path):
     import shutil

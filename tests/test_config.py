@@ -185,3 +185,18 @@ def test_the_task_and_agent_are_not_overrides(assignment, flag):
     cheetah, the QT-TDM's epsilon and Adam beta2 on the model-free QT."""
     with pytest.raises(ValueError, match=f"cannot be overridden.*{flag}"):
         make_config("reacher-easy", overrides=[assignment])
+
+
+@pytest.mark.parametrize("agent, key, words", [
+    ("tdm", "qt.lr", "no Q-Transformer"),
+    ("tdm", "planner.num_qt_samples", "samples no action sequences"),
+    ("qt", "tdm.n_layer", "no TDM"),
+    ("qt", "planner.horizon", "does not plan"),
+    ("qt", "planner.num_qt_samples", "does not plan"),
+    ("tdm", "tdm.lr", None), ("tdm", "planner.horizon", None), ("qt", "qt.lr", None),
+    ("qt-tdm", "qt.lr", None), ("qt-tdm", "planner.num_qt_samples", None),
+    ("qt", "train.env_steps", None), ("tdm", "agent.num_bins", None),
+])
+def test_fields_an_agent_never_reads_are_named(agent, key, words):
+    why = make_config("reacher-easy", agent, "tiny").agent.unused(key)
+    assert why is None if words is None else words in why
