@@ -231,6 +231,10 @@ def main(argv=None) -> int:
 
         env = envs.make(plan.config.task, **plan.config.env.overrides())
         trainer = make_train(plan.config, env)  # budget errors before --out is touched
+        s = trainer.schedule
+        if (total := s.iterations * s.env_steps_per_iteration) != plan.config.train.env_steps:
+            inform(f"note: train.env_steps={plan.config.train.env_steps} is not a whole number "
+                   f"of iterations (an episode of every env): the run takes {total} env steps")
         saved_trainer = None if plan.saved is None else make_train(plan.saved, env)
         out = prepare_out(args)
     except ValueError as e:

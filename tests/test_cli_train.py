@@ -437,7 +437,7 @@ def test_a_set_entry_the_agent_never_reads_is_noted(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("x")
     code, err = run_cli_error(args_for(blocker, "--set", "qt.lr=3e-4", agent="tdm"), capsys)
-    assert code == 2 and "is a file" in err
+    assert code == 2 and "is a file" in err and "not a whole number" not in err
     assert "note: --set qt.lr has no effect: agent tdm has no Q-Transformer" in err
     assert "note: --set planner.num_qt_samples has no effect" in err
     assert "tdm.batch_size" not in err and "planner.num_samples " not in err
@@ -585,3 +585,11 @@ def test_list_tasks_prints_the_task_table(capsys):
     # paper Table 1: sizes, action repeat and decisions per episode
     assert rows["walker-walk"] == [24, 6, 2, 500] and rows["cheetah-run"] == [17, 6, 4, 250]
     assert rows["reacher-easy"] == [6, 2, 4, 250] and rows["mw-hammer"] == [39, 4, 2, 100]
+
+
+def test_a_budget_rounded_up_to_whole_episodes_is_noted(tmp_path, capsys):
+    blocker = tmp_path / "file"  # stops the run after the note, before anything trains
+    blocker.write_text("x")
+    code, err = run_cli_error(args_for(blocker, steps=1000), capsys)  # 160-step episodes
+    assert code == 2 and "is a file" in err
+    assert "train.env_steps=1000 is not a whole number" in err and "takes 1120 env steps" in err
