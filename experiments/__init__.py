@@ -117,10 +117,14 @@ def check_output(path, flag: str, *, image: bool = False) -> None:
 
 def run_main(main) -> NoReturn:
     """Exit with `main()`'s status. A reader that closes the pipe early (`| head`) ends the
-    command quietly with a shell's SIGPIPE status, 141, as `cat` would, not with a traceback."""
+    command quietly with a shell's SIGPIPE status, 141, as `cat` would, not with a traceback;
+    Ctrl-C that the command does not handle itself ends it with one line and status 130."""
     try:
         status = main()
         sys.stdout.flush()  # here, not at exit, where a closed pipe can no longer be caught
+    except KeyboardInterrupt:
+        inform("interrupted")
+        status = 130
     except BrokenPipeError:
         # stdout's buffer still holds what did not fit: give it somewhere to go at exit
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

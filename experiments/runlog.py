@@ -72,6 +72,16 @@ def _fmt(v: Any) -> str:
     return str(int(v)) if isinstance(v, (bool, np.bool_, np.integer)) else str(v)
 
 
+def check_columns(path: Path, columns: Iterable[str]) -> None:
+    """ValueError naming `path` if its header is not `columns` (an empty file passes)."""
+    with open(path, newline="") as f:
+        first = f.readline().rstrip("\n")
+    want = ",".join(columns)
+    if first and first != want:
+        raise ValueError(f"{path} has columns {first!r}, but this version of qttdm-jax writes "
+                         f"{want!r}")
+
+
 class CsvLog:
     """An append-only CSV whose rows carry an `iteration` column."""
 
@@ -82,17 +92,16 @@ class CsvLog:
                 f.write(",".join(self.columns) + "\n")
         self._f = open(self.path, "a", newline="")
 
-    def truncate_to(self, iterations: int, among: Iterable[int] | None = None) -> None:
+    def truncate_to(self, iterations: int, among: Iterable[int] | None = None) -> int:
         """Keep only whole rows of iterations < `iterations` (a torn last line is dropped too),
-        and, if given, `among` them."""
+        and, if given, `among` them; returns how many rows are kept."""
         self._f.close()
         with open(self.path, newline="") as f:
             text = f.read()
+        check_columns(self.path, self.columns)
         # The last element is "" after a final newline, or a torn line without one: drop it.
         lines = text.split("\n")[:-1]
         header = ",".join(self.columns)
-        if lines and lines[0] != header:
-            raise ValueError(f"{self.path} has columns {lines[0]!r}, expected {header!r}")
         col = self.columns.index("iteration")
         among = None if among is None else set(among)
         keep = []
@@ -103,6 +112,7 @@ class CsvLog:
                 keep.append(ln)
         _write_atomic(self.path, "\n".join([header] + keep) + "\n")
         self._f = open(self.path, "a", newline="")
+        return len(keep)
 
     def append(self, rows: Iterable[dict[str, Any]]) -> None:
         """Append whole rows and flush them to disk."""

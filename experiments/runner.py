@@ -22,6 +22,8 @@ from experiments import inform
 from experiments.runlog import (EVAL_COLUMNS, METRICS_COLUMNS, CsvLog, TensorBoard,
                                 rows_from_eval, rows_from_metrics, write_json_atomic)
 from qttdm_jax import checkpoint, replay, sharding
+from qttdm_jax.checkpoint import CheckpointError
+from qttdm_jax.config import flat
 from qttdm_jax import train as train_lib
 
 FORMAT = 1
@@ -70,12 +72,32 @@ def restore_run(trainer, saved_trainer, seeds, ckpt_dir: Path, say=inform):
     got = checkpoint.restore_newest(ckpt_dir, fitting)
     for step, reason in got.skipped:
         say(f"skipped checkpoint {step}: {reason}")
+    _check_matches(got, trainer, seeds, ckpt_dir.parent / "config.json")
     say(f"resuming from checkpoint {got.step} (iteration {got.metadata['iteration']})")
     states = got.state
     want = trainer.schedule.buffer_episodes
     if states.buffer.capacity != want:
         states = states.replace(buffer=jax.vmap(lambda b: replay.grow(b, want))(states.buffer))
     return states, int(got.metadata["iteration"])
+
+
+def _check_matches(got, trainer, seeds, config_path: Path) -> None:
+    """CheckpointError unless checkpoint `got` was saved by the run `config_path` describes (the
+    budget aside, which may grow, and env.workers, which changes no result)."""
+    meta, where = got.metadata, f"checkpoint {got.step}"
+    fix = f"restore {config_path} as the run saved it"
+    if [int(x) for x in meta.get("seeds", seeds)] != list(seeds):
+        raise CheckpointError(f"{config_path} lists seeds {list(seeds)}, {where} holds seeds "
+                              f"{meta['seeds']}: {fix}")
+    saved, given = flat(meta.get("config", {})), flat(trainer.config.to_dict())
+    for key in saved.keys() & given.keys() - {"train.env_steps", "env.workers"}:
+        if saved[key] != given[key]:
+            raise CheckpointError(f"{key} is {given[key]!r} in {config_path} but {saved[key]!r} "
+                                  f"in {where}: {fix} (only --env-steps may change, upwards)")
+    if meta["iteration"] > trainer.schedule.iterations:
+        raise CheckpointError(f"{where} is at iteration {meta['iteration']}, past the "
+                              f"{trainer.schedule.iterations} iterations of {config_path}'s "
+                              f"train.env_steps={trainer.config.train.env_steps}: {fix}")
 
 
 def write_config(out: Path, trainer, seeds, command: dict) -> None:
@@ -96,14 +118,21 @@ def write_config(out: Path, trainer, seeds, command: dict) -> None:
 class _Logs:
     """The run directory's logs, cut back to `start` iterations when a run is resumed."""
 
-    def __init__(self, out: Path, seeds, start: int, resume: bool, tensorboard: bool, evals_at):
+    def __init__(self, out: Path, seeds, start: int, resume: bool, tensorboard: bool, evals_at,
+                 envs_per_seed: int, say):
         self.metrics = CsvLog(out / "metrics.csv", METRICS_COLUMNS)
         self.evals = CsvLog(out / "eval.csv", EVAL_COLUMNS)
         if resume:
-            self.metrics.truncate_to(start)
-            # an extended run drops the old budget's final evaluation where the new budget has
-            # none: its eval.csv is then the larger run's from the start
-            self.evals.truncate_to(start, among=evals_at)
+            kept = (self.metrics.truncate_to(start),
+                    # an extended run drops the old budget's final evaluation where the new
+                    # budget has none: its eval.csv is then the larger run's from the start
+                    self.evals.truncate_to(start, among=evals_at))
+            want = (start * envs_per_seed * len(seeds),
+                    sum(e < start for e in evals_at) * len(seeds))
+            for log, k, w in zip((self.metrics, self.evals), kept, want):
+                if k < w:  # damaged or edited outside a run: a run rewrites what it tore
+                    say(f"warning: {log.path} lacks {w - k} of the {w} rows of the iterations "
+                        f"before {start} that the checkpoint covers; they stay missing")
         self.tb = None
         if tensorboard:
             self.tb = TensorBoard(out, seeds)
@@ -180,8 +209,8 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
     128 + the signal that stopped it after its checkpoint)."""
     cfg, s = trainer.config, trainer.schedule
     ckpt_dir = out / "checkpoints"
-    write_config(out, trainer, seeds, command or {})
     if start >= s.iterations:
+        write_config(out, trainer, seeds, command or {})
         say(f"run already complete: {start} of {s.iterations} iterations done; give a larger "
             "--env-steps to continue it")
         return 0
@@ -207,12 +236,17 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
         f"[{jax.devices()[0].platform}], {s.iterations} iterations of "
         f"{s.env_steps_per_iteration} env steps, {s.updates_per_iteration} updates each; "
         f"starting at iteration {start}")
+    logs = _Logs(out, seeds, start, resume, tensorboard, evals_at, s.envs, say)
+    write_config(out, trainer, seeds, command or {})  # once the logs took the run's files
     t0 = time.perf_counter()
-    compiled = {chunk_at(start): run_fn.lower(states, jnp.int32(start), chunk_at(start)).compile()}
-    eval_compiled = eval_fn.lower(states, jnp.int32(start)).compile()
+    try:
+        compiled = {chunk_at(start): run_fn.lower(states, jnp.int32(start),
+                                                  chunk_at(start)).compile()}
+        eval_compiled = eval_fn.lower(states, jnp.int32(start)).compile()
+    except BaseException:
+        logs.close()
+        raise
     say(f"compiled in {time.perf_counter() - t0:.1f} s")
-
-    logs = _Logs(out, seeds, start, resume, tensorboard, evals_at)
     bar = _Progress(s, start, progress, say)
     it, last_ckpt = start, start
     every = cfg.train.checkpoint_every

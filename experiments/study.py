@@ -119,19 +119,21 @@ def _wait_forwarding(cmd: list[str], log) -> tuple[int, int | None]:
 
     A terminal's Ctrl-C then reaches only the study, which passes SIGINT/SIGTERM on and waits:
     the run checkpoints after its chunk (a second signal stops it at once), where
-    subprocess.run would kill it 0.25 s after the first signal."""
+    subprocess.run would kill it 0.25 s after the first signal. A closed terminal's SIGHUP is
+    passed on as SIGTERM: the run would otherwise outlive the study, unseen, and a rerun of the
+    study would find its directory in use."""
     got, proc = [], None
 
     def forward(signum, frame):
         got.append(signum)
         if proc is not None:
-            proc.send_signal(signum)
+            proc.send_signal(signal.SIGTERM if signum == signal.SIGHUP else signum)
 
-    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
+    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         if got:  # a signal that came before the child existed
-            proc.send_signal(got[0])
+            forward(got.pop(0), None)
         rc = proc.wait()
     finally:
         for s, handler in old.items():

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import fcntl
 import os
 import shutil
 from dataclasses import dataclass
@@ -65,12 +66,16 @@ class Plan:
 
 
 def _resume_plan(args, out: Path, extra: list[str]) -> Plan:
-    from experiments.runlog import read_run_config
+    from experiments import runlog
 
     if not (out / "config.json").is_file():
         raise ValueError(f"nothing to resume: {out / 'config.json'} does not exist")
     try:
-        saved_json, saved, seeds = read_run_config(out)
+        saved_json, saved, seeds = runlog.read_run_config(out)
+        for name, columns in (("metrics.csv", runlog.METRICS_COLUMNS),
+                              ("eval.csv", runlog.EVAL_COLUMNS)):
+            if (out / name).is_file():
+                runlog.check_columns(out / name, columns)
     except ValueError as e:
         raise ValueError(f"cannot resume: {e}") from None
     for flag, given, have in (("--task", args.task, saved.task),
@@ -105,8 +110,12 @@ def _resume_plan(args, out: Path, extra: list[str]) -> Plan:
     from qttdm_jax import checkpoint
 
     if checkpoint.latest_step(out / "checkpoints") is None:
-        raise ValueError(f"nothing to resume: no checkpoint in {out / 'checkpoints'} (the run "
-                         "stopped before its first one; start it again with --force)")
+        logged = (out / "metrics.csv").is_file() and len(
+            (out / "metrics.csv").read_text().splitlines()) > 1
+        raise ValueError(f"nothing to resume: no checkpoint in {out / 'checkpoints'} " + (
+            "although metrics.csv logs iterations (were the checkpoints moved or deleted?); "
+            "--force would start afresh and delete those logs" if logged else
+            "(the run stopped before its first one; start it again with --force)"))
     return Plan(config, seeds, saved, saved_json.get("command", {}))
 
 
@@ -139,10 +148,9 @@ def resolve(args) -> Plan:
 
 
 def prepare_out(args) -> Path:
-    """The run directory, checked writable; an existing run is deleted only with --force."""
+    """The run directory (a writable one: `lock_out` checked it); an existing run is deleted
+    only with --force."""
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} is a file, not a directory: give a directory path")
     if not args.resume and out.exists() and any(out.iterdir()):
         if not (out / "config.json").is_file():
             raise ValueError(f"--out {out} is not empty and holds no run (no config.json), so "
@@ -156,8 +164,27 @@ def prepare_out(args) -> Path:
                 shutil.rmtree(entry)
             else:
                 entry.unlink()
-    check_writable(out, f"to --out {out}")
     return out
+
+
+def lock_out(out: Path) -> int:
+    """A descriptor holding an exclusive lock on the run directory `out` (created if missing)
+    until it is closed: two processes writing one run would interleave its logs and
+    checkpoints. ValueError if another process holds it."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a directory: give a directory path")
+    check_writable(out, f"to --out {out}")
+    fd = os.open(out, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise ValueError(f"--out {out} is in use: another train (or study) process is writing "
+                         "this run; let it finish or stop it first (it checkpoints on Ctrl-C), "
+                         "or give another --out") from None
+    except OSError:  # a file system without locks (some network mounts): run unguarded
+        pass
+    return fd
 
 
 def compile_cache(enabled: bool) -> str | None:
@@ -236,9 +263,20 @@ def main(argv=None) -> int:
             inform(f"note: train.env_steps={plan.config.train.env_steps} is not a whole number "
                    f"of iterations (an episode of every env): the run takes {total} env steps")
         saved_trainer = None if plan.saved is None else make_train(plan.saved, env)
-        out = prepare_out(args)
+        lock = lock_out(Path(args.out))
     except ValueError as e:
         return fail(e)
+    try:
+        try:
+            out = prepare_out(args)
+        except ValueError as e:
+            return fail(e)
+        return _train(args, plan, trainer, saved_trainer, out)
+    finally:
+        os.close(lock)
+
+
+def _train(args, plan: Plan, trainer, saved_trainer, out: Path) -> int:
     import jax
 
     from experiments.runner import restore_run, run_training

@@ -593,3 +593,109 @@ def test_a_budget_rounded_up_to_whole_episodes_is_noted(tmp_path, capsys):
     code, err = run_cli_error(args_for(blocker, steps=1000), capsys)  # 160-step episodes
     assert code == 2 and "is a file" in err
     assert "train.env_steps=1000 is not a whole number" in err and "takes 1120 env steps" in err
+
+
+def _files(run):
+    return {p.relative_to(run): p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("name", ["metrics.csv", "eval.csv"])
+def test_resume_refuses_logs_with_other_columns_and_changes_nothing(full_run, tmp_path, capsys,
+                                                                    name):
+    import shutil
+
+    run = tmp_path / "old"
+    shutil.copytree(full_run, run)
+    lines = (run / name).read_text().split("\n")
+    lines[0] = ",".join(lines[0].split(",")[:-1])  # a version that wrote one column fewer
+    (run / name).write_text("\n".join(lines))
+    before = _files(run)
+    code, err = run_cli_error(["--out", str(run), "--resume", "--env-steps", "1280"], capsys)
+    assert code == 2 and "Traceback" not in err
+    assert f"cannot resume: {run / name} has columns" in err and "this version" in err
+    assert _files(run) == before
+
+
+@pytest.mark.parametrize("edit, words", [
+    (lambda c: c["config"]["qt"].update(lr=0.5), "qt.lr is 0.5 in"),
+    (lambda c: c.update(seeds=[0, 5]), "lists seeds [0, 5], checkpoint 6 holds seeds [0, 1]"),
+    (lambda c: c["config"]["train"].update(env_steps=640), "past the 4 iterations"),
+])
+def test_resume_refuses_a_config_json_that_its_checkpoint_contradicts(full_run, tmp_path,
+                                                                      capsys, edit, words):
+    import shutil
+
+    run = tmp_path / "edited"
+    shutil.copytree(full_run, run)
+    config = json.loads((run / "config.json").read_text())
+    edit(config)
+    (run / "config.json").write_text(json.dumps(config))
+    before = _files(run)
+    code, err = run_cli_error(["--out", str(run), "--resume"], capsys)
+    assert code == 2 and "Traceback" not in err and words in err, err
+    assert f"restore {run / 'config.json'} as the run saved it" in err
+    assert _files(run) == before
+
+
+def test_a_run_directory_in_use_is_refused_and_left_alone(full_run, tmp_path, capsys):
+    """Another process holding the run (as a running train does) keeps a second one out, with
+    --resume or --force alike; once it lets go, the directory is free."""
+    import shutil
+
+    run = tmp_path / "busy"
+    shutil.copytree(full_run, run)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import fcntl, os, sys; fd = os.open(sys.argv[1], os.O_RDONLY); "
+         "fcntl.flock(fd, fcntl.LOCK_EX); print('held', flush=True); sys.stdin.read()", str(run)],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        before = _files(run)
+        for extra in (["--resume", "--env-steps", "1280"], ["--force"]):
+            argv = ["--out", str(run), *extra] if extra[0] == "--resume" else args_for(run, *extra)
+            code, err = run_cli_error(argv, capsys)
+            assert code == 2 and "is in use" in err, err
+            assert _files(run) == before
+    finally:
+        holder.communicate("", timeout=30)
+    os.close(cli.lock_out(run))  # free again
+
+
+def test_ctrl_c_outside_a_run_ends_a_command_with_one_line(capsys):
+    from experiments import run_main
+
+    def interrupted():
+        raise KeyboardInterrupt
+
+    with pytest.raises(SystemExit) as e:
+        run_main(interrupted)
+    assert e.value.code == 130 and capsys.readouterr().err == "interrupted\n"
+
+
+@pytest.mark.slow
+def test_a_resume_names_log_rows_lost_outside_a_run(full_run, tmp_path, capsys):
+    """A row the checkpoint covers, cut from metrics.csv by hand (an interrupted copy), cannot
+    come back: the resume says how many are missing instead of dropping them without a word."""
+    import shutil
+
+    run = tmp_path / "cut"
+    shutil.copytree(full_run, run)
+    lines = (run / "metrics.csv").read_text().split("\n")  # header, 2 seeds x 6 iterations, ""
+    assert len(lines) == 14
+    (run / "metrics.csv").write_text("\n".join(lines[:5] + lines[7:]))
+    assert cli.main(["--out", str(run), "--resume", "--env-steps", "1280", "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert f"warning: {run / 'metrics.csv'} lacks 2 of the 12 rows" in err
+    assert "eval.csv lacks" not in err
+    assert len(read_csv(run / "metrics.csv")) == 10 + 2 * 2
+
+
+def test_a_run_without_its_checkpoints_folder_is_not_called_unstarted(full_run, tmp_path, capsys):
+    import shutil
+
+    run = tmp_path / "moved"
+    shutil.copytree(full_run, run)
+    shutil.rmtree(run / "checkpoints")
+    code, err = run_cli_error(["--out", str(run), "--resume"], capsys)
+    assert code == 2 and "although metrics.csv logs iterations" in err
+    assert "stopped before its first one" not in err

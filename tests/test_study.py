@@ -230,11 +230,9 @@ STUDY = [sys.executable, "-m", "experiments.study", "--tasks", "reacher-easy", "
          *[a for s in SMALL for a in ("--set", s)]]
 
 
-@pytest.fixture(scope="module")
-def interrupted_study(tmp_path_factory):
-    """A study sent SIGINT (as a terminal's Ctrl-C) once its run has compiled and trains: its
-    stderr, exit status and directory. 12 iterations of 160 env steps, checkpoints every 2."""
-    out = tmp_path_factory.mktemp("interrupted") / "s"
+def _stopped_study(out, signum=signal.SIGINT):
+    """(directory, exit status, stderr) of a study sent `signum` once its run has compiled and
+    trains. 12 iterations of 160 env steps, checkpoints every 2."""
     log = out / "reacher-easy" / "qt-tdm" / "train.log"
     proc = subprocess.Popen(STUDY + ["--out", str(out)], cwd=ROOT, env=subprocess_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -243,9 +241,28 @@ def interrupted_study(tmp_path_factory):
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
         time.sleep(0.5)
     time.sleep(1.0)
-    os.kill(proc.pid, signal.SIGINT)  # the study only: its run is in a session of its own
+    os.kill(proc.pid, signum)  # the study only: its run is in a session of its own
     _, err = proc.communicate(timeout=600)
     return out, proc.returncode, err
+
+
+@pytest.fixture(scope="module")
+def interrupted_study(tmp_path_factory):
+    """A study sent SIGINT, as a terminal's Ctrl-C."""
+    return _stopped_study(tmp_path_factory.mktemp("interrupted") / "s")
+
+
+@pytest.mark.slow
+def test_a_closed_terminal_stops_the_studys_run_with_its_checkpoint(tmp_path):
+    """SIGHUP (the terminal closed) reaches the study alone; its run, in a session of its own,
+    is stopped with SIGTERM after a checkpoint instead of going on unseen."""
+    out, rc, err = _stopped_study(tmp_path / "s", signal.SIGHUP)
+    assert rc == 128 + signal.SIGHUP, err
+    run = out / "reacher-easy" / "qt-tdm"
+    assert json.loads((run / "study.json").read_text())["rc"] == 128 + signal.SIGTERM
+    assert "received SIGTERM: checkpointing" in (run / "train.log").read_text()
+    steps = [int(p.name) for p in (run / "run" / "checkpoints").iterdir() if p.name.isdigit()]
+    assert steps and max(steps) < 12
 
 
 @pytest.mark.slow
