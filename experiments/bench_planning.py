@@ -46,10 +46,12 @@ def _params(config, tdm_spec, qt_spec, batch: int):
 
 
 def timed(fn, *args, repeats: int = 3):
-    """(compile+first-call seconds, median seconds of `repeats` further calls)."""
+    """(compile+first-call seconds, median seconds of `repeats` further calls after one more
+    untimed one: the call right after compiling runs slower, on CPU by up to 3x)."""
     t0 = time.perf_counter()
     jax.block_until_ready(fn(*args))
     first = time.perf_counter() - t0
+    jax.block_until_ready(fn(*args))
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -147,6 +149,16 @@ def parser(module: str, doc: str, *, precision: str, decisions: int, repeats: in
     return p
 
 
+def refuse_set_of(args, flags: dict[str, str]) -> None:
+    """ValueError for a --set of a field this tool sets from its own flag (`flags`: field ->
+    flag), which would win over it without a word."""
+    for a in args.set:
+        key = a.partition("=")[0].strip()
+        if key in flags:
+            raise ValueError(f"--set {key} is given here by {flags[key]}: use {flags[key]} "
+                             "(comma-separated values are timed in turn)")
+
+
 def dump(args, results: list[dict], **extra) -> None:
     """Write `--json` (the common keys and `extra`), if given: after each row, so that a run cut
     short (a lease's time limit) keeps what it measured."""
@@ -182,6 +194,8 @@ def main(argv=None) -> int:
     p.add_argument("--plot", help="write decisions/s against batch here (png/pdf/svg)")
     args = p.parse_args(argv)
     try:
+        refuse_set_of(args, {"agent.compute_dtype": "--precision", "planner.horizon": "--horizons",
+                             "planner.use_kv_cache": "--kv-cache"})
         base = make_config(args.task, args.agent, args.preset, args.set)
         if not base.agent.plans and (args.horizons or args.kv_cache != ["on"]):
             raise ValueError(f"--horizons and --kv-cache do not apply to --agent {args.agent}, "
@@ -192,6 +206,7 @@ def main(argv=None) -> int:
         for h, pr, kv in itertools.product(horizons, args.precision.split(","), args.kv_cache):
             c = override(base, ("planner.horizon", h), ("agent.compute_dtype", pr),
                          ("planner.use_kv_cache", kv == "on"))
+            models.make_models(c, *models.make_specs(c, *task_sizes(c.task)))  # its checks
             configs.append(c)
         for flag, path in (("--json", args.json), ("--plot", args.plot)):
             if path is not None:

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 
 import envs
 from experiments import check_output, fail, int_in, positive_int, positive_ints, run_main
-from experiments.bench_planning import decision_scan, dump, parser, report, timed
+from experiments.bench_planning import decision_scan, dump, parser, refuse_set_of, report, timed
 from experiments.gpuprofile import device_profile
 from qttdm_jax import flops, replay
 from qttdm_jax import train as train_lib
@@ -102,6 +102,7 @@ def main(argv=None) -> int:
                    help="training iterations to time (0: skip)")
     args = p.parse_args(argv)
     try:
+        refuse_set_of(args, {"agent.compute_dtype": "--precision"})
         configs = [make_config(args.task, args.agent, args.preset,
                                list(args.set) + [f"agent.compute_dtype={pr}"])
                    for pr in args.precision.split(",")]

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from qttdm_jax import normalizer, planner, qt, tdm
+import jax
+
+from qttdm_jax import checks, normalizer, planner, qt, tdm
 from qttdm_jax.config import ExperimentConfig
 
 
@@ -15,6 +17,13 @@ def make_specs(config: ExperimentConfig, obs_size: int, action_size: int):
 def make_models(config: ExperimentConfig, tdm_spec, qt_spec) -> planner.Models:
     """The planner sees the TDM and the QT only through these functions of `params`
     (`{"tdm": ..., "qt": ..., "obs_norm": ...}`: `update.Learner.acting_params`)."""
+    if config.agent.attention == "cudnn":  # else a RuntimeError deep inside the first trace
+        checks.require(jax.default_backend() == "gpu", "agent.attention", "cudnn",
+                       f"einsum or xla on this {jax.default_backend()} backend (cudnn needs an "
+                       "NVIDIA GPU)")
+        # its fused kernels take half precision only
+        checks.require(config.agent.compute_dtype == "bfloat16", "agent.compute_dtype",
+                       config.agent.compute_dtype, "bfloat16 with agent.attention=cudnn")
     use_cache = config.planner.use_kv_cache
 
     def rollout(params, obs0, action_bins):

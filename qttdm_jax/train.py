@@ -91,10 +91,6 @@ class Trainer:
         for n in ("observation_size", "action_size"):
             v = getattr(env, n)
             checks.require(checks.is_int(v) and v > 0, f"env.{n}", v, "integers > 0")
-        if config.agent.attention == "cudnn":  # else a RuntimeError deep inside the first trace
-            checks.require(jax.default_backend() == "gpu", "agent.attention", "cudnn",
-                           f"einsum or xla on this {jax.default_backend()} backend (cudnn needs an "
-                           "NVIDIA GPU)")
         self.schedule = make_schedule(config, env)
         self.obs_size, self.action_size = env.observation_size, env.action_size
         self.tdm_spec, self.qt_spec = models.make_specs(config, self.obs_size, self.action_size)

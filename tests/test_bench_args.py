@@ -69,3 +69,42 @@ def test_bench_planning_refuses_planning_options_for_the_model_free_agent(flags,
                                 *flags]) == 2
     err = capsys.readouterr().err
     assert "do not apply to --agent qt" in err, err
+
+
+@pytest.mark.parametrize("main, argv, flag", [
+    (bench_planning.main, ["--set", "agent.compute_dtype=bfloat16"], "--precision"),
+    (bench_planning.main, ["--set", "planner.use_kv_cache=false"], "--kv-cache"),
+    (bench_planning.main, ["--set", "planner.horizon=2"], "--horizons"),
+    (bench_train.main, ["--set", "agent.compute_dtype=bfloat16"], "--precision"),
+])
+def test_a_set_of_a_field_the_tool_sets_from_a_flag_is_refused(main, argv, flag, capsys):
+    """The flag's default won over the --set, while the JSON listed the --set as applied."""
+    assert main(["--preset", "tiny", *argv]) == 2
+    err = capsys.readouterr().err
+    assert f"--set {argv[1].split('=')[0]} is given here by {flag}" in err, err
+
+
+@pytest.mark.parametrize("precision, words", [
+    ("bfloat16", ["agent.attention='cudnn'", "einsum or xla on this cpu backend"]),
+])
+def test_bench_planning_refuses_cudnn_attention_off_a_gpu(precision, words, capsys):
+    """It built no trainer, so cuDNN on a CPU was a RuntimeError inside the first trace."""
+    code = bench_planning.main(["--preset", "tiny", "--set", "agent.attention=cudnn",
+                                "--precision", precision, "--batch", "1"])
+    err = capsys.readouterr().err
+    assert code == 2 and all(w in err for w in words) and "Traceback" not in err, err
+
+
+def test_cudnn_attention_needs_bfloat16(monkeypatch):
+    """jax.nn.dot_product_attention's cuDNN kernels take half precision only; checked before a
+    GPU trace fails on it (the backend is taken as a GPU's here)."""
+    from qttdm_jax import models
+    from qttdm_jax.config import make_config
+
+    monkeypatch.setattr(models.jax, "default_backend", lambda: "gpu")
+    c = make_config("reacher-easy", preset="tiny", overrides=["agent.attention=cudnn"])
+    with pytest.raises(ValueError, match="agent.compute_dtype='float32'.*bfloat16 with agent"):
+        models.make_models(c, *models.make_specs(c, 6, 2))
+    c = make_config("reacher-easy", preset="tiny", overrides=["agent.attention=cudnn",
+                                                              "agent.compute_dtype=bfloat16"])
+    models.make_models(c, *models.make_specs(c, 6, 2))
