@@ -12,6 +12,7 @@ not reset unless `--autoreset` (past the limit the simulation goes on, which cos
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import time
@@ -27,9 +28,16 @@ from experiments.runlog import write_json_atomic
 
 
 def bench_task(task: str, batches: list[int], steps: int, repeats: int, autoreset: bool,
-               seed: int = 0, ls_iterations: int | None = None, simulator: str = "mjx") -> dict:
+               seed: int = 0, ls_iterations: int | None = None, simulator: str = "mjx",
+               on_row=None) -> dict:
+    """The report of `task` at each batch; `on_row(report so far)` after each measured row."""
     overrides = {"simulator": simulator, "ls_iterations": ls_iterations}
     env = envs.make(task, **overrides)
+    d = jax.devices()[0]
+    report = {"device": f"{d.platform}:{getattr(d, 'device_kind', d.platform)}", "task": task,
+              "action_repeat": env.action_repeat, "autoreset": autoreset, **overrides,
+              "results": []}
+    results = report["results"]
     if autoreset:
         env = AutoReset(env)
     n = env.action_size
@@ -44,7 +52,6 @@ def bench_task(task: str, batches: list[int], steps: int, repeats: int, autorese
         states, rewards = jax.lax.scan(body, states, jnp.arange(steps))
         return states, rewards.sum()
 
-    results = []
     for batch in batches:
         keys = jax.random.split(jax.random.key(seed), batch)
         t0 = time.perf_counter()
@@ -71,10 +78,9 @@ def bench_task(task: str, batches: list[int], steps: int, repeats: int, autorese
         # each row as it is measured, so a run stopped by a time limit keeps what it had
         print(json.dumps({"task": task, **overrides, **results[-1]}),
               file=sys.stderr, flush=True)
-    d = jax.devices()[0]
-    return {"device": f"{d.platform}:{getattr(d, 'device_kind', d.platform)}", "task": task,
-            "action_repeat": env.action_repeat, "autoreset": autoreset,
-            **overrides, "results": results}
+        if on_row is not None:
+            on_row(report)
+    return report
 
 
 def _table(report: dict) -> str:
@@ -118,16 +124,19 @@ def main(argv: list[str] | None = None) -> int:
         return fail(e)
 
     tasks = envs.names("dmc") if args.all_dmc else [args.task]
+    runs = list(itertools.product(tasks, args.simulator, args.ls_iterations or [None]))
     reports = []
-    for task in tasks:
-        for simulator in args.simulator:
-            for ls in args.ls_iterations or [None]:
-                report = bench_task(task, args.batch, args.steps, args.repeats, args.autoreset,
-                                    args.seed, ls, simulator)
-                print(_table(report), flush=True)
-                reports.append(report)
-                if args.json:  # after each, so that a run cut short keeps what it measured
-                    write_json_atomic(args.json, reports[0] if len(reports) == 1 else reports)
+
+    def dump(report):  # after each row, so that a run cut short keeps what it measured
+        if args.json:  # one report as itself, several as a list
+            done = reports + [report]
+            write_json_atomic(args.json, done[0] if len(runs) == 1 else done)
+
+    for task, simulator, ls in runs:
+        report = bench_task(task, args.batch, args.steps, args.repeats, args.autoreset,
+                            args.seed, ls, simulator, on_row=dump)
+        print(_table(report), flush=True)
+        reports.append(report)
     return 0
 
 

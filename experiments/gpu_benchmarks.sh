@@ -30,6 +30,10 @@ step planning_bf16 240 $P --batch 1,64 --precision bfloat16 --json "$OUT/plannin
 step train 300 python -m experiments.bench_train --task walker-walk --seeds 1,8 --precision bfloat16 \
   --updates 20 --decisions 10 --profile --json "$OUT/train.json"
 step planning_f32 150 $P --batch 64,1 --precision float32 --json "$OUT/planning_f32.json"
+# the agent step measured whole (one training iteration: 500 decisions, each with its update),
+# not summed from the two rows above; the preset's float32, as a run trains
+step train_loop 420 python -m experiments.bench_train --task walker-walk --seeds 1 --precision float32 \
+  --updates 20 --decisions 10 --loop 1 --repeats 2 --json "$OUT/train_loop.json"
 if [[ $full == full ]]; then
   step planning_more 480 $P --batch 8,64,256 --precision float32,bfloat16 --horizons 3,9 --json "$OUT/planning_more.json"
   step planning_nocache 150 $P --batch 1,64 --precision bfloat16 --kv-cache off --json "$OUT/planning_nocache.json"

@@ -28,6 +28,8 @@ if [[ -d /tmp/site && -z ${LEASE_NO_SITE:-} ]]; then export PYTHONPATH=/tmp/site
 summary() {
   {
     echo "== $(date +%T) driver: $(cat $L/phase 2>/dev/null || echo none)"
+    # each benchmark step's start and exit status (rc=124: its time limit)
+    [[ -f $L/bench.log ]] && grep -E "^(===|rc=)" "$L/bench.log" | paste -sd ' ' | fold -w 100
     nvidia-smi --query-gpu=name,utilization.gpu,memory.used --format=csv,noheader 2>/dev/null
     for f in "$L"/bench/*.log; do
       [[ -f $f ]] || continue
@@ -41,7 +43,7 @@ summary() {
   } > "$OUT/summary.txt" 2>&1
   cat "$OUT/summary.txt"
   tar czf "$OUT/lease.tar.gz" -C "$L" --exclude=run/checkpoints --exclude=run/tb --exclude=out \
-    $(cd "$L" && ls -d bench run run.log phase 2>/dev/null) 2>/dev/null
+    $(cd "$L" && ls -d bench bench.log run run.log phase 2>/dev/null) 2>/dev/null
 }
 
 case $cmd in
@@ -81,7 +83,8 @@ echo "done rc=\$?" > $L/phase
 EOF
   setsid nohup bash "$L/driver.sh" > /dev/null 2>&1 < /dev/null &
   echo $! > "$L/driver.pid"
-  echo "driver started (pid $(cat $L/driver.pid)): benchmarks '${bench:-default}', then train $train_args"
+  then_train=", then train $train_args"; [[ $bench == metaworld ]] && then_train=""
+  echo "driver started (pid $(cat $L/driver.pid)): benchmarks '${bench:-default}'$then_train"
   ;;
 poll)
   limit=${2:-540}
@@ -96,11 +99,17 @@ poll)
   summary
   ;;
 stop)
-  pkill -INT -f "experiments.train" && sleep 60
-  pkill -f "driver.sh"; summary
+  pid=$(cat $L/driver.pid 2>/dev/null)
+  if [[ -n $pid ]] && kill -0 "$pid" 2>/dev/null; then
+    kill -INT -- -"$pid"  # the driver's process group (setsid): the run checkpoints and ends
+    for _ in $(seq 60); do [[ $(cat $L/phase 2>/dev/null) == done* ]] && break; sleep 1; done
+    kill -- -"$pid" 2>/dev/null  # a benchmark step ends at SIGINT and the next would start
+    [[ $(cat $L/phase 2>/dev/null) == done* ]] || echo "done: stopped" > $L/phase
+  fi
+  summary
   ;;
 *)
-  echo "usage: bash experiments/gpu_lease.sh start [full|none|metaworld|metaworld-run] | poll [SECONDS] | stop" >&2
+  echo "usage: bash experiments/gpu_lease.sh start [full|envs|none|metaworld|metaworld-run] | poll [SECONDS] | stop" >&2
   exit 2
   ;;
 esac

@@ -150,7 +150,8 @@ def figure(run_dirs: list[Path], metric: str | None = None):
     check_metric(metric)
     groups: dict[str, dict[str, list[Run]]] = defaultdict(lambda: defaultdict(list))
     empty = []
-    for d in run_dirs:
+    # a run named twice (`runs/a /abs/runs/a`, overlapping globs) would count its seeds twice
+    for d in {Path(d).resolve(): d for d in run_dirs}.values():
         run = load_run(d, metric)
         if run.curves:
             groups[run.task][run.agent].append(run)

@@ -49,7 +49,7 @@ def read_run_config(out: Path) -> tuple[dict, Any, list[int]]:
         saved = json.loads(path.read_text())
         config = ExperimentConfig.from_dict(saved["config"])
         seeds = [int(s) for s in saved["seeds"]]
-    except (OSError, KeyError, TypeError, ValueError) as e:
+    except (OSError, AttributeError, KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{path} is not a run's config ({type(e).__name__}: {e})") from None
     if not seeds:
         raise ValueError(f"{path} lists no seeds")

@@ -179,7 +179,7 @@ class _Progress:
         elif evals or now - self.last > 30 or it >= self.s.iterations:
             self.last = now
             line = (f"iteration {it}/{self.s.iterations}: {it * self.s.env_steps_per_iteration} "
-                    f"env steps, {rate:.0f} env steps/s, return {ret:.1f}")
+                    f"env steps, {rate:.0f} env steps/s (per seed), return {ret:.1f}")
             if evals:
                 line += ", eval " + " ".join(f"{e['return_mean']:.1f}" for e in evals)
             self.say(line)
@@ -280,6 +280,7 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
             elapsed = bar.close()
             logs.close()
     done = (it - start) * s.env_steps_per_iteration
-    say(f"done: {done} env steps in {elapsed:.1f} s ({done / max(elapsed, 1e-9):.0f} env steps/s "
-        f"over {len(seeds)} seed(s))")
+    rate = done / max(elapsed, 1e-9)
+    say(f"done: {done} env steps per seed in {elapsed:.1f} s ({rate:.0f} env steps/s per seed, "
+        f"{rate * len(seeds):.0f} over the {len(seeds)} seed(s))")
     return 0

@@ -42,3 +42,17 @@ def test_bench_envs_compares_line_search_caps(tmp_path):
     reports = json.loads(out.read_text())
     assert [r["ls_iterations"] for r in reports] == [50, 8]
     assert all(r["results"][0]["finite"] and r["results"][0]["env_steps_per_s"] > 0 for r in reports)
+
+
+def test_bench_envs_writes_its_json_after_every_row(tmp_path, monkeypatch):
+    """A lease's time limit cut the envs step after its first batches: the file was written only
+    once a whole simulator's batches were done, so nothing came back."""
+    out, written = tmp_path / "e.json", []
+    real = bench_envs.write_json_atomic
+    monkeypatch.setattr(bench_envs, "write_json_atomic",
+                        lambda path, data: (written.append(json.loads(json.dumps(data))),
+                                            real(path, data)))
+    assert bench_envs.main(["--task", "reacher-easy", "--batch", "1,2", "--steps", "2",
+                            "--repeats", "1", "--json", str(out)]) == 0
+    assert [[r["batch"] for r in w["results"]] for w in written] == [[1], [1, 2]]
+    assert json.loads(out.read_text()) == written[-1]

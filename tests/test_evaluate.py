@@ -110,6 +110,15 @@ def test_a_seed_out_of_range_is_refused_before_anything_loads(seed, tmp_path, ca
     assert "--seed" in err and "accepted values are integers 0 to 4294967295" in err
 
 
+@pytest.mark.parametrize("text", ['{"config": 5, "seeds": [0]}', '{"config": {"agent": 1}}',
+                                  '[1]', '{"config": {}, "seeds": 3}'])
+def test_a_config_json_that_is_not_a_runs_is_named(text, tmp_path, capsys):
+    (tmp_path / "config.json").write_text(text)
+    assert evaluate.main(["--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'config.json'} is not a run's config" in err and "Traceback" not in err
+
+
 def test_a_video_path_that_is_a_folder_is_named_as_one(tmp_path):
     for folder in (tmp_path, tmp_path / "clips.gif"):  # with and without a video's suffix
         folder.mkdir(exist_ok=True)

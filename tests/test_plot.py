@@ -97,6 +97,13 @@ def test_runs_with_the_same_steps_are_pooled(tmp_path, close_figures):
     assert "2 seeds" in label and list(x) == [500, 1000] and list(y) == [2.0, 4.0]
 
 
+def test_a_run_named_twice_counts_once(tmp_path, monkeypatch, close_figures):
+    a = make_run(tmp_path, "a", evals=[(0, 500, 1.0, 0), (0, 1000, 2.0, 0)])
+    monkeypatch.chdir(tmp_path)
+    ((label, (x, y, _)),) = curves(plot.figure([a, plot.Path("a"), a]).axes[0]).items()
+    assert "(1 seed)" in label and list(y) == [1.0, 2.0]
+
+
 def test_runs_of_different_settings_are_not_pooled(tmp_path, close_figures):
     """The README's horizon-9 run beside a default one: two curves, each named by its run, not
     one mean labelled "qt-tdm (2 seeds)"; a larger budget alone is the same setting."""
