@@ -28,7 +28,7 @@ from qttdm_jax.config import make_config
 
 def _random_buffer(trainer, key, episodes: int):
     s, M, N, K = trainer.schedule, trainer.obs_size, trainer.action_size, trainer.config.agent.num_bins
-    buf = replay.init(episodes, s.episode_length, M, N)
+    buf = replay.init(episodes, s.episode_length, M, N, num_bins=K)  # as training stores them
     for e in range(episodes):
         k1, k2, k3 = jax.random.split(jax.random.fold_in(key, e), 3)
         buf = replay.add(buf, jax.random.normal(k1, (s.episode_length + 1, M)),
