@@ -194,7 +194,7 @@ def main(argv=None) -> int:
     p.add_argument("--plot", help="write decisions/s against batch here (png/pdf/svg)")
     args = p.parse_args(argv)
     try:
-        refuse_set_of(args, {"agent.compute_dtype": "--precision", "planner.horizon": "--horizons",
+        refuse_set_of(args, {"agent.compute_dtype": "--precision",
                              "planner.use_kv_cache": "--kv-cache"})
         base = make_config(args.task, args.agent, args.preset, args.set)
         if not base.agent.plans and (args.horizons or args.kv_cache != ["on"]):

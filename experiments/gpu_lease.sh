@@ -5,7 +5,7 @@
 #   bash experiments/gpu_lease.sh start [BENCH_ARG]   # unpack .gpu-site.tar.gz, start the driver
 #   bash experiments/gpu_lease.sh poll [SECONDS]      # wait (default 540 s, or until the driver
 #                                                     # ends), then copy logs and results to $OUT
-#   bash experiments/gpu_lease.sh stop                # SIGINT the run (it checkpoints), end the driver
+#   bash experiments/gpu_lease.sh stop [SECONDS]      # SIGINT the run (it checkpoints), end the driver
 #
 # First call of a lease:  bash experiments/gpu_lease.sh start && bash experiments/gpu_lease.sh poll 470
 # Every next call, at once after the last returns:  bash experiments/gpu_lease.sh poll 540
@@ -98,12 +98,18 @@ poll)
   done
   summary
   ;;
-stop)
+stop)  # [SECONDS]: how long the run may take to checkpoint (default 480)
   pid=$(cat $L/driver.pid 2>/dev/null)
   if [[ -n $pid ]] && kill -0 "$pid" 2>/dev/null; then
-    kill -INT -- -"$pid"  # the driver's process group (setsid): the run checkpoints and ends
-    for _ in $(seq 60); do [[ $(cat $L/phase 2>/dev/null) == done* ]] && break; sleep 1; done
-    kill -- -"$pid" 2>/dev/null  # a benchmark step ends at SIGINT and the next would start
+    if [[ $(cat $L/phase 2>/dev/null) == run ]]; then
+      # one SIGINT: the run checkpoints after its chunk (and its evaluation), then ends; a
+      # second signal would stop it at once, without the checkpoint
+      pkill -INT -s "$pid" -f "experiments.train"
+      for _ in $(seq "${2:-480}"); do [[ $(cat $L/phase 2>/dev/null) == done* ]] && break; sleep 1; done
+    fi
+    # the rest of the driver's session (setsid): each benchmark step runs under timeout(1),
+    # which puts it in a process group of its own
+    pkill -TERM -s "$pid"
     [[ $(cat $L/phase 2>/dev/null) == done* ]] || echo "done: stopped" > $L/phase
   fi
   summary

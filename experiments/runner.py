@@ -72,7 +72,7 @@ def restore_run(trainer, saved_trainer, seeds, ckpt_dir: Path, say=inform):
     got = checkpoint.restore_newest(ckpt_dir, fitting)
     for step, reason in got.skipped:
         say(f"skipped checkpoint {step}: {reason}")
-    _check_matches(got, trainer, seeds, ckpt_dir.parent / "config.json")
+    _check_matches(got, saved_trainer, seeds, ckpt_dir.parent / "config.json")
     say(f"resuming from checkpoint {got.step} (iteration {got.metadata['iteration']})")
     states = got.state
     want = trainer.schedule.buffer_episodes
@@ -81,23 +81,24 @@ def restore_run(trainer, saved_trainer, seeds, ckpt_dir: Path, say=inform):
     return states, int(got.metadata["iteration"])
 
 
-def _check_matches(got, trainer, seeds, config_path: Path) -> None:
-    """CheckpointError unless checkpoint `got` was saved by the run `config_path` describes (the
-    budget aside, which may grow, and env.workers, which changes no result)."""
+def _check_matches(got, saved_trainer, seeds, config_path: Path) -> None:
+    """CheckpointError unless checkpoint `got` was saved by the run that `config_path` describes
+    (`saved_trainer`'s config; the budget aside, which may have grown since, and env.workers,
+    which changes no result)."""
     meta, where = got.metadata, f"checkpoint {got.step}"
     fix = f"restore {config_path} as the run saved it"
     if [int(x) for x in meta.get("seeds", seeds)] != list(seeds):
         raise CheckpointError(f"{config_path} lists seeds {list(seeds)}, {where} holds seeds "
                               f"{meta['seeds']}: {fix}")
-    saved, given = flat(meta.get("config", {})), flat(trainer.config.to_dict())
+    saved, given = flat(meta.get("config", {})), flat(saved_trainer.config.to_dict())
     for key in saved.keys() & given.keys() - {"train.env_steps", "env.workers"}:
         if saved[key] != given[key]:
             raise CheckpointError(f"{key} is {given[key]!r} in {config_path} but {saved[key]!r} "
                                   f"in {where}: {fix} (only --env-steps may change, upwards)")
-    if meta["iteration"] > trainer.schedule.iterations:
+    if meta["iteration"] > saved_trainer.schedule.iterations:
         raise CheckpointError(f"{where} is at iteration {meta['iteration']}, past the "
-                              f"{trainer.schedule.iterations} iterations of {config_path}'s "
-                              f"train.env_steps={trainer.config.train.env_steps}: {fix}")
+                              f"{saved_trainer.schedule.iterations} iterations of {config_path}'s "
+                              f"train.env_steps={saved_trainer.config.train.env_steps}: {fix}")
 
 
 def write_config(out: Path, trainer, seeds, command: dict) -> None:
@@ -236,10 +237,13 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
         f"[{jax.devices()[0].platform}], {s.iterations} iterations of "
         f"{s.env_steps_per_iteration} env steps, {s.updates_per_iteration} updates each; "
         f"starting at iteration {start}")
+    if not resume:  # from here on the directory is a run (--force and --resume know it)
+        write_config(out, trainer, seeds, command or {})
     logs = _Logs(out, seeds, start, resume, tensorboard, evals_at, s.envs, say)
-    write_config(out, trainer, seeds, command or {})  # once the logs took the run's files
     t0 = time.perf_counter()
     try:
+        if resume:  # once the old run's logs are checked and cut
+            write_config(out, trainer, seeds, command or {})
         compiled = {chunk_at(start): run_fn.lower(states, jnp.int32(start),
                                                   chunk_at(start)).compile()}
         eval_compiled = eval_fn.lower(states, jnp.int32(start)).compile()

@@ -129,7 +129,10 @@ def _wait_forwarding(cmd: list[str], log) -> tuple[int, int | None]:
         if proc is not None:
             proc.send_signal(signal.SIGTERM if signum == signal.SIGHUP else signum)
 
-    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    # a signal the study was started ignoring (nohup's SIGHUP, a background job's SIGINT) is
+    # ignored by its run as well
+    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+           if signal.getsignal(s) is not signal.SIG_IGN}
     try:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         if got:  # a signal that came before the child existed

@@ -182,8 +182,9 @@ def lock_out(out: Path) -> int:
         raise ValueError(f"--out {out} is in use: another train (or study) process is writing "
                          "this run; let it finish or stop it first (it checkpoints on Ctrl-C), "
                          "or give another --out") from None
-    except OSError:  # a file system without locks (some network mounts): run unguarded
-        pass
+    except OSError as e:  # a file system without flock (some network mounts): run unguarded
+        inform(f"warning: cannot lock --out {out} ({e.strerror or e}): a second train of this "
+               "run directory would not be refused")
     return fd
 
 

@@ -72,7 +72,9 @@ class AgentConfig:
         section = key.partition(".")[0]
         if section == "qt" and not self.uses_qt:
             return f"agent {self.kind} has no Q-Transformer"
-        if section in ("tdm", "planner") and not self.uses_tdm:
+        acting = ("planner.explore_prob", "planner.epsilon_start", "planner.epsilon_end",
+                  "planner.epsilon_decay")  # how any agent explores
+        if section in ("tdm", "planner") and not self.uses_tdm and key not in acting:
             return f"agent {self.kind} has no TDM and does not plan"
         if key == "planner.num_qt_samples" and not self.terminal_value:
             return f"agent {self.kind} samples no action sequences from a Q-Transformer"

@@ -91,10 +91,10 @@ class Trainer:
         for n in ("observation_size", "action_size"):
             v = getattr(env, n)
             checks.require(checks.is_int(v) and v > 0, f"env.{n}", v, "integers > 0")
-        self.schedule = make_schedule(config, env)
         self.obs_size, self.action_size = env.observation_size, env.action_size
         self.tdm_spec, self.qt_spec = models.make_specs(config, self.obs_size, self.action_size)
-        self.models = models.make_models(config, self.tdm_spec, self.qt_spec)
+        self.models = models.make_models(config, self.tdm_spec, self.qt_spec)  # backend checks
+        self.schedule = make_schedule(config, env)
         self.learner_fns = make_learner(config, self.tdm_spec, self.qt_spec,
                                         self.schedule.total_updates)
 

@@ -74,7 +74,6 @@ def test_bench_planning_refuses_planning_options_for_the_model_free_agent(flags,
 @pytest.mark.parametrize("main, argv, flag", [
     (bench_planning.main, ["--set", "agent.compute_dtype=bfloat16"], "--precision"),
     (bench_planning.main, ["--set", "planner.use_kv_cache=false"], "--kv-cache"),
-    (bench_planning.main, ["--set", "planner.horizon=2"], "--horizons"),
     (bench_train.main, ["--set", "agent.compute_dtype=bfloat16"], "--precision"),
 ])
 def test_a_set_of_a_field_the_tool_sets_from_a_flag_is_refused(main, argv, flag, capsys):
@@ -84,6 +83,7 @@ def test_a_set_of_a_field_the_tool_sets_from_a_flag_is_refused(main, argv, flag,
     assert f"--set {argv[1].split('=')[0]} is given here by {flag}" in err, err
 
 
+@pytest.mark.skipif(bench_planning.jax.default_backend() == "gpu", reason="cuDNN is there")
 @pytest.mark.parametrize("precision, words", [
     ("bfloat16", ["agent.attention='cudnn'", "einsum or xla on this cpu backend"]),
 ])

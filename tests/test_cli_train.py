@@ -699,3 +699,22 @@ def test_a_run_without_its_checkpoints_folder_is_not_called_unstarted(full_run, 
     code, err = run_cli_error(["--out", str(run), "--resume"], capsys)
     assert code == 2 and "although metrics.csv logs iterations" in err
     assert "stopped before its first one" not in err
+
+
+def test_a_checkpoint_restores_for_an_evaluation_of_other_episodes(full_run):
+    """evaluate builds its trainer with its own --episodes: the checkpoint is checked against
+    config.json (the run as saved), not against that trainer."""
+    import envs
+    from experiments.runner import restore_run
+    from qttdm_jax.config import override
+    from qttdm_jax.train import make_train
+
+    from experiments.runlog import read_run_config
+
+    _, config, seeds = read_run_config(full_run)
+    env = envs.make(config.task, **config.env.overrides())
+    saved = make_train(config, env)
+    other = make_train(override(config, ("train.eval_episodes", config.train.eval_episodes + 1)),
+                       env)
+    _, iteration = restore_run(other, saved, seeds, full_run / "checkpoints", say=lambda m: None)
+    assert iteration == 6

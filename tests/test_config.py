@@ -196,6 +196,8 @@ def test_the_task_and_agent_are_not_overrides(assignment, flag):
     ("tdm", "tdm.lr", None), ("tdm", "planner.horizon", None), ("qt", "qt.lr", None),
     ("qt-tdm", "qt.lr", None), ("qt-tdm", "planner.num_qt_samples", None),
     ("qt", "train.env_steps", None), ("tdm", "agent.num_bins", None),
+    # how every agent explores, the QT's epsilon-greedy baseline among them
+    ("qt", "planner.explore_prob", None), ("qt", "planner.epsilon_start", None),
 ])
 def test_fields_an_agent_never_reads_are_named(agent, key, words):
     why = make_config("reacher-easy", agent, "tiny").agent.unused(key)
