@@ -178,9 +178,12 @@ class ActionGuard(Wrapper):
                 state, action, lambda s, a: fused(s, a, repeat))
         return super().__getattr__(name)
 
-    @staticmethod
-    def _guarded(state: State, action: jax.Array, inner) -> State:
+    def _guarded(self, state: State, action: jax.Array, inner) -> State:
         action = jnp.asarray(action, jnp.float32)
+        if action.shape != (self.action_size,):  # else a shape error deep in the physics, or none
+            raise ValueError(f"invalid action of shape {action.shape}: accepted shape is "
+                             f"({self.action_size},), one env's action (vmap env.step over a "
+                             "batch of states and actions)")
         bad = ~jnp.all(jnp.isfinite(action))
         safe = jnp.where(bad, 0.0, jnp.clip(jnp.nan_to_num(action), -1.0, 1.0))
         nxt = inner(state.replace(info=_cleared_flags(state.info)), safe)

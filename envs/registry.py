@@ -62,6 +62,9 @@ SIMULATORS = ("mjx", "mujoco")
 
 def names(suite: str | None = None) -> tuple[str, ...]:
     """Task names in the paper's order (of one suite, "dmc" or "metaworld", if given)."""
+    if suite is not None and suite not in SUITE_OVERRIDES:
+        raise ValueError(f"unknown suite {suite!r}: accepted values are "
+                         f"{', '.join(SUITE_OVERRIDES)}")
     return tuple(n for n, s in _TASKS.items() if suite is None or s.suite == suite)
 
 

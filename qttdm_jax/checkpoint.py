@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import gc
+import json
 import logging
 import pathlib
 import shutil
@@ -127,13 +128,20 @@ def save(directory, step: int, state, metadata: dict, keep: int = 2) -> pathlib.
     leaves, paths = _leaves(state)
     manifest = []
     for leaf, where in zip(leaves, paths):
-        if not isinstance(leaf, (jax.Array, np.ndarray)) or leaf.size == 0:
+        if not isinstance(leaf, (jax.Array, np.ndarray)) or leaf.size == 0 or (
+                jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key)):
             raise ValueError(f"invalid state leaf at {where}: {type(leaf).__name__} of size "
-                             f"{getattr(leaf, 'size', '?')}; accepted values are non-empty jax or "
-                             "numpy arrays")
+                             f"{getattr(leaf, 'size', '?')} and dtype {getattr(leaf, 'dtype', '?')}; "
+                             "accepted values are non-empty jax or numpy arrays (a typed PRNG key "
+                             "is stored as jax.random.key_data(key))")
         host = np.asarray(jax.device_get(leaf))
         manifest.append([where, list(host.shape), str(host.dtype), _crc32(host)])
     meta = {"format_version": FORMAT_VERSION, "leaves": manifest, "metadata": metadata}
+    try:  # before any older checkpoint is touched: orbax would fail in its writer thread
+        json.dumps(meta)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"invalid checkpoint metadata: accepted values are JSON-serialisable "
+                         f"dicts ({type(e).__name__}: {e})") from None
     directory = pathlib.Path(directory).absolute()
     shutil.rmtree(directory / _TRASH, ignore_errors=True)  # a removal that a kill interrupted
     with _manager(directory, keep) as m:

@@ -376,7 +376,9 @@ def override(config: ExperimentConfig, *assignments: str | tuple[str, Any]) -> E
     ("section.key", value) pair with an already typed value; a later one wins over an earlier
     one of the same key. Each section is rebuilt once with all its changes, so its checks see the
     final values. Unknown sections and keys raise ValueError listing the accepted ones; invalid
-    values raise the section's own ValueError.
+    values raise the section's own ValueError. "task" and "agent.kind" are set as given, without
+    the presets that `make_config` applies for them (`from_dict` needs that): for another task or
+    agent, call `make_config` (which refuses them as overrides).
     """
     changes: dict[str, dict[str, Any]] = {}
     task = {}  # applied with the sections: the task's checks see its env section

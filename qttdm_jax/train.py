@@ -91,6 +91,7 @@ class Trainer:
         for n in ("observation_size", "action_size"):
             v = getattr(env, n)
             checks.require(checks.is_int(v) and v > 0, f"env.{n}", v, "integers > 0")
+        _check_env_follows(config, env)
         self.obs_size, self.action_size = env.observation_size, env.action_size
         self.tdm_spec, self.qt_spec = models.make_specs(config, self.obs_size, self.action_size)
         self.models = models.make_models(config, self.tdm_spec, self.qt_spec)  # backend checks
@@ -100,7 +101,10 @@ class Trainer:
 
     # -- state -------------------------------------------------------------------------------
     def init(self, key: jax.Array) -> RunState:
-        """A fresh run from a raw [2] uint32 key (`jax.random.PRNGKey(seed)`)."""
+        """A fresh run from a raw [2] uint32 key (`jax.random.PRNGKey(seed)`); a typed key
+        (`jax.random.key(seed)`) is taken as its raw data, which a checkpoint can store."""
+        if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+            key = jax.random.key_data(key)
         k_learner, k_run = jax.random.split(key)
         s = self.schedule
         return RunState(
@@ -208,10 +212,12 @@ class Trainer:
         """`eval_episodes` deterministic episodes with the current parameters after iteration i:
         eval_return_mean, eval_return_std, eval_success (mean of the last step's success),
         iteration and env_step; each episode's return and success (eval_returns, eval_successes
-        [E]); the first episode's action bins [T, N] and observations [T+1, M]
+        [eval_episodes]); the first episode's action bins [T, N] and observations [T+1, M]
         (eval_first_actions, eval_first_obs), which `experiments.evaluate` replays for a video:
         the video must come from this program, as a planner's episode on MJX follows how XLA
-        compiled it."""
+        compiled it. `i` is 0-based: after a run of n iterations, i = n - 1 (as `train` does),
+        not `state.iteration` (= n)."""
+        self.check_state(state)
         s = self.schedule
         obs, acts, r, sc, _ = self._collect(state.learner.acting_params,
                                             evaluation_key(state.key, i),
@@ -224,8 +230,27 @@ class Trainer:
                     eval_first_actions=acts[0], eval_first_obs=obs[0])
 
     # -- drivers -----------------------------------------------------------------------------
+    def check_state(self, state: RunState) -> None:
+        """ValueError at trace time unless `state` has the leaves, shapes and dtypes of this
+        trainer's `init` (a state of another config, e.g. of other num_bins, would run silently
+        wrong)."""
+        want = jax.eval_shape(self.init, jax.random.PRNGKey(0))
+        got_leaves, got_tree = jax.tree_util.tree_flatten_with_path(state)
+        want_leaves, want_tree = jax.tree_util.tree_flatten_with_path(want)
+        if got_tree != want_tree:
+            raise ValueError("the state's tree is not this trainer's RunState: make it with "
+                             "this trainer's init")
+        for (path, g), (_, w) in zip(got_leaves, want_leaves):
+            if (jnp.shape(g), jnp.result_type(g)) != (w.shape, w.dtype):
+                raise ValueError(f"state leaf {jax.tree_util.keystr(path)} is {jnp.result_type(g)}"
+                                 f"{list(jnp.shape(g))}, this trainer's config makes it "
+                                 f"{w.dtype}{list(w.shape)}: a state of another config?")
+
     def run(self, state: RunState, start: jax.Array, num: int):
-        """Iterations start .. start+num-1 (num static). Returns (state, metrics stacked [num])."""
+        """Iterations start .. start+num-1 (num static; `start` is the number of iterations
+        done, `state.iteration` for a state this trainer made). Returns (state, metrics stacked
+        [num])."""
+        self.check_state(state)
         idx = jnp.asarray(start, jnp.int32) + jnp.arange(num, dtype=jnp.int32)
         return jax.lax.scan(self._iteration, state, idx)
 
@@ -276,6 +301,21 @@ def _periods(eval_iterations: tuple[int, ...]) -> list[tuple[int, int]]:
     """Runs of equal evaluation periods: [(iterations per period, periods), ...]."""
     lengths = [e - p for p, e in zip((-1,) + tuple(eval_iterations), eval_iterations)]
     return [(length, len(list(run))) for length, run in itertools.groupby(lengths)]
+
+
+def _check_env_follows(config: ExperimentConfig, env: Env) -> None:
+    """ValueError if `env` was not built with the config's env section (`envs.make(task)` alone
+    keeps the task's defaults: a schedule sized for them would train another setting)."""
+    want = registry.spec(config.task, **config.env.overrides())
+    scale = getattr(getattr(env, "unwrapped", env), "reward_scale", None)
+    for name, got, expected in (
+            ("action_repeat", env.action_repeat, want.action_repeat),
+            ("episode_length", env.episode_length, want.episode_length),
+            ("reward_scale", scale, config.env.reward_scale or 1.0)):
+        if got is not None and got != expected:
+            raise ValueError(f"the env's {name} is {got}, but config.env makes it {expected} for "
+                             f"{config.task}: build the env with envs.make(config.task, "
+                             "**config.env.overrides())")
 
 
 def make_train(config: ExperimentConfig, env: Env) -> Trainer:

@@ -160,6 +160,19 @@ def test_save_rejects_leaves_a_run_never_holds(tmp_path, state):
     assert ckpt.latest_step(tmp_path) is None
 
 
+def test_a_bad_save_touches_no_saved_checkpoint(tmp_path):
+    """Metadata orbax cannot write failed in its writer thread after the later checkpoints had
+    been deleted; a typed PRNG key failed inside numpy."""
+    good = {"x": jnp.arange(4.0)}
+    ckpt.save(tmp_path, 4, good, {"ok": True})
+    ckpt.save(tmp_path, 8, good, {"ok": True})
+    with pytest.raises(ValueError, match="invalid checkpoint metadata: accepted values are JSON"):
+        ckpt.save(tmp_path, 2, good, {"n": object()})
+    with pytest.raises(ValueError, match="jax.random.key_data"):
+        ckpt.save(tmp_path, 2, {"key": jax.random.key(0)}, {})
+    assert ckpt.all_steps(tmp_path) == [4, 8]
+
+
 # ----------------------------------------------------------------------------- crash safety
 
 def test_partial_leftovers_are_ignored(tmp_path):

@@ -71,6 +71,15 @@ def test_out_of_range_actions_are_clipped(fx):
     assert np.abs(np.asarray(clipped.obs) - np.asarray(fx.step(fx.s0, fx.a).obs)).max() > 1e-3
 
 
+@pytest.mark.parametrize("action", [0.5, [0.5], [0.5, 0.1, 0.2], [[0.5, 0.1]]])
+def test_an_action_of_another_shape_is_refused(fx, action):
+    """dm_control refuses a reacher action of 3 values; a scalar or [1] one was taken silently at
+    action repeat 1 and changed the state's shapes, others failed deep in the physics."""
+    for env in (fx.env, envs.make("reacher-easy", action_repeat=1, episode_env_steps=5)):
+        with pytest.raises(ValueError, match=r"accepted shape is \(2,\)"):
+            jax.eval_shape(env.step, fx.s0, jnp.asarray(action, jnp.float32))
+
+
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_non_finite_action_is_flagged_and_ends_the_episode(fx, bad):
     nxt = fx.step(fx.s0, jnp.array([0.3, bad], jnp.float32))
@@ -209,6 +218,9 @@ def test_registry_names_and_errors():
         envs.make("reacher-easy", episode_steps=10)
     assert "episode_steps" in str(err.value)
     assert "action_repeat" in str(err.value) and "episode_env_steps" in str(err.value)
+    assert envs.names("dmc") == ("walker-walk", "cheetah-run", "reacher-easy")
+    with pytest.raises(ValueError, match="unknown suite 'DMC': accepted values are dmc, metaworld"):
+        envs.names("DMC")  # was () in silence
 
 
 def test_a_spec_with_overrides_sizes_the_episode_as_the_env_does():

@@ -188,3 +188,31 @@ def test_diverged_physics_is_counted_and_never_stored(runs):
     assert np.all(rewards[5:] == 0)  # after the divergence: the last finite obs, reward 0
     # the same run on the healthy env (the module's runs) counts none
     assert np.all(runs["01"][1]["physics_errors"] == 0)
+
+
+def test_an_env_not_built_from_the_config_is_refused():
+    """`envs.make(config.task)` without the config's env overrides: the schedule would be sized
+    for a run the config does not describe."""
+    config = make_config("reacher-easy", "qt-tdm", "tiny", SMALL)  # episodes of 160 env steps
+    with pytest.raises(ValueError, match="episode_length is 250, but config.env makes it 40"):
+        train_lib.make_train(config, envs.make(config.task))
+    mw = make_config("mw-reach-wall", "qt-tdm", "tiny")  # the paper preset's reward_scale 0.5
+    with pytest.raises(ValueError, match="reward_scale is 1.0, but config.env makes it 0.5"):
+        train_lib.make_train(mw, envs.make(mw.task))
+
+
+def test_a_typed_key_starts_the_same_run_as_its_raw_data(trainer):
+    typed, raw = jax.eval_shape(trainer.init, jax.random.key(3)), trainer.init(
+        jax.random.PRNGKey(3))
+    assert jax.tree.structure(typed) == jax.tree.structure(raw)
+    np.testing.assert_array_equal(trainer.init(jax.random.key(3)).key, raw.key)
+
+
+def test_a_state_of_another_config_is_refused_when_traced(trainer):
+    config = make_config("reacher-easy", "qt-tdm", "tiny", SMALL + ["agent.num_bins=8"])
+    other = train_lib.make_train(config, envs.make(config.task, **config.env.overrides()))
+    state = jax.eval_shape(other.init, jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="this trainer's config makes it"):
+        jax.eval_shape(lambda s: trainer.run(s, 0, 1), state)
+    with pytest.raises(ValueError, match="this trainer's config makes it"):
+        jax.eval_shape(lambda s: trainer.evaluate(s, 0), state)
