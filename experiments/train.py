@@ -239,7 +239,10 @@ def main(argv=None) -> int:
         return list_tasks()
     # orbax refuses relative paths; every later use of the run directory sees this absolute one
     args.out = str(Path(args.out).expanduser().absolute())
+    lock = None
     try:
+        if Path(args.out).is_dir():  # a run in progress is named before its files are judged
+            lock = lock_out(Path(args.out))
         plan = resolve(args)
         for key in dict.fromkeys(a.partition("=")[0].strip() for a in args.set):
             if (why := plan.config.agent.unused(key)) is not None:
@@ -264,14 +267,14 @@ def main(argv=None) -> int:
             inform(f"note: train.env_steps={plan.config.train.env_steps} is not a whole number "
                    f"of iterations (an episode of every env): the run takes {total} env steps")
         saved_trainer = None if plan.saved is None else make_train(plan.saved, env)
-        lock = lock_out(Path(args.out))
+        if lock is None:  # a new directory, made once everything else is checked
+            lock = lock_out(Path(args.out))
+        out = prepare_out(args)
     except ValueError as e:
+        if lock is not None:
+            os.close(lock)
         return fail(e)
     try:
-        try:
-            out = prepare_out(args)
-        except ValueError as e:
-            return fail(e)
         return _train(args, plan, trainer, saved_trainer, out)
     finally:
         os.close(lock)

@@ -651,7 +651,9 @@ def test_a_run_directory_in_use_is_refused_and_left_alone(full_run, tmp_path, ca
     try:
         assert holder.stdout.readline().strip() == "held"
         before = _files(run)
-        for extra in (["--resume", "--env-steps", "1280"], ["--force"]):
+        # a resume whose flags differ is told the run is in use, not how its flags differ
+        for extra in (["--resume", "--env-steps", "1280"], ["--force"],
+                      ["--resume", "--seeds", "3"]):
             argv = ["--out", str(run), *extra] if extra[0] == "--resume" else args_for(run, *extra)
             code, err = run_cli_error(argv, capsys)
             assert code == 2 and "is in use" in err, err
