@@ -101,7 +101,9 @@ def test_same_key_same_episode_as_the_mjx_port(name):
     host, port = envs.make(name, simulator="mujoco"), envs.make(name)
     key = jax.random.key(3)
     a, b = host.reset(key), jax.jit(port.reset)(key)
-    np.testing.assert_allclose(np.asarray(a.obs), np.asarray(b.obs), rtol=1e-5, atol=1e-5)
+    # cheetah's reset settles for 200 physics steps, MJX's in float32: on one CPU its velocities
+    # came 1.9e-5 apart from MuJoCo C's float64 (and within 1e-5 on another)
+    np.testing.assert_allclose(np.asarray(a.obs), np.asarray(b.obs), rtol=1e-5, atol=5e-5)
     action = jnp.full((host.action_size,), 0.3)
     a, b = host.step(a, action), jax.jit(port.step)(b, action)
     # MJX runs in float32 (tests/test_envs_dmc.py bounds the ports against dm_control)
