@@ -23,7 +23,7 @@ from experiments.runlog import (EVAL_COLUMNS, METRICS_COLUMNS, CsvLog, TensorBoa
                                 rows_from_eval, rows_from_metrics, write_json_atomic)
 from qttdm_jax import checkpoint, replay, sharding
 from qttdm_jax.checkpoint import CheckpointError
-from qttdm_jax.config import flat
+from qttdm_jax.config import differences, flat
 from qttdm_jax import train as train_lib
 
 FORMAT = 1
@@ -91,8 +91,7 @@ def _check_matches(got, saved_trainer, seeds, config_path: Path) -> None:
         raise CheckpointError(f"{config_path} lists seeds {list(seeds)}, {where} holds seeds "
                               f"{meta['seeds']}: {fix}")
     saved, given = flat(meta.get("config", {})), flat(saved_trainer.config.to_dict())
-    for key in saved.keys() & given.keys() - {"train.env_steps", "env.workers"}:
-        if saved[key] != given[key]:
+    for key in differences(meta.get("config", {}), saved_trainer.config.to_dict())[:1]:
             raise CheckpointError(f"{key} is {given[key]!r} in {config_path} but {saved[key]!r} "
                                   f"in {where}: {fix} (only --env-steps may change, upwards)")
     if meta["iteration"] > saved_trainer.schedule.iterations:

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from experiments import check_writable, fail, inform, integer, run_main
-from qttdm_jax.config import (AGENTS, SIZE_PRESETS, TASKS, ExperimentConfig, flat, make_config,
-                              override)
+from qttdm_jax.config import (AGENTS, SIZE_PRESETS, TASKS, ExperimentConfig, differences, flat,
+                              make_config, override)
 
 CACHE_ENV = "QTTDM_COMPILE_CACHE"
 
@@ -89,8 +89,7 @@ def _resume_plan(args, out: Path, extra: list[str]) -> Plan:
     base = saved if args.preset is None else make_config(saved.task, saved.agent.kind, args.preset)
     given = override(base, *args.set, *extra)
     old, new = flat(saved.to_dict()), flat(given.to_dict())
-    for key in old:
-        if key not in ("train.env_steps", "env.workers") and old[key] != new[key]:
+    for key in differences(saved.to_dict(), given.to_dict())[:1]:
             raise ValueError(f"{key} is {old[key]!r} in the run being resumed but {new[key]!r} "
                              "from the given --preset/--set/--envs-per-seed; a resumed run keeps "
                              "its config (only --env-steps may grow, and env.workers, which "

@@ -282,6 +282,15 @@ def flat(d: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+RESUMABLE = ("train.env_steps", "env.workers")  # what a resumed run may change
+
+
+def differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """Keys of two `to_dict()` dicts (both present) whose values differ, but for RESUMABLE."""
+    fa, fb = flat(a), flat(b)
+    return [k for k in fa if k in fb and k not in RESUMABLE and fa[k] != fb[k]]
+
+
 _SECTIONS = tuple(f.name for f in dataclasses.fields(ExperimentConfig) if f.name != "task")
 
 # Per-task differences from the defaults: paper Tables 1 and 4, and where the paper is silent
