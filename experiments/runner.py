@@ -42,10 +42,12 @@ class _Stop:
 
     def _handle(self, signum, frame):
         if self.signal is not None:  # a second signal: stop now
+            self._say(f"received {signal.Signals(signum).name}, a second signal: stopping "
+                      "without a checkpoint; --resume continues from the last one saved")
             raise KeyboardInterrupt
         self.signal = signum
         self._say(f"\nreceived {signal.Signals(signum).name}: checkpointing after this chunk "
-                  "(send again to stop at once)")
+                  "(send again to stop at once, losing the iterations since the last checkpoint)")
 
     def __exit__(self, *exc):
         for s, h in self._old.items():

@@ -720,3 +720,20 @@ def test_a_checkpoint_restores_for_an_evaluation_of_other_episodes(full_run):
                        env)
     _, iteration = restore_run(other, saved, seeds, full_run / "checkpoints", say=lambda m: None)
     assert iteration == 6
+
+
+def test_a_second_signal_stops_at_once_and_says_what_is_lost():
+    """The first SIGINT asks for a checkpoint after the chunk; a second one (an impatient
+    Ctrl-C) stops at once, and the user is told the iterations since the last checkpoint go."""
+    from experiments.runner import _Stop
+
+    said = []
+    with _Stop(said.append) as stop:
+        os.kill(os.getpid(), signal.SIGINT)
+        assert stop.signal == signal.SIGINT
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGTERM)
+    assert "losing the iterations since the last checkpoint" in said[0]
+    assert "SIGTERM, a second signal" in said[1] and "without a checkpoint" in said[1]
+    assert "--resume continues from the last one saved" in said[1]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
