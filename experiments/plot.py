@@ -22,6 +22,7 @@ import numpy as np
 
 from experiments import check_output, fail, inform, replacing, run_main
 from experiments.runlog import EVAL_COLUMNS, METRICS_COLUMNS
+from qttdm_jax.config import RESUMABLE
 
 _KEYS = ("seed", "iteration", "env", "env_step")
 EVAL_METRICS = tuple(c for c in EVAL_COLUMNS if c not in _KEYS)
@@ -65,7 +66,7 @@ def load_run(path: Path, metric: str | None = None) -> Run:
         task, agent = config["task"], config["agent"]["kind"]
         setting = json.dumps({f"{k}.{n}": v for k, sec in config.items() if isinstance(sec, dict)
                               for n, v in sec.items()
-                              if f"{k}.{n}" not in ("train.env_steps", "env.workers")},
+                              if f"{k}.{n}" not in RESUMABLE},
                              sort_keys=True)
     except (OSError, KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{cfg_path} is not a run's config ({type(e).__name__}: {e})") from None
@@ -119,6 +120,9 @@ def _seeds(n: int) -> str:
     return f"{n} seed" + ("s" if n != 1 else "")
 
 
+_STYLES, _MARKERS = ("-", "--", ":", "-."), "osD^v<>"
+
+
 def group_curves(runs: list[Run]) -> list[tuple[str, dict]]:
     """[(label, {seed key: points})] for the runs of one task and agent: pooled when every run has
     the same setting and every seed the same steps, else one entry per run (per seed within a
@@ -163,7 +167,8 @@ def figure(run_dirs: list[Path], metric: str | None = None):
     for r in empty:
         inform(f"warning: {r.path} has no {r.metric} values yet; left out")
     tasks = sorted(groups)
-    # one colour per agent in every panel (an agent with several curves in a panel cycles)
+    # one colour per agent in every panel; an agent's curves that do not pool (other settings,
+    # other steps) differ by line style, then marker, so they never take another agent's colour
     agents = sorted({a for g in groups.values() for a in g})
     colour = {a: f"C{i}" for i, a in enumerate(agents)}
     cols = min(3, len(tasks))
@@ -172,14 +177,16 @@ def figure(run_dirs: list[Path], metric: str | None = None):
     for ax, task in zip(axes.flat, tasks):
         for agent in sorted(groups[task]):
             labelled = group_curves(groups[task][agent])
-            for label, curves in labelled:
+            for j, (label, curves) in enumerate(labelled):
                 steps, mean, std = aggregate(curves)
-                c = colour[agent] if len(labelled) == 1 else None
+                c, marker = colour[agent], _MARKERS[j % len(_MARKERS)]
                 if len(steps) == 1:
-                    line = ax.errorbar(steps, mean, yerr=std, fmt="o", capsize=3, color=c,
+                    line = ax.errorbar(steps, mean, yerr=std, fmt=marker, capsize=3, color=c,
                                        label=label).lines[0]
                 else:
-                    (line,) = ax.plot(steps, mean, color=c, label=label)
+                    (line,) = ax.plot(steps, mean, color=c, label=label,
+                                      linestyle=_STYLES[j % len(_STYLES)],
+                                      marker=None if j < len(_STYLES) else marker)
                     ax.fill_between(steps, mean - std, mean + std, color=line.get_color(),
                                     alpha=0.2)
         ax.set_title(task)

@@ -122,6 +122,25 @@ def test_runs_of_different_settings_are_not_pooled(tmp_path, close_figures):
     assert label == "qt-tdm (2 seeds)" and list(y) == [2.0, 3.0]
 
 
+def test_an_agent_split_into_several_curves_keeps_its_colour_and_no_other_takes_it(
+        tmp_path, close_figures):
+    """Two qt-tdm runs of other settings beside a qt run: the qt-tdm curves share qt-tdm's colour
+    and differ by line style; the qt curve's colour is neither's (matplotlib's default cycle
+    gave the first split curve qt's colour)."""
+    evals = [(0, 500, 1.0, 0), (0, 1000, 2.0, 0)]
+    a = make_run(tmp_path, "a", evals=evals, sections={"planner": {"horizon": 3}})
+    h9 = make_run(tmp_path, "h9", evals=evals, sections={"planner": {"horizon": 9}})
+    q = make_run(tmp_path, "q", agent="qt", evals=evals)
+    drawn = curves(plot.figure([a, h9, q]).axes[0])
+    import matplotlib.colors as mc
+
+    colour = {label: mc.to_hex(line.get_color()) for label, (_, _, line) in drawn.items()}
+    split = [label for label in drawn if label.startswith("qt-tdm:")]
+    assert len(split) == 2 and colour[split[0]] == colour[split[1]]
+    assert colour["qt (1 seed)"] != colour[split[0]]
+    assert len({drawn[label][2].get_linestyle() for label in split}) == 2
+
+
 def test_metric_episode_return_plots_training_returns(tmp_path, saved, close_figures):
     d = make_run(tmp_path, "r", evals=[(0, 400, 99.0, 0)],
                  metrics=[(0, 0, 200, 1.0), (0, 1, 200, 3.0), (0, 0, 400, 5.0), (0, 1, 400, 7.0),
