@@ -2,8 +2,9 @@
 # The GPU figures of BENCHMARKS.md in one command; each step's time limit is sized to the H100
 # compile times recorded there. Rows print as JSON lines to each step's log under $OUT (default
 # bench-out) as they finish (a run cut short keeps what it measured).
-#   bash experiments/gpu_benchmarks.sh [full|envs]
-# `envs` stops after the simulator's steps; `full` adds float32 planning at every batch, batch 8,
+#   bash experiments/gpu_benchmarks.sh [full|envs|short]
+# `envs` stops after the simulator's steps; `short` (a lease of under 20 minutes) runs first
+# the steps no lease has measured yet; `full` adds float32 planning at every batch, batch 8,
 # horizon 9 and the no-cache variant.
 set -uo pipefail
 OUT=${OUT:-bench-out}
@@ -20,20 +21,34 @@ python -c "import jax; print(jax.__version__, jax.devices())"
 # first the simulator: MJX at batch 1 (one seed's env), 16 and 1024, MuJoCo C on the host
 # (env.simulator=mujoco), and MJX at batch 1 with XLA's while loops inside CUDA graphs
 E="python -m experiments.bench_envs --task walker-walk --steps 50"
-step envs 200 $E --batch 1,16,1024 --json "$OUT/envs.json"
-step envs_host 60 $E --batch 1,8,16 --simulator mujoco --json "$OUT/envs_host.json"
-step envs_graphs 120 env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE \
-  $E --batch 1 --json "$OUT/envs_graphs.json"
-[[ $full == envs ]] && exit 0
 P="python -m experiments.bench_planning --task walker-walk --decisions 10 --repeats 5 --profile"
-step planning_bf16 240 $P --batch 1,64 --precision bfloat16 --json "$OUT/planning_bf16.json" --plot "$OUT/planning_bf16.png"
-step train 300 python -m experiments.bench_train --task walker-walk --seeds 1,8 --precision bfloat16 \
-  --updates 20 --decisions 10 --profile --json "$OUT/train.json"
-step planning_f32 150 $P --batch 64,1 --precision float32 --json "$OUT/planning_f32.json"
+envs() { step envs 200 $E --batch 1,16,1024 --json "$OUT/envs.json"; }
+envs_host() { step envs_host 60 $E --batch 1,8,16 --simulator mujoco --json "$OUT/envs_host.json"; }
+envs_graphs() {
+  step envs_graphs 120 env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE \
+    $E --batch 1 --json "$OUT/envs_graphs.json"
+}
+planning_bf16() {
+  step planning_bf16 240 $P --batch 1,64 --precision bfloat16 --json "$OUT/planning_bf16.json" --plot "$OUT/planning_bf16.png"
+}
+train() {
+  step train 300 python -m experiments.bench_train --task walker-walk --seeds 1,8 --precision bfloat16 \
+    --updates 20 --decisions 10 --profile --json "$OUT/train.json"
+}
+planning_f32() { step planning_f32 150 $P --batch 64,1 --precision float32 --json "$OUT/planning_f32.json"; }
 # the agent step measured whole (one training iteration: 500 decisions, each with its update),
 # not summed from the two rows above; the preset's float32, as a run trains
-step train_loop 420 python -m experiments.bench_train --task walker-walk --seeds 1 --precision float32 \
-  --updates 20 --decisions 10 --loop 1 --repeats 2 --json "$OUT/train_loop.json"
+train_loop() {
+  step train_loop 420 python -m experiments.bench_train --task walker-walk --seeds 1 --precision float32 \
+    --updates 20 --decisions 10 --loop 1 --repeats 2 --json "$OUT/train_loop.json"
+}
+if [[ $full == short ]]; then  # a lease of under 20 minutes: what no lease has measured yet first
+  envs_host; train_loop; train; planning_bf16; envs
+  exit 0
+fi
+envs; envs_host; envs_graphs
+[[ $full == envs ]] && exit 0
+planning_bf16; train; planning_f32; train_loop
 if [[ $full == full ]]; then
   step planning_more 480 $P --batch 8,64,256 --precision float32,bfloat16 --horizons 3,9 --json "$OUT/planning_more.json"
   step planning_nocache 150 $P --batch 1,64 --precision bfloat16 --kv-cache off --json "$OUT/planning_nocache.json"
