@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import fcntl
 import importlib.abc
 import importlib.machinery
 import io
@@ -96,6 +97,27 @@ def check_writable(folder, what: str) -> None:
             pass
     except OSError as e:
         raise ValueError(f"cannot write {what}: {e.strerror or e}") from None
+
+
+def lock_out(out: Path) -> int:
+    """A descriptor holding an exclusive lock on the --out directory `out` (created if missing)
+    of a train or a study until it is closed: two processes writing one run would interleave
+    its logs and checkpoints. ValueError if another process holds it."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a directory: give a directory path")
+    check_writable(out, f"to --out {out}")
+    fd = os.open(out, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise ValueError(f"--out {out} is in use: another train (or study) process is writing "
+                         "into it; let it finish or stop it first (it checkpoints on Ctrl-C), "
+                         "or give another --out") from None
+    except OSError as e:  # a file system without flock (some network mounts): run unguarded
+        inform(f"warning: cannot lock --out {out} ({e.strerror or e}): a second train or study "
+               "writing into it would not be refused")
+    return fd
 
 
 def check_output(path, flag: str, *, image: bool = False) -> None:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import check_output, fail, inform, positive_int, replacing, run_main
+from experiments import check_output, fail, inform, lock_out, positive_int, replacing, run_main
 from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS
 
 # Env steps per task sized to a short CPU run of the `tiny` preset with 2 seeds (BENCHMARKS.md):
@@ -264,10 +264,18 @@ def main(argv=None) -> int:
     out = args.out.expanduser().absolute()
     args.report, args.figure = (None if a is None else a.expanduser()
                                 for a in (args.report, args.figure))
+    lock = None
     try:
         tasks = _names(args.tasks, TASKS, "--tasks")
         agents = _names(args.agents, AGENTS, "--agents")
+        trains = bool(tasks and agents)
+        # one study per directory: a second would rewrite the train.log and study.json of a run
+        # that the first one trains (the run's own lock refuses only its train, later)
+        if trains and out.is_dir():  # a study in progress is named before its files are judged
+            lock = lock_out(out)
         references = check_request(args, tasks, agents, out)
+        if trains and lock is None:
+            lock = lock_out(out)
         return study(args, tasks, agents, out, references)
     except Stopped as e:
         rec = e.record
@@ -279,6 +287,9 @@ def main(argv=None) -> int:
         return 128 + signal.SIGINT
     except (ValueError, OSError) as e:  # OSError: a file of OUT, --report or --figure
         return fail(e)
+    finally:
+        if lock is not None:
+            os.close(lock)
 
 
 def check_request(args, tasks: list[str], agents: list[str], out: Path) -> dict[str, dict]:

@@ -12,13 +12,12 @@ from __future__ import annotations
 
 import argparse
 import collections
-import fcntl
 import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from experiments import check_writable, fail, inform, integer, run_main
+from experiments import fail, inform, integer, lock_out, run_main
 from qttdm_jax.config import (AGENTS, SIZE_PRESETS, TASKS, ExperimentConfig, differences, flat,
                               make_config, override)
 
@@ -164,27 +163,6 @@ def prepare_out(args) -> Path:
             else:
                 entry.unlink()
     return out
-
-
-def lock_out(out: Path) -> int:
-    """A descriptor holding an exclusive lock on the run directory `out` (created if missing)
-    until it is closed: two processes writing one run would interleave its logs and
-    checkpoints. ValueError if another process holds it."""
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} is a file, not a directory: give a directory path")
-    check_writable(out, f"to --out {out}")
-    fd = os.open(out, os.O_RDONLY)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        os.close(fd)
-        raise ValueError(f"--out {out} is in use: another train (or study) process is writing "
-                         "this run; let it finish or stop it first (it checkpoints on Ctrl-C), "
-                         "or give another --out") from None
-    except OSError as e:  # a file system without flock (some network mounts): run unguarded
-        inform(f"warning: cannot lock --out {out} ({e.strerror or e}): a second train of this "
-               "run directory would not be refused")
-    return fd
 
 
 def compile_cache(enabled: bool) -> str | None:

@@ -81,6 +81,29 @@ def test_an_unknown_set_key_is_an_error_line_before_anything_trains(tmp_path, mo
     assert err.startswith("error: ") and "planner.horizn" in err and "Traceback" not in err
 
 
+def test_a_second_study_of_one_directory_is_refused_before_it_touches_a_file(
+        tmp_path, monkeypatch, capsys):
+    """A study already training into --out (its lock held here) keeps a second one out: the
+    second opened the running run's train.log for writing before the run's own lock refused it,
+    and recorded rc 2 in its study.json."""
+    from experiments import lock_out
+
+    nothing_trains(monkeypatch)
+    out = tmp_path / "s"
+    run = out / "reacher-easy" / "qt-tdm"
+    run.mkdir(parents=True)
+    (run / "train.log").write_text("reacher-easy / qt-tdm: ... starting at iteration 0\n")
+    held = lock_out(out)
+    try:
+        assert study.main(["--tasks", "reacher-easy", "--out", str(out)]) == 2
+    finally:
+        os.close(held)
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: --out {out} is in use") and "Traceback" not in err
+    assert (run / "train.log").read_text() == "reacher-easy / qt-tdm: ... starting at iteration 0\n"
+    assert sorted(p.name for p in run.iterdir()) == ["train.log"]
+
+
 def test_a_budget_inside_the_seed_phase_is_an_error_line_before_anything_trains(
         tmp_path, monkeypatch, capsys):
     """train refuses this budget; the study asked it only after computing the reference and
