@@ -302,6 +302,9 @@ def check_request(args, tasks: list[str], agents: list[str], out: Path) -> dict[
     for flag, path in (("--report", args.report), ("--figure", args.figure)):
         if path is not None:
             check_output(path, flag, image=flag == "--figure")
+    if "train.env_steps" in {a.partition("=")[0].strip() for a in args.set}:  # train's flag wins
+        raise ValueError("--set train.env_steps: a study gives each run its budget as "
+                         "--env-steps N (default: each task's budget in study.BUDGETS)")
     references = {}
     for task in tasks:
         env = make_config(task, preset=args.preset, overrides=args.set).env.overrides()

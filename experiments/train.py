@@ -127,6 +127,11 @@ def resolve(args) -> Plan:
                                ("--seeds", args.seeds, 1)):
         if value is not None and value < least:
             raise ValueError(f"invalid {flag}={value}: accepted values are integers >= {least}")
+    given = {a.partition("=")[0].strip() for a in args.set}
+    for flag, value, key in (("--env-steps", args.env_steps, "train.env_steps"),
+                             ("--envs-per-seed", args.envs_per_seed, "train.envs_per_seed")):
+        if value is not None and key in given:  # the flag would win, unseen
+            raise ValueError(f"{flag} and --set {key} both give {key}: give it once, as {flag}")
     if args.resume:
         if args.force:
             raise ValueError("--resume and --force exclude each other: choose one")

@@ -316,6 +316,9 @@ def run_cli_error(argv, capsys):
         # on another task, and could not be resumed by its own command)
         (["task=cheetah-run"], ["task", "--task", "cheetah-run"]),
         (["agent.kind=qt"], ["agent.kind", "--agent", "qt-tdm"]),
+        # --env-steps was applied after the --set entries: a budget given both ways trained
+        # the flag's silently
+        (["train.env_steps=1500"], ["--env-steps and --set train.env_steps", "give it once"]),
     ],
 )
 def test_bad_overrides_fail_before_compiling(sets, words, tmp_path, capsys):

@@ -104,6 +104,19 @@ def test_a_second_study_of_one_directory_is_refused_before_it_touches_a_file(
     assert sorted(p.name for p in run.iterdir()) == ["train.log"]
 
 
+def test_a_budget_given_as_a_set_entry_is_refused_with_the_flag_to_use(tmp_path, monkeypatch,
+                                                                      capsys):
+    """train gets the study's --env-steps after the --set entries, so --set train.env_steps was
+    recorded in study.json and ignored (50K env steps trained instead of 1500)."""
+    nothing_trains(monkeypatch)
+    argv = ["--tasks", "reacher-easy", "--out", str(tmp_path / "s"), "--set",
+            "train.env_steps=1500"]
+    assert study.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --set train.env_steps") and "--env-steps N" in err
+    assert not (tmp_path / "s").exists()
+
+
 def test_a_budget_inside_the_seed_phase_is_an_error_line_before_anything_trains(
         tmp_path, monkeypatch, capsys):
     """train refuses this budget; the study asked it only after computing the reference and
