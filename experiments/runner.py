@@ -136,10 +136,17 @@ class _Logs:
                     say(f"warning: {log.path} lacks {w - k} of the {w} rows of the iterations "
                         f"before {start} that the checkpoint covers; they stay missing")
         self.tb = None
-        if tensorboard:
+        # a resume rebuilds the events from the cut CSVs, each (tag, step) once; with
+        # --no-tensorboard too, or tb/ would keep the iterations the CSVs dropped
+        if tensorboard or (resume and (out / "tb").is_dir()):
             self.tb = TensorBoard(out, seeds)
-            if resume:  # each (tag, step) once: the events are rebuilt from the cut CSVs
+            if resume:
                 self.tb.rebuild(self.metrics.path, self.evals.path)
+            if not tensorboard:
+                self.tb.close()
+                self.tb = None
+                say(f"note: {out / 'tb'} is cut back to iteration {start}; --no-tensorboard "
+                    "adds no events to it")
 
     def write(self, rows, evals) -> None:
         self.metrics.append(rows)

@@ -524,6 +524,24 @@ def test_tensorboard_holds_each_point_once_after_resume(full_run, tmp_path):
     assert read_csv(run / "metrics.csv") == read_csv(full_run / "metrics.csv")
 
 
+@pytest.mark.slow
+def test_a_resume_without_tensorboard_cuts_its_events_back_with_the_csvs(full_run, tmp_path,
+                                                                         capsys):
+    """--no-tensorboard on the resume of a killed run: tb/ kept the killed process's points past
+    the checkpoint, which the CSVs drop and retrain."""
+    import shutil
+
+    run = tmp_path / "killed"
+    shutil.copytree(full_run, run)
+    shutil.rmtree(run / "checkpoints" / "6")  # as if SIGKILLed between the logs and the save
+    resumed_at = max(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
+    assert cli.main(["--out", str(run), "--resume", "--no-progress", "--no-tensorboard"]) == 0
+    assert f"is cut back to iteration {resumed_at}" in capsys.readouterr().err
+    kept = [p for p in tensorboard_points(full_run) if p[2] <= 160 * resumed_at]
+    assert sorted(tensorboard_points(run)) == sorted(kept) and len(kept) < len(
+        tensorboard_points(full_run))
+
+
 def test_resume_without_run_and_corrupt_checkpoint(full_run, tmp_path, capsys):
     code, err = run_cli_error(["--out", str(tmp_path / "none"), "--resume"], capsys)
     assert code == 2 and "nothing to resume" in err
