@@ -130,6 +130,9 @@ class BaseEnv(Env):
     # Whether a program stepping it may be split over devices (seeds sharded): not with ordered
     # host calls, which XLA's SPMD partitioner refuses to replicate (a compile-time error).
     shardable: bool = True
+    # Whether it steps through host callbacks, which keep a program out of JAX's persistent
+    # compilation cache
+    host_callbacks: bool = False
 
 
 class Wrapper(Env):

@@ -49,6 +49,7 @@ class MetaWorldEnv(BaseEnv):
     action_size = ACTION_SIZE
     control_timestep = _CONTROL_TIMESTEP
     shardable = False  # its host calls are ordered (envs/host_call.py)
+    host_callbacks = True
 
     def __init__(self, task: str, *, episode_env_steps: int, reward_scale: float, max_lanes: int,
                  workers: int):

@@ -219,3 +219,38 @@ def test_a_run_on_mujoco_c_trains_and_resumes_exactly(tmp_path):
     assert len(rows) == 6 and all(float(r["tdm_loss"]) > 0 for r in rows[1:])
     assert read_csv(parts / "metrics.csv") == rows
     assert read_csv(parts / "eval.csv") == read_csv(whole / "eval.csv") != []
+
+
+_CACHE_SCRIPT = """
+import json, os, sys
+import jax, jax.numpy as jnp
+jax.config.update("jax_compilation_cache_dir", sys.argv[2])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+import envs
+env = envs.make(sys.argv[1], **json.loads(sys.argv[3]))
+state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+jax.block_until_ready(jax.jit(env.step)(state, jnp.zeros(env.action_size)))
+print(json.dumps({"host_callbacks": env.unwrapped.host_callbacks,
+                  "stored": sorted(os.listdir(sys.argv[2]))}))
+"""
+
+
+@pytest.mark.parametrize("task, overrides", [("reacher-easy", {}),
+                                             ("reacher-easy", {"simulator": "mujoco"}),
+                                             ("mw-reach-wall", {})])
+def test_host_callbacks_says_which_envs_jax_will_not_cache(task, overrides, tmp_path):
+    """`host_callbacks` (which the run's "compiled in" line reports) against JAX itself: a
+    stepping program is stored in the persistent cache exactly when it has no host callback."""
+    import json
+    import subprocess
+    import sys
+
+    from helpers import ROOT, subprocess_env
+
+    res = subprocess.run([sys.executable, "-c", _CACHE_SCRIPT, task, str(tmp_path / "cache"),
+                          json.dumps(overrides)], cwd=ROOT, env=subprocess_env(),
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    got = json.loads(res.stdout.strip().splitlines()[-1])
+    stored = any(name.startswith("jit_step-") for name in got["stored"])
+    assert stored == (not got["host_callbacks"]), got

@@ -86,6 +86,8 @@ class HostDMCEnv(BaseEnv):
     until a reset, and the decision keeps the reward and last observation of its earlier steps.
     """
 
+    host_callbacks = True
+
     def __init__(self, port, domain: str, task: str, solver_caps: dict[str, int]):
         self.port = port
         self.observation_size, self.action_size = port.observation_size, port.action_size
