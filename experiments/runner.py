@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import dataclasses
 import platform
+import os
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Callable
@@ -30,28 +32,52 @@ FORMAT = 1
 
 
 class _Stop:
-    """Turns the first SIGINT/SIGTERM into a request to checkpoint and stop after this chunk."""
+    """The first SIGINT/SIGTERM asks to checkpoint and stop after this chunk; a second exits at
+    once, as SIGKILL would (the run directory survives that: checkpoints are written whole, and
+    a resume names log rows torn past the last one).
+
+    A thread hears each signal as it comes, through the wakeup fd: Python runs handlers only
+    between bytecodes, so a compiled chunk or a compile would hold them (and fold two signals
+    into one) until it returns."""
 
     def __init__(self, say: Callable[[str], None]):
         self.signal, self._old, self._say = None, {}, say
+        self.compiling = True  # then chunks, whose ends are where a run checkpoints
 
     def __enter__(self):
-        for s in (signal.SIGINT, signal.SIGTERM):
-            self._old[s] = signal.signal(s, self._handle)
+        self._r, self._w = os.pipe()
+        os.set_blocking(self._w, False)
+        for s in (signal.SIGINT, signal.SIGTERM):  # the C handler writes the wakeup fd
+            self._old[s] = signal.signal(s, lambda signum, frame: None)
+        self._old_fd = signal.set_wakeup_fd(self._w, warn_on_full_buffer=False)
+        self._thread = threading.Thread(target=self._listen, daemon=True)
+        self._thread.start()
         return self
 
-    def _handle(self, signum, frame):
-        if self.signal is not None:  # a second signal: stop now
-            self._say(f"received {signal.Signals(signum).name}, a second signal: stopping "
-                      "without a checkpoint; --resume continues from the last one saved")
-            raise KeyboardInterrupt
-        self.signal = signum
-        self._say(f"\nreceived {signal.Signals(signum).name}: checkpointing after this chunk "
-                  "(send again to stop at once, losing the iterations since the last checkpoint)")
+    def _listen(self):
+        while data := os.read(self._r, 64):  # b"" once __exit__ closes the write end
+            for signum in data:
+                if signum not in self._old:
+                    continue
+                name = signal.Signals(signum).name
+                if self.signal is None:
+                    self.signal = signum
+                    self._say(f"\nreceived {name}: " + (
+                        "stopping once the compile ends (send again to stop at once)"
+                        if self.compiling else "checkpointing after this chunk (send again to "
+                        "stop at once, losing the iterations since the last checkpoint)"))
+                else:
+                    self._say(f"received {name}, a second signal: stopping without a "
+                              "checkpoint; --resume continues from the last one saved")
+                    os._exit(128 + signum)
 
     def __exit__(self, *exc):
+        signal.set_wakeup_fd(self._old_fd)
         for s, h in self._old.items():
             signal.signal(s, h)
+        os.close(self._w)
+        self._thread.join()
+        os.close(self._r)
 
 
 def restore_run(trainer, saved_trainer, seeds, ckpt_dir: Path, say=inform):
@@ -248,22 +274,23 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
     if not resume:  # from here on the directory is a run (--force and --resume know it)
         write_config(out, trainer, seeds, command or {})
     logs = _Logs(out, seeds, start, resume, tensorboard, evals_at, s.envs, say)
-    t0 = time.perf_counter()
-    try:
-        if resume:  # once the old run's logs are checked and cut
-            write_config(out, trainer, seeds, command or {})
-        compiled = {chunk_at(start): run_fn.lower(states, jnp.int32(start),
-                                                  chunk_at(start)).compile()}
-        eval_compiled = eval_fn.lower(states, jnp.int32(start)).compile()
-    except BaseException:
-        logs.close()
-        raise
-    say(f"compiled in {time.perf_counter() - t0:.1f} s")
-    bar = _Progress(s, start, progress, say)
-    it, last_ckpt = start, start
-    every = cfg.train.checkpoint_every
-    with _Stop(say) as stop:
+    t0, bar = time.perf_counter(), None
+    with _Stop(say) as stop:  # from the compile on, which a signal cannot interrupt either
         try:
+            if resume:  # once the old run's logs are checked and cut
+                write_config(out, trainer, seeds, command or {})
+            compiled = {chunk_at(start): run_fn.lower(states, jnp.int32(start),
+                                                      chunk_at(start)).compile()}
+            eval_compiled = eval_fn.lower(states, jnp.int32(start)).compile()
+            say(f"compiled in {time.perf_counter() - t0:.1f} s")
+            if stop.signal is not None:
+                say(f"stopped before iteration {start + 1}: nothing new to checkpoint; " + (
+                    "continue with --resume" if resume else
+                    "start it again with --force"))
+                return 128 + stop.signal
+            stop.compiling, bar = False, _Progress(s, start, progress, say)
+            it, last_ckpt = start, start
+            every = cfg.train.checkpoint_every
             while it < s.iterations:
                 n = chunk_at(it)
                 if n not in compiled:
@@ -289,7 +316,7 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
                     say(f"stopped at iteration {it}; checkpoint saved: continue with --resume")
                     return 128 + stop.signal
         finally:
-            elapsed = bar.close()
+            elapsed = bar.close() if bar is not None else 0.0
             logs.close()
     done = (it - start) * s.env_steps_per_iteration
     rate = done / max(elapsed, 1e-9)

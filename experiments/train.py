@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import collections
 import os
+import re
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -194,9 +195,14 @@ class CacheHits:
         self.events = collections.Counter()
         jax.monitoring.register_event_listener(lambda event, **_: self.events.update([event]))
 
-    def summary(self) -> str:
+    def summary(self, host_callbacks: bool = False) -> str:
+        """How the programs compiled so far came; `host_callbacks`: whether the run's env steps
+        through them (JAX stores no such program, so it compiles at every start)."""
         hits = self.events["/jax/compilation_cache/cache_hits"]
-        misses = self.events["/jax/compilation_cache/cache_misses"]
+        misses = self.events["/jax/compilation_cache/cache_misses"]  # counted as stored
+        if host_callbacks:
+            return ("compiled afresh, as at every start of this task: JAX caches no program "
+                    "with host callbacks, which its simulator steps through")
         if hits and not misses:
             return "from the compilation cache"
         if hits:
@@ -279,7 +285,7 @@ def _train(args, plan: Plan, trainer, saved_trainer, out: Path) -> int:
 
         def say(msg):
             if msg.startswith("compiled in") and cache:
-                msg += f", {hits.summary()} [{cache}]"
+                msg += f", {hits.summary(trainer.env.unwrapped.host_callbacks)} [{cache}]"
             inform(msg)
 
         return run_training(trainer, plan.seeds, out, states, start, chunk=args.chunk,
@@ -290,6 +296,12 @@ def _train(args, plan: Plan, trainer, saved_trainer, out: Path) -> int:
     except OSError as e:  # a log or checkpoint write (disk full): what was saved is intact
         return fail(f"{e}; the checkpoints saved so far are intact: continue with --resume "
                     "once it is fixed")
+    except jax.errors.JaxRuntimeError as e:  # the host side of a simulator, e.g. a dead worker
+        lost = re.findall(r"MetaWorldError: (.*)", str(e))
+        if not lost:
+            raise
+        return fail(f"{lost[-1]}; the checkpoints saved so far are intact: continue with "
+                    "--resume")
 
 
 if __name__ == "__main__":

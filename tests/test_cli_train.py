@@ -392,6 +392,33 @@ def test_resume_may_set_metaworld_workers_for_this_machine(tmp_path):
     assert json.loads((out / "config.json").read_text())["config"]["env"]["workers"] == 2
 
 
+@pytest.mark.slow
+def test_a_dead_worker_process_is_an_error_line_that_says_how_to_continue(tmp_path, capsys,
+                                                                          monkeypatch):
+    """A MetaWorld worker killed mid-run (the OOM killer, a stray kill) ended the run in about 60
+    lines of JaxRuntimeError traceback, without a word on --resume."""
+    import multiprocessing
+
+    from experiments import runlog
+
+    append, killed = runlog.CsvLog.append, []
+
+    def kill_a_worker_after_the_first_rows(self, rows):
+        append(self, rows)
+        if not killed:
+            killed.append(multiprocessing.active_children()[0])
+            os.kill(killed[0].pid, signal.SIGKILL)
+            killed[0].join(timeout=10)
+
+    monkeypatch.setattr(runlog.CsvLog, "append", kill_a_worker_after_the_first_rows)
+    out = tmp_path / "mw"
+    code, err = run_cli_error(args_for(out, "--seeds", "2", "--set", "env.workers=2",
+                                       task="mw-reach-wall", steps=640), capsys)
+    assert killed and code == 2 and "Traceback" not in err
+    (line,) = [ln for ln in err.splitlines() if ln.startswith("error:")]
+    assert "mw-reach-wall: worker process" in line and "died" in line and "--resume" in line
+
+
 @pytest.mark.parametrize("change, words", [
     (["--set", "planner.horizon=2"], ["planner.horizon", "3", "2"]),
     (["--preset", "paper", "--set", "planner.num_elites=4"], ["agent.obs_norm", "True", "False"]),
@@ -743,18 +770,30 @@ def test_a_checkpoint_restores_for_an_evaluation_of_other_episodes(full_run):
     assert iteration == 6
 
 
-def test_a_second_signal_stops_at_once_and_says_what_is_lost():
-    """The first SIGINT asks for a checkpoint after the chunk; a second one (an impatient
-    Ctrl-C) stops at once, and the user is told the iterations since the last checkpoint go."""
-    from experiments.runner import _Stop
+_STOP_SCRIPT = """
+import os, signal, sys, threading
+import jax, jax.numpy as jnp
+from experiments.runner import _Stop
+f = jax.jit(lambda x, n: jax.lax.fori_loop(0, n, lambda i, y: y * 1.0000001 + 1e-9, x))
+f(jnp.float32(0), 1).block_until_ready()  # compiled: the next call is one long native call
+with _Stop(lambda m: print(m.strip(), file=sys.stderr, flush=True)) as stop:
+    stop.compiling = False  # as the run loop says once its chunks start
+    for t in (0.3, 0.6):
+        threading.Timer(t, os.kill, (os.getpid(), signal.SIGINT)).start()
+    f(jnp.float32(0), 2_000_000_000).block_until_ready()  # seconds, in XLA alone
+    print("the long call ended", file=sys.stderr)
+"""
 
-    said = []
-    with _Stop(said.append) as stop:
-        os.kill(os.getpid(), signal.SIGINT)
-        assert stop.signal == signal.SIGINT
-        with pytest.raises(KeyboardInterrupt):
-            os.kill(os.getpid(), signal.SIGTERM)
-    assert "losing the iterations since the last checkpoint" in said[0]
-    assert "SIGTERM, a second signal" in said[1] and "without a checkpoint" in said[1]
-    assert "--resume continues from the last one saved" in said[1]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+def test_signals_are_heard_during_a_chunk_and_a_second_one_stops_at_once():
+    """Python runs signal handlers only between bytecodes: during a compiled chunk (minutes at
+    the paper's sizes) the first SIGINT went unanswered until the chunk returned, and a second
+    one was folded into it, so "send again to stop at once" did nothing."""
+    res = subprocess.run([sys.executable, "-c", _STOP_SCRIPT], cwd=ROOT, env=subprocess_env(),
+                         capture_output=True, text=True, timeout=300)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 128 + signal.SIGINT, res.stderr
+    assert "the long call ended" not in res.stderr
+    assert lines[-2].startswith("received SIGINT: checkpointing after this chunk")
+    assert "losing the iterations since the last checkpoint" in lines[-2]
+    assert lines[-1].startswith("received SIGINT, a second signal: stopping without a checkpoint")
