@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments import check_output, fail, inform, lock_out, positive_int, replacing, run_main
-from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS
+from qttdm_jax.config import AGENTS, RESUMABLE, SIZE_PRESETS, TASKS
 
 # Env steps per task sized to a short CPU run of the `tiny` preset with 2 seeds (BENCHMARKS.md):
 # a decision costs the same everywhere, so tasks with less action repeat (walker: 2) get fewer.
@@ -95,11 +95,22 @@ def _resumable(run_dir: Path) -> bool:
             and bool(checkpoint.all_steps(run_dir / "checkpoints")))
 
 
+def _identity(record: dict) -> dict:
+    """`record` without what a resume may change (env.workers: this machine's cores)."""
+    out = dict(record)
+    if isinstance(out.get("env"), dict):
+        out["env"] = {k: v for k, v in out["env"].items() if f"env.{k}" not in RESUMABLE}
+    if isinstance(out.get("set"), list):
+        out["set"] = [a for a in out["set"] if a.partition("=")[0].strip() not in RESUMABLE]
+    return out
+
+
 def _check_same(path: Path, stored: dict, requested: dict, delete: Path) -> None:
     """ValueError when `path` (a record this study would reuse) was made with other flags.
 
     study.json files of older studies lack some fields (the --set entries): a missing field is
     unknown and accepted, so that their study directories still resume."""
+    stored, requested = _identity(stored), _identity(requested)
     for key, want in requested.items():
         if key in stored and stored[key] != want:
             raise ValueError(f"{path} was made with {key} {stored[key]!r}, but this study asks for "
@@ -241,9 +252,9 @@ def _names(text: str, valid: tuple[str, ...], flag: str) -> list[str]:
         return []
     names = list(dict.fromkeys(t for t in text.split(",") if t))  # each once, in order
     bad = [t for t in names if t not in valid]
-    if bad:
-        raise ValueError(f"invalid {flag} {', '.join(bad)}: accepted values are all, none or "
-                         f"comma-separated names from {', '.join(valid)}")
+    if bad or not names:
+        raise ValueError(f"invalid {flag} {', '.join(bad) or repr(text)}: accepted values are "
+                         f"all, none or comma-separated names from {', '.join(valid)}")
     return names
 
 

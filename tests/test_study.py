@@ -250,6 +250,29 @@ def test_a_finished_run_is_reused_only_for_the_same_flags(
     assert "use another --out" in err
 
 
+def test_a_study_may_continue_with_other_metaworld_workers(tmp_path):
+    """env.workers is this machine's cores, which `train --resume` may change: a study made
+    with --set env.workers=2 was refused on a machine wanting 1 (random.json and study.json)."""
+    ref = tmp_path / "random.json"
+    stored = {"episodes": 16, "env": {"reward_scale": 0.5, "workers": 2}}
+    study._check_same(ref, stored, {"episodes": 16, "env": {"reward_scale": 0.5}}, ref)
+    run = {"preset": "tiny", "seeds": 2, "set": ["env.workers=2", "planner.horizon=3"]}
+    study._check_same(ref, run, dict(run, set=["planner.horizon=3", "env.workers = 8"]), ref)
+    with pytest.raises(ValueError, match="with env {'reward_scale': 0.5}, but this study asks "
+                                         "for {'reward_scale': 1.0}"):
+        study._check_same(ref, stored, {"episodes": 16, "env": {"reward_scale": 1.0}}, ref)
+
+
+@pytest.mark.parametrize("flag", ["--tasks", "--agents"])
+def test_an_empty_list_of_names_is_refused(flag, tmp_path, monkeypatch, capsys):
+    """`--agents ''` trained nothing, yet computed random.json and exited 0."""
+    nothing_trains(monkeypatch)
+    assert study.main([flag, "", "--out", str(tmp_path / "s")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: invalid {flag} ''") and "accepted values are all, none" in err
+    assert not (tmp_path / "s").exists()
+
+
 def test_a_finished_run_of_an_older_study_without_its_set_entries_is_reused(
         reference_only, tmp_path, monkeypatch, capsys):
     out = tmp_path / "s"
