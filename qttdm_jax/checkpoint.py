@@ -48,8 +48,11 @@ _TRASH = ".removing"
 
 
 def _manager(directory, keep: int | None = None) -> ocp.CheckpointManager:
+    # a save (keep given) also deletes the temporary folder of a save that a kill interrupted:
+    # a resume from an older checkpoint would not write that step again
     options = ocp.CheckpointManagerOptions(create=True, enable_async_checkpointing=False,
-                                           max_to_keep=keep, todelete_subdir=_TRASH)
+                                           max_to_keep=keep, todelete_subdir=_TRASH,
+                                           cleanup_tmp_directories=keep is not None)
     return ocp.CheckpointManager(pathlib.Path(directory).absolute(), options=options)
 
 

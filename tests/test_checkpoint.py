@@ -187,6 +187,21 @@ def test_partial_leftovers_are_ignored(tmp_path):
     assert meta == {"ok": True} and bits(state["x"]) == bits(good["x"])
 
 
+
+def test_the_next_save_deletes_what_an_interrupted_save_left(tmp_path):
+    """A run killed inside the save of step 8 (not a checkpoint_every step) resumes from step
+    5 and never saves step 8 again: its temporary folder, as large as a checkpoint, stayed."""
+    good = {"x": jnp.arange(4.0)}
+    ckpt.save(tmp_path, 5, good, {"ok": True})
+    tmp = tmp_path / "8.orbax-checkpoint-tmp-1234"
+    (tmp / "state").mkdir(parents=True)
+    (tmp / "state" / "partial").write_bytes(b"\0" * 10)
+    ckpt.restore(tmp_path, good)  # a read leaves it
+    assert tmp.is_dir()
+    ckpt.save(tmp_path, 10, good, {"ok": True})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["10", "5"]
+
+
 CHILD = textwrap.dedent("""
     import sys, time
     import jax, jax.numpy as jnp, numpy as np
