@@ -32,23 +32,32 @@ FORMAT = 1
 
 
 class _Stop:
-    """The first SIGINT/SIGTERM asks to checkpoint and stop after this chunk; a second exits at
-    once, as SIGKILL would (the run directory survives that: checkpoints are written whole, and
-    a resume names log rows torn past the last one).
+    """The first SIGINT/SIGTERM asks to checkpoint and stop after this chunk; a second, a second
+    or more later, exits at once, as SIGKILL would (the run directory survives that:
+    checkpoints are written whole, and a resume names log rows torn past the last one).
 
     A thread hears each signal as it comes, through the wakeup fd: Python runs handlers only
     between bytecodes, so a compiled chunk or a compile would hold them (and fold two signals
-    into one) until it returns."""
+    into one) until it returns. Deliveries within `REPEAT_S` of the first are one request:
+    timeout(1) signals its child, then its process group, and a shell may forward a Ctrl-C
+    that the terminal sent the run as well."""
+
+    REPEAT_S = 1.0
 
     def __init__(self, say: Callable[[str], None]):
-        self.signal, self._old, self._say = None, {}, say
+        self.signal, self._old, self._say, self._at = None, {}, say, 0.0
         self.compiling = True  # then chunks, whose ends are where a run checkpoints
+        self.saved = None  # the iteration of the newest checkpoint, once there is one
 
     def __enter__(self):
-        self._r, self._w = os.pipe()
-        os.set_blocking(self._w, False)
+        if threading.current_thread() is not threading.main_thread():
+            raise RuntimeError("run_training must run in the main thread: it answers "
+                               "SIGINT/SIGTERM with a checkpoint, and only the main thread "
+                               "may set signal handlers")
         for s in (signal.SIGINT, signal.SIGTERM):  # the C handler writes the wakeup fd
             self._old[s] = signal.signal(s, lambda signum, frame: None)
+        self._r, self._w = os.pipe()
+        os.set_blocking(self._w, False)
         self._old_fd = signal.set_wakeup_fd(self._w, warn_on_full_buffer=False)
         self._thread = threading.Thread(target=self._listen, daemon=True)
         self._thread.start()
@@ -57,19 +66,27 @@ class _Stop:
     def _listen(self):
         while data := os.read(self._r, 64):  # b"" once __exit__ closes the write end
             for signum in data:
-                if signum not in self._old:
-                    continue
-                name = signal.Signals(signum).name
-                if self.signal is None:
-                    self.signal = signum
-                    self._say(f"\nreceived {name}: " + (
-                        "stopping once the compile ends (send again to stop at once)"
-                        if self.compiling else "checkpointing after this chunk (send again to "
-                        "stop at once, losing the iterations since the last checkpoint)"))
-                else:
-                    self._say(f"received {name}, a second signal: stopping without a "
-                              "checkpoint; --resume continues from the last one saved")
-                    os._exit(128 + signum)
+                if signum in self._old:
+                    self._heard(signum)
+                elif self._old_fd != -1:  # another's (asyncio's), passed on
+                    try:
+                        os.write(self._old_fd, bytes([signum]))
+                    except OSError:
+                        pass
+
+    def _heard(self, signum: int) -> None:
+        name, now = signal.Signals(signum).name, time.monotonic()
+        if self.signal is None:
+            self.signal, self._at = signum, now
+            self._say(f"\nreceived {name}: " + (
+                "stopping once the compile ends (send again to stop at once)"
+                if self.compiling else "checkpointing after this chunk (send again to stop "
+                "at once, losing the iterations since the last checkpoint)"))
+        elif now - self._at >= self.REPEAT_S:
+            self._say(f"received {name}, a second signal: stopping without a checkpoint; " + (
+                f"--resume continues from iteration {self.saved}" if self.saved is not None
+                else "none was saved yet: start the run again with --force"))
+            os._exit(128 + signum)
 
     def __exit__(self, *exc):
         signal.set_wakeup_fd(self._old_fd)
@@ -276,6 +293,7 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
     logs = _Logs(out, seeds, start, resume, tensorboard, evals_at, s.envs, say)
     t0, bar = time.perf_counter(), None
     with _Stop(say) as stop:  # from the compile on, which a signal cannot interrupt either
+        stop.saved = start if resume else None
         try:
             if resume:  # once the old run's logs are checked and cut
                 write_config(out, trainer, seeds, command or {})
@@ -305,16 +323,17 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
                 it += n
                 bar.update(it, n, m, evals)
                 _check_skipped(m, seeds, it, cfg.train.max_skipped_updates, last_ckpt)
-                if it >= s.iterations or stop.signal is not None or (
+                stopping = stop.signal  # once: the listener may set it at any moment
+                if it >= s.iterations or stopping is not None or (
                         every > 0 and it // every > (it - n) // every):
                     checkpoint.save(ckpt_dir, it, states, {
                         "format": FORMAT, "iteration": it, "seeds": list(seeds),
                         "env_steps": it * s.env_steps_per_iteration, "config": cfg.to_dict(),
                         "buffer_episodes": s.buffer_episodes})
-                    last_ckpt = it
-                if stop.signal is not None:
+                    last_ckpt = stop.saved = it
+                if stopping is not None:
                     say(f"stopped at iteration {it}; checkpoint saved: continue with --resume")
-                    return 128 + stop.signal
+                    return 128 + stopping
         finally:
             elapsed = bar.close() if bar is not None else 0.0
             logs.close()

@@ -294,14 +294,21 @@ def _train(args, plan: Plan, trainer, saved_trainer, out: Path) -> int:
     except (checkpoint.CheckpointError, FloatingPointError) as e:  # the latter: diverged
         return fail(e)
     except OSError as e:  # a log or checkpoint write (disk full): what was saved is intact
-        return fail(f"{e}; the checkpoints saved so far are intact: continue with --resume "
-                    "once it is fixed")
+        return fail(f"{e}; {_what_is_left(out)} once it is fixed")
     except jax.errors.JaxRuntimeError as e:  # the host side of a simulator, e.g. a dead worker
         lost = re.findall(r"MetaWorldError: (.*)", str(e))
         if not lost:
             raise
-        return fail(f"{lost[-1]}; the checkpoints saved so far are intact: continue with "
-                    "--resume")
+        return fail(f"{lost[-1]}; {_what_is_left(out)}")
+
+
+def _what_is_left(out: Path) -> str:
+    """How to go on after a run that stopped with an error."""
+    from qttdm_jax import checkpoint
+
+    if checkpoint.latest_step(out / "checkpoints") is None:
+        return "no checkpoint was saved yet: start the run again with --force"
+    return "the checkpoints saved so far are intact: continue with --resume"
 
 
 if __name__ == "__main__":

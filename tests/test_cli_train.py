@@ -416,7 +416,10 @@ def test_a_dead_worker_process_is_an_error_line_that_says_how_to_continue(tmp_pa
                                        task="mw-reach-wall", steps=640), capsys)
     assert killed and code == 2 and "Traceback" not in err
     (line,) = [ln for ln in err.splitlines() if ln.startswith("error:")]
-    assert "mw-reach-wall: worker process" in line and "died" in line and "--resume" in line
+    assert "mw-reach-wall: worker process" in line and "died" in line
+    saved = (out / "checkpoints").is_dir() and any(
+        p.name.isdigit() for p in (out / "checkpoints").iterdir())
+    assert ("continue with --resume" if saved else "start the run again with --force") in line
 
 
 @pytest.mark.parametrize("change, words", [
@@ -778,7 +781,7 @@ f = jax.jit(lambda x, n: jax.lax.fori_loop(0, n, lambda i, y: y * 1.0000001 + 1e
 f(jnp.float32(0), 1).block_until_ready()  # compiled: the next call is one long native call
 with _Stop(lambda m: print(m.strip(), file=sys.stderr, flush=True)) as stop:
     stop.compiling = False  # as the run loop says once its chunks start
-    for t in (0.3, 0.6):
+    for t in map(float, sys.argv[1:]):
         threading.Timer(t, os.kill, (os.getpid(), signal.SIGINT)).start()
     f(jnp.float32(0), 2_000_000_000).block_until_ready()  # seconds, in XLA alone
     print("the long call ended", file=sys.stderr)
@@ -789,11 +792,21 @@ def test_signals_are_heard_during_a_chunk_and_a_second_one_stops_at_once():
     """Python runs signal handlers only between bytecodes: during a compiled chunk (minutes at
     the paper's sizes) the first SIGINT went unanswered until the chunk returned, and a second
     one was folded into it, so "send again to stop at once" did nothing."""
-    res = subprocess.run([sys.executable, "-c", _STOP_SCRIPT], cwd=ROOT, env=subprocess_env(),
-                         capture_output=True, text=True, timeout=300)
+    res = subprocess.run([sys.executable, "-c", _STOP_SCRIPT, "0.3", "1.6"], cwd=ROOT,
+                         env=subprocess_env(), capture_output=True, text=True, timeout=300)
     lines = res.stderr.strip().splitlines()
     assert res.returncode == 128 + signal.SIGINT, res.stderr
     assert "the long call ended" not in res.stderr
     assert lines[-2].startswith("received SIGINT: checkpointing after this chunk")
     assert "losing the iterations since the last checkpoint" in lines[-2]
     assert lines[-1].startswith("received SIGINT, a second signal: stopping without a checkpoint")
+    assert "none was saved yet: start the run again with --force" in lines[-1]
+
+
+def test_one_signal_delivered_twice_at_once_is_one_request():
+    """timeout(1) signals its child, then its whole process group: the run heard a "second
+    signal" and exited without the checkpoint that the first asked for."""
+    res = subprocess.run([sys.executable, "-c", _STOP_SCRIPT, "0.3", "0.35"], cwd=ROOT,
+                         env=subprocess_env(), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert res.stderr.count("received SIGINT") == 1 and "the long call ended" in res.stderr
