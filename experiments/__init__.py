@@ -99,6 +99,11 @@ def check_writable(folder, what: str) -> None:
         raise ValueError(f"cannot write {what}: {e.strerror or e}") from None
 
 
+def set_keys(assignments) -> list[str]:
+    """The field of each --set "section.key=value" entry, once each, in order."""
+    return list(dict.fromkeys(a.partition("=")[0].strip() for a in assignments))
+
+
 def lock_out(out: Path) -> int:
     """A descriptor holding an exclusive lock on the --out directory `out` (created if missing)
     of a train or a study until it is closed: two processes writing one run would interleave

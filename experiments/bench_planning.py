@@ -22,7 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import check_output, fail, names_of, positive_int, positive_ints, run_main
+from experiments import (check_output, fail, names_of, positive_int, positive_ints, run_main,
+                         set_keys)
 from experiments.describe import task_sizes
 from experiments.gpuprofile import device_profile
 from experiments.runlog import format_table, write_json_atomic
@@ -152,8 +153,7 @@ def parser(module: str, doc: str, *, precision: str, decisions: int, repeats: in
 def refuse_set_of(args, flags: dict[str, str]) -> None:
     """ValueError for a --set of a field this tool sets from its own flag (`flags`: field ->
     flag), which would win over it without a word."""
-    for a in args.set:
-        key = a.partition("=")[0].strip()
+    for key in set_keys(args.set):
         if key in flags:
             raise ValueError(f"--set {key} is given here by {flags[key]}: use {flags[key]} "
                              "(comma-separated values are timed in turn)")

@@ -137,8 +137,8 @@ def _check_matches(got, saved_trainer, seeds, config_path: Path) -> None:
                               f"{meta['seeds']}: {fix}")
     saved, given = flat(meta.get("config", {})), flat(saved_trainer.config.to_dict())
     for key in differences(meta.get("config", {}), saved_trainer.config.to_dict())[:1]:
-            raise CheckpointError(f"{key} is {given[key]!r} in {config_path} but {saved[key]!r} "
-                                  f"in {where}: {fix} (only --env-steps may change, upwards)")
+        raise CheckpointError(f"{key} is {given[key]!r} in {config_path} but {saved[key]!r} "
+                              f"in {where}: {fix} (only --env-steps may change, upwards)")
     if meta["iteration"] > saved_trainer.schedule.iterations:
         raise CheckpointError(f"{where} is at iteration {meta['iteration']}, past the "
                               f"{saved_trainer.schedule.iterations} iterations of {config_path}'s "
@@ -242,14 +242,14 @@ class _Progress:
         return time.perf_counter() - self.t0
 
 
-def _check_skipped(metrics, seeds, it: int, limit: int, last_ckpt: int) -> None:
+def _check_skipped(metrics, seeds, it: int, limit: int, last_ckpt: int | None) -> None:
     bad = np.asarray(metrics["skipped_consecutive"])[:, -1]
     if np.any(bad >= limit):
         seed = seeds[int(np.argmax(bad))]
         raise FloatingPointError(
             f"stopped: seed {seed} had {int(bad.max())} consecutive non-finite updates at "
             f"iteration {it - 1} (train.max_skipped_updates={limit}); "
-            + (f"the last checkpoint is iteration {last_ckpt}" if last_ckpt else
+            + (f"the last checkpoint is iteration {last_ckpt}" if last_ckpt is not None else
                "no checkpoint was saved"))
 
 
@@ -307,7 +307,7 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
                     "start it again with --force"))
                 return 128 + stop.signal
             stop.compiling, bar = False, _Progress(s, start, progress, say)
-            it, last_ckpt = start, start
+            it = start
             every = cfg.train.checkpoint_every
             while it < s.iterations:
                 n = chunk_at(it)
@@ -322,7 +322,7 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
                 logs.write(rows_from_metrics(m, seeds), evals)
                 it += n
                 bar.update(it, n, m, evals)
-                _check_skipped(m, seeds, it, cfg.train.max_skipped_updates, last_ckpt)
+                _check_skipped(m, seeds, it, cfg.train.max_skipped_updates, stop.saved)
                 stopping = stop.signal  # once: the listener may set it at any moment
                 if it >= s.iterations or stopping is not None or (
                         every > 0 and it // every > (it - n) // every):
@@ -330,7 +330,7 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
                         "format": FORMAT, "iteration": it, "seeds": list(seeds),
                         "env_steps": it * s.env_steps_per_iteration, "config": cfg.to_dict(),
                         "buffer_episodes": s.buffer_episodes})
-                    last_ckpt = stop.saved = it
+                    stop.saved = it
                 if stopping is not None:
                     say(f"stopped at iteration {it}; checkpoint saved: continue with --resume")
                     return 128 + stopping

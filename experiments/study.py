@@ -26,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import check_output, fail, inform, lock_out, positive_int, replacing, run_main
+from experiments import (check_output, fail, inform, lock_out, positive_int, replacing, run_main,
+                         set_keys)
 from qttdm_jax.config import AGENTS, RESUMABLE, SIZE_PRESETS, TASKS
 
 # Env steps per task sized to a short CPU run of the `tiny` preset with 2 seeds (BENCHMARKS.md):
@@ -101,7 +102,7 @@ def _identity(record: dict) -> dict:
     if isinstance(out.get("env"), dict):
         out["env"] = {k: v for k, v in out["env"].items() if f"env.{k}" not in RESUMABLE}
     if isinstance(out.get("set"), list):
-        out["set"] = [a for a in out["set"] if a.partition("=")[0].strip() not in RESUMABLE]
+        out["set"] = [a for a in out["set"] if set_keys([a])[0] not in RESUMABLE]
     return out
 
 
@@ -313,7 +314,7 @@ def check_request(args, tasks: list[str], agents: list[str], out: Path) -> dict[
     for flag, path in (("--report", args.report), ("--figure", args.figure)):
         if path is not None:
             check_output(path, flag, image=flag == "--figure")
-    if "train.env_steps" in {a.partition("=")[0].strip() for a in args.set}:  # train's flag wins
+    if "train.env_steps" in set_keys(args.set):  # train's --env-steps would win
         raise ValueError("--set train.env_steps: a study gives each run its budget as "
                          "--env-steps N (default: each task's budget in study.BUDGETS)")
     references = {}

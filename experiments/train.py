@@ -18,7 +18,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from experiments import fail, inform, integer, lock_out, run_main
+from experiments import fail, inform, integer, lock_out, run_main, set_keys
 from qttdm_jax.config import (AGENTS, SIZE_PRESETS, TASKS, ExperimentConfig, differences, flat,
                               make_config, override)
 
@@ -89,11 +89,11 @@ def _resume_plan(args, out: Path, extra: list[str]) -> Plan:
     base = saved if args.preset is None else make_config(saved.task, saved.agent.kind, args.preset)
     given = override(base, *args.set, *extra)
     old, new = flat(saved.to_dict()), flat(given.to_dict())
-    for key in differences(saved.to_dict(), given.to_dict())[:1]:
-            raise ValueError(f"{key} is {old[key]!r} in the run being resumed but {new[key]!r} "
-                             "from the given --preset/--set/--envs-per-seed; a resumed run keeps "
-                             "its config (only --env-steps may grow, and env.workers, which "
-                             "changes no result, may be set for this machine)")
+    for key in differences(saved.to_dict(), given.to_dict())[:1]:  # the first one
+        raise ValueError(f"{key} is {old[key]!r} in the run being resumed but {new[key]!r} "
+                         "from the given --preset/--set/--envs-per-seed; a resumed run keeps "
+                         "its config (only --env-steps may grow, and env.workers, which "
+                         "changes no result, may be set for this machine)")
     # every other field agrees (above), so the --set entries can change only the budget
     budget = override(saved, *args.set).train.env_steps
     if budget != saved.train.env_steps:
@@ -128,7 +128,7 @@ def resolve(args) -> Plan:
                                ("--seeds", args.seeds, 1)):
         if value is not None and value < least:
             raise ValueError(f"invalid {flag}={value}: accepted values are integers >= {least}")
-    given = {a.partition("=")[0].strip() for a in args.set}
+    given = set_keys(args.set)
     for flag, value, key in (("--env-steps", args.env_steps, "train.env_steps"),
                              ("--envs-per-seed", args.envs_per_seed, "train.envs_per_seed")):
         if value is not None and key in given:  # the flag would win, unseen
@@ -232,7 +232,7 @@ def main(argv=None) -> int:
         if Path(args.out).is_dir():  # a run in progress is named before its files are judged
             lock = lock_out(Path(args.out))
         plan = resolve(args)
-        for key in dict.fromkeys(a.partition("=")[0].strip() for a in args.set):
+        for key in set_keys(args.set):
             if (why := plan.config.agent.unused(key)) is not None:
                 inform(f"note: --set {key} has no effect: {why}")
         if args.distributed:  # before anything touches a device (building an MJX env does)
