@@ -241,8 +241,9 @@ def _plan(cfg: ExperimentConfig, models: Models, params, pstate: PlannerState, o
     k_iter, k_qt, k_pick, k_explore = jax.random.split(key, 4)
     use_qt = cfg.agent.terminal_value and p.num_qt_samples > 0
     if use_qt:
-        qt_bins, qt_f = qt_sequences(cfg, models, params, obs, k_qt,
-                                     p.qt_random_prob if explore else 0.0)
+        # random bins in evaluation too: they make the J_QT proposals differ (the QT is
+        # deterministic), as the authors' code does
+        qt_bins, qt_f = qt_sequences(cfg, models, params, obs, k_qt, p.qt_random_prob)
     init_std = jnp.full(pstate.mean.shape, p.init_std, jnp.float32)
 
     def iteration(i, carry):
@@ -293,7 +294,8 @@ def act(cfg: ExperimentConfig, models: Models, params: Any, pstate: PlannerState
         key: jax.Array, explore: bool):
     """One decision of one agent (paper Algorithm 2) at `obs [M]`; `jax.vmap` it over agents.
 
-    explore: True in training (planner.qt_random_prob and planner.explore_prob apply).
+    explore: True in training: planner.explore_prob's random bins on the executed action (the
+    QT-sampled sequences have planner.qt_random_prob's in evaluation too).
     agent.kind "qt-tdm": MPPI with the QT's terminal value (eq. 10) and J_QT QT-sampled sequences;
     "tdm": the same without either; "qt": the QT's greedy action, model-free.
     Returns (action_bins [N] int32, new pstate, info). info for "qt-tdm"/"tdm": `elite_return` (F

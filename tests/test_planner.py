@@ -416,6 +416,21 @@ def test_explore_replaces_dims_at_explore_prob():
     assert abs(changed.mean() - want) < 0.025, (changed.mean(), want)
 
 
+def test_evaluation_keeps_the_qt_proposals_random():
+    """The J_QT QT-sampled sequences are proposals, as the Gaussian samples are: in evaluation
+    too they carry planner.qt_random_prob's random bins (as the authors' evaluation does), so the
+    plan does not depend on `explore`. Without them, a QT whose greedy sequence is the best would
+    propose J_QT copies of it, which would fill J_QT of the final top-k."""
+    cfg = SMALL_QTTDM  # 64 Gaussian and 8 QT-sampled sequences, top 16
+    params = make_params(np.full((H, N), 0.5), pol_bias=np.full(N, 0.5))
+    args = (params, P.init_state(cfg, N), jnp.zeros(N), keys(8))
+    (_, s0, i0), (_, s1, i1) = over_keys(cfg, False)(*args), over_keys(cfg, True)(*args)
+    np.testing.assert_array_equal(s0.mean, s1.mean)
+    np.testing.assert_array_equal(i0["qt_elite_frac"], i1["qt_elite_frac"])
+    copies = cfg.planner.num_qt_samples / cfg.planner.num_elites
+    assert np.mean(i0["qt_elite_frac"]) < copies, i0["qt_elite_frac"]
+
+
 def test_explore_bins_are_uniform():
     """The replacement bins themselves: with probability 1 every one is replaced, uniformly over
     all K bins (a chi-square test at the 0.1% level); with probability 0 none is."""
