@@ -28,7 +28,9 @@ from qttdm_jax.checkpoint import CheckpointError
 from qttdm_jax.config import differences, flat
 from qttdm_jax import train as train_lib
 
-FORMAT = 1
+# The run's layout in config.json and each checkpoint's metadata. 2 (2026-12-18): the "qt" and
+# "tdm" agents' learners hold only the model they train; "qt-tdm" checkpoints are unchanged.
+FORMAT = 2
 
 
 class _Stop:
@@ -109,6 +111,12 @@ def restore_run(trainer, saved_trainer, seeds, ckpt_dir: Path, say=inform):
     template = jax.eval_shape(jax.vmap(saved_trainer.init), train_lib.seed_keys(seeds))
 
     def fitting(metadata):  # leaves with an episode axis: [seeds, capacity, ...]
+        agent = saved_trainer.config.agent
+        if metadata.get("format", 1) < 2 and not agent.terminal_value:
+            raise CheckpointError(
+                f"it holds run format {metadata.get('format', 1)}, whose {agent.kind!r} agent also "
+                "stored the model it does not train; this code reads format 2 (resume or "
+                "evaluate it with qttdm-jax commit 12ed1b3, or start the run again with --force)")
         capacity = metadata.get("buffer_episodes", saved_trainer.schedule.buffer_episodes)
         return template.replace(buffer=jax.tree.map(
             lambda x: jax.ShapeDtypeStruct(x.shape[:1] + (capacity,) + x.shape[2:], x.dtype)

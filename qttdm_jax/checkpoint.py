@@ -181,8 +181,13 @@ def _restore_step(m: ocp.CheckpointManager, path: pathlib.Path, step: int, templ
                               f"{meta.get('format_version') if isinstance(meta, dict) else '?'}; "
                               f"this code reads format {FORMAT_VERSION}")
     saved = meta["leaves"]
-    if callable(template):
-        template = template(meta["metadata"])
+    if callable(template):  # it may refuse the metadata: a CheckpointError naming no path
+        try:
+            template = template(meta["metadata"])
+        except CheckpointError as e:
+            failure = f"{path}: {e}"
+        if failure:
+            raise CheckpointError(failure)
     leaves, paths = _leaves(template)
     if [s[0] for s in saved] != paths:
         missing = [s[0] for s in saved if s[0] not in paths][:5]

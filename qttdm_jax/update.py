@@ -19,13 +19,13 @@ from qttdm_jax.config import ExperimentConfig
 
 @struct.dataclass
 class Learner:
-    """Everything an update changes. `params = {"tdm": ..., "qt": ...}` and `opt_state` (the same
-    keys) are trained; `obs_stats` (`agent.obs_norm`'s statistics) are not: `observe` merges each
-    new episode into them."""
+    """Everything an update changes. `params` (`{"tdm": ..., "qt": ...}`, the models the agent
+    trains: "tdm" and "qt" hold one each) and `opt_state` (the same keys) are trained; `obs_stats`
+    (`agent.obs_norm`'s statistics) are not: `observe` merges each new episode into them."""
 
     params: dict[str, Any]
     opt_state: dict[str, Any]
-    target_qt: Any
+    target_qt: Any  # None for the "tdm" agent
     obs_stats: normalizer.ObsStats
     updates: jax.Array  # [] int32, updates applied or skipped so far
     skipped: jax.Array  # [] int32, consecutive non-finite updates
@@ -33,7 +33,7 @@ class Learner:
 
     @property
     def acting_params(self) -> dict[str, Any]:
-        """What the planner's `Models` see: `{"tdm", "qt", "obs_norm"}`."""
+        """What the planner's `Models` see: `{"tdm", "qt", "obs_norm"}`, without the model the agent does not train."""
         return dict(self.params, obs_norm=self.obs_stats)
 
 
@@ -96,11 +96,15 @@ def make_learner(config: ExperimentConfig, tdm_spec, qt_spec, total_updates: int
 
     def init(key: jax.Array) -> Learner:
         k_tdm, k_qt = jax.random.split(key)
-        params = {"tdm": tdm.init(tdm_spec, k_tdm), "qt": qt.init(qt_spec, k_qt)}
+        params = {}
+        if agent.uses_tdm:
+            params["tdm"] = tdm.init(tdm_spec, k_tdm)
+        if agent.uses_qt:
+            params["qt"] = qt.init(qt_spec, k_qt)
         zero = jnp.zeros((), jnp.int32)
         return Learner(params=params,
                        opt_state={k: optimizers[k].init(v) for k, v in params.items()},
-                       target_qt=jax.tree.map(jnp.copy, params["qt"]),
+                       target_qt=jax.tree.map(jnp.copy, params["qt"]) if agent.uses_qt else None,
                        obs_stats=normalizer.init(tdm_spec.obs_size),
                        updates=zero, skipped=zero, skipped_total=zero)
 

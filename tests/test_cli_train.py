@@ -810,3 +810,61 @@ def test_one_signal_delivered_twice_at_once_is_one_request():
                          env=subprocess_env(), capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert res.stderr.count("received SIGINT") == 1 and "the long call ended" in res.stderr
+
+
+def _as_run_format_1(run):
+    """Rewrite `run`'s newest checkpoint as run format 1 (before 2026-12-18) saved it: the
+    learner of every agent held both models and their Adam states. The older ones go."""
+    import dataclasses
+    import shutil
+
+    import envs
+    import jax
+    from experiments.runlog import read_run_config
+    from qttdm_jax import checkpoint
+    from qttdm_jax.train import make_train, seed_keys
+    from qttdm_jax.update import make_learner
+    from qttdm_jax.models import make_specs
+
+    _, config, seeds = read_run_config(run)
+    env = envs.make(config.task, **config.env.overrides())
+    trainer = make_train(config, env)
+    ckpts = run / "checkpoints"
+    template = jax.eval_shape(jax.vmap(trainer.init), seed_keys(seeds))
+    states, meta = checkpoint.restore(ckpts, template)
+    both = dataclasses.replace(config, agent=dataclasses.replace(config.agent, kind="qt-tdm"))
+    fns = make_learner(both, *make_specs(both, env.observation_size, env.action_size), 10)
+    full = jax.vmap(fns.init)(seed_keys(seeds))
+    learner = states.learner.replace(
+        params={**full.params, **states.learner.params},
+        opt_state={**full.opt_state, **states.learner.opt_state},
+        target_qt=states.learner.target_qt if config.agent.uses_qt else full.target_qt)
+    *older, step = checkpoint.all_steps(ckpts)
+    for s in older:  # else a resume falls back to them
+        shutil.rmtree(ckpts / str(s))
+    checkpoint.save(ckpts, step, states.replace(learner=learner), dict(meta, format=1))
+    return trainer, seeds, step
+
+
+def test_a_run_format_1_checkpoint_of_an_ablation_is_refused_naming_the_way_on(tmp_path, capsys):
+    run = tmp_path / "qt"
+    assert cli.main(args_for(run, agent="qt", steps=480)) == 0
+    _as_run_format_1(run)
+    before = sorted(p.name for p in (run / "checkpoints").iterdir())
+    code, err = run_cli_error(["--out", str(run), "--resume", "--env-steps", "640"], capsys)
+    assert code == 2
+    assert "run format 1" in err and "'qt' agent" in err and "--force" in err, err
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == before
+
+
+def test_a_run_format_1_checkpoint_of_qt_tdm_restores(full_run, tmp_path):
+    """qt-tdm's state is the same in both formats."""
+    import shutil
+
+    from experiments.runner import restore_run
+
+    run = tmp_path / "copy"
+    shutil.copytree(full_run, run)
+    trainer, seeds, step = _as_run_format_1(run)
+    _, iteration = restore_run(trainer, trainer, seeds, run / "checkpoints", say=lambda m: None)
+    assert iteration == step == 6

@@ -53,3 +53,27 @@ def test_losses_are_the_models_losses_on_normalised_batches(obs_norm):
     # the statistics are not trained; the models are
     jax.tree.map(np.testing.assert_array_equal, new.obs_stats, learner.obs_stats)
     assert not np.array_equal(new.params["tdm"]["obs_emb"]["w"], learner.params["tdm"]["obs_emb"]["w"])
+
+
+@pytest.mark.parametrize("kind", ["qt-tdm", "tdm", "qt"])
+def test_a_learner_holds_only_the_models_its_agent_trains(kind):
+    """The ablations keep neither the other model nor its Adam moments: the learner's bytes are
+    those of each trained model counted by its own init, times 2 + 2 (parameters, Adam's two
+    moments, and for the QT its EMA target), plus the observation statistics and counters."""
+    config = make_config("reacher-easy", kind, "tiny")
+    tdm_spec, qt_spec = models.make_specs(config, 11, 2)
+    fns = make_learner(config, tdm_spec, qt_spec, total_updates=100)
+    learner = jax.eval_shape(fns.init, jax.random.key(0))
+    trained = {"qt-tdm": {"tdm", "qt"}, "tdm": {"tdm"}, "qt": {"qt"}}[kind]
+    assert set(learner.params) == set(learner.opt_state) == trained
+    assert (learner.target_qt is None) == ("qt" not in trained)
+
+    def nbytes(tree):
+        return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree))
+
+    model_bytes = {"tdm": nbytes(jax.eval_shape(lambda k: tdm.init(tdm_spec, k), jax.random.key(0))),
+                   "qt": nbytes(jax.eval_shape(lambda k: qt.init(qt_spec, k), jax.random.key(0)))}
+    want = 3 * model_bytes.get("tdm", 0) * ("tdm" in trained) + 4 * model_bytes["qt"] * (
+        "qt" in trained)
+    small = nbytes(learner.obs_stats) + 64  # counters: Adam's counts, updates, skipped
+    assert want <= nbytes(learner) <= want + small, (nbytes(learner), want)
