@@ -47,9 +47,10 @@ def describe(task: str, agent: str = "qt-tdm", preset: str = "paper", overrides=
         "obs_size": M, "action_size": N, "num_bins": cfg.agent.num_bins,
         "compute_dtype": cfg.agent.compute_dtype,
         "tdm_params": tdm_params, "qt_params": qt_params, "total_params": tdm_params + qt_params,
-        "tokens_per_step": tdm_spec.tokens_per_step,
-        "tdm_training_tokens": cfg.tdm.context_steps * tdm_spec.tokens_per_step,
-        "qt_tokens": N,
+        # the sequence lengths of the models the agent has (0: it has none)
+        "tokens_per_step": tdm_spec.tokens_per_step * uses_tdm,
+        "tdm_training_tokens": cfg.tdm.context_steps * tdm_spec.tokens_per_step * uses_tdm,
+        "qt_tokens": N * uses_qt,
     }
     if cfg.agent.plans:
         value = qt_spec if cfg.agent.terminal_value else None

@@ -22,7 +22,8 @@ import numpy as np
 
 from experiments import check_output, fail, inform, replacing, run_main
 from experiments.runlog import EVAL_COLUMNS, METRICS_COLUMNS
-from qttdm_jax.config import RESUMABLE
+from qttdm_jax.config import AGENT_KINDS, RESUMABLE
+from qttdm_jax.update import MODEL_OF
 
 _KEYS = ("seed", "iteration", "env", "env_step")
 EVAL_METRICS = tuple(c for c in EVAL_COLUMNS if c not in _KEYS)
@@ -141,6 +142,13 @@ def group_curves(runs: list[Run]) -> list[tuple[str, dict]]:
     return out
 
 
+def _why_empty(r: Run) -> str:
+    model = MODEL_OF.get(r.metric)  # these metrics' log columns are their names
+    if model is None or AGENT_KINDS[r.agent][model == "qt"]:
+        return "yet"
+    return f"(its {r.agent!r} agent trains no {model.upper()})"
+
+
 def figure(run_dirs: list[Path], metric: str | None = None):
     """The matplotlib Figure of the runs' curves. Raises ValueError when there is nothing to plot.
 
@@ -162,10 +170,10 @@ def figure(run_dirs: list[Path], metric: str | None = None):
         else:
             empty.append(run)
     if not groups:
-        names = ", ".join(f"{r.path} ({r.metric})" for r in empty)
-        raise ValueError(f"nothing to plot: no run has any value of its metric yet: {names}")
+        names = ", ".join(f"{r.path} ({r.metric} {_why_empty(r)})" for r in empty)
+        raise ValueError(f"nothing to plot: no run has any value of its metric: {names}")
     for r in empty:
-        inform(f"warning: {r.path} has no {r.metric} values yet; left out")
+        inform(f"warning: {r.path} has no {r.metric} values {_why_empty(r)}; left out")
     tasks = sorted(groups)
     # one colour per agent in every panel; an agent's curves that do not pool (other settings,
     # other steps) differ by line style, then marker, so they never take another agent's colour

@@ -1,8 +1,8 @@
 """Analytic FLOP counts of the models, a planning decision and a training update (printed for a
 configuration by `python -m experiments.describe`).
 
-Convention: a multiply-add is 2 FLOPs; only matrix products count (the O(T*D) rest is a few
-percent of XLA's own count); attention is counted causally (token i of a chunk after P cached
+Convention: a multiply-add is 2 FLOPs; only matrix products count (the O(T*D) rest is 4-9% of
+XLA's own count at the `paper` sizes, 25-40% at `tiny`'s narrow widths); attention is counted causally (token i of a chunk after P cached
 tokens scores P+i+1 keys), per sequence (batch 1) unless a batch is named.
 """
 

@@ -159,6 +159,7 @@ def make_learner(config: ExperimentConfig, tdm_spec, qt_spec, total_updates: int
 METRIC_NAMES = ("tdm_loss", "state_loss", "reward_loss", "qt_loss", "tdm_grad_norm",
                 "qt_grad_norm", "skipped")
 METRIC_COLUMNS = {k: k for k in METRIC_NAMES} | {"skipped": "skipped_updates"}
+MODEL_OF = {k: "qt" if k.startswith("qt_") else "tdm" for k in METRIC_NAMES if k != "skipped"}
 COUNTS = ("skipped",)
 
 

@@ -237,3 +237,14 @@ def test_home_relative_run_paths(tmp_path, monkeypatch):
     monkeypatch.setenv("HOME", str(tmp_path))
     assert plot.main(["~/runs/r", "--out", "~/fig.png"]) == 0
     assert (tmp_path / "fig.png").stat().st_size > 0
+
+
+def test_a_model_metric_of_an_agent_without_that_model_says_so(tmp_path, capsys):
+    rows = [(0, 0, 100, 1.0), (0, 0, 200, 2.0)]  # tdm_loss and qt_loss left empty
+    qt_run = make_run(tmp_path, "qt", agent="qt", metrics=rows)
+    young = make_run(tmp_path, "young", metrics=rows)
+    assert plot.main([str(qt_run), str(young), "--out", str(tmp_path / "f.png"),
+                      "--metric", "tdm_loss"]) == 2
+    (err,) = capsys.readouterr().err.strip().splitlines()
+    assert f"{qt_run} (tdm_loss (its 'qt' agent trains no TDM))" in err
+    assert f"{young} (tdm_loss yet)" in err

@@ -295,6 +295,11 @@ def test_describe_command(capsys):
     assert describe.main(["--task", "reacher-easy", "--set", "planner.horizon=5"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["planning"]["horizon"] == 5 and out["planning"]["context_tokens_per_rollout"] == 15
+    for agent, tdm_tokens, qt_tokens in (("qt", 0, 6), ("tdm", 7, 0)):  # walker: M=24, N=6
+        assert describe.main(["--task", "walker-walk", "--agent", agent]) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert (out["tokens_per_step"], out["qt_tokens"]) == (tdm_tokens, qt_tokens), agent
+        assert out["tdm_training_tokens"] == 20 * tdm_tokens
     assert describe.main(["--task", "walker-walk", "--set", "planner.horizon=21"]) == 2
     assert "context_steps" in capsys.readouterr().err
     assert describe.main(["--task", "no-such-task"]) == 2
