@@ -136,7 +136,10 @@ class QTConfig:
     target_update_every: int = 5  # updates between EMA steps (10 on MetaWorld)
     n_step: int = 3
     mc_lower_bound: bool = False  # max(bootstrap, Monte-Carlo return); sparse tasks
-    conservative_weight: float = 0.0  # Q-Transformer's push of non-taken bins to 0 (off online)
+    # Q-Transformer's push of non-taken bins to 0 (off online, as in the authors' code): a mean
+    # over both heads, batch and dimensions, where the authors' sum over batch and dimensions
+    # of head 1 (x0.5) is about B*N/2 times larger for the same weight
+    conservative_weight: float = 0.0
 
     def __post_init__(self):
         checks.section(self, "qt", positive="n_layer n_head d_model batch_size target_update_every "
