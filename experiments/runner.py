@@ -131,6 +131,10 @@ def restore_run(trainer, saved_trainer, seeds, ckpt_dir: Path, say=inform):
     want = trainer.schedule.buffer_episodes
     if states.buffer.capacity != want:
         states = states.replace(buffer=jax.vmap(lambda b: replay.grow(b, want))(states.buffer))
+    # uncommitted arrays, as a fresh run's `jit(vmap(init))` gives: orbax places each leaf on a
+    # device, which on one device changes the lowered program's text, so the first resume
+    # missed the compilation cache of the fresh run
+    states = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), states)
     return states, int(got.metadata["iteration"])
 
 
@@ -153,7 +157,8 @@ def _check_matches(got, saved_trainer, seeds, config_path: Path) -> None:
                               f"train.env_steps={saved_trainer.config.train.env_steps}: {fix}")
 
 
-def write_config(out: Path, trainer, seeds, command: dict) -> None:
+def write_config(out: Path, trainer, seeds, command: dict, devices) -> None:
+    """config.json: the run, and what this start of it ran on (`devices`: the seeds' mesh)."""
     env = trainer.env
     write_json_atomic(out / "config.json", {
         "format": FORMAT,
@@ -163,7 +168,7 @@ def write_config(out: Path, trainer, seeds, command: dict) -> None:
         "schedule": dataclasses.asdict(trainer.schedule),
         "env": {"observation_size": env.observation_size, "action_size": env.action_size,
                 "action_repeat": env.action_repeat, "episode_length": env.episode_length},
-        "devices": [str(d) for d in jax.devices()],
+        "devices": [str(d) for d in devices],
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
     })
 
@@ -269,14 +274,15 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
     128 + the signal that stopped it after its checkpoint)."""
     cfg, s = trainer.config, trainer.schedule
     ckpt_dir = out / "checkpoints"
+    shardable = trainer.env.unwrapped.shardable
+    mesh = sharding.seed_mesh(len(seeds), shardable)
+    used = list(mesh.devices.flat)
     if start >= s.iterations:
-        write_config(out, trainer, seeds, command or {})
+        write_config(out, trainer, seeds, command or {}, used)
         say(f"run already complete: {start} of {s.iterations} iterations done; give a larger "
             "--env-steps to continue it")
         return 0
-    shardable = trainer.env.unwrapped.shardable
-    mesh = sharding.seed_mesh(len(seeds), shardable)
-    if mesh.devices.size > 1:  # one device: leave placement alone (same program as a test's)
+    if len(used) > 1:  # one device: leave placement alone (same program as a test's)
         states = sharding.shard_seeds(states, mesh)
     run_fn = jax.jit(jax.vmap(trainer.run, in_axes=(0, None, None)), static_argnums=2)
     eval_fn = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None)))
@@ -285,26 +291,27 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
     def chunk_at(it: int) -> int:  # chunks end at evaluation points
         return min(chunk, min(e for e in s.eval_iterations if e >= it) - it + 1)
 
-    used, present = mesh.devices.size, len(jax.devices())
-    if used < present and not shardable:
+    present = len(jax.devices())
+    if len(used) < present and not shardable:
         say(f"warning: 1 of {present} devices used: {cfg.task} steps its simulators through "
             "ordered host calls, which XLA cannot split over devices")
-    elif used < present:
-        say(f"warning: {used} of {present} devices used: the seeds are split evenly, and "
-            f"{len(seeds)} seeds divide evenly over {used}; a multiple of {present} uses them all")
-    say(f"{cfg.task} / {cfg.agent.kind}: {len(seeds)} seed(s) on {used} device(s) "
+    elif len(used) < present:
+        say(f"warning: {len(used)} of {present} devices used: the seeds are split evenly, and "
+            f"{len(seeds)} seeds divide evenly over {len(used)}; a multiple of {present} uses "
+            "them all")
+    say(f"{cfg.task} / {cfg.agent.kind}: {len(seeds)} seed(s) on {len(used)} device(s) "
         f"[{jax.devices()[0].platform}], {s.iterations} iterations of "
         f"{s.env_steps_per_iteration} env steps, {s.updates_per_iteration} updates each; "
         f"starting at iteration {start}")
     if not resume:  # from here on the directory is a run (--force and --resume know it)
-        write_config(out, trainer, seeds, command or {})
+        write_config(out, trainer, seeds, command or {}, used)
     logs = _Logs(out, seeds, start, resume, tensorboard, evals_at, s.envs, say)
     t0, bar = time.perf_counter(), None
     with _Stop(say) as stop:  # from the compile on, which a signal cannot interrupt either
         stop.saved = start if resume else None
         try:
             if resume:  # once the old run's logs are checked and cut
-                write_config(out, trainer, seeds, command or {})
+                write_config(out, trainer, seeds, command or {}, used)
             compiled = {chunk_at(start): run_fn.lower(states, jnp.int32(start),
                                                       chunk_at(start)).compile()}
             eval_compiled = eval_fn.lower(states, jnp.int32(start)).compile()

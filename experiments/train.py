@@ -45,8 +45,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--no-compile-cache", action="store_true",
                    help=f"do not use the persistent compilation cache (${CACHE_ENV} or "
                         "~/.cache/qttdm-jax/xla)")
-    p.add_argument("--distributed", action="store_true",
-                   help="call jax.distributed.initialize() (one process only, for now)")
     p.add_argument("--list-tasks", action="store_true",
                    help="print the tasks with their sizes and exit")
     args = p.parse_args(argv)
@@ -235,16 +233,6 @@ def main(argv=None) -> int:
         for key in set_keys(args.set):
             if (why := plan.config.agent.unused(key)) is not None:
                 inform(f"note: --set {key} has no effect: {why}")
-        if args.distributed:  # before anything touches a device (building an MJX env does)
-            import jax
-
-            jax.distributed.initialize()
-            if jax.process_count() > 1:
-                # the logs, checkpoints and metrics read arrays as one process's whole values
-                raise ValueError(
-                    f"--distributed over {jax.process_count()} processes is not supported: run "
-                    "one command per host instead, each with its own --out and --seed-offset "
-                    "(plot pools runs of one config)")
         import envs  # after the flags are checked: importing the simulators takes seconds
         from qttdm_jax.train import make_train
 

@@ -2,7 +2,6 @@
 
 import json
 import os
-import random
 import signal
 import subprocess
 import sys
@@ -199,28 +198,6 @@ def _on_two_devices(argv, until=None):
     return lines, code
 
 
-def test_distributed_over_several_processes_is_refused_before_anything_is_written(tmp_path):
-    """Two processes of one job (as Slurm would start them): each says what to run instead and
-    leaves --out alone. Before, the first failed as initialize() came after the env was built,
-    and past that the program closed over arrays of the other process's devices."""
-    job = str(random.randrange(1000, 4000))  # Slurm's coordinator port derives from the job id
-    procs = []
-    for rank in range(2):
-        env = subprocess_env(JAX_PLATFORMS="cpu", SLURM_JOB_ID=job, SLURM_NTASKS="2",
-                             SLURM_PROCID=str(rank), SLURM_LOCALID="0",
-                             SLURM_STEP_NODELIST="localhost")
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "experiments.train", *args_for(tmp_path / f"r{rank}"),
-             "--distributed"], cwd=ROOT, env=env, text=True, stderr=subprocess.PIPE,
-            stdout=subprocess.DEVNULL))
-    for rank, proc in enumerate(procs):
-        err = proc.communicate(timeout=600)[1]
-        assert proc.returncode == 2, err
-        assert err.strip().splitlines()[-1].startswith(
-            "error: --distributed over 2 processes is not supported: run one command per host"), err
-        assert not (tmp_path / f"r{rank}").exists()
-
-
 def test_seeds_that_do_not_divide_the_devices_say_so(tmp_path):
     """3 seeds on 2 devices run on 1 (an even split): the run says so before compiling."""
     # up to the start line, printed before the compile
@@ -241,6 +218,7 @@ def test_metaworld_seeds_stay_on_one_device_and_train(tmp_path):
     assert any("2 seed(s) on 1 device(s)" in ln for ln in lines), lines
     assert any(ln.startswith("warning: 1 of 2 devices used: mw-reach-wall") and "host calls" in ln
                for ln in lines), lines
+    assert len(json.loads((tmp_path / "two" / "config.json").read_text())["devices"]) == 1
     assert cli.main(args_for(tmp_path / "one", "--seeds", "2", task="mw-reach-wall",
                              steps=480)) == 0
     assert read_csv(tmp_path / "two" / "metrics.csv") == read_csv(tmp_path / "one" / "metrics.csv")
@@ -868,3 +846,23 @@ def test_a_run_format_1_checkpoint_of_qt_tdm_restores(full_run, tmp_path):
     trainer, seeds, step = _as_run_format_1(run)
     _, iteration = restore_run(trainer, trainer, seeds, run / "checkpoints", say=lambda m: None)
     assert iteration == step == 6
+
+
+def test_a_restored_run_lowers_to_the_fresh_runs_program(full_run):
+    """The compilation cache keys on the lowered program, so a run's first --resume reuses the
+    programs its fresh start compiled (on one device a placed array changes the text)."""
+    import envs
+    import jax
+    import jax.numpy as jnp
+    from experiments.runlog import read_run_config
+    from experiments.runner import restore_run
+    from qttdm_jax.train import make_train, seed_keys
+
+    _, config, seeds = read_run_config(full_run)
+    trainer = make_train(config, envs.make(config.task, **config.env.overrides()))
+    restored, it = restore_run(trainer, trainer, seeds, full_run / "checkpoints", say=lambda m: 0)
+    fresh = jax.jit(jax.vmap(trainer.init))(seed_keys(seeds))
+    run = jax.jit(jax.vmap(trainer.run, in_axes=(0, None, None)), static_argnums=2)
+    assert jax.device_count() == 1
+    assert run.lower(restored, jnp.int32(it - 1), 1).as_text() == run.lower(
+        fresh, jnp.int32(0), 1).as_text()
