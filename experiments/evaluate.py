@@ -228,7 +228,8 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
 
         states, iteration = restore_run(trainer, saved_trainer, seeds, out / "checkpoints", say)
     except checkpoint.CheckpointError as e:
-        return fail(f"no intact checkpoint: {e}")
+        return fail(e if isinstance(e, checkpoint.CheckpointRefused) else
+                    f"no intact checkpoint: {e}")
     except ValueError as e:
         return fail(e)
     if iteration < 1:

@@ -113,10 +113,11 @@ def restore_run(trainer, saved_trainer, seeds, ckpt_dir: Path, say=inform):
     def fitting(metadata):  # leaves with an episode axis: [seeds, capacity, ...]
         agent = saved_trainer.config.agent
         if metadata.get("format", 1) < 2 and not agent.terminal_value:
-            raise CheckpointError(
+            raise checkpoint.CheckpointRefused(
                 f"it holds run format {metadata.get('format', 1)}, whose {agent.kind!r} agent also "
                 "stored the model it does not train; this code reads format 2 (resume or "
-                "evaluate it with qttdm-jax commit 12ed1b3, or start the run again with --force)")
+                "evaluate it with qttdm-jax commit 12ed1b3, or start the run again: train's "
+                "--force, or for a study's run, delete its directory)")
         capacity = metadata.get("buffer_episodes", saved_trainer.schedule.buffer_episodes)
         return template.replace(buffer=jax.tree.map(
             lambda x: jax.ShapeDtypeStruct(x.shape[:1] + (capacity,) + x.shape[2:], x.dtype)

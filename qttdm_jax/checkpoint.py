@@ -35,6 +35,11 @@ class CheckpointError(ValueError):
     template; the message names the path and what is wrong."""
 
 
+class CheckpointRefused(CheckpointError):
+    """The template function refused a checkpoint's metadata (a run format this code does not
+    read): a property of the run, so `restore_newest` tries no older checkpoint."""
+
+
 class Restored(NamedTuple):
     state: Any
     metadata: dict
@@ -181,13 +186,13 @@ def _restore_step(m: ocp.CheckpointManager, path: pathlib.Path, step: int, templ
                               f"{meta.get('format_version') if isinstance(meta, dict) else '?'}; "
                               f"this code reads format {FORMAT_VERSION}")
     saved = meta["leaves"]
-    if callable(template):  # it may refuse the metadata: a CheckpointError naming no path
+    if callable(template):  # it may refuse the metadata: a CheckpointRefused naming no path
         try:
             template = template(meta["metadata"])
-        except CheckpointError as e:
+        except CheckpointRefused as e:
             failure = f"{path}: {e}"
         if failure:
-            raise CheckpointError(failure)
+            raise CheckpointRefused(failure)
     leaves, paths = _leaves(template)
     if [s[0] for s in saved] != paths:
         missing = [s[0] for s in saved if s[0] not in paths][:5]
@@ -234,11 +239,14 @@ def restore(directory, template, step: int | None = None) -> tuple[Any, dict]:
 
 def restore_newest(directory, template) -> Restored:
     """The newest checkpoint in `directory` that restores and verifies, newer damaged ones
-    skipped (each with the reason). Raises `CheckpointError` when none does."""
+    skipped (each with the reason). Raises `CheckpointError` when none does, and at once a
+    `CheckpointRefused`."""
     skipped: list[tuple[int, str]] = []
     for step in reversed(all_steps(directory)):
         try:
             return Restored(*restore(directory, template, step), step, skipped)
+        except CheckpointRefused:
+            raise
         except CheckpointError as e:
             skipped.append((step, str(e)))
     why = " restores: " + "; ".join(reason for _, reason in skipped) if skipped else ""

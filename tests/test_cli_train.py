@@ -791,10 +791,9 @@ def test_one_signal_delivered_twice_at_once_is_one_request():
 
 
 def _as_run_format_1(run):
-    """Rewrite `run`'s newest checkpoint as run format 1 (before 2026-12-18) saved it: the
-    learner of every agent held both models and their Adam states. The older ones go."""
+    """Rewrite `run`'s checkpoints as run format 1 (before 2026-12-18) saved them: the learner
+    of every agent held both models and their Adam states."""
     import dataclasses
-    import shutil
 
     import envs
     import jax
@@ -809,30 +808,38 @@ def _as_run_format_1(run):
     trainer = make_train(config, env)
     ckpts = run / "checkpoints"
     template = jax.eval_shape(jax.vmap(trainer.init), seed_keys(seeds))
-    states, meta = checkpoint.restore(ckpts, template)
     both = dataclasses.replace(config, agent=dataclasses.replace(config.agent, kind="qt-tdm"))
     fns = make_learner(both, *make_specs(both, env.observation_size, env.action_size), 10)
     full = jax.vmap(fns.init)(seed_keys(seeds))
-    learner = states.learner.replace(
-        params={**full.params, **states.learner.params},
-        opt_state={**full.opt_state, **states.learner.opt_state},
-        target_qt=states.learner.target_qt if config.agent.uses_qt else full.target_qt)
-    *older, step = checkpoint.all_steps(ckpts)
-    for s in older:  # else a resume falls back to them
-        shutil.rmtree(ckpts / str(s))
-    checkpoint.save(ckpts, step, states.replace(learner=learner), dict(meta, format=1))
-    return trainer, seeds, step
+    saved = {s: checkpoint.restore(ckpts, template, s) for s in checkpoint.all_steps(ckpts)}
+    for step, (states, meta) in sorted(saved.items()):  # a save deletes the later steps
+        learner = states.learner.replace(
+            params={**full.params, **states.learner.params},
+            opt_state={**full.opt_state, **states.learner.opt_state},
+            target_qt=states.learner.target_qt if config.agent.uses_qt else full.target_qt)
+        checkpoint.save(ckpts, step, states.replace(learner=learner), dict(meta, format=1))
+    assert checkpoint.all_steps(ckpts) == sorted(saved)
+    return trainer, seeds, max(saved)
 
 
 def test_a_run_format_1_checkpoint_of_an_ablation_is_refused_naming_the_way_on(tmp_path, capsys):
+    """Once, before any older checkpoint is tried (the format is the run's), and by evaluate
+    without calling the checkpoints damaged."""
+    from experiments import evaluate
+
     run = tmp_path / "qt"
     assert cli.main(args_for(run, agent="qt", steps=480)) == 0
     _as_run_format_1(run)
     before = sorted(p.name for p in (run / "checkpoints").iterdir())
+    assert len(before) == 2
     code, err = run_cli_error(["--out", str(run), "--resume", "--env-steps", "640"], capsys)
     assert code == 2
     assert "run format 1" in err and "'qt' agent" in err and "--force" in err, err
+    assert err.count("run format 1") == 1 and "restores:" not in err, err
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == before
+    assert evaluate.main(["--out", str(run), "--episodes", "1"]) == 2
+    (err,) = capsys.readouterr().err.strip().splitlines()
+    assert "run format 1" in err and "intact" not in err, err
 
 
 def test_a_run_format_1_checkpoint_of_qt_tdm_restores(full_run, tmp_path):
