@@ -122,7 +122,9 @@ def over_keys(cfg, explore):
 BIG_TDM = config("tdm", 32, iterations=12)  # paper sizes, more iterations
 BIG_QTTDM = config("qt-tdm", 32, iterations=12)
 SMALL_QTTDM = config("qt-tdm", 32, num_samples=64, num_qt_samples=8, num_elites=16, iterations=3)
-TINY_STD = {kind: config(kind, 33, iterations=1, init_std=1e-3, min_std=1e-3, max_std=1e-3)
+# Pinned Gaussian samples; QT proposals without random bins (J_QT copies of the greedy sequence)
+TINY_STD = {kind: config(kind, 33, iterations=1, init_std=1e-3, min_std=1e-3, max_std=1e-3,
+                         qt_random_prob=0.0)
             for kind in ("qt-tdm", "tdm")}
 
 
