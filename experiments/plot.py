@@ -144,7 +144,7 @@ def group_curves(runs: list[Run]) -> list[tuple[str, dict]]:
 
 def _why_empty(r: Run) -> str:
     model = MODEL_OF.get(r.metric)  # these metrics' log columns are their names
-    if model is None or AGENT_KINDS[r.agent][model == "qt"]:
+    if model is None or dict(zip(("tdm", "qt"), AGENT_KINDS[r.agent]))[model]:
         return "yet"
     return f"(its {r.agent!r} agent trains no {model.upper()})"
 

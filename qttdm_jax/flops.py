@@ -2,8 +2,9 @@
 configuration by `python -m experiments.describe`).
 
 Convention: a multiply-add is 2 FLOPs; only matrix products count (the O(T*D) rest is 4-9% of
-XLA's own count at the `paper` sizes, 25-40% at `tiny`'s narrow widths); attention is counted causally (token i of a chunk after P cached
-tokens scores P+i+1 keys), per sequence (batch 1) unless a batch is named.
+XLA's own count at the `paper` sizes, 25-40% at `tiny`'s narrow widths); attention is counted
+causally (token i of a chunk after P cached tokens scores P+i+1 keys), per sequence (batch 1)
+unless a batch is named.
 """
 
 from __future__ import annotations

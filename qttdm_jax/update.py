@@ -33,7 +33,8 @@ class Learner:
 
     @property
     def acting_params(self) -> dict[str, Any]:
-        """What the planner's `Models` see: `{"tdm", "qt", "obs_norm"}`, without the model the agent does not train."""
+        """What the planner's `Models` see: `{"tdm", "qt", "obs_norm"}`, less the model the
+        agent does not train."""
         return dict(self.params, obs_norm=self.obs_stats)
 
 

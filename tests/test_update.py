@@ -58,8 +58,8 @@ def test_losses_are_the_models_losses_on_normalised_batches(obs_norm):
 @pytest.mark.parametrize("kind", ["qt-tdm", "tdm", "qt"])
 def test_a_learner_holds_only_the_models_its_agent_trains(kind):
     """The ablations keep neither the other model nor its Adam moments: the learner's bytes are
-    those of each trained model counted by its own init, times 2 + 2 (parameters, Adam's two
-    moments, and for the QT its EMA target), plus the observation statistics and counters."""
+    those of each trained model counted by its own init, times 3 (parameters and Adam's two
+    moments; 4 for the QT, with its EMA target), plus the observation statistics and counters."""
     config = make_config("reacher-easy", kind, "tiny")
     tdm_spec, qt_spec = models.make_specs(config, 11, 2)
     fns = make_learner(config, tdm_spec, qt_spec, total_updates=100)
@@ -71,9 +71,10 @@ def test_a_learner_holds_only_the_models_its_agent_trains(kind):
     def nbytes(tree):
         return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree))
 
-    model_bytes = {"tdm": nbytes(jax.eval_shape(lambda k: tdm.init(tdm_spec, k), jax.random.key(0))),
-                   "qt": nbytes(jax.eval_shape(lambda k: qt.init(qt_spec, k), jax.random.key(0)))}
-    want = 3 * model_bytes.get("tdm", 0) * ("tdm" in trained) + 4 * model_bytes["qt"] * (
-        "qt" in trained)
+    def init_bytes(init, spec):
+        return nbytes(jax.eval_shape(lambda k: init(spec, k), jax.random.key(0)))
+
+    model_bytes = {"tdm": init_bytes(tdm.init, tdm_spec), "qt": init_bytes(qt.init, qt_spec)}
+    want = sum({"tdm": 3, "qt": 4}[m] * model_bytes[m] for m in trained)
     small = nbytes(learner.obs_stats) + 64  # counters: Adam's counts, updates, skipped
     assert want <= nbytes(learner) <= want + small, (nbytes(learner), want)
