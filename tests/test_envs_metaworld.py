@@ -400,8 +400,9 @@ def test_mujoco_divergence_is_a_physics_error_and_the_next_episode_is_healthy(tm
     np.testing.assert_allclose(float(s3.reward[0]), r, rtol=1e-6)
 
 
-def test_invalid_action_is_flagged_and_out_of_range_actions_are_clipped():
+def test_invalid_action_is_flagged_and_out_of_range_actions_are_clipped(monkeypatch):
     env = envs.make("mw-hammer")
+    calls = record_steps(monkeypatch, env)
     key = jax.random.key(14)
     step = jax.jit(jax.vmap(env.step))
     s = jax.vmap(env.reset)(jnp.stack([key, key, key]))
@@ -409,7 +410,11 @@ def test_invalid_action_is_flagged_and_out_of_range_actions_are_clipped():
     s = step(s, acts)
     assert s.info["invalid_action"].tolist() == [True, False, False]
     assert s.done.tolist() == [True, False, False] and s.truncated.tolist() == [False] * 3
-    np.testing.assert_array_equal(np.asarray(s.obs[1]), np.asarray(s.obs[2]))  # clipped in JAX
+    np.testing.assert_array_equal(np.asarray(s.obs[1]), np.asarray(s.obs[2]))
+    # MetaWorld clips xyz itself, so equal observations alone would not show our clip: what
+    # reaches the simulator must already lie in [-1, 1] (the invalid lane's action is zeros)
+    (_, sent, _), = calls
+    np.testing.assert_array_equal(sent[1:], [[1.0, -1.0, 0.5, 1.0]] * 2)
 
 
 # ---- errors surface with the task and the lane --------------------------------------------------

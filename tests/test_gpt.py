@@ -166,6 +166,23 @@ def test_dropout_needs_key_and_is_random_only_in_training():
     np.testing.assert_array_equal(np.asarray(a), np.asarray(a2))
 
 
+def test_dropout_drops_at_its_rate_and_rescales_the_rest():
+    rate = 0.1
+    cut = round(rate * 65536)  # 6554: bits below it drop their element
+    x = jnp.full((6,), 3.0, jnp.float32)
+    bits = jnp.array([0, cut - 1, cut, cut + 1, 40000, 65535], jnp.uint16)
+    np.testing.assert_allclose(np.asarray(gpt.dropout_bits(x, rate, bits)),
+                               [0.0, 0.0] + [3.0 / 0.9] * 4, rtol=1e-7)
+    n = 200_000
+    bits = jax.random.bits(jax.random.key(3), (n,), jnp.uint16)
+    y = np.asarray(gpt.dropout_bits(jnp.ones((n,)), rate, bits))
+    dropped = np.mean(y == 0.0)
+    assert abs(dropped - rate) < 4 * np.sqrt(rate * (1 - rate) / n)  # binomial, 4 std
+    np.testing.assert_allclose(y[y != 0.0], 1.0 / (1.0 - rate), rtol=1e-7)
+    assert abs(y.mean() - 1.0) < 0.01  # inverted dropout keeps the expectation
+    np.testing.assert_array_equal(np.asarray(gpt.dropout_bits(x, 0.0, bits[:6])), np.asarray(x))
+
+
 def test_bfloat16_compute_is_close_to_float32():
     spec32 = gpt.GPTSpec(2, 2, 32, 12)
     spec16 = gpt.GPTSpec(2, 2, 32, 12, dtype="bfloat16")

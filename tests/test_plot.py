@@ -97,6 +97,19 @@ def test_runs_with_the_same_steps_are_pooled(tmp_path, close_figures):
     assert "2 seeds" in label and list(x) == [500, 1000] and list(y) == [2.0, 4.0]
 
 
+def test_the_band_is_one_std_over_the_seeds_either_side_of_the_mean(tmp_path, close_figures):
+    a = make_run(tmp_path, "a", evals=[(0, 500, 1.0, 0), (0, 1000, 2.0, 0)])
+    b = make_run(tmp_path, "b", evals=[(0, 500, 3.0, 0), (0, 1000, 6.0, 0)])
+    c = make_run(tmp_path, "c", evals=[(0, 500, 5.0, 0), (0, 1000, 7.0, 0)])
+    (band,) = plot.figure([a, b, c]).axes[0].collections
+    vertices = np.concatenate([p.vertices for p in band.get_paths()])
+    for step, values in ((500, [1.0, 3.0, 5.0]), (1000, [2.0, 6.0, 7.0])):
+        sd = np.sqrt(np.mean((np.array(values) - np.mean(values)) ** 2))  # population std
+        ys = vertices[vertices[:, 0] == step, 1]
+        assert min(ys) == pytest.approx(np.mean(values) - sd)
+        assert max(ys) == pytest.approx(np.mean(values) + sd)
+
+
 def test_a_run_named_twice_counts_once(tmp_path, monkeypatch, close_figures):
     a = make_run(tmp_path, "a", evals=[(0, 500, 1.0, 0), (0, 1000, 2.0, 0)])
     monkeypatch.chdir(tmp_path)

@@ -347,3 +347,34 @@ def test_an_interrupted_study_run_again_resumes_its_run(interrupted_study):
     # every evaluation once: the interrupted part kept, the rest trained after it
     evals = read_csv(run / "run" / "eval.csv")
     assert [int(r["env_step"]) for r in evals] == [480, 960, 1440, 1920]
+
+
+def _hand_made_run(out, task, evals, returns, successes):
+    """A finished run of `task` with final evaluations `evals` [(return, success)] per seed,
+    beside a random.json of the given episodes."""
+    (out / task).mkdir(parents=True)
+    (out / task / "random.json").write_text(json.dumps({"returns": returns,
+                                                        "successes": successes}))
+    run = out / task / "qt-tdm"
+    (run / "run").mkdir(parents=True)
+    rows = "".join(f"{s},2,400,{r - 50},0.0,0.0\n{s},4,800,{r},0.0,{p}\n"
+                   for s, (r, p) in enumerate(evals))
+    (run / "run" / "eval.csv").write_text(
+        "seed,iteration,env_step,return_mean,return_std,success_rate\n" + rows)
+    (run / "study.json").write_text(json.dumps({"rc": 0, "wall_s": 90.0, "cpu_s": 60.0}))
+
+
+def test_the_report_counts_the_seeds_above_random_mean_plus_two_std(tmp_path):
+    # random returns 0 and 2: mean 1, std 1, so the bar is 3.0 (strictly above it beats)
+    _hand_made_run(tmp_path, "reacher-easy", [(2.5, 0.0), (3.5, 0.0), (3.0, 0.0)], [0.0, 2.0],
+                   [0.0, 0.0])
+    # MetaWorld: random succeeds in 1 of 4 episodes (25%); a seed's success must exceed it
+    _hand_made_run(tmp_path, "mw-hammer", [(10.0, 0.25), (20.0, 0.5)], [4.0, 6.0, 4.0, 6.0],
+                   [0.0, 1.0, 0.0, 0.0])
+    rows = [ln.split(" | ") for ln in study.report(tmp_path).splitlines()[2:]]
+    assert [r[0] for r in rows] == ["| reacher-easy", "| mw-hammer"]
+    reacher, hammer = rows
+    assert reacher[2:8] == ["800", "2.5 / 3.5 / 3.0", "-", "1.0 +- 1.0", "-", "1/3 seeds"]
+    assert hammer[2:8] == ["800", "10.0 / 20.0", "25% / 50%", "5.0 +- 1.0", "25%",
+                           "2/2 seeds; success 1/2"]
+    assert reacher[8] == "1.5 min (1 CPU-min) |"
