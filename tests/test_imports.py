@@ -83,6 +83,30 @@ def test_layering():
             assert tops <= {"envs"}, (m, deps)
         if m == "qttdm_jax.gpt":
             assert deps <= {"qttdm_jax.checks"}, deps  # the transformer knows no RL
+        if m == "qttdm_jax.planner":  # the models reach it only as the `Models` bundle
+            assert deps <= {"qttdm_jax.checks", "qttdm_jax.bins", "qttdm_jax.config"}, deps
         if m in ("qttdm_jax.tdm", "qttdm_jax.qt", "qttdm_jax.planner"):
             assert not deps & {"qttdm_jax.update", "qttdm_jax.replay", "qttdm_jax.train",
                                "qttdm_jax.planner" if m != "qttdm_jax.planner" else ""}, (m, deps)
+
+
+def test_the_library_neither_prints_nor_parses_arguments_nor_writes_files():
+    """ARCHITECTURE.md: under qttdm_jax/ and envs/ only checkpoint.py writes files, and nothing
+    prints or parses a command line (those belong to experiments/)."""
+    banned_calls = {"print", "open", "input", "write_text", "write_bytes", "mkdir", "makedirs"}
+    banned_modules = {"argparse", "sys", "logging"}
+    seen = []
+    for m, path in modules().items():
+        if m.split(".")[0] not in ("qttdm_jax", "envs") or m == "qttdm_jax.checkpoint":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call):
+                f = node.func
+                name = f.id if isinstance(f, ast.Name) else getattr(f, "attr", None)
+                if name in banned_calls:
+                    seen.append((m, node.lineno, name))
+            elif isinstance(node, (ast.Import, ast.ImportFrom)):
+                names = [a.name for a in node.names] if isinstance(node, ast.Import) else [
+                    node.module or ""]
+                seen += [(m, node.lineno, n) for n in names if n.split(".")[0] in banned_modules]
+    assert len(modules()) > 30 and not seen, seen
