@@ -244,7 +244,8 @@ def test_video_of_the_first_episode(run, evaluated):
 
 def test_metaworld_video_replays_the_episode_exactly(tmp_path):
     """MetaWorld's frames come from a separate host simulator replaying the episode's actions
-    from the same reset seed: the replay must give the episode's own observations."""
+    from the same reset seed: the replay gives the episode's own observations (within the
+    1e-4 that `render_metaworld` says beyond; an observation 1e-3 off is said)."""
     code = "\n".join([
         "import jax, jax.numpy as jnp, numpy as np, envs",
         "from experiments import evaluate",
@@ -263,6 +264,10 @@ def test_metaworld_video_replays_the_episode_exactly(tmp_path):
         "said = []",
         "frames = evaluate.render_metaworld(env, k_reset, np.asarray(acts), np.asarray(obs), said.append)",
         "assert said == [], said",
+        "off = np.asarray(obs).copy()",  # the replay is compared with the episode given:
+        "off[-1, 0] += 1e-3",  # one observation off by 1e-3 is said
+        "evaluate.render_metaworld(env, k_reset, np.asarray(acts), off, said.append)",
+        "assert len(said) == 1 and 'drifted' in said[0] and '0.001' in said[0], said",
         "assert len(frames) == env.episode_length == 10, len(frames)",
         "f = np.stack(frames)",
         "assert f.shape[1:] == (evaluate.FRAME_HEIGHT, evaluate.FRAME_WIDTH, 3) and f.mean() > 10",
