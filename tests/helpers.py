@@ -2,6 +2,7 @@
 line that starts it, CSV reading, the subprocess environment, random parameter trees."""
 
 import csv
+import math
 import os
 import re
 import shlex
@@ -12,6 +13,7 @@ from typing import NamedTuple
 
 import jax
 import numpy as np
+from scipy.special import erf
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -51,6 +53,39 @@ def random_params(init, spec, seed=0, scale=0.5):
     shapes = jax.eval_shape(lambda k: init(spec, k), jax.random.key(0))
     return jax.tree.map(lambda s: (scale * rng.standard_normal(s.shape)).astype(np.float32),
                         shapes)
+
+
+def numpy_gpt(spec, params, x):
+    """minGPT forward in float64 numpy: pos, [LN], (x + attn(LN x)), (x + mlp(LN x)), LN_f."""
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), params)
+    x = np.asarray(x, np.float64)
+    B, T, D = x.shape
+    H, hd = spec.n_head, spec.head_dim
+
+    def ln(q, v):
+        mu = v.mean(-1, keepdims=True)
+        var = ((v - mu) ** 2).mean(-1, keepdims=True)
+        return (v - mu) / np.sqrt(var + 1e-5) * q["scale"] + q["bias"]
+
+    h = x + p["pos"][:T]
+    if spec.input_ln:
+        h = ln(p["ln_in"], h)
+    for l in range(spec.n_layer):
+        b = jax.tree.map(lambda a: a[l], p["blocks"])
+        qkv = ln(b["ln1"], h) @ b["qkv"]["w"] + b["qkv"]["b"]
+        q, k, v = (qkv[..., i * D:(i + 1) * D].reshape(B, T, H, hd) for i in range(3))
+        y = np.zeros((B, T, H, hd))
+        for bi in range(B):
+            for hi in range(H):
+                for t in range(T):
+                    s = k[bi, :t + 1, hi] @ q[bi, t, hi] / math.sqrt(hd)
+                    w = np.exp(s - s.max())
+                    y[bi, t, hi] = (w / w.sum()) @ v[bi, :t + 1, hi]
+        h = h + y.reshape(B, T, D) @ b["proj"]["w"] + b["proj"]["b"]
+        m = ln(b["ln2"], h) @ b["fc"]["w"] + b["fc"]["b"]
+        m = 0.5 * m * (1 + erf(m / math.sqrt(2)))  # exact GELU (torch.nn.GELU)
+        h = h + m @ b["out"]["w"] + b["out"]["b"]
+    return ln(p["ln_f"], h)
 
 
 def state_from_physics(env, qpos, qvel, *, time=0.0, qacc_warmstart=None, act=None, target=None):

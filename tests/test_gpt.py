@@ -1,18 +1,17 @@
 """gpt: causal pre-LN transformer with a chunked KV cache.
 
-References: a plain numpy minGPT forward written here from the block's definition, the uncached
-forward for the cache (which the numpy reference checks first), and exact causality.
+References: a plain numpy minGPT forward (`helpers.numpy_gpt`, from the block's definition),
+the uncached forward for the cache (which the numpy reference checks first), and exact
+causality.
 """
-
-import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.special import erf
 
 from qttdm_jax import gpt
+from helpers import numpy_gpt
 
 
 def random_params(init_fn, spec, seed=0, scale=0.3):
@@ -30,39 +29,6 @@ def make(spec, seed=0):
 
 # Tests call the jitted functions: one compilation instead of many eager op dispatches.
 apply = jax.jit(gpt.apply, static_argnums=0, static_argnames="train")
-
-
-def numpy_gpt(spec, params, x):
-    """minGPT forward in float64 numpy: pos, [LN], (x + attn(LN x)), (x + mlp(LN x)), LN_f."""
-    p = jax.tree.map(lambda a: np.asarray(a, np.float64), params)
-    x = np.asarray(x, np.float64)
-    B, T, D = x.shape
-    H, hd = spec.n_head, spec.head_dim
-
-    def ln(q, v):
-        mu = v.mean(-1, keepdims=True)
-        var = ((v - mu) ** 2).mean(-1, keepdims=True)
-        return (v - mu) / np.sqrt(var + 1e-5) * q["scale"] + q["bias"]
-
-    h = x + p["pos"][:T]
-    if spec.input_ln:
-        h = ln(p["ln_in"], h)
-    for l in range(spec.n_layer):
-        b = jax.tree.map(lambda a: a[l], p["blocks"])
-        qkv = ln(b["ln1"], h) @ b["qkv"]["w"] + b["qkv"]["b"]
-        q, k, v = (qkv[..., i * D:(i + 1) * D].reshape(B, T, H, hd) for i in range(3))
-        y = np.zeros((B, T, H, hd))
-        for bi in range(B):
-            for hi in range(H):
-                for t in range(T):
-                    s = k[bi, :t + 1, hi] @ q[bi, t, hi] / math.sqrt(hd)
-                    w = np.exp(s - s.max())
-                    y[bi, t, hi] = (w / w.sum()) @ v[bi, :t + 1, hi]
-        h = h + y.reshape(B, T, D) @ b["proj"]["w"] + b["proj"]["b"]
-        m = ln(b["ln2"], h) @ b["fc"]["w"] + b["fc"]["b"]
-        m = 0.5 * m * (1 + erf(m / math.sqrt(2)))  # exact GELU (torch.nn.GELU)
-        h = h + m @ b["out"]["w"] + b["out"]["b"]
-    return ln(p["ln_f"], h)
 
 
 SPEC = gpt.GPTSpec(n_layer=2, n_head=2, d_model=16, max_len=12)

@@ -1,8 +1,12 @@
 """qt (eq. 1, 2, 4, 9): Q-values, greedy decoding, per-dimension Bellman targets, loss, EMA.
 
-References: brute-force enumeration of all K^N actions, plain Python loops written from eq. 2 and
-the smooth-L1 definition, hand parameter counts, and a bandit with a known optimum.
+References: a plain numpy forward written from the paper's description (state token, one
+embedding table per action dimension, positions, test_gpt's numpy GPT, two ReLU Q heads),
+brute-force enumeration of all K^N actions, plain Python loops written from eq. 2 and the
+smooth-L1 definition, hand parameter counts, and a bandit with a known optimum.
 """
+
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -12,7 +16,7 @@ import pytest
 
 from qttdm_jax import qt
 from qttdm_jax.config import QTConfig, make_config
-from helpers import random_params as _random_params
+from helpers import numpy_gpt, random_params as _random_params
 
 CFG = QTConfig(n_layer=1, n_head=2, d_model=16, embd_pdrop=0.0, attn_pdrop=0.0, resid_pdrop=0.0)
 SPEC = qt.QTSpec(CFG, obs_size=3, action_size=3, num_bins=5, discount=0.9)
@@ -88,6 +92,56 @@ def test_q_values_are_autoregressive():
             assert np.abs(q[:, j + 1, j + 1] - q[:, 0, j + 1]).max() > 1e-4
     # a^N is never an input
     np.testing.assert_allclose(q[:, 3], q[:, 0], atol=1e-6)
+
+
+def numpy_q_values(cfg, num_bins, params, obs, action_bins):
+    """Both heads' Q in float64 numpy, written from the paper (Sec. III-A, Fig. 2b, Sec. V's
+    heads): N tokens `[s, a^1..a^{N-1}]` (a^N is never an input), s a learned Linear of the
+    state and a^i the row of its bin in dimension i's OWN table (`action_emb[i-1]`), learned
+    positions from 0, no input LayerNorm, the minGPT trunk, then per head
+    `Linear(D, D) - ReLU - Linear(D, K)` on every token: token i gives Q over the bins of
+    dimension i+1. `obs [B, M]`, `action_bins [B, N]` -> `[2, B, N, K]`."""
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), params)
+    obs = np.asarray(obs, np.float64)
+    B, N = action_bins.shape
+    x = np.zeros((B, N, cfg.d_model))
+    for b in range(B):
+        x[b, 0] = obs[b] @ p["obs_emb"]["w"] + p["obs_emb"]["b"]
+        for i in range(1, N):  # token i embeds a^i (1-based) with table i
+            x[b, i] = p["action_emb"][i - 1, action_bins[b, i - 1]]
+    trunk = SimpleNamespace(n_layer=cfg.n_layer, n_head=cfg.n_head,
+                            head_dim=cfg.d_model // cfg.n_head, input_ln=False)
+    h = numpy_gpt(trunk, p["gpt"], x)
+    hp = p["heads"]
+    q = np.zeros((2, B, N, num_bins))
+    for head in range(2):
+        z = np.maximum(h @ hp["w1"][head] + hp["b1"][head], 0.0)
+        q[head] = z @ hp["w2"][head] + hp["b2"][head]
+    return q
+
+
+def test_q_values_match_a_numpy_reference():
+    """q_values against `numpy_q_values` at a small spec whose every parameter (the
+    zero-initialised tables and last layers, LayerNorms included) is random. greedy is pinned to
+    q_values by the brute-force and recompute tests below."""
+    cfg = QTConfig(n_layer=2, n_head=2, d_model=16, embd_pdrop=0.0, attn_pdrop=0.0,
+                   resid_pdrop=0.0)
+    spec = qt.QTSpec(cfg, obs_size=4, action_size=3, num_bins=6, discount=0.9)
+    params = random_params(spec, 11)
+    # the reference reads every leaf: nothing of the model goes unchecked
+    assert set(params) == {"obs_emb", "action_emb", "gpt", "heads"}
+    assert set(params["gpt"]) == {"pos", "blocks", "ln_f"}
+    assert set(params["gpt"]["blocks"]) == {"ln1", "qkv", "proj", "ln2", "fc", "out"}
+    assert set(params["heads"]) == {"w1", "b1", "w2", "b2"}
+    assert params["action_emb"].shape == (2, 6, 16) and params["gpt"]["pos"].shape == (3, 16)
+    rng = np.random.default_rng(11)
+    obs = rng.standard_normal((4, 4)).astype(np.float32)
+    bins = rng.integers(0, 6, (4, 3)).astype(np.int32)
+    got = np.asarray(q_values(spec, params, obs, bins))
+    want = numpy_q_values(cfg, 6, params, obs, bins)
+    assert got.shape == (2, 4, 3, 6) and got.dtype == np.float32
+    assert np.abs(want).max() > 0.5 and np.abs(want[0] - want[1]).max() > 0.1  # heads differ
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
 
 
 def test_greedy_equals_brute_force_argmax():

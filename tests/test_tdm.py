@@ -1,12 +1,16 @@
 """tdm (eq. 3, 8), its FLOP model and the describe command.
 
-References: hand-computed parameter and FLOP counts, exact causality, the uncached recompute and
-teacher forcing for the cached rollout, a numpy eq. 8, a known linear system, dm_control's and
-MetaWorld's own observation/action sizes, XLA's cost analysis.
+References: a plain numpy forward written from the paper's description (state token, one
+embedding table per action dimension, positions and input LayerNorm, test_gpt's numpy GPT,
+LeakyReLU heads at each step's last action token), hand-computed parameter and FLOP counts, exact
+causality, the uncached recompute and teacher forcing for the cached rollout, a numpy eq. 8, a
+known linear system, dm_control's and MetaWorld's own observation/action sizes, XLA's cost
+analysis.
 """
 
 import json
 import math
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -17,7 +21,7 @@ import pytest
 from experiments import describe
 from qttdm_jax import flops, tdm
 from qttdm_jax.config import TDMConfig, make_config
-from helpers import random_params as _random_params
+from helpers import numpy_gpt, random_params as _random_params
 
 CFG = TDMConfig(n_layer=1, n_head=2, d_model=16, context_steps=4, head_hidden=16, head_layers=2,
                 embd_pdrop=0.0, attn_pdrop=0.0, resid_pdrop=0.0, head_pdrop=0.0)
@@ -95,6 +99,62 @@ def test_causality():
     s2 = np.asarray(forward(SPEC, params, obs[:1], bins2)[0])
     np.testing.assert_allclose(s2[0, 0], s[0, 0], atol=1e-6)
     assert np.abs(s2[0, 1] - s[0, 1]).min() > 0
+
+
+def numpy_forward(cfg, params, obs, action_bins):
+    """TDM predictions in float64 numpy, written from the paper (Sec. III-A, Fig. 2a, Sec. V's
+    heads, Tables 3-4): per step t the tokens `[s_t, a_t^1..a_t^N]`, s_t a learned Linear of the
+    state and a_t^n the row of its bin in dimension n's OWN table (`action_emb[n-1]`); learned
+    positions from 0 and a LayerNorm on the input sequence; the minGPT trunk; at each step's
+    LAST action token (which has seen s_<=t, a_<=t) the next-state and reward MLPs, Linear layers
+    with LeakyReLU (torch's default slope 0.01) between them. `obs [B, T, M]`,
+    `action_bins [B, T, N]` -> `(next_obs [B, T, M], reward [B, T])`."""
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), params)
+    obs = np.asarray(obs, np.float64)
+    B, T, N = action_bins.shape
+    x = np.zeros((B, T * (N + 1), cfg.d_model))
+    for b in range(B):
+        for t in range(T):
+            x[b, t * (N + 1)] = obs[b, t] @ p["obs_emb"]["w"] + p["obs_emb"]["b"]
+            for n in range(1, N + 1):  # a_t^n (1-based) with table n
+                x[b, t * (N + 1) + n] = p["action_emb"][n - 1, action_bins[b, t, n - 1]]
+    trunk = SimpleNamespace(n_layer=cfg.n_layer, n_head=cfg.n_head,
+                            head_dim=cfg.d_model // cfg.n_head, input_ln=True)
+    y = numpy_gpt(trunk, p["gpt"], x)
+    h = y[:, [t * (N + 1) + N for t in range(T)]]  # [B, T, D]
+
+    def mlp(layers, v):
+        for layer in layers[:-1]:
+            v = v @ layer["w"] + layer["b"]
+            v = np.where(v > 0, v, 0.01 * v)
+        return v @ layers[-1]["w"] + layers[-1]["b"]
+
+    return mlp(p["state_head"], h), mlp(p["reward_head"], h)[..., 0]
+
+
+def test_forward_matches_a_numpy_reference():
+    """forward against `numpy_forward` at a small spec whose every parameter (the
+    zero-initialised tables and last layers, LayerNorms included) is random, over the whole
+    context (every position). rollout is pinned to forward by the teacher-forcing test below."""
+    cfg = TDMConfig(n_layer=2, n_head=2, d_model=16, context_steps=3, head_hidden=24,
+                    head_layers=2, embd_pdrop=0.0, attn_pdrop=0.0, resid_pdrop=0.0,
+                    head_pdrop=0.0)
+    spec = tdm.TDMSpec(cfg, obs_size=4, action_size=3, num_bins=6)
+    params = random_params(spec, 11)
+    # the reference reads every leaf: nothing of the model goes unchecked
+    assert set(params) == {"obs_emb", "action_emb", "gpt", "state_head", "reward_head"}
+    assert set(params["gpt"]) == {"pos", "blocks", "ln_f", "ln_in"}
+    assert set(params["gpt"]["blocks"]) == {"ln1", "qkv", "proj", "ln2", "fc", "out"}
+    assert params["action_emb"].shape == (3, 6, 16) and params["gpt"]["pos"].shape == (12, 16)
+    assert [layer["w"].shape for layer in params["state_head"]] == [(16, 24), (24, 24), (24, 4)]
+    assert [layer["w"].shape for layer in params["reward_head"]] == [(16, 24), (24, 24), (24, 1)]
+    obs, bins = data(spec, 3, 3, 11)
+    s, r = (np.asarray(a) for a in forward(spec, params, obs, bins))
+    s_ref, r_ref = numpy_forward(cfg, params, obs, bins)
+    assert s.shape == (3, 3, 4) and r.shape == (3, 3) and s.dtype == r.dtype == np.float32
+    assert np.abs(s_ref).max() > 0.5 and np.abs(r_ref).max() > 0.5
+    np.testing.assert_allclose(s, s_ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(r, r_ref, rtol=1e-5, atol=1e-5)
 
 
 def test_loss_is_eq8():
