@@ -328,6 +328,42 @@ def test_gpt_flops_agree_with_xla_cost_analysis():
     assert 0.95 < ours / xla <= 1.0, (ours, xla)
 
 
+def test_qt_and_update_flops_agree_with_xla_cost_analysis():
+    """The QT's forward and greedy decode, and both models' update (forward + backward, the QT's
+    target passes), counted by hand in `flops`, against XLA's count of the same programs at
+    walker-walk's `paper` sizes (lowered only, not compiled)."""
+    from qttdm_jax import qt
+
+    cfg = make_config("walker-walk")
+    q_spec, t_spec = qt.QTSpec.from_config(cfg, 24, 6), tdm.TDMSpec.from_config(cfg, 24, 6)
+    q_par = jax.eval_shape(lambda k: qt.init(q_spec, k), jax.random.key(0))
+    t_par = jax.eval_shape(lambda k: tdm.init(t_spec, k), jax.random.key(0))
+
+    def xla(fn, *args):
+        return jax.jit(fn).lower(*args).cost_analysis()["flops"]
+
+    S, f32, i32 = jax.ShapeDtypeStruct, jnp.float32, jnp.int32
+    B, n, L, TB = q_spec.cfg.batch_size, cfg.qt.n_step, t_spec.cfg.context_steps, 8
+    q_batch = {"obs": S((B, 24), f32), "next_obs": S((B, 24), f32),
+               "action_bins": S((B, 6), i32), "rewards": S((B, n), f32),
+               "discount": S((B,), f32), "mc_return": S((B,), f32)}
+    t_batch = {"obs": S((TB, L + 1, 24), f32), "action_bins": S((TB, L, 6), i32),
+               "reward": S((TB, L), f32)}
+    pairs = {
+        "qt_forward": (flops.qt_forward(q_spec), xla(
+            lambda p, o, a: qt.q_values(q_spec, p, o, a), q_par, S((1, 24), f32), S((1, 6), i32))),
+        "qt_greedy": (flops.qt_greedy(q_spec), xla(
+            lambda p, o: qt.greedy(q_spec, p, o), q_par, S((1, 24), f32))),
+        "qt_update": (flops.update(None, q_spec)["qt_flops"], xla(jax.value_and_grad(
+            lambda p, t, b: qt.loss(q_spec, p, t, b)[0]), q_par, q_par, q_batch)),
+        "tdm_update": (flops.update(t_spec, None, tdm_batch=TB)["tdm_flops"], xla(
+            jax.value_and_grad(lambda p, b: tdm.loss(t_spec, p, b)[0]), t_par, t_batch)),
+    }
+    # XLA counts the elementwise rest too (LayerNorm, GELU, softmax, the losses): 5-8% here
+    for name, (ours, theirs) in pairs.items():
+        assert 0.9 < ours / theirs <= 1.0, (name, ours, theirs)
+
+
 def test_walker_planning_and_update_flops_near_reference_estimates():
     cfg = make_config("walker-walk")
     d = describe.describe("walker-walk")
