@@ -113,8 +113,9 @@ def can_sample(buffer: Buffer) -> jax.Array:
 
 
 def _check_not_empty_if_concrete(buffer: Buffer) -> None:
-    # Only an eager call can raise; under jit/vmap the count is a tracer and the contract holds.
-    if not isinstance(buffer.count, jax.core.Tracer) and buffer.count == 0:
+    # Only a concrete count can raise (a buffer passed into jit/vmap has a traced one); int(),
+    # not `== 0`, since under jit a comparison of even a captured concrete count is traced.
+    if not isinstance(buffer.count, jax.core.Tracer) and int(buffer.count) == 0:
         raise ValueError("cannot sample from an empty replay buffer (check can_sample(buffer))")
 
 

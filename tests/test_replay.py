@@ -407,7 +407,13 @@ def test_empty_buffer_contract():
     for out in jax.tree.map(np.asarray, outs):  # zeros of slot 0, never NaN
         assert all(np.all(v == 0) for k, v in out.items() if k != "discount")
         assert np.all(np.isfinite(out.get("discount", 0.0)))
-    assert bool(replay.can_sample(add(buf, *random_episode(np.random.default_rng(0)))))
+    full = add(buf, *random_episode(np.random.default_rng(0)))
+    assert bool(replay.can_sample(full))
+    # a buffer captured by a jitted function (not passed in) has a concrete count: checked
+    with pytest.raises(ValueError, match="empty"):
+        jax.jit(lambda k: replay.sample_segments(buf, k, 4, 2))(jax.random.key(0))
+    seg = jax.jit(lambda k: replay.sample_segments(full, k, 4, 2))(jax.random.key(0))
+    assert seg["obs"].shape == (4, 3, M)
 
 
 def test_grow_keeps_episodes_in_order_and_sampling():
