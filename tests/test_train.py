@@ -164,23 +164,127 @@ def test_observation_statistics_cover_every_stored_observation(runs, trainer):
                                    atol=1e-5)
 
 
-def test_diverged_physics_is_counted_and_never_stored(runs):
+def _training_episode_keys(seed, iteration, envs_per_seed=1):
+    """[(reset key, step key)] of the training episodes of `iteration` of the run of `seed`,
+    derived here as train.py documents it, not by its helpers: Trainer.init splits the seed's key
+    into (learner, run); _iteration splits fold_in(run, i) into (collect, update); _collect splits
+    collect into one key per env (_episode_keys); _episode splits that into (reset, steps)
+    (_reset_and_steps), and decision t draws from fold_in(steps, t)."""
+    run_key = jax.random.split(jax.random.PRNGKey(seed))[1]
+    collect = jax.random.split(jax.random.fold_in(run_key, iteration))[0]
+    return [tuple(jax.random.split(k)) for k in jax.random.split(collect, envs_per_seed)]
+
+
+@pytest.fixture(scope="module")
+def replay_episode():
+    """Replays stored action bins through an env built here (not the trainer's), decision by
+    decision in a Python loop: (reset key, bins [T, N]) -> (obs [T+1, M], reward [T], success
+    and physics_error [T] of each decision)."""
+    config = make_config("reacher-easy", "qt-tdm", "tiny", SMALL)
+    env = envs.make(config.task, **config.env.overrides())
+    k = config.agent.num_bins
+    reset, step = jax.jit(env.reset), jax.jit(env.step)
+
+    def replay(reset_key, action_bins):
+        es = reset(reset_key)
+        obs, rew, succ, err = [np.asarray(es.obs)], [], [], []
+        for b in np.asarray(action_bins, np.int64):
+            assert np.all((b >= 0) & (b < k))
+            # bin b stands for -1 + 2 b / (K - 1) (bins.py), computed here in numpy
+            es = step(es, ((2.0 * b - (k - 1)) / (k - 1)).astype(np.float32))
+            obs.append(np.asarray(es.obs))
+            rew.append(np.asarray(es.reward))
+            succ.append(np.asarray(es.info["success"]))
+            err.append(np.asarray(es.info["physics_error"]))
+        return np.stack(obs), np.stack(rew), np.stack(succ), np.stack(err)
+
+    return replay
+
+
+def _uniform_draws(step_key, decisions, action_size, num_bins):
+    """The seed phase's bins of an episode: uniform over [0, K) from fold_in(steps, t)."""
+    return np.stack([np.asarray(jax.random.randint(jax.random.fold_in(step_key, t),
+                                                   (action_size,), 0, num_bins, jnp.int32))
+                     for t in range(decisions)])
+
+
+def test_the_buffer_holds_the_episodes_the_env_produced(runs, trainer, replay_episode):
+    """Every stored episode of the module's run (seed phase and planning) is what the env does
+    under the stored action bins: replayed from the episode's reset key through an env built
+    here, its observations (s_0 .. s_T) and rewards (r_0 .. r_{T-1}) are the stored ones, and
+    the logged episode_return and success are the replay's return and last-step success. The
+    seed phase's bins are the uniform draws over all K bins; the planner's are not."""
+    state, m = runs["01"]
+    T, K = trainer.schedule.episode_length, trainer.config.agent.num_bins
+    N = trainer.action_size
+    buf = jax.tree.map(np.asarray, state.buffer)
+    assert np.all(buf.count == ITERATIONS)  # capacity ITERATIONS, 1 env: slot i = iteration i
+    seed_bins = []
+    for lane, seed in enumerate((0, 1)):
+        np.testing.assert_array_equal(
+            np.asarray(state.key[lane]), np.asarray(jax.random.split(jax.random.PRNGKey(seed))[1]))
+        for i in range(ITERATIONS):
+            ((k_reset, k_steps),) = _training_episode_keys(seed, i)
+            stored_bins = buf.action_bins[lane, i]
+            obs, rew, succ, err = replay_episode(k_reset, stored_bins)
+            where = f"seed {seed} iteration {i}"
+            assert obs.shape == buf.obs[lane, i].shape == (T + 1, trainer.obs_size)
+            assert not err.any(), where
+            # one compiled episode (vmapped, scanned) against single jitted steps: rounding only
+            np.testing.assert_allclose(buf.obs[lane, i], obs, rtol=1e-5, atol=1e-5,
+                                       err_msg=where)
+            np.testing.assert_allclose(buf.reward[lane, i], rew, rtol=1e-6, atol=1e-6,
+                                       err_msg=where)
+            np.testing.assert_allclose(m["episode_return"][lane, i, 0], rew.sum(), rtol=1e-6,
+                                       err_msg=where)
+            np.testing.assert_allclose(buf.episode_return[lane, i], rew.sum(), rtol=1e-6,
+                                       err_msg=where)
+            assert m["success"][lane, i, 0] == succ[-1], where
+            draws = _uniform_draws(k_steps, T, N, K)
+            if i < SEED_PHASE:
+                np.testing.assert_array_equal(stored_bins, draws, err_msg=where)
+                seed_bins.append(stored_bins)
+            else:  # planned: agrees with the uniform draws only by chance (1 in K)
+                assert np.mean(stored_bins == draws) < 0.3, where
+    # the seed phase's bins cover all K bins about evenly (chi-square, 15 dof: p = 0.001 at 37.7)
+    counts = np.bincount(np.concatenate(seed_bins).ravel(), minlength=K)
+    assert counts.shape == (K,) and np.all(counts > 0), counts
+    expected = counts.sum() / K
+    assert np.sum((counts - expected) ** 2 / expected) < 37.7, counts
+    # the reward is not all zeros, so the reward comparisons above compare something
+    assert buf.reward.sum() > 0
+
+
+def test_diverged_physics_is_counted_and_never_stored(runs, replay_episode):
     """A lane whose MJX physics goes non-finite mid-episode: the iteration's metrics count it,
-    the replay buffer holds only finite numbers, and the next episode is healthy."""
+    the replay buffer holds only finite numbers, and the next episode is healthy.
+
+    Only the run's first episode diverges (at its decision 5): its reset key arms the wrapper.
+    From that decision on the episode holds its last finite observation with reward 0 (the
+    contract of envs.core.stepped and Trainer._episode); the decisions before it, and the next
+    two episodes (random, then planned after updates on the diverged data), are what a healthy
+    env does under the stored actions."""
     from envs.core import Wrapper
 
-    class DivergeAt(Wrapper):  # the physics of decision 5 of the first episodes blows up
+    ((first_reset, _),) = _training_episode_keys(0, 0)
+
+    class DivergeOnce(Wrapper):  # the physics of decision 5 of the episode of one reset blows up
+        def reset(self, key):
+            s = self.env.reset(key)
+            return s.replace(info=dict(s.info, diverge=jnp.all(key == first_reset)))
+
         def step(self, state, action):
-            bad = (state.info["steps"] == 5) & (state.data.time < 1.0)
+            bad = state.info["diverge"] & (state.info["steps"] == 5)
             d = state.data
             return self.env.step(state.replace(data=d.replace(
                 qvel=jnp.where(bad, jnp.nan, d.qvel))), action)
 
     config = make_config("reacher-easy", "qt-tdm", "tiny", SMALL)
     env = envs.make(config.task, **config.env.overrides())
-    t = train_lib.make_train(config, DivergeAt(env))
+    t = train_lib.make_train(config, DivergeOnce(env))
     state = t.init(jax.random.PRNGKey(0))
-    state, m = jax.jit(t.run, static_argnums=2)(state, 0, 1)
+    iterations = SEED_PHASE + 1
+    state, m = jax.jit(t.run, static_argnums=2)(state, 0, iterations)
     assert int(m["physics_errors"][0, 0]) == 1
     assert np.isfinite(np.asarray(state.buffer.obs)).all()
     assert np.isfinite(np.asarray(state.buffer.reward)).all()
@@ -188,6 +292,30 @@ def test_diverged_physics_is_counted_and_never_stored(runs):
     assert np.all(rewards[5:] == 0)  # after the divergence: the last finite obs, reward 0
     # the same run on the healthy env (the module's runs) counts none
     assert np.all(runs["01"][1]["physics_errors"] == 0)
+
+    # one diverged episode, then healthy ones (each episode resets the physics)
+    np.testing.assert_array_equal(np.asarray(m["physics_errors"])[:, 0], [1] + [0] * SEED_PHASE)
+    obs = np.asarray(state.buffer.obs)  # [capacity, T+1, M]
+    bins_ = np.asarray(state.buffer.action_bins)
+    # obs[t + 1] follows decision t: decision 5 diverged, so s_6 .. s_T hold s_5
+    np.testing.assert_array_equal(obs[0, 6:], np.broadcast_to(obs[0, 5], obs[0, 6:].shape))
+    assert not np.allclose(obs[0, 5], obs[0, 4])  # s_5 is a real step, not a held one
+    clean_obs, clean_rew, _, _ = replay_episode(first_reset, bins_[0])
+    np.testing.assert_allclose(obs[0, :6], clean_obs[:6], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(rewards[:5], clean_rew[:5], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(m["episode_return"])[0, 0], rewards[:5].sum())
+    for i in range(1, iterations):
+        ((k_reset, _),) = _training_episode_keys(0, i)
+        o, r, _, err = replay_episode(k_reset, bins_[i])
+        assert not err.any()
+        np.testing.assert_allclose(obs[i], o, rtol=1e-5, atol=1e-5, err_msg=f"episode {i}")
+        np.testing.assert_allclose(np.asarray(state.buffer.reward[i]), r, rtol=1e-6, atol=1e-6)
+        assert not np.allclose(obs[i, -1], obs[i, -2])  # still moving at the end
+    # learning on the diverged episode stayed finite
+    assert np.all(np.isfinite(np.asarray(m["tdm_loss"])[SEED_PHASE - 1:]))
+    assert np.all(np.isfinite(np.asarray(m["qt_loss"])[SEED_PHASE - 1:]))
+    assert all(np.isfinite(np.asarray(x)).all()
+               for x in jax.tree.leaves(state.learner.obs_stats))
 
 
 def test_an_env_not_built_from_the_config_is_refused():
