@@ -65,3 +65,11 @@ def test_invalid_arguments():
     # traced out-of-range bins are clipped
     np.testing.assert_array_equal(np.asarray(jax.jit(lambda b: from_bins(b, 5))(jnp.array([-3, 9]))),
                                   [-1.0, 1.0])
+
+
+def test_halfway_values_round_to_the_even_bin():
+    # K=5: bins at -1, -0.5, 0, 0.5, 1; these values lie exactly halfway (exact in float32),
+    # and Python's round() (half to even) of (x + 1) * 2 gives the bins
+    x = np.array([-0.75, -0.25, 0.25, 0.75], np.float32)
+    assert [round((float(v) + 1) * 2) for v in x] == [0, 2, 2, 4]
+    np.testing.assert_array_equal(np.asarray(to_bins(x, 5)), [0, 2, 2, 4])

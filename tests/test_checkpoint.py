@@ -2,6 +2,7 @@
 SIGKILL of a writer mid-save), the fallback past a damaged newest checkpoint, and clear errors for
 damaged checkpoints and wrong templates."""
 
+import json
 import os
 import pathlib
 import signal
@@ -354,6 +355,26 @@ def test_restore_newest_falls_back_past_damaged_ones(tmp_path, capfd):
     truncate(tmp_path / "10")
     with pytest.raises(ckpt.CheckpointError, match="restores"):
         ckpt.restore_newest(tmp_path, states[10])
+
+
+def test_another_format_or_an_unreadable_meta_is_named_and_skipped(tmp_path):
+    """A checkpoint whose meta records another checkpoint format, or whose meta file does not
+    read, is refused with that reason; restore_newest then falls back to the older one."""
+    states = {s: saved(tmp_path, s)[0] for s in (10, 20, 30)}
+    meta = tmp_path / "30" / "meta" / "metadata"  # orbax's JsonSave of the checkpoint's meta
+    record = json.loads(meta.read_text())
+    assert record["format_version"] == ckpt.FORMAT_VERSION == 2
+    meta.write_text(json.dumps(dict(record, format_version=1)))
+    with pytest.raises(ckpt.CheckpointError,
+                       match="30 has checkpoint format 1; this code reads format 2"):
+        ckpt.restore(tmp_path, states[30])
+    meta20 = tmp_path / "20" / "meta" / "metadata"
+    meta20.write_text(meta20.read_text()[:20])
+    with pytest.raises(ckpt.CheckpointError, match="20 is damaged: its metadata does not read"):
+        ckpt.restore(tmp_path, states[20], step=20)
+    got = ckpt.restore_newest(tmp_path, states[10])
+    assert got.step == 10 and [s for s, _ in got.skipped] == [30, 20]
+    assert_bitwise_equal(got.state, states[10])
 
 
 QUIET_CHILD = textwrap.dedent("""
