@@ -160,6 +160,32 @@ def test_sequence_returns_match_python_loop(kind):
     np.testing.assert_allclose(f, ref, rtol=1e-5, atol=1e-5)
 
 
+def test_the_terminal_value_is_the_greedy_prefixs_even_when_proposals_take_random_bins():
+    """V(s_H) is the QT's value at its own greedy prefix (no random bins) however many random
+    bins the QT-sampled proposals take (`planner.qt_random_prob`): here the value depends on the
+    bins the QT chose, so a random prefix would change F."""
+    k, gain = 16, 10.0
+    base = models_for(k)
+
+    def greedy(p, s, key, random_prob):  # the value of the bins actually chosen
+        b, _ = base.greedy(p, s, key, random_prob)
+        return b, gain * jnp.sum(-1.0 + 2.0 * b.astype(jnp.float32) / (k - 1), -1)
+
+    m = dataclasses.replace(base, greedy=greedy)
+    cfg = config("qt-tdm", k, qt_random_prob=0.9)
+    rng = np.random.default_rng(4)
+    p = make_params(rng.uniform(-0.5, 0.5, (H, N)), pol_bias=rng.uniform(-0.9, 0.9, N))
+    obs = rng.uniform(-1, 1, N).astype(np.float32)
+    bins = rng.integers(0, k, (5, H, N)).astype(np.int32)
+    f = jax.jit(P.sequence_returns, static_argnums=(0, 1))(cfg, m, p, jnp.asarray(obs),
+                                                         jnp.asarray(bins), jax.random.key(0))
+    # pol_gain 0: the greedy bins are the nearest bins of pol_bias whatever the state
+    greedy_bins = np.floor((np.asarray(p["pol_bias"], np.float64) + 1) * (k - 1) / 2 + 0.5)
+    value = gain * np.sum(np_from_bins(greedy_bins, k))
+    ref = [np_rollout_return(p, k, obs, b, 0.98, False) + 0.98 ** H * value for b in bins]
+    np.testing.assert_allclose(f, ref, rtol=1e-5, atol=1e-5)
+
+
 def test_update_distribution_matches_numpy_eq11():
     rng = np.random.default_rng(2)
     values = rng.uniform(-1, 1, (40, H, 2)).astype(np.float32)
