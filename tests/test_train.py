@@ -255,6 +255,34 @@ def test_the_buffer_holds_the_episodes_the_env_produced(runs, trainer, replay_ep
     assert buf.reward.sum() > 0
 
 
+def test_the_qt_agents_epsilon_greedy_follows_the_runs_decision_count():
+    """The model-free agent's training actions are whole uniform random actions with probability
+    epsilon(d), d the run's decision index (iteration * T + t, not t within the episode), falling
+    from 1.0 to 0.01 over the budget's decisions (epsilon_decay=1): each decision's coin and
+    random action are recomputed here from its key, as train.py documents the derivation
+    (fold_in(steps, t) -> (act, eps); eps -> (coin, action))."""
+    config = make_config("reacher-easy", "qt", "tiny", SMALL + ["planner.epsilon_decay=1.0"])
+    env = envs.make(config.task, **config.env.overrides())
+    t = train_lib.make_train(config, env)
+    T, K, N = t.schedule.episode_length, config.agent.num_bins, t.action_size
+    state, _ = jax.jit(t.run, static_argnums=2)(t.init(jax.random.PRNGKey(3)), 0, ITERATIONS)
+    stored = np.asarray(state.buffer.action_bins)
+    total = ITERATIONS * T
+    coins = []
+    for i in range(SEED_PHASE, ITERATIONS):  # the planner's iterations
+        ((_, k_steps),) = _training_episode_keys(3, i)
+        for step in range(T):
+            k_eps = jax.random.split(jax.random.fold_in(k_steps, step))[1]
+            k_coin, k_action = jax.random.split(k_eps)
+            eps = 1.0 + min((i * T + step) / total, 1.0) * (0.01 - 1.0)
+            coin = float(jax.random.uniform(k_coin)) < eps
+            drawn = np.asarray(jax.random.randint(k_action, (N,), 0, K, jnp.int32))
+            assert np.array_equal(stored[i, step], drawn) == coin, (i, step, eps)
+            coins.append(coin)
+    # about sum(eps) = 55 of the 160 decisions: both kinds occur, so both branches are checked
+    assert 40 < sum(coins) < 95, sum(coins)
+
+
 def test_diverged_physics_is_counted_and_never_stored(runs, replay_episode):
     """A lane whose MJX physics goes non-finite mid-episode: the iteration's metrics count it,
     the replay buffer holds only finite numbers, and the next episode is healthy.
