@@ -7,6 +7,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from experiments import train as cli
@@ -747,8 +748,23 @@ def test_a_checkpoint_restores_for_an_evaluation_of_other_episodes(full_run):
     saved = make_train(config, env)
     other = make_train(override(config, ("train.eval_episodes", config.train.eval_episodes + 1)),
                        env)
-    _, iteration = restore_run(other, saved, seeds, full_run / "checkpoints", say=lambda m: None)
+    state, iteration = restore_run(other, saved, seeds, full_run / "checkpoints",
+                                   say=lambda m: None)
     assert iteration == 6
+    _assert_holds_the_logged_episodes(state, full_run, seeds)
+
+
+def _assert_holds_the_logged_episodes(state, run, seeds):
+    """A restored state is the run's, not a fresh one: its buffer holds each seed's episodes
+    (slot i: iteration i), whose rewards sum to the returns metrics.csv logged as they trained."""
+    rewards = np.asarray(state.buffer.reward)  # [seeds, capacity, T]
+    rows = read_csv(run / "metrics.csv")
+    assert len(rows) == len(seeds) * 6
+    for r in rows:
+        lane, i = seeds.index(int(r["seed"])), int(r["iteration"])
+        assert rewards[lane, i].sum() == pytest.approx(float(r["episode_return"]), rel=1e-5,
+                                                       abs=1e-4), r
+    assert rewards.sum() > 0  # the comparison compares something
 
 
 _STOP_SCRIPT = """
@@ -851,8 +867,10 @@ def test_a_run_format_1_checkpoint_of_qt_tdm_restores(full_run, tmp_path):
     run = tmp_path / "copy"
     shutil.copytree(full_run, run)
     trainer, seeds, step = _as_run_format_1(run)
-    _, iteration = restore_run(trainer, trainer, seeds, run / "checkpoints", say=lambda m: None)
+    state, iteration = restore_run(trainer, trainer, seeds, run / "checkpoints",
+                                   say=lambda m: None)
     assert iteration == step == 6
+    _assert_holds_the_logged_episodes(state, run, seeds)
 
 
 def test_a_restored_run_lowers_to_the_fresh_runs_program(full_run):
