@@ -1,6 +1,8 @@
 """One learning step: its losses are eq. 8 and eq. 9 on the sampled batches, with the
 observations that `agent.obs_norm` normalises by numpy's mean and std of the stored data."""
 
+from types import SimpleNamespace
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -104,8 +106,8 @@ def _np(tree):
     return [np.asarray(x, np.float64) for x in jax.tree.leaves(tree)]
 
 
-class _Run:
-    """The states before and after each update of the sequence, and the update's metrics."""
+def _global_norm(leaves):
+    return np.sqrt(sum(np.sum(x * x) for x in leaves))
 
 
 @pytest.fixture(scope="module")
@@ -129,10 +131,10 @@ def run():
         learner, m = update(states[-1], buf, key)
         states.append(learner)
         metrics.append(jax.device_get(m))
-    r = _Run()
-    r.config, r.tdm_spec, r.qt_spec, r.buffer, r.keys = config, tdm_spec, qt_spec, buffer, keys
-    r.states, r.metrics = [jax.device_get(s) for s in states], metrics
-    return r
+    # the states before and after each update of the sequence, and each update's metrics
+    return SimpleNamespace(config=config, tdm_spec=tdm_spec, qt_spec=qt_spec, buffer=buffer,
+                           keys=keys, states=[jax.device_get(s) for s in states],
+                           metrics=metrics)
 
 
 @pytest.fixture(scope="module")
@@ -230,20 +232,18 @@ def _numpy_adam(run, reference, name, lr_of):
     m = b1 m + (1 - b1) u, v = b2 v + (1 - b2) u^2, step k (1-based)
     params -= lr_of(k - 1) * (m / (1 - b1^k)) / (sqrt(v / (1 - b2^k)) + eps)."""
     c = getattr(run.config, name)
-    m = v = None
+    m = v = [np.zeros_like(x) for x in _np(run.states[0].params[name])]
     norms = []
     for i in range(HEALTHY):
         p = _np(run.states[i].params[name])
         g = _np(reference[i][f"{name}_grads"])
-        norm = np.sqrt(sum(np.sum(x * x) for x in g))
+        norm = _global_norm(g)
         norms.append(norm)
         if norm >= c.grad_clip:
             g = [x * c.grad_clip / norm for x in g]
         u = [x + c.weight_decay * y for x, y in zip(g, p)]
-        m = [(1 - c.adam_b1) * x for x in u] if m is None else [
-            c.adam_b1 * a + (1 - c.adam_b1) * x for a, x in zip(m, u)]
-        v = [(1 - c.adam_b2) * x * x for x in u] if v is None else [
-            c.adam_b2 * a + (1 - c.adam_b2) * x * x for a, x in zip(v, u)]
+        m = [c.adam_b1 * a + (1 - c.adam_b1) * x for a, x in zip(m, u)]
+        v = [c.adam_b2 * a + (1 - c.adam_b2) * x * x for a, x in zip(v, u)]
         k = i + 1
         lr = lr_of(i)
         want = [-lr * (a / (1 - c.adam_b1 ** k)) / (np.sqrt(b / (1 - c.adam_b2 ** k)) + c.adam_eps)
@@ -293,8 +293,7 @@ def test_metrics_are_the_loss_parts_and_the_gradient_norms(run, reference):
         np.testing.assert_allclose(m["qt_loss"], ref["qt_loss"], rtol=1e-5)
         for name in ("tdm", "qt"):
             g = _np(ref[f"{name}_grads"])
-            np.testing.assert_allclose(m[f"{name}_grad_norm"],
-                                       np.sqrt(sum(np.sum(x * x) for x in g)), rtol=1e-4)
+            np.testing.assert_allclose(m[f"{name}_grad_norm"], _global_norm(g), rtol=1e-4)
     # the heads start at zero: only later updates test predictions that are not all 0
     assert np.any(reference[-1]["pred_obs"] != 0) and np.any(reference[-1]["pred_r"] != 0)
 
