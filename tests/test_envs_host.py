@@ -16,7 +16,7 @@ from dm_control.rl.control import flatten_observation
 import envs
 from envs import registry
 from envs.core import AutoReset
-from envs.dmc.host import _STATE, _from_bits
+from envs.dmc.host import _STATE, _as_bits, _from_bits
 from experiments import train as cli
 from helpers import args_for, read_csv
 
@@ -90,8 +90,20 @@ def test_a_trajectory_equals_dm_control_stepping_the_same_state(name):
             reward += ts.reward
         np.testing.assert_array_equal(np.asarray(state.obs), _flat(ts.observation))
         assert abs(float(state.reward) - reward) <= 1e-6 * env.action_repeat
+        if name == "reacher-easy":
+            assert float(state.info["success"]) == float(ts.reward > 0)
     if name == "reacher-easy":
-        assert float(state.info["success"]) == float(ts.reward > 0)
+        # random actions rarely touch the target, so the comparison above is mostly at 0: put the
+        # target on the finger, and the next step must be a success in both
+        finger = dm.physics.named.data.geom_xpos["finger", :2].astype(np.float64)
+        state = state.replace(data={**state.data, "model": jnp.asarray(_as_bits(finger))})
+        dm.physics.named.model.geom_pos["target", :2] = finger
+        action = np.zeros(env.action_size, np.float32)
+        state = step(state, action)
+        ts = [dm.step(action) for _ in range(env.action_repeat)][-1]
+        assert ts.reward > 0
+        assert float(state.info["success"]) == 1.0
+        np.testing.assert_array_equal(np.asarray(state.obs), _flat(ts.observation))
 
 
 # compiling each MJX port costs 15-35 s on 2 cores: the default run checks the cheapest one
