@@ -9,6 +9,7 @@ optima, numpy loops and hand computations.
 
 import dataclasses
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -217,6 +218,31 @@ def test_sample_sequences_shapes_keys_and_clipping():
     # Clipping to [-1, 1] before discretising puts about P(0.9 + 2 eps > 1) ~ 48% on the top bin.
     assert int(a.min()) >= 0 and int(a.max()) == 31
     assert 0.42 < np.mean(np.asarray(a) == 31) < 0.54
+
+
+def test_sample_sequences_follow_each_cells_own_clipped_normal():
+    """Each (t, n) cell's bins against the exact mass of N(mean, std^2) between bin boundaries
+    (clipping to [-1, 1] sends the tails to the two end bins), and cells drawn independently."""
+    k, j = 8, 6000
+    rng = np.random.default_rng(4)
+    mean = rng.uniform(-1.2, 1.2, (H, N)).astype(np.float32)
+    std = rng.uniform(0.05, 1.5, (H, N)).astype(np.float32)
+    std[0, 0], mean[0, 0] = 1e-4, -1 + 2 * 3 / (k - 1) + 0.01  # all of it in bin 3
+    a = np.asarray(jax.jit(P.sample_sequences, static_argnums=(3, 4))(
+        jax.random.key(7), jnp.asarray(mean), jnp.asarray(std), j, k))
+    edges = -1 + 2 * (np.arange(k - 1) + 0.5) / (k - 1)  # halfway between bin values
+    cdf = np.vectorize(lambda x: 0.5 * (1 + math.erf(x / math.sqrt(2))))
+    for t in range(H):
+        for n in range(N):
+            c = np.concatenate([[0.0], cdf((edges - mean[t, n]) / std[t, n]), [1.0]])
+            p = np.diff(c)
+            freq = np.bincount(a[:, t, n], minlength=k) / j
+            bound = 5 * np.sqrt(p * (1 - p) / j) + 1e-9
+            assert (np.abs(freq - p) <= bound).all(), (t, n, freq, p)
+    assert (a[:, 0, 0] == 3).all()
+    flat = a.reshape(j, -1).astype(np.float64)[:, 1:]
+    corr = np.corrcoef(flat, rowvar=False)
+    assert np.abs(corr - np.eye(len(corr))).max() < 0.08
 
 
 def test_random_action_uniform_bins():
