@@ -20,6 +20,7 @@ from flax import struct
 
 from qttdm_jax import checkpoint as ckpt
 from qttdm_jax import replay
+from helpers import subprocess_env
 
 
 @struct.dataclass
@@ -95,6 +96,44 @@ def test_round_trip_bitwise(tmp_path):
     leaf = restored["agent"].params["dense"]["w"]
     assert isinstance(leaf, jax.Array) and leaf.sharding == template["agent"].params["dense"][
         "w"].sharding
+
+
+def test_a_seed_sharded_state_restores_onto_the_templates_devices(tmp_path):
+    """On 2 CPU devices (a subprocess: the device count is fixed at JAX's start), a state whose
+    seed axis is split over both restores with the template's sharding, each device holding its
+    own seeds' values; into a one-device template, whole on that device."""
+    code = textwrap.dedent(f"""
+        import jax, jax.numpy as jnp, numpy as np
+        from qttdm_jax import checkpoint as ckpt, sharding
+        assert jax.device_count() == 2
+        mesh = sharding.seed_mesh(4)
+        assert mesh.devices.size == 2
+        def state(v):
+            return {{"w": jnp.arange(4 * 5 * 3, dtype=jnp.float32).reshape(4, 5, 3) * v,
+                     "step": jnp.arange(4, dtype=jnp.int32) * int(v)}}
+        saved = sharding.shard_seeds(state(3.0), mesh)
+        ckpt.save({str(tmp_path)!r}, 1, saved, {{}})
+        template = sharding.shard_seeds(state(0.0), mesh)
+        got, _ = ckpt.restore({str(tmp_path)!r}, template)
+        for name in ("w", "step"):
+            leaf, want = got[name], np.asarray(state(3.0)[name])
+            assert leaf.sharding == template[name].sharding, (name, leaf.sharding)
+            shards = sorted(leaf.addressable_shards, key=lambda s: s.device.id)
+            assert [s.device for s in shards] == list(jax.devices())
+            for shard in shards:
+                np.testing.assert_array_equal(np.asarray(shard.data), want[shard.index])
+                assert shard.data.shape[0] == 2
+        one = jax.device_put(state(0.0), jax.devices()[1])
+        got, _ = ckpt.restore({str(tmp_path)!r}, one)
+        assert got["w"].devices() == {{jax.devices()[1]}}
+        np.testing.assert_array_equal(np.asarray(got["w"]), np.asarray(state(3.0)["w"]))
+        print("restored")
+    """)
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    env = subprocess_env(XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0 and "restored" in res.stdout, res.stderr[-3000:]
 
 
 def test_restore_into_abstract_template(tmp_path):
