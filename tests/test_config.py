@@ -5,15 +5,31 @@ import pytest
 from qttdm_jax.config import ExperimentConfig, TASKS, make_config, override
 
 
+def _section(section, **want):
+    got = {k: getattr(section, k) for k in want}
+    assert got == want
+
+
 def test_paper_defaults_match_tables():
+    """Every paper-given default, written out from the paper's Tables 2-4 and Algorithms 1-2 (and,
+    where the paper is silent, the authors' config, marked)."""
     c = make_config("walker-walk")
-    assert (c.tdm.n_layer, c.tdm.n_head, c.tdm.d_model, c.tdm.context_steps) == (5, 4, 256, 20)
-    assert (c.qt.n_layer, c.qt.n_head, c.qt.d_model, c.qt.n_step) == (2, 8, 128, 3)
-    p = c.planner
-    assert (p.horizon, p.num_samples, p.num_qt_samples, p.iterations, p.num_elites) == (3, 512, 24, 6, 64)
-    assert (p.temperature, p.init_std, p.min_std, p.max_std) == (0.5, 2.0, 0.05, 2.0)
-    assert c.agent.num_bins == 256 and c.agent.discount == 0.98
-    assert c.train.env_steps == 500_000 and not c.qt.mc_lower_bound and not c.qt.lr_decay
+    _section(c.agent, kind="qt-tdm", num_bins=256, discount=0.98)
+    _section(c.tdm, n_layer=5, n_head=4, d_model=256, context_steps=20, embd_pdrop=0.1,
+             attn_pdrop=0.1, resid_pdrop=0.1, head_hidden=512, head_layers=3, state_coef=1.0,
+             reward_coef=2.0, lr=1e-4, adam_b1=0.9, adam_b2=0.99, adam_eps=1e-5,
+             weight_decay=1e-6, grad_clip=30.0, batch_size=512)
+    _section(c.qt, n_layer=2, n_head=8, d_model=128, embd_pdrop=0.1, attn_pdrop=0.1,
+             resid_pdrop=0.1, lr=3e-4, lr_decay=False, adam_b1=0.9, adam_b2=0.99, adam_eps=1e-5,
+             weight_decay=1e-6, grad_clip=20.0, batch_size=512, ema_tau=0.005,
+             target_update_every=5, n_step=3, mc_lower_bound=False,
+             conservative_weight=0.0)  # the authors' weight: off online
+    _section(c.planner, horizon=3, num_samples=512, num_qt_samples=24, iterations=6,
+             num_elites=64, temperature=0.5, init_std=2.0, min_std=0.05, max_std=2.0,
+             qt_random_prob=0.1,  # the authors' 10% random bins in QT-sampled sequences
+             explore_prob=0.1)
+    _section(c.train, env_steps=500_000, seed_steps=2000, updates_per_step=1.0,
+             replay_sampling="return")  # the authors' return-weighted episodes
 
 
 def test_task_presets():
