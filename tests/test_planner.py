@@ -333,7 +333,11 @@ def test_converges_to_best_sequence_within_one_bin():
                                atol=0.5 * 2 / (k - 1))
     np.testing.assert_array_equal(ps.mean[:, -1], 0.0)
     assert np.all(np.asarray(info["std_mean"]) < 0.07)
-    assert np.all(np.asarray(info["elite_return"]) <= 0.0)
+    # F of the executed elite: its first step's term alone bounds it above, and a sequence within
+    # two bins of a* everywhere (width 2/31) keeps it above -H N (2 width)^2
+    first = -np.sum((np_from_bins(np.asarray(a), k) - target[0]) ** 2, axis=-1)
+    f = np.asarray(info["elite_return"])
+    assert np.all(f <= first + 1e-6) and np.all(f >= -H * N * (4 / (k - 1)) ** 2), (f, first)
 
 
 def test_terminal_value_changes_choice_as_eq10():
