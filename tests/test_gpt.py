@@ -11,20 +11,11 @@ import numpy as np
 import pytest
 
 from qttdm_jax import gpt
-from helpers import numpy_gpt
-
-
-def random_params(init_fn, spec, seed=0, scale=0.3):
-    """Parameters of `init_fn`'s shapes filled with N(0, scale^2) values (numpy, so that no RNG
-    is compiled): the zero/one init would hide wiring mistakes."""
-    rng = np.random.default_rng(seed)
-    shapes = jax.eval_shape(lambda k: init_fn(spec, k), jax.random.key(0))
-    return jax.tree.map(lambda s: (scale * rng.standard_normal(s.shape)).astype(np.float32),
-                        shapes)
+from helpers import numpy_gpt, random_params
 
 
 def make(spec, seed=0):
-    return random_params(gpt.init, spec, seed)
+    return random_params(gpt.init, spec, seed, scale=0.3)
 
 
 # Tests call the jitted functions: one compilation instead of many eager op dispatches.
