@@ -281,6 +281,9 @@ def main(argv=None) -> int:
         tasks = _names(args.tasks, TASKS, "--tasks")
         agents = _names(args.agents, AGENTS, "--agents")
         trains = bool(tasks and agents)
+        if not tasks and not out.is_dir():  # a mistyped --out would report an empty table
+            raise ValueError(f"--out {args.out}: no such study directory (with --tasks none "
+                             f"nothing is trained, only OUT's runs reported)")
         # one study per directory: a second would rewrite the train.log and study.json of a run
         # that the first one trains (the run's own lock refuses only its train, later)
         if trains and out.is_dir():  # a study in progress is named before its files are judged

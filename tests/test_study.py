@@ -68,6 +68,9 @@ def nothing_trains(monkeypatch):
     def trained(*a, **k):
         raise AssertionError("the study started work before refusing")
 
+    # matplotlib's first import on a fresh machine builds its font cache, which runs fc-list
+    # through subprocess: done here, before subprocess is patched
+    import matplotlib.font_manager  # noqa: F401
     monkeypatch.setattr(study, "random_reference", trained)
     monkeypatch.setattr(study.subprocess, "Popen", trained)
     monkeypatch.setattr(study.subprocess, "run", trained)
@@ -170,17 +173,29 @@ def test_an_unwritable_report_or_figure_is_an_error_line_before_anything_trains(
     argv = ["--tasks", "reacher-easy", "--out", str(tmp_path / "s"), flag, str(tmp_path / name)]
     assert study.main(argv) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: ") and flag in err
+    # matplotlib's first import in a fresh environment says it is building its font cache first
+    assert err.splitlines()[-1].startswith("error: ") and flag in err.splitlines()[-1], err
+    assert "Traceback" not in err
 
 
 def test_a_report_into_a_missing_folder_is_written(tmp_path, capsys):
     table = tmp_path / "new" / "table.md"
+    (tmp_path / "s").mkdir()
     argv = ["--tasks", "none", "--out", str(tmp_path / "s"), "--report", str(table)]
     assert study.main(argv) == 0
     assert table.read_text().startswith("| task | agent |")
 
 
+def test_reporting_a_missing_study_directory_is_an_error_line(tmp_path, capsys):
+    argv = ["--tasks", "none", "--out", str(tmp_path / "typo"), "--report", str(tmp_path / "t.md")]
+    assert study.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --out") and "typo" in err and "no such study directory" in err
+    assert not (tmp_path / "t.md").exists() and not (tmp_path / "typo").exists()
+
+
 def test_a_figure_with_nothing_to_plot_is_an_error_line(tmp_path, capsys):
+    (tmp_path / "s").mkdir()
     argv = ["--tasks", "none", "--out", str(tmp_path / "s"), "--figure", str(tmp_path / "f.png")]
     assert study.main(argv) == 2
     err = capsys.readouterr().err
