@@ -126,7 +126,8 @@ def make_learner(config: ExperimentConfig, tdm_spec, qt_spec, total_updates: int
             loss, aux, grads, params[name], opt_state[name] = steps[name](
                 params[name], opt_state[name], *a)
             finite &= _all_finite(loss, grads)
-            metrics.update({f"{name}_loss": loss, f"{name}_grad_norm": optax.global_norm(grads)})
+            metrics.update({f"{name}_loss": loss,
+                            f"{name}_grad_norm": optax.tree_utils.tree_norm(grads)})
             if name == "tdm":
                 metrics.update(state_loss=aux["state_mse"], reward_loss=aux["reward_nll"])
 
