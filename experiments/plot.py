@@ -22,7 +22,7 @@ import numpy as np
 
 from experiments import check_output, fail, inform, replacing, run_main
 from experiments.runlog import EVAL_COLUMNS, METRICS_COLUMNS
-from qttdm_jax.config import AGENT_KINDS, RESUMABLE
+from qttdm_jax.config import AGENT_KINDS, RESUMABLE, flat
 from qttdm_jax.update import MODEL_OF
 
 _KEYS = ("seed", "iteration", "env", "env_step")
@@ -65,9 +65,7 @@ def load_run(path: Path, metric: str | None = None) -> Run:
     try:
         config = json.loads(cfg_path.read_text())["config"]
         task, agent = config["task"], config["agent"]["kind"]
-        setting = json.dumps({f"{k}.{n}": v for k, sec in config.items() if isinstance(sec, dict)
-                              for n, v in sec.items()
-                              if f"{k}.{n}" not in RESUMABLE},
+        setting = json.dumps({k: v for k, v in flat(config).items() if k not in RESUMABLE},
                              sort_keys=True)
     except (OSError, KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{cfg_path} is not a run's config ({type(e).__name__}: {e})") from None

@@ -199,14 +199,13 @@ def loss(spec: QTSpec, params, target_params, batch, key=None):
     q_taken = jnp.take_along_axis(q, bins[None, :, :, None], axis=-1)[..., 0]  # [2, B, N]
     td = jnp.mean(_smooth_l1(q_taken - targets[None]))
     total = td
-    metrics = {"td_loss": td, "q_taken_mean": jnp.mean(q_taken), "target_mean": jnp.mean(targets)}
+    metrics = {"td_loss": td}
     w = spec.cfg.conservative_weight
     if w > 0:
         taken = jax.nn.one_hot(bins, spec.num_bins, dtype=q.dtype)[None]
         cons = jnp.mean(jnp.sum(jnp.square(q) * (1.0 - taken), axis=-1) / (spec.num_bins - 1))
         total = total + w * cons
         metrics["conservative"] = cons
-    metrics["loss"] = total
     return total, metrics
 
 

@@ -172,8 +172,7 @@ def loss(spec: TDMSpec, params, batch, key=None):
     sq_r = jnp.square(pred_r - reward)
     reward_nll = jnp.mean(0.5 * sq_r) + _HALF_LOG_2PI
     total = spec.cfg.state_coef * state_mse + spec.cfg.reward_coef * reward_nll
-    return total, {"loss": total, "state_mse": state_mse, "reward_nll": reward_nll,
-                   "reward_mse": jnp.mean(sq_r)}
+    return total, {"state_mse": state_mse, "reward_nll": reward_nll, "reward_mse": jnp.mean(sq_r)}
 
 
 # ----------------------------------------------------------------------------- planning
