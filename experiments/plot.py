@@ -130,7 +130,8 @@ def group_curves(runs: list[Run]) -> list[tuple[str, dict]]:
     agent = runs[0].agent
     everything = {(str(r.path), s): pts for r in runs for s, pts in r.curves.items()}
     if len({_steps(p) for p in everything.values()}) == 1 and len({r.setting for r in runs}) == 1:
-        return [(f"{agent} ({_seeds(len(everything))})", everything)]
+        pooled = _pool_seeds(runs)
+        return [(f"{agent} ({_seeds(len(pooled))})", pooled)]
     out = []
     for r in runs:
         if len({_steps(p) for p in r.curves.values()}) == 1:
@@ -138,6 +139,35 @@ def group_curves(runs: list[Run]) -> list[tuple[str, dict]]:
         else:
             out += [(f"{agent}: {r.path} seed {s}", {s: p}) for s, p in sorted(r.curves.items())]
     return out
+
+
+def _pool_seeds(runs: list[Run]) -> dict:
+    """The seeds of runs of one setting: a seed whose curve another run already holds (a copy,
+    a finished twin of a resumed run) counts once; a seed id held with other values (another code
+    version?) is kept, and both cases are said."""
+    pooled: dict[tuple[int, int], list] = {}
+    for r in runs:
+        copies, others = [], []
+        for s, pts in r.curves.items():
+            same_id = [k for k in pooled if k[0] == s]
+            if any(pooled[k] == pts for k in same_id):
+                copies.append(s)
+                continue
+            if same_id:
+                others.append(s)
+            pooled[(s, len(same_id))] = pts
+        if copies:
+            inform(f"warning: {r.path} repeats the curves of seed(s) {_ids(copies)} that another "
+                   f"run named holds: each counts once")
+        if others:
+            inform(f"warning: {r.path} and another run of its setting both hold seed(s) "
+                   f"{_ids(others)}, with other values: both kept (runs pooled as one experiment "
+                   f"take distinct seeds: --seed-offset)")
+    return pooled
+
+
+def _ids(seeds: list[int]) -> str:
+    return ", ".join(map(str, sorted(seeds)))
 
 
 def _why_empty(r: Run) -> str:
@@ -168,8 +198,8 @@ def figure(run_dirs: list[Path], metric: str | None = None):
         else:
             empty.append(run)
     if not groups:
-        names = ", ".join(f"{r.path} ({r.metric} {_why_empty(r)})" for r in empty)
-        raise ValueError(f"nothing to plot: no run has any value of its metric: {names}")
+        names = "; ".join(f"{r.path} has no {r.metric} values {_why_empty(r)}" for r in empty)
+        raise ValueError(f"nothing to plot: {names}")
     for r in empty:
         inform(f"warning: {r.path} has no {r.metric} values {_why_empty(r)}; left out")
     tasks = sorted(groups)

@@ -92,7 +92,7 @@ def test_runs_with_different_steps_are_each_drawn_on_their_own_steps(tmp_path, s
 
 def test_runs_with_the_same_steps_are_pooled(tmp_path, close_figures):
     a = make_run(tmp_path, "a", evals=[(0, 500, 1.0, 0), (0, 1000, 2.0, 0)])
-    b = make_run(tmp_path, "b", evals=[(0, 500, 3.0, 0), (0, 1000, 6.0, 0)])
+    b = make_run(tmp_path, "b", evals=[(1, 500, 3.0, 0), (1, 1000, 6.0, 0)])  # --seed-offset 1
     ((label, (x, y, _)),) = curves(plot.figure([a, b]).axes[0]).items()
     assert "2 seeds" in label and list(x) == [500, 1000] and list(y) == [2.0, 4.0]
 
@@ -115,6 +115,22 @@ def test_a_run_named_twice_counts_once(tmp_path, monkeypatch, close_figures):
     monkeypatch.chdir(tmp_path)
     ((label, (x, y, _)),) = curves(plot.figure([a, plot.Path("a"), a]).axes[0]).items()
     assert "(1 seed)" in label and list(y) == [1.0, 2.0]
+
+
+def test_a_seed_two_runs_hold_counts_once_if_its_curves_are_equal(tmp_path, capsys, close_figures):
+    """A resumed run and its uninterrupted twin (same setting, seeds 0 and 1, equal logs): 2
+    seeds, not 4; the same seed with other values stays, and either case is said."""
+    evals = [(0, 500, 1.0, 0), (0, 1000, 2.0, 0), (1, 500, 3.0, 0), (1, 1000, 8.0, 0)]
+    a, twin = make_run(tmp_path, "a", evals=evals), make_run(tmp_path, "twin", evals=evals)
+    ((label, (x, y, _)),) = curves(plot.figure([a, twin]).axes[0]).items()
+    assert label == "qt-tdm (2 seeds)" and list(y) == [2.0, 5.0]
+    err = capsys.readouterr().err
+    assert f"warning: {twin} repeats the curves of seed(s) 0, 1" in err
+    other = make_run(tmp_path, "other", evals=[(1, 500, 5.0, 0), (1, 1000, 2.0, 0)])
+    ((label, (x, y, _)),) = curves(plot.figure([a, other]).axes[0]).items()
+    assert label == "qt-tdm (3 seeds)" and list(y) == [3.0, 4.0]
+    assert f"warning: {other} and another run of its setting both hold seed(s) 1" in (
+        capsys.readouterr().err)
 
 
 def test_runs_of_different_settings_are_not_pooled(tmp_path, close_figures):
@@ -259,5 +275,5 @@ def test_a_model_metric_of_an_agent_without_that_model_says_so(tmp_path, capsys)
     assert plot.main([str(qt_run), str(young), "--out", str(tmp_path / "f.png"),
                       "--metric", "tdm_loss"]) == 2
     (err,) = capsys.readouterr().err.strip().splitlines()
-    assert f"{qt_run} (tdm_loss (its 'qt' agent trains no TDM))" in err
-    assert f"{young} (tdm_loss yet)" in err
+    assert f"{qt_run} has no tdm_loss values (its 'qt' agent trains no TDM)" in err
+    assert f"{young} has no tdm_loss values yet" in err
