@@ -81,9 +81,10 @@ class _Stop:
         if self.signal is None:
             self.signal, self._at = signum, now
             self._say(f"\nreceived {name}: " + (
-                "stopping once the compile ends (send again to stop at once)"
-                if self.compiling else "checkpointing after this chunk (send again to stop "
-                "at once, losing the iterations since the last checkpoint)"))
+                "stopping once the compile ends (send again, a second or more later, to stop "
+                "at once)" if self.compiling else "checkpointing after this chunk (send again, "
+                "a second or more later, to stop at once, losing the iterations since the last "
+                "checkpoint)"))
         elif now - self._at >= self.REPEAT_S:
             self._say(f"received {name}, a second signal: stopping without a checkpoint; " + (
                 f"--resume continues from iteration {self.saved}" if self.saved is not None

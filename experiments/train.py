@@ -110,7 +110,8 @@ def _resume_plan(args, out: Path, extra: list[str]) -> Plan:
         logged = (out / "metrics.csv").is_file() and len(
             (out / "metrics.csv").read_text().splitlines()) > 1
         raise ValueError(f"nothing to resume: no checkpoint in {out / 'checkpoints'} " + (
-            "although metrics.csv logs iterations (were the checkpoints moved or deleted?); "
+            "although metrics.csv logs iterations: the run was stopped before its first "
+            "checkpoint (a second Ctrl-C, a kill), or its checkpoints were moved or deleted; "
             "--force would start afresh and delete those logs" if logged else
             "(the run stopped before its first one; start it again with --force)"))
     return Plan(config, seeds, saved, saved_json.get("command", {}))
