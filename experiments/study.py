@@ -181,6 +181,8 @@ def train_one(out: Path, task: str, agent: str, preset: str, seeds: int, env_ste
     before = json.loads(info.read_text()) if resume and info.is_file() else {}
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
+    print(f"{task} / {agent}: {'resuming' if resume else 'training'} {env_steps} env steps "
+          f"(progress in {run / 'train.log'})", flush=True)
     with open(run / "train.log", "a" if resume else "w") as log:
         rc, signum = _wait_forwarding(cmd, log)
     wall = time.perf_counter() - t0 + before.get("wall_s", 0.0)
@@ -281,8 +283,8 @@ def main(argv=None) -> int:
         tasks = _names(args.tasks, TASKS, "--tasks")
         agents = _names(args.agents, AGENTS, "--agents")
         trains = bool(tasks and agents)
-        if not tasks and not out.is_dir():  # a mistyped --out would report an empty table
-            raise ValueError(f"--out {args.out}: no such study directory (with --tasks none "
+        if not tasks and not any(_run_done(d) for d in out.glob("*/*")):  # a mistyped --out
+            raise ValueError(f"--out {args.out}: no finished study run there (with --tasks none "
                              f"nothing is trained, only OUT's runs reported)")
         # one study per directory: a second would rewrite the train.log and study.json of a run
         # that the first one trains (the run's own lock refuses only its train, later)

@@ -180,26 +180,26 @@ def test_an_unwritable_report_or_figure_is_an_error_line_before_anything_trains(
 
 def test_a_report_into_a_missing_folder_is_written(tmp_path, capsys):
     table = tmp_path / "new" / "table.md"
-    (tmp_path / "s").mkdir()
+    _hand_made_run(tmp_path / "s", "reacher-easy", [(2.5, 0.0)], [0.0, 2.0], [0.0, 0.0])
     argv = ["--tasks", "none", "--out", str(tmp_path / "s"), "--report", str(table)]
     assert study.main(argv) == 0
     assert table.read_text().startswith("| task | agent |")
+    assert "| reacher-easy | qt-tdm | 800 | 2.5 |" in table.read_text()
 
 
-def test_reporting_a_missing_study_directory_is_an_error_line(tmp_path, capsys):
-    argv = ["--tasks", "none", "--out", str(tmp_path / "typo"), "--report", str(tmp_path / "t.md")]
-    assert study.main(argv) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("error: --out") and "typo" in err and "no such study directory" in err
-    assert not (tmp_path / "t.md").exists() and not (tmp_path / "typo").exists()
-
-
-def test_a_figure_with_nothing_to_plot_is_an_error_line(tmp_path, capsys):
-    (tmp_path / "s").mkdir()
-    argv = ["--tasks", "none", "--out", str(tmp_path / "s"), "--figure", str(tmp_path / "f.png")]
-    assert study.main(argv) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("error: nothing to plot") and "Traceback" not in err
+@pytest.mark.parametrize("made", [False, True])
+def test_reporting_a_directory_without_a_finished_run_is_an_error_line(tmp_path, capsys, made):
+    """A mistyped --out, or a study whose runs have not finished: nothing to report."""
+    out = tmp_path / "typo"
+    if made:
+        (out / "reacher-easy").mkdir(parents=True)
+        (out / "reacher-easy" / "random.json").write_text("{}")
+    for flag, name in (("--report", "t.md"), ("--figure", "f.png")):
+        argv = ["--tasks", "none", "--out", str(out), flag, str(tmp_path / name)]
+        assert study.main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: --out") and "typo" in err and "no finished study run" in err
+        assert not (tmp_path / name).exists() and out.exists() == made
 
 
 @pytest.fixture(scope="module")
