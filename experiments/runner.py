@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs import registry
 from experiments import inform
 from experiments.runlog import (EVAL_COLUMNS, METRICS_COLUMNS, CsvLog, TensorBoard,
                                 rows_from_eval, rows_from_metrics, write_json_atomic)
@@ -221,8 +222,9 @@ class _Logs:
 class _Progress:
     """A tqdm bar, or (for logs and detached runs) a plain line every 30 s and at evaluations."""
 
-    def __init__(self, schedule, start: int, bar: bool, say):
-        self.s, self.say, self.t0, self.steps, self.last = schedule, say, time.perf_counter(), 0, 0.0
+    def __init__(self, schedule, start: int, bar: bool, say, success: bool):
+        self.s, self.say, self.success = schedule, say, success  # success: MetaWorld's metric
+        self.t0, self.steps, self.last = time.perf_counter(), 0, 0.0
         self.bar = None
         if bar:
             from tqdm import tqdm
@@ -249,6 +251,9 @@ class _Progress:
                     f"env steps, {rate:.0f} env steps/s (per seed), return {ret:.1f}")
             if evals:
                 line += ", eval " + " ".join(f"{e['return_mean']:.1f}" for e in evals)
+                if self.success:
+                    line += ", success " + " ".join(f"{100 * e['success_rate']:.0f}%"
+                                                    for e in evals)
             self.say(line)
 
     def close(self) -> float:
@@ -323,7 +328,8 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
                     "continue with --resume" if resume else
                     "start it again with --force"))
                 return 128 + stop.signal
-            stop.compiling, bar = False, _Progress(s, start, progress, say)
+            stop.compiling, bar = False, _Progress(s, start, progress, say,
+                                                   cfg.task in registry.names("metaworld"))
             it = start
             every = cfg.train.checkpoint_every
             while it < s.iterations:

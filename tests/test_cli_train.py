@@ -891,3 +891,24 @@ def test_a_restored_run_lowers_to_the_fresh_runs_program(full_run):
     assert jax.device_count() == 1
     assert run.lower(restored, jnp.int32(it - 1), 1).as_text() == run.lower(
         fresh, jnp.int32(0), 1).as_text()
+
+
+@pytest.mark.parametrize("metaworld", [False, True])
+def test_the_log_line_of_an_evaluation_gives_metaworlds_success_rate(metaworld):
+    """MetaWorld's metric is the success rate: its evaluation lines give it per seed beside the
+    return; DMC's give the return alone."""
+    from types import SimpleNamespace
+
+    from experiments.runner import _Progress
+
+    lines = []
+    progress = _Progress(SimpleNamespace(iterations=10, env_steps_per_iteration=200), 0, False,
+                         lines.append, metaworld)
+    metrics = {"episode_return": np.array([[1.0, 3.0], [2.0, 5.0]])}
+    evals = [{"return_mean": 12.5, "success_rate": 0.5},
+             {"return_mean": 40.0, "success_rate": 1 / 3}]
+    progress.update(2, 2, metrics, evals)
+    (line,) = lines
+    assert line.startswith("iteration 2/10: 400 env steps, ")
+    assert ", return 4.0, eval 12.5 40.0" in line
+    assert line.endswith(", success 50% 33%") if metaworld else "success" not in line
