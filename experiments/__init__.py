@@ -159,6 +159,15 @@ def run_main(main) -> NoReturn:
     sys.exit(status)
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse whose refusals are one line, as every other check's: `error: ...` naming the
+    flag and its accepted values, status 2 (argparse's own prints the usage block first)."""
+
+    def error(self, message: str) -> NoReturn:
+        inform(f"error: {message} ({self.prog} --help lists the flags)")
+        sys.exit(2)
+
+
 def inform(msg: str) -> None:
     """A progress or warning line on stderr, flushed at once."""
     print(msg, file=sys.stderr, flush=True)

@@ -11,7 +11,6 @@ not reset unless `--autoreset` (past the limit the simulation goes on, which cos
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import json
 import sys
@@ -23,7 +22,8 @@ import jax.numpy as jnp
 import envs
 from envs.core import AutoReset
 from envs.registry import SIMULATORS
-from experiments import check_output, fail, int_in, names_of, positive_int, positive_ints, run_main
+from experiments import (Parser, check_output, fail, int_in, names_of, positive_int, positive_ints,
+                         run_main)
 from experiments.runlog import write_json_atomic
 
 
@@ -98,8 +98,7 @@ def _table(report: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.bench_envs",
-                                description=__doc__.split("\n")[0])
+    p = Parser(prog="python -m experiments.bench_envs", description=__doc__.split("\n")[0])
     which = p.add_mutually_exclusive_group(required=True)
     which.add_argument("--task", choices=envs.names("dmc"),
                        help="a DMC task (MetaWorld's benchmark is experiments.bench_metaworld)")

@@ -11,7 +11,6 @@ Paths are interleaved, the best of `--repeats` counts, and resets and compilatio
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
 import time
@@ -20,7 +19,7 @@ import warnings
 import numpy as np
 
 from envs.registry import names
-from experiments import check_output, positive_int, positive_ints, run_main
+from experiments import Parser, check_output, positive_int, positive_ints, run_main
 from experiments.runlog import write_json_atomic
 
 
@@ -77,8 +76,7 @@ def _callback_runner(task: str, batch: int, steps: int, repeat: int, workers: in
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(prog="python -m experiments.bench_metaworld",
-                                description=__doc__.split("\n\n")[0])
+    p = Parser(prog="python -m experiments.bench_metaworld", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", default="mw-hammer", choices=names("metaworld"))
     p.add_argument("--batch", type=positive_ints, default=[1, 4, 16],
                    help="comma-separated batch sizes")

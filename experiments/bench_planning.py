@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import (check_output, fail, names_of, positive_int, positive_ints, run_main,
-                         set_keys)
+from experiments import (Parser, check_output, fail, names_of, positive_int, positive_ints,
+                         run_main, set_keys)
 from experiments.describe import task_sizes
 from experiments.gpuprofile import device_profile
 from experiments.runlog import format_table, write_json_atomic
@@ -135,7 +135,7 @@ def plot(results: list[dict], path: str, title: str) -> None:
 def parser(module: str, doc: str, *, precision: str, decisions: int, repeats: int,
            profile: str) -> argparse.ArgumentParser:
     """The options that bench_planning and bench_train share, with this tool's defaults."""
-    p = argparse.ArgumentParser(prog=f"python -m {module}", description=doc.split("\n")[0])
+    p = Parser(prog=f"python -m {module}", description=doc.split("\n")[0])
     p.add_argument("--task", default="walker-walk", choices=TASKS)
     p.add_argument("--agent", default="qt-tdm", choices=AGENTS)
     p.add_argument("--precision", default=precision,

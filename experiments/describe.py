@@ -16,7 +16,7 @@ import json
 import jax
 
 from envs import registry
-from experiments import fail, run_main
+from experiments import Parser, fail, run_main
 from qttdm_jax import flops, models, qt, tdm
 from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS, make_config
 from qttdm_jax.train import make_schedule
@@ -80,8 +80,8 @@ def describe(task: str, agent: str = "qt-tdm", preset: str = "paper", overrides=
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.describe", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = Parser(prog="python -m experiments.describe", description=__doc__,
+                formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", required=True, help="one of " + ", ".join(TASKS))
     ap.add_argument("--agent", default="qt-tdm", help="one of " + ", ".join(AGENTS))
     ap.add_argument("--preset", default="paper", help="one of " + ", ".join(SIZE_PRESETS))

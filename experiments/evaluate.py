@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import check_writable, fail, inform, int_in, integer, replacing, run_main
+from experiments import Parser, check_writable, fail, inform, int_in, integer, replacing, run_main
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 FRAME_HEIGHT, FRAME_WIDTH = 240, 320  # dm_control's default render size
@@ -28,8 +28,7 @@ METAWORLD_CAMERA = "corner2"  # MetaWorld's corner cameras are rolled by 180 deg
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m experiments.evaluate",
-                                description=__doc__.split("\n")[0])
+    p = Parser(prog="python -m experiments.evaluate", description=__doc__.split("\n")[0])
     p.add_argument("--out", required=True, help="run directory (from experiments.train)")
     p.add_argument("--episodes", type=integer, help="episodes per trained seed (default: the run's "
                                                  "train.eval_episodes)")

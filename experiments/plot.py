@@ -10,7 +10,6 @@ env steps, with a band of one standard deviation over seeds.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -20,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import check_output, fail, inform, replacing, run_main
+from experiments import Parser, check_output, fail, inform, replacing, run_main
 from experiments.runlog import EVAL_COLUMNS, METRICS_COLUMNS
 from qttdm_jax.config import AGENT_KINDS, RESUMABLE, flat
 from qttdm_jax.update import MODEL_OF
@@ -255,7 +254,7 @@ def plot(run_dirs: list[Path], out: Path, metric: str | None = None) -> None:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.plot", description=__doc__.split("\n")[0])
+    p = Parser(prog="python -m experiments.plot", description=__doc__.split("\n")[0])
     p.add_argument("runs", nargs="+", type=Path, help="run directories (from experiments.train)")
     p.add_argument("--out", type=Path, required=True, help="image file (png, pdf, svg, ...)")
     p.add_argument("--metric", help=f"one of {', '.join(METRICS)} (default: return_mean for DMC, "

@@ -13,7 +13,6 @@ flags: a changed one is refused). A task's random reference is `OUT/<task>/rando
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import os
@@ -26,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import (check_output, fail, inform, lock_out, positive_int, replacing, run_main,
-                         set_keys)
+from experiments import (Parser, check_output, fail, inform, lock_out, positive_int, replacing,
+                         run_main, set_keys)
 from qttdm_jax.config import AGENTS, RESUMABLE, SIZE_PRESETS, TASKS
 
 # Env steps per task sized to a short CPU run of the `tiny` preset with 2 seeds (BENCHMARKS.md):
@@ -262,7 +261,7 @@ def _names(text: str, valid: tuple[str, ...], flag: str) -> list[str]:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.study", description=__doc__.split("\n")[0])
+    p = Parser(prog="python -m experiments.study", description=__doc__.split("\n")[0])
     p.add_argument("--tasks", default="all", help="all, none, or comma-separated task names")
     p.add_argument("--agents", default="qt-tdm", help="comma-separated agents (qt-tdm, tdm, qt)")
     p.add_argument("--preset", default="tiny", choices=tuple(SIZE_PRESETS))

@@ -18,7 +18,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from experiments import fail, inform, integer, lock_out, run_main, set_keys
+from experiments import Parser, fail, inform, integer, lock_out, run_main, set_keys
 from qttdm_jax.config import (AGENTS, SIZE_PRESETS, TASKS, ExperimentConfig, differences, flat,
                               make_config, override)
 
@@ -26,7 +26,7 @@ CACHE_ENV = "QTTDM_COMPILE_CACHE"
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__.split("\n")[0])
+    p = Parser(prog="python -m experiments.train", description=__doc__.split("\n")[0])
     p.add_argument("--task", choices=TASKS, help="one of the paper's nine tasks")
     p.add_argument("--agent", choices=AGENTS, help="qt-tdm (default), tdm or qt")
     p.add_argument("--seeds", type=integer, help="number of seeds (0 .. seeds-1 + --seed-offset); default 1")

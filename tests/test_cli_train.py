@@ -330,6 +330,8 @@ def test_bad_task_and_agent(tmp_path, capsys):
         assert e.value.code == 2
         err = capsys.readouterr().err
         assert value in err and ("walker-walk" in err or "qt-tdm" in err)
+        # one line, as every other refusal: argparse's own printed its usage block first
+        assert len(err.splitlines()) == 1 and err.startswith(f"error: argument {flag}: "), err
 
 
 def test_budget_below_seed_phase(tmp_path, capsys):
