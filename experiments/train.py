@@ -76,11 +76,13 @@ def _resume_plan(args, out: Path, extra: list[str]) -> Plan:
                 runlog.check_columns(out / name, columns)
     except ValueError as e:
         raise ValueError(f"cannot resume: {e}") from None
+    preset = saved_json.get("command", {}).get("preset")  # None: a run from before it was kept
     for flag, given, have in (("--task", args.task, saved.task),
                               ("--agent", args.agent, saved.agent.kind),
                               ("--seeds", args.seeds, len(seeds)),
-                              ("--seed-offset", args.seed_offset, seeds[0])):
-        if given is not None and given != have:
+                              ("--seed-offset", args.seed_offset, seeds[0]),
+                              ("--preset", args.preset, preset)):
+        if given is not None and have is not None and given != have:
             raise ValueError(f"{flag}={given} differs from the run being resumed ({have}); "
                              "only --env-steps may change (upwards)")
     # The flags, applied as at the start, must rebuild the saved config (the budget aside).

@@ -405,7 +405,8 @@ def test_a_dead_worker_process_is_an_error_line_that_says_how_to_continue(tmp_pa
 
 @pytest.mark.parametrize("change, words", [
     (["--set", "planner.horizon=2"], ["planner.horizon", "3", "2"]),
-    (["--preset", "paper", "--set", "planner.num_elites=4"], ["agent.obs_norm", "True", "False"]),
+    (["--preset", "paper", "--set", "planner.num_elites=4"], ["--preset=paper", "(tiny)"]),
+    (["--set", "agent.obs_norm=false"], ["agent.obs_norm", "True", "False"]),
     (["--envs-per-seed", "2"], ["train.envs_per_seed", "1", "2"]),
     (["--seeds", "3"], ["--seeds=3", "(2)"]),
     (["--seed-offset", "1"], ["--seed-offset=1", "(0)"]),
