@@ -160,8 +160,8 @@ def run_main(main) -> NoReturn:
 
 
 class Parser(argparse.ArgumentParser):
-    """argparse whose refusals are one line, as every other check's: `error: ...` naming the
-    flag and its accepted values, status 2 (argparse's own prints the usage block first)."""
+    """argparse whose refusals are one line, as every other check's: `error: ...` and where
+    --help is, status 2 (argparse's own prints the usage block first)."""
 
     def error(self, message: str) -> NoReturn:
         inform(f"error: {message} ({self.prog} --help lists the flags)")

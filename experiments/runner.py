@@ -82,9 +82,9 @@ class _Stop:
         if self.signal is None:
             self.signal, self._at = signum, now
             self._say(f"\nreceived {name}: " + (
-                "stopping once the compile ends (send again, a second or more later, to stop "
-                "at once)" if self.compiling else "checkpointing after this chunk (send again, "
-                "a second or more later, to stop at once, losing the iterations since the last "
+                "stopping once the compile ends (send again, 1 s or more later, to stop at "
+                "once)" if self.compiling else "checkpointing after this chunk (send again, 1 s "
+                "or more later, to stop at once, losing the iterations since the last "
                 "checkpoint)"))
         elif now - self._at >= self.REPEAT_S:
             self._say(f"received {name}, a second signal: stopping without a checkpoint; " + (
@@ -243,6 +243,8 @@ class _Progress:
             post = {"return": f"{ret:.1f}", "steps/s": f"{rate:.0f}"}
             if ev is not None:
                 post["eval"] = f"{ev:.1f}"
+                if self.success:
+                    post["success"] = f"{100 * np.mean([e['success_rate'] for e in evals]):.0f}%"
             self.bar.set_postfix(post)
             self.bar.update(n * self.s.env_steps_per_iteration)
         elif evals or now - self.last > 30 or it >= self.s.iterations:

@@ -129,8 +129,8 @@ def _wait_forwarding(cmd: list[str], log) -> tuple[int, int | None]:
     """(rc, first signal received) of `cmd` run to its end in its own session.
 
     A terminal's Ctrl-C then reaches only the study, which passes SIGINT/SIGTERM on and waits:
-    the run checkpoints after its chunk (a second signal stops it at once), where
-    subprocess.run would kill it 0.25 s after the first signal. A closed terminal's SIGHUP is
+    the run checkpoints after its chunk (a second signal, 1 s or more later, stops it at once),
+    where subprocess.run would kill it 0.25 s after the first signal. A closed terminal's SIGHUP is
     passed on as SIGTERM: the run would otherwise outlive the study, unseen, and a rerun of the
     study would find its directory in use."""
     got, proc = [], None
@@ -180,8 +180,8 @@ def train_one(out: Path, task: str, agent: str, preset: str, seeds: int, env_ste
     before = json.loads(info.read_text()) if resume and info.is_file() else {}
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    print(f"{task} / {agent}: {'resuming' if resume else 'training'} {env_steps} env steps "
-          f"(progress in {run / 'train.log'})", flush=True)
+    print(f"{task} / {agent}: {'resuming' if resume else 'training'} (budget {env_steps} env "
+          f"steps; progress in {run / 'train.log'})", flush=True)
     with open(run / "train.log", "a" if resume else "w") as log:
         rc, signum = _wait_forwarding(cmd, log)
     wall = time.perf_counter() - t0 + before.get("wall_s", 0.0)

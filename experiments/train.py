@@ -76,7 +76,8 @@ def _resume_plan(args, out: Path, extra: list[str]) -> Plan:
                 runlog.check_columns(out / name, columns)
     except ValueError as e:
         raise ValueError(f"cannot resume: {e}") from None
-    preset = saved_json.get("command", {}).get("preset")  # None: a run from before it was kept
+    command = saved_json.get("command")
+    preset = command.get("preset") if isinstance(command, dict) else None  # None: an older run
     for flag, given, have in (("--task", args.task, saved.task),
                               ("--agent", args.agent, saved.agent.kind),
                               ("--seeds", args.seeds, len(seeds)),

@@ -334,6 +334,25 @@ def test_bad_task_and_agent(tmp_path, capsys):
         assert len(err.splitlines()) == 1 and err.startswith(f"error: argument {flag}: "), err
 
 
+@pytest.mark.parametrize("module, argv", [
+    ("train", ["--task", "walker-walk", "--seeds", "two", "--out", "x"]),
+    ("train", ["--task", "walker-walk"]),  # no --out
+    ("study", ["--seeds", "x", "--out", "x"]),
+    ("plot", ["--out", "f.png"]),  # no run
+    ("evaluate", ["--out", "x", "--episodes", "two"]),
+    ("describe", ["--task", "walker-walk", "--bogus"]),
+    ("bench_planning", ["--batch", "abc"]),
+])
+def test_every_clis_argparse_refusal_is_one_line(module, argv, capsys):
+    import importlib
+
+    with pytest.raises(SystemExit) as e:
+        importlib.import_module(f"experiments.{module}").main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and len(err.splitlines()) == 1 and err.startswith("error: "), err
+    assert f"python -m experiments.{module} --help" in err
+
+
 def test_budget_below_seed_phase(tmp_path, capsys):
     code, err = run_cli_error(args_for(tmp_path / "x", steps=160), capsys)
     assert code == 2 and "train.env_steps" in err and "seed" in err

@@ -16,7 +16,8 @@ def test_paper_defaults_match_tables():
     c = make_config("walker-walk")
     _section(c.agent, kind="qt-tdm", num_bins=256, discount=0.98)
     _section(c.tdm, n_layer=5, n_head=4, d_model=256, context_steps=20, embd_pdrop=0.1,
-             attn_pdrop=0.1, resid_pdrop=0.1, head_hidden=512, head_layers=3, state_coef=1.0,
+             attn_pdrop=0.1, resid_pdrop=0.1, head_hidden=512, head_layers=3, head_pdrop=0.01,
+             state_coef=1.0,
              reward_coef=2.0, lr=1e-4, adam_b1=0.9, adam_b2=0.99, adam_eps=1e-5,
              weight_decay=1e-6, grad_clip=30.0, batch_size=512)
     _section(c.qt, n_layer=2, n_head=8, d_model=128, embd_pdrop=0.1, attn_pdrop=0.1,
@@ -28,8 +29,8 @@ def test_paper_defaults_match_tables():
              num_elites=64, temperature=0.5, init_std=2.0, min_std=0.05, max_std=2.0,
              qt_random_prob=0.1,  # the authors' 10% random bins in QT-sampled sequences
              explore_prob=0.1)
-    _section(c.train, env_steps=500_000, seed_steps=2000, updates_per_step=1.0,
-             replay_sampling="return")  # the authors' return-weighted episodes
+    _section(c.train, env_steps=500_000, seed_steps=2000, updates_per_step=1.0, eval_every=10_000,
+             eval_episodes=10, replay_sampling="return")  # the authors' return-weighted episodes
 
 
 def test_task_presets():

@@ -237,10 +237,11 @@ def test_sample_sequences_follow_each_cells_own_clipped_normal():
             c = np.concatenate([[0.0], cdf((edges - mean[t, n]) / std[t, n]), [1.0]])
             p = np.diff(c)
             freq = np.bincount(a[:, t, n], minlength=k) / j
-            bound = 5 * np.sqrt(p * (1 - p) / j) + 1e-9
+            bound = 5 * np.sqrt(p * (1 - p) / j) + 2 / j  # + 2 counts: bins of mass ~1e-6
             assert (np.abs(freq - p) <= bound).all(), (t, n, freq, p)
     assert (a[:, 0, 0] == 3).all()
-    flat = a.reshape(j, -1).astype(np.float64)[:, 1:]
+    flat = a.reshape(j, -1).astype(np.float64)
+    flat = flat[:, flat.std(axis=0) > 0]  # a cell always in one bin (cell 0, 0) has no correlation
     corr = np.corrcoef(flat, rowvar=False)
     assert np.abs(corr - np.eye(len(corr))).max() < 0.08
 

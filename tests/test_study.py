@@ -140,8 +140,10 @@ def test_a_failed_run_makes_the_study_fail_with_the_runs_error(tmp_path, capsys)
             "--out", str(out)]
     assert study.main(argv) == 1
     captured = capsys.readouterr()
-    assert "reacher-easy / qt-tdm: rc 2" in captured.out
     log = out / "reacher-easy" / "qt-tdm" / "train.log"
+    assert (f"reacher-easy / qt-tdm: training (budget 960 env steps; progress in {log})"
+            in captured.out), captured.out
+    assert "reacher-easy / qt-tdm: rc 2" in captured.out
     assert (f"error: reacher-easy / qt-tdm failed (rc 2; {log}): invalid agent.attention='cudnn'"
             in captured.err), captured.err
 
