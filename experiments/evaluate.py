@@ -85,8 +85,8 @@ def _is_metaworld(trainer) -> bool:
 
 
 # ---- rendering --------------------------------------------------------------------------------
-def _drift_warning(drift: float, say) -> None:
-    if drift > 1e-4:
+def _drift_warning(drift: float, say, tolerance: float = 1e-4) -> None:
+    if drift > tolerance:
         say(f"warning: the replayed episode drifted from the evaluated one (observations differ "
             f"by up to {drift:.3g})")
 
@@ -105,8 +105,15 @@ def render_dmc(env, reset_key, actions, obs, say) -> list:
             return s, (s.data, s.obs)
         return jax.lax.scan(step, env.reset(key), acts)[1]
 
+    from envs.dmc.host import HostDMCEnv
+
     data, replayed = replay(reset_key, np.asarray(actions, np.float32))
-    _drift_warning(float(np.max(np.abs(np.asarray(replayed) - obs), initial=0.0)), say)
+    # MuJoCo C replays exactly; MJX's float32 steps, compiled here apart from the evaluation's
+    # program, differ from them in the last bits, which contacts grow over an episode (8.6e-4
+    # after 40 cheetah decisions seen): a replay of another episode differs by O(1)
+    tolerance = 1e-4 if isinstance(env.unwrapped, HostDMCEnv) else 1e-2
+    _drift_warning(float(np.max(np.abs(np.asarray(replayed) - obs), initial=0.0)), say,
+                   tolerance)
     model, host = env.unwrapped.replayed(data)
     camera = 0 if model.ncam > 0 else -1  # dm_control's tracking "side" / reacher's "fixed"
     frames = []
