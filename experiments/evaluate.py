@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import Parser, check_writable, fail, inform, int_in, integer, replacing, run_main
+from experiments import (Parser, check_writable, fail, in_use, inform, int_in, integer, replacing,
+                         run_main)
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 FRAME_HEIGHT, FRAME_WIDTH = 240, 320  # dm_control's default render size
@@ -85,10 +86,19 @@ def _is_metaworld(trainer) -> bool:
 
 
 # ---- rendering --------------------------------------------------------------------------------
-def _drift_warning(drift: float, say, tolerance: float = 1e-4) -> None:
-    if drift > tolerance:
-        say(f"warning: the replayed episode drifted from the evaluated one (observations differ "
-            f"by up to {drift:.3g})")
+def _drift_warning(env, drift, say) -> None:
+    """Says from which decision the replay (what the video shows) leaves the evaluated episode;
+    `drift` [T] is each decision's largest observation difference."""
+    from envs.core import BaseEnv
+
+    drift, tolerance = np.asarray(drift, np.float64), env.unwrapped.replay_tolerance
+    off = np.flatnonzero(drift > tolerance)
+    if off.size:
+        say(f"warning: the replayed episode drifted from the evaluated one from decision "
+            f"{off[0] + 1} of {drift.size} on (observations differ by up to {drift.max():.3g}): "
+            "the frames from there are not the episode whose return is printed"
+            + ("; env.simulator=mujoco replays exactly" if tolerance > BaseEnv.replay_tolerance
+               else ""))  # MJX's DMC tasks: their host twins replay exactly
 
 
 def render_dmc(env, reset_key, actions, obs, say) -> list:
@@ -105,15 +115,8 @@ def render_dmc(env, reset_key, actions, obs, say) -> list:
             return s, (s.data, s.obs)
         return jax.lax.scan(step, env.reset(key), acts)[1]
 
-    from envs.dmc.host import HostDMCEnv
-
     data, replayed = replay(reset_key, np.asarray(actions, np.float32))
-    # MuJoCo C replays exactly; MJX's float32 steps, compiled here apart from the evaluation's
-    # program, differ from them in the last bits, which contacts grow over an episode (8.6e-4
-    # after 40 cheetah decisions seen): a replay of another episode differs by O(1)
-    tolerance = 1e-4 if isinstance(env.unwrapped, HostDMCEnv) else 1e-2
-    _drift_warning(float(np.max(np.abs(np.asarray(replayed) - obs), initial=0.0)), say,
-                   tolerance)
+    _drift_warning(env, np.max(np.abs(np.asarray(replayed) - obs), axis=-1, initial=0.0), say)
     model, host = env.unwrapped.replayed(data)
     camera = 0 if model.ncam > 0 else -1  # dm_control's tracking "side" / reacher's "fixed"
     frames = []
@@ -137,18 +140,18 @@ def render_metaworld(env, reset_key, actions, obs, say) -> list:
     sim = make_simulator(base.task, base.episode_env_steps)
     seed_simulator(sim, np.asarray(jax.device_get(base._seeds(reset_key))))
     sim.reset()
-    frames, drift = [], 0.0
+    frames, drift = [], []
     try:
         with mujoco.Renderer(sim.model, FRAME_HEIGHT, FRAME_WIDTH) as renderer:
             for t, action in enumerate(np.asarray(actions, np.float32)):
                 for _ in range(env.action_repeat):
                     o, *_ = sim.step(np.clip(action, -1.0, 1.0))
-                drift = max(drift, float(np.max(np.abs(np.asarray(o, np.float32) - obs[t]))))
+                drift.append(float(np.max(np.abs(np.asarray(o, np.float32) - obs[t]))))
                 renderer.update_scene(sim.data, camera=METAWORLD_CAMERA)
                 frames.append(renderer.render()[::-1, ::-1].copy())
     finally:
         sim.close()
-    _drift_warning(drift, say)
+    _drift_warning(env, drift, say)
     return frames
 
 
@@ -201,8 +204,9 @@ def main(argv=None) -> int:
         from qttdm_jax import checkpoint
 
         if checkpoint.latest_step(out / "checkpoints") is None:
-            raise ValueError(f"no checkpoint in {out / 'checkpoints'}: the run stopped before its "
-                             "first one")
+            raise ValueError(f"no checkpoint in {out / 'checkpoints'}: " + (
+                "the run is still before its first one (a train holds --out)" if in_use(out)
+                else "the run stopped before its first one"))
         import envs
 
         env = envs.make(config.task, **config.env.overrides())

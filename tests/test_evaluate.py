@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import evaluate
+from experiments import evaluate, lock_out
 
 ROOT = Path(__file__).resolve().parents[1]
 # cheetah-run's dense reward makes the returns compared below non-zero.
@@ -144,7 +144,14 @@ def test_clean_errors(run, tmp_path, capsys):
     bare.mkdir()
     shutil.copy(run / "config.json", bare / "config.json")
     assert evaluate.main(["--out", str(bare)]) == 2
-    assert "no checkpoint" in _error(capsys)
+    err = _error(capsys)
+    assert "no checkpoint" in err and "the run stopped before its first one" in err
+    held = lock_out(bare)  # as a train still compiling holds it
+    try:
+        assert evaluate.main(["--out", str(bare)]) == 2
+        assert "still before its first one (a train holds --out)" in _error(capsys)
+    finally:
+        os.close(held)
 
     damaged = tmp_path / "damaged"  # every checkpoint's array data (orbax's ocdbt "d/" files) zeroed
     shutil.copytree(run, damaged)
@@ -242,6 +249,21 @@ def test_video_of_the_first_episode(run, evaluated):
     assert "drifted" not in p.stderr, p.stderr  # the replay is the evaluated episode
 
 
+def test_an_mjx_replay_that_drifts_says_from_which_decision_on():
+    """An MJX replay (its own compiled program) may part from the evaluated episode late (a
+    cheetah at decision 226 of 250 seen): the video's frames after it are another episode."""
+    import envs
+
+    said = []
+    env = envs.make("cheetah-run")
+    evaluate._drift_warning(env, [0.0, 3e-3, 0.02, 0.8], said.append)
+    assert said == ["warning: the replayed episode drifted from the evaluated one from decision 3 "
+                    "of 4 on (observations differ by up to 0.8): the frames from there are not "
+                    "the episode whose return is printed; env.simulator=mujoco replays exactly"]
+    evaluate._drift_warning(env, [0.0, 9e-3], said.append)  # within MJX's float32 tolerance
+    assert len(said) == 1
+
+
 def test_metaworld_video_replays_the_episode_exactly(tmp_path):
     """MetaWorld's frames come from a separate host simulator replaying the episode's actions
     from the same reset seed: the replay gives the episode's own observations (within the
@@ -268,6 +290,7 @@ def test_metaworld_video_replays_the_episode_exactly(tmp_path):
         "off[-1, 0] += 1e-3",  # one observation off by 1e-3 is said
         "evaluate.render_metaworld(env, k_reset, np.asarray(acts), off, said.append)",
         "assert len(said) == 1 and 'drifted' in said[0] and '0.001' in said[0], said",
+        "assert 'from decision 10 of 10 on' in said[0] and 'mujoco' not in said[0], said",
         "assert len(frames) == env.episode_length == 10, len(frames)",
         "f = np.stack(frames)",
         "assert f.shape[1:] == (evaluate.FRAME_HEIGHT, evaluate.FRAME_WIDTH, 3) and f.mean() > 10",
