@@ -125,6 +125,55 @@ def lock_out(out: Path) -> int:
     return fd
 
 
+def as_flag(message: str, args) -> str:
+    """A config error about a field the user gave as a flag names the flag typed."""
+    for flag, key in (("--env-steps", "train.env_steps"), ("--envs-per-seed",
+                                                           "train.envs_per_seed")):
+        if getattr(args, flag[2:].replace("-", "_"), None) is not None:
+            message = re.sub(rf"^invalid {re.escape(key)}=([^:\s]+)", rf"invalid {flag}=\1 ({key})",
+                             message)
+    return message
+
+
+def in_use(out: Path) -> bool:
+    """Whether a train or study holds `out`'s lock now."""
+    try:
+        fd = os.open(out, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        return False
+    except BlockingIOError:
+        return True
+    except OSError:  # a file system without flock: no train could lock it either
+        return False
+    finally:
+        os.close(fd)
+
+
+class OutLock:
+    """`lock_out` taken in two steps: `early()` on a directory that exists, so that a run in
+    progress is named before its files are judged, and `take()` once the request is checked,
+    so that a refused request makes no directory. `close()` releases it (once)."""
+
+    def __init__(self, out: Path):
+        self.out, self.fd = out, None
+
+    def early(self) -> None:
+        if self.fd is None and self.out.is_dir():
+            self.fd = lock_out(self.out)
+
+    def take(self) -> None:
+        if self.fd is None:
+            self.fd = lock_out(self.out)
+
+    def close(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+
 def check_output(path, flag: str, *, image: bool = False) -> None:
     """Before any work: the file an output flag names is not a directory, is of a type matplotlib
     writes (if `image`), and its folder is writable (created if missing); else ValueError naming

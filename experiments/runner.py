@@ -37,7 +37,8 @@ FORMAT = 2
 class _Stop:
     """The first SIGINT/SIGTERM asks to checkpoint and stop after this chunk; a second, a second
     or more later, exits at once, as SIGKILL would (the run directory survives that:
-    checkpoints are written whole, and a resume names log rows torn past the last one).
+    checkpoints are written whole, and a resume names log rows torn past the last one). One
+    during the compile exits at once: nothing new is there to save.
 
     A thread hears each signal as it comes, through the wakeup fd: Python runs handlers only
     between bytecodes, so a compiled chunk or a compile would hold them (and fold two signals
@@ -79,18 +80,23 @@ class _Stop:
 
     def _heard(self, signum: int) -> None:
         name, now = signal.Signals(signum).name, time.monotonic()
+        if self.signal is None and self.compiling:  # nothing new to save: no wait for the compile
+            self._say(f"\nreceived {name} during the compile: stopping now, nothing new to "
+                      "checkpoint; " + self._next())
+            os._exit(128 + signum)
         if self.signal is None:
             self.signal, self._at = signum, now
-            self._say(f"\nreceived {name}: " + (
-                "stopping once the compile ends (send again, 1 s or more later, to stop at "
-                "once)" if self.compiling else "checkpointing after this chunk (send again, 1 s "
-                "or more later, to stop at once, losing the iterations since the last "
-                "checkpoint)"))
+            self._say(f"\nreceived {name}: checkpointing after this chunk (send again, 1 s or "
+                      "more later, to stop at once, losing the iterations since the last "
+                      "checkpoint)")
         elif now - self._at >= self.REPEAT_S:
-            self._say(f"received {name}, a second signal: stopping without a checkpoint; " + (
-                f"--resume continues from iteration {self.saved}" if self.saved is not None
-                else "none was saved yet: start the run again with --force"))
+            self._say(f"received {name}, a second signal: stopping without a checkpoint; "
+                      + self._next())
             os._exit(128 + signum)
+
+    def _next(self) -> str:
+        return (f"--resume continues from iteration {self.saved}" if self.saved is not None
+                else "none was saved yet: start the run again with --force")
 
     def __exit__(self, *exc):
         signal.set_wakeup_fd(self._old_fd)
@@ -238,25 +244,18 @@ class _Progress:
         now = time.perf_counter()
         rate = self.steps / (now - self.t0)
         ret = float(np.nanmean(metrics["episode_return"][:, -1]))
-        ev = np.mean([e["return_mean"] for e in evals]) if evals else None
+        ev = ""  # each seed's evaluation, as the bar and the line give it
+        if evals:
+            ev = ", eval " + " ".join(f"{e['return_mean']:.1f}" for e in evals)
+            if self.success:
+                ev += ", success " + " ".join(f"{100 * e['success_rate']:.0f}%" for e in evals)
         if self.bar is not None:
-            post = {"return": f"{ret:.1f}", "steps/s": f"{rate:.0f}"}
-            if ev is not None:
-                post["eval"] = f"{ev:.1f}"
-                if self.success:
-                    post["success"] = f"{100 * np.mean([e['success_rate'] for e in evals]):.0f}%"
-            self.bar.set_postfix(post)
+            self.bar.set_postfix_str(f"return {ret:.1f}, {rate:.0f} steps/s{ev}")
             self.bar.update(n * self.s.env_steps_per_iteration)
         elif evals or now - self.last > 30 or it >= self.s.iterations:
             self.last = now
-            line = (f"iteration {it}/{self.s.iterations}: {it * self.s.env_steps_per_iteration} "
-                    f"env steps, {rate:.0f} env steps/s (per seed), return {ret:.1f}")
-            if evals:
-                line += ", eval " + " ".join(f"{e['return_mean']:.1f}" for e in evals)
-                if self.success:
-                    line += ", success " + " ".join(f"{100 * e['success_rate']:.0f}%"
-                                                    for e in evals)
-            self.say(line)
+            self.say(f"iteration {it}/{self.s.iterations}: {it * self.s.env_steps_per_iteration} "
+                     f"env steps, {rate:.0f} env steps/s (per seed), return {ret:.1f}{ev}")
 
     def close(self) -> float:
         if self.bar is not None:
@@ -324,14 +323,9 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
             compiled = {chunk_at(start): run_fn.lower(states, jnp.int32(start),
                                                       chunk_at(start)).compile()}
             eval_compiled = eval_fn.lower(states, jnp.int32(start)).compile()
+            stop.compiling = False
             say(f"compiled in {time.perf_counter() - t0:.1f} s")
-            if stop.signal is not None:
-                say(f"stopped before iteration {start + 1}: nothing new to checkpoint; " + (
-                    "continue with --resume" if resume else
-                    "start it again with --force"))
-                return 128 + stop.signal
-            stop.compiling, bar = False, _Progress(s, start, progress, say,
-                                                   cfg.task in registry.names("metaworld"))
+            bar = _Progress(s, start, progress, say, cfg.task in registry.names("metaworld"))
             it = start
             every = cfg.train.checkpoint_every
             while it < s.iterations:

@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import (Parser, check_output, fail, inform, lock_out, positive_int, replacing,
-                         run_main, set_keys)
+from experiments import (OutLock, Parser, as_flag, check_output, fail, inform, positive_int,
+                         replacing, run_main, set_keys)
 from qttdm_jax.config import AGENTS, RESUMABLE, SIZE_PRESETS, TASKS
 
 # Env steps per task sized to a short CPU run of the `tiny` preset with 2 seeds (BENCHMARKS.md):
@@ -157,7 +157,8 @@ def _wait_forwarding(cmd: list[str], log) -> tuple[int, int | None]:
 
 def train_one(out: Path, task: str, agent: str, preset: str, seeds: int, env_steps: int,
               extra: list[str]) -> dict:
-    """One `experiments.train` subprocess; returns its study.json record.
+    """One `experiments.train` subprocess (of a run not yet finished); returns its study.json
+    record.
 
     A run that saved a checkpoint (an interrupted study) is continued with --resume; one without
     is started afresh. Raises Stopped after recording the run when a signal stopped the study.
@@ -165,8 +166,6 @@ def train_one(out: Path, task: str, agent: str, preset: str, seeds: int, env_ste
     from experiments.runlog import write_json_atomic  # imports jax: only when something trains
 
     run = out / task / agent
-    if _run_done(run):
-        return json.loads((run / "study.json").read_text())
     resume = _resumable(run / "run")
     cmd = [sys.executable, "-m", "experiments.train", "--task", task, "--agent", agent,
            "--preset", preset, "--seeds", str(seeds), "--env-steps", str(env_steps),
@@ -211,6 +210,12 @@ def _final_evals(run_dir: Path) -> tuple[int, list[dict]]:
     return last, sorted((r for r in rows if int(r["env_step"]) == last), key=lambda r: int(r["seed"]))
 
 
+def _random_summary(ref: dict) -> tuple[str, str]:
+    """A random reference's return (mean +- std) and success rate, as the outputs give them."""
+    return (f"{np.mean(ref['returns']):.1f} +- {np.std(ref['returns']):.1f}",
+            f"{100 * np.mean(ref['successes']):.0f}%")
+
+
 def report(out: Path) -> str:
     """The markdown table of every finished run under `out`."""
     lines = ["| task | agent | env steps | final eval return per seed | success per seed | "
@@ -230,8 +235,8 @@ def report(out: Path) -> str:
             mw = task.startswith("mw-")
             if ref is not None:
                 rr, rs = np.array(ref["returns"]), np.array(ref["successes"])
-                rand = f"{rr.mean():.1f} +- {rr.std():.1f}"
-                rand_s = f"{100 * rs.mean():.0f}%" if mw else "-"
+                rand, rand_s = _random_summary(ref)
+                rand_s = rand_s if mw else "-"
                 # a seed beats random when its evaluation mean is above random's mean + 2 std
                 beats = sum(x > rr.mean() + 2 * rr.std() for x in rets)
                 verdict = f"{beats}/{len(rets)} seeds"
@@ -263,7 +268,9 @@ def _names(text: str, valid: tuple[str, ...], flag: str) -> list[str]:
 def main(argv=None) -> int:
     p = Parser(prog="python -m experiments.study", description=__doc__.split("\n")[0])
     p.add_argument("--tasks", default="all", help="all, none, or comma-separated task names")
-    p.add_argument("--agents", default="qt-tdm", help="comma-separated agents (qt-tdm, tdm, qt)")
+    p.add_argument("--agents", default="qt-tdm",
+                   help="all, none (random references only), or comma-separated agents (qt-tdm, "
+                        "tdm, qt)")
     p.add_argument("--preset", default="tiny", choices=tuple(SIZE_PRESETS))
     p.add_argument("--seeds", type=positive_int, default=2)
     p.add_argument("--env-steps", type=positive_int,
@@ -277,21 +284,20 @@ def main(argv=None) -> int:
     out = args.out.expanduser().absolute()
     args.report, args.figure = (None if a is None else a.expanduser()
                                 for a in (args.report, args.figure))
-    lock = None
+    # one study per directory: a second would rewrite the train.log and study.json of a run
+    # that the first one trains (the run's own lock refuses only its train, later)
+    lock = OutLock(out)
     try:
         tasks = _names(args.tasks, TASKS, "--tasks")
         agents = _names(args.agents, AGENTS, "--agents")
-        trains = bool(tasks and agents)
         if not tasks and not any(_run_done(d) for d in out.glob("*/*")):  # a mistyped --out
             raise ValueError(f"--out {args.out}: no finished study run there (with --tasks none "
                              f"nothing is trained, only OUT's runs reported)")
-        # one study per directory: a second would rewrite the train.log and study.json of a run
-        # that the first one trains (the run's own lock refuses only its train, later)
-        if trains and out.is_dir():  # a study in progress is named before its files are judged
-            lock = lock_out(out)
+        if tasks:  # it writes random references, and trains unless --agents none
+            lock.early()
         references = check_request(args, tasks, agents, out)
-        if trains and lock is None:
-            lock = lock_out(out)
+        if tasks:
+            lock.take()
         return study(args, tasks, agents, out, references)
     except Stopped as e:
         rec = e.record
@@ -301,11 +307,12 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:  # Ctrl-C outside a run: a random reference, the report
         inform("stopped by SIGINT between runs; run the same command again to continue")
         return 128 + signal.SIGINT
-    except (ValueError, OSError) as e:  # OSError: a file of OUT, --report or --figure
+    except ValueError as e:
+        return fail(as_flag(str(e), args))
+    except OSError as e:  # a file of OUT, --report or --figure
         return fail(e)
     finally:
-        if lock is not None:
-            os.close(lock)
+        lock.close()
 
 
 def check_request(args, tasks: list[str], agents: list[str], out: Path) -> dict[str, dict]:
@@ -352,7 +359,18 @@ def study(args, tasks: list[str], agents: list[str], out: Path, references: dict
             ref_path.parent.mkdir(parents=True, exist_ok=True)
             with replacing(ref_path) as tmp:
                 tmp.write_text(json.dumps(ref))
+        if not agents:  # --agents none: the references are what was asked for
+            ref = json.loads(ref_path.read_text())
+            ret, success = _random_summary(ref)
+            success = f", success {success}" if task.startswith("mw-") else ""
+            print(f"{task}: random return {ret}{success} over {ref['episodes']} episodes "
+                  f"({ref_path})", flush=True)
         for agent in agents:
+            if _run_done(out / task / agent):
+                rec = json.loads((out / task / agent / "study.json").read_text())
+                print(f"{task} / {agent}: finished earlier, kept (rc 0, "
+                      f"{rec['wall_s'] / 60:.1f} min)", flush=True)
+                continue
             rec = train_one(out, task, agent, args.preset, args.seeds,
                             args.env_steps or BUDGETS[task], args.set)
             print(f"{task} / {agent}: rc {rec['rc']}, {rec['wall_s'] / 60:.1f} min", flush=True)
@@ -362,17 +380,18 @@ def study(args, tasks: list[str], agents: list[str], out: Path, references: dict
                 failed.append(f"{task} / {agent} failed (rc {rec['rc']}; {log}): "
                               + (errors[-1].removeprefix("error: ") if errors else "see the log"))
     table = report(out)
-    print(table)
+    if agents or table.count("\n") > 2:  # not a header alone after --agents none
+        print(table)
     if args.report:
         args.report.write_text(table)
     if args.figure:
         from experiments.plot import plot
 
         runs = [d / "run" for d in sorted(out.glob("*/*")) if _run_done(d)]
-        if not runs:  # plot's own message would name no run
-            raise ValueError(f"nothing to plot for --figure {args.figure}: no finished run in "
-                             f"{out}")
-        plot(runs, args.figure)
+        if runs:
+            plot(runs, args.figure)
+        else:  # every run failed (plot's own message would name no run)
+            failed.append(f"nothing to plot for --figure {args.figure}: no finished run in {out}")
     for line in failed:
         inform("error: " + line)
     return 1 if failed else 0

@@ -18,7 +18,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from experiments import Parser, fail, inform, integer, lock_out, run_main, set_keys
+from experiments import OutLock, Parser, as_flag, fail, inform, integer, run_main, set_keys
 from qttdm_jax.config import (AGENTS, SIZE_PRESETS, TASKS, ExperimentConfig, differences, flat,
                               make_config, override)
 
@@ -163,6 +163,11 @@ def prepare_out(args) -> Path:
                              "neither --force nor a new run may use it: give a new or empty "
                              "directory")
         if not args.force:
+            from qttdm_jax import checkpoint
+
+            if not checkpoint.all_steps(out / "checkpoints"):  # --resume would be refused too
+                raise ValueError(f"{out} already holds a run, stopped before its first "
+                                 "checkpoint: use --force to delete it and start again")
             raise ValueError(f"{out} already holds a run: use --resume to continue it or --force "
                              "to delete it and start again")
         for entry in out.iterdir():  # the contents: `out` may be a link to another disk
@@ -229,10 +234,9 @@ def main(argv=None) -> int:
         return list_tasks()
     # orbax refuses relative paths; every later use of the run directory sees this absolute one
     args.out = str(Path(args.out).expanduser().absolute())
-    lock = None
+    lock = OutLock(Path(args.out))
     try:
-        if Path(args.out).is_dir():  # a run in progress is named before its files are judged
-            lock = lock_out(Path(args.out))
+        lock.early()
         plan = resolve(args)
         for key in set_keys(args.set):
             if (why := plan.config.agent.unused(key)) is not None:
@@ -247,17 +251,15 @@ def main(argv=None) -> int:
             inform(f"note: train.env_steps={plan.config.train.env_steps} is not a whole number "
                    f"of iterations (an episode of every env): the run takes {total} env steps")
         saved_trainer = None if plan.saved is None else make_train(plan.saved, env)
-        if lock is None:  # a new directory, made once everything else is checked
-            lock = lock_out(Path(args.out))
+        lock.take()
         out = prepare_out(args)
     except ValueError as e:
-        if lock is not None:
-            os.close(lock)
-        return fail(e)
+        lock.close()
+        return fail(as_flag(str(e), args))
     try:
         return _train(args, plan, trainer, saved_trainer, out)
     finally:
-        os.close(lock)
+        lock.close()
 
 
 def _train(args, plan: Plan, trainer, saved_trainer, out: Path) -> int:

@@ -10,6 +10,7 @@ import time
 import numpy as np
 import pytest
 
+from experiments import lock_out
 from experiments import train as cli
 from helpers import ROOT, SMALL, args_for, read_csv, subprocess_env
 
@@ -607,6 +608,19 @@ def test_force_deletes_only_a_run(tmp_path, capsys):
     assert link.is_symlink() and target.is_dir() and not any(target.iterdir())
 
 
+def test_a_run_without_a_checkpoint_is_told_to_use_force_not_resume(full_run, tmp_path):
+    """A run stopped before its first checkpoint: "use --resume" sent the user to a second
+    refusal (nothing to resume) before --force."""
+    stopped = tmp_path / "stopped"
+    stopped.mkdir()
+    (stopped / "config.json").write_text("{}")
+    for out, words in ((stopped, "stopped before its first checkpoint: use --force"),
+                       (full_run, "use --resume to continue it or --force")):
+        with pytest.raises(ValueError, match=words):
+            cli.prepare_out(cli.parse_args(args_for(out)))
+    assert (stopped / "config.json").is_file()
+
+
 def test_resume_refuses_a_budget_given_as_set(full_run, capsys):
     before = (full_run / "config.json").read_text()
     code, err = run_cli_error(["--out", str(full_run), "--resume", "--set",
@@ -712,7 +726,7 @@ def test_a_run_directory_in_use_is_refused_and_left_alone(full_run, tmp_path, ca
             assert _files(run) == before
     finally:
         holder.communicate("", timeout=30)
-    os.close(cli.lock_out(run))  # free again
+    os.close(lock_out(run))  # free again
 
 
 def test_ctrl_c_outside_a_run_ends_a_command_with_one_line(capsys):
@@ -796,8 +810,8 @@ from experiments.runner import _Stop
 f = jax.jit(lambda x, n: jax.lax.fori_loop(0, n, lambda i, y: y * 1.0000001 + 1e-9, x))
 f(jnp.float32(0), 1).block_until_ready()  # compiled: the next call is one long native call
 with _Stop(lambda m: print(m.strip(), file=sys.stderr, flush=True)) as stop:
-    stop.compiling = False  # as the run loop says once its chunks start
-    for t in map(float, sys.argv[1:]):
+    stop.compiling = sys.argv[1] == "compile"  # else as the run loop says once its chunks start
+    for t in map(float, sys.argv[2:]):
         threading.Timer(t, os.kill, (os.getpid(), signal.SIGINT)).start()
     f(jnp.float32(0), 2_000_000_000).block_until_ready()  # seconds, in XLA alone
     print("the long call ended", file=sys.stderr)
@@ -808,7 +822,7 @@ def test_signals_are_heard_during_a_chunk_and_a_second_one_stops_at_once():
     """Python runs signal handlers only between bytecodes: during a compiled chunk (minutes at
     the paper's sizes) the first SIGINT went unanswered until the chunk returned, and a second
     one was folded into it, so "send again to stop at once" did nothing."""
-    res = subprocess.run([sys.executable, "-c", _STOP_SCRIPT, "0.3", "1.6"], cwd=ROOT,
+    res = subprocess.run([sys.executable, "-c", _STOP_SCRIPT, "chunk", "0.3", "1.6"], cwd=ROOT,
                          env=subprocess_env(), capture_output=True, text=True, timeout=300)
     lines = res.stderr.strip().splitlines()
     assert res.returncode == 128 + signal.SIGINT, res.stderr
@@ -819,10 +833,22 @@ def test_signals_are_heard_during_a_chunk_and_a_second_one_stops_at_once():
     assert "none was saved yet: start the run again with --force" in lines[-1]
 
 
+def test_a_signal_during_the_compile_stops_at_once():
+    """A compile takes minutes at the paper's sizes, with nothing to checkpoint at its end: a
+    SIGTERM from a scheduler waited for it all (544 s seen), then stopped."""
+    res = subprocess.run([sys.executable, "-c", _STOP_SCRIPT, "compile", "0.3"], cwd=ROOT,
+                         env=subprocess_env(), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 128 + signal.SIGINT, res.stderr
+    assert "the long call ended" not in res.stderr
+    assert res.stderr.strip().splitlines()[-1] == (
+        "received SIGINT during the compile: stopping now, nothing new to checkpoint; none was "
+        "saved yet: start the run again with --force")
+
+
 def test_one_signal_delivered_twice_at_once_is_one_request():
     """timeout(1) signals its child, then its whole process group: the run heard a "second
     signal" and exited without the checkpoint that the first asked for."""
-    res = subprocess.run([sys.executable, "-c", _STOP_SCRIPT, "0.3", "0.35"], cwd=ROOT,
+    res = subprocess.run([sys.executable, "-c", _STOP_SCRIPT, "chunk", "0.3", "0.35"], cwd=ROOT,
                          env=subprocess_env(), capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert res.stderr.count("received SIGINT") == 1 and "the long call ended" in res.stderr
@@ -916,21 +942,29 @@ def test_a_restored_run_lowers_to_the_fresh_runs_program(full_run):
 
 
 @pytest.mark.parametrize("metaworld", [False, True])
-def test_the_log_line_of_an_evaluation_gives_metaworlds_success_rate(metaworld):
-    """MetaWorld's metric is the success rate: its evaluation lines give it per seed beside the
-    return; DMC's give the return alone."""
+@pytest.mark.parametrize("bar", [False, True])
+def test_the_log_line_of_an_evaluation_gives_metaworlds_success_rate(metaworld, bar, capsys):
+    """MetaWorld's metric is the success rate: its evaluation lines, and the progress bar, give
+    it per seed beside the return; DMC's give the return alone."""
     from types import SimpleNamespace
 
     from experiments.runner import _Progress
 
     lines = []
-    progress = _Progress(SimpleNamespace(iterations=10, env_steps_per_iteration=200), 0, False,
+    progress = _Progress(SimpleNamespace(iterations=10, env_steps_per_iteration=200), 0, bar,
                          lines.append, metaworld)
     metrics = {"episode_return": np.array([[1.0, 3.0], [2.0, 5.0]])}
     evals = [{"return_mean": 12.5, "success_rate": 0.5},
              {"return_mean": 40.0, "success_rate": 1 / 3}]
     progress.update(2, 2, metrics, evals)
-    (line,) = lines
-    assert line.startswith("iteration 2/10: 400 env steps, ")
-    assert ", return 4.0, eval 12.5 40.0" in line
-    assert line.endswith(", success 50% 33%") if metaworld else "success" not in line
+    progress.close()
+    if bar:
+        assert lines == []
+        line = capsys.readouterr().err.strip().split("\r")[-1]
+        assert " 400/2.00k " in line, line
+    else:
+        (line,) = lines
+        assert line.startswith("iteration 2/10: 400 env steps, ")
+    assert "return 4.0, " in line and ", eval 12.5 40.0" in line
+    assert (line.endswith(", success 50% 33%") if metaworld and not bar
+            else ", success 50% 33%" in line if metaworld else "success" not in line), line

@@ -33,7 +33,7 @@ def test_train_starts_quietly(tmp_path):
     assert p.returncode == 2
     assert p.stdout == ""
     err = p.stderr.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: invalid train.env_steps=1"), p.stderr
+    assert len(err) == 1 and err[0].startswith("error: invalid --env-steps=1 (train.env_steps)"), p.stderr
     for m in seen:
         assert m not in p.stdout + p.stderr
 

@@ -128,24 +128,28 @@ def test_a_budget_inside_the_seed_phase_is_an_error_line_before_anything_trains(
     argv = ["--tasks", "reacher-easy", "--out", str(tmp_path / "s"), "--env-steps", "640"]
     assert study.main(argv) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: invalid train.env_steps=640") and "seed_steps" in err
+    assert err.startswith("error: invalid --env-steps=640 (train.env_steps)") and "seed_steps" in err
 
 
 def test_a_failed_run_makes_the_study_fail_with_the_runs_error(tmp_path, capsys):
     """A run that stops with an error (here one only `make_train` sees: cuDNN attention on a
-    CPU) is a failed study, with the run's own error line and its log, not exit 0."""
-    out = tmp_path / "s"
+    CPU) is a failed study, with the run's own error line and its log, not exit 0; the figure
+    asked for, with no finished run to draw, is said after it."""
+    out, fig = tmp_path / "s", tmp_path / "fig.png"
     argv = ["--tasks", "reacher-easy", "--seeds", "1", "--env-steps", "960", "--random-episodes",
             "2", *ENV_SET, "--set", "train.seed_steps=40", "--set", "agent.attention=cudnn",
-            "--out", str(out)]
+            "--out", str(out), "--figure", str(fig)]
     assert study.main(argv) == 1
     captured = capsys.readouterr()
     log = out / "reacher-easy" / "qt-tdm" / "train.log"
     assert (f"reacher-easy / qt-tdm: training (budget 960 env steps; progress in {log})"
             in captured.out), captured.out
     assert "reacher-easy / qt-tdm: rc 2" in captured.out
-    assert (f"error: reacher-easy / qt-tdm failed (rc 2; {log}): invalid agent.attention='cudnn'"
-            in captured.err), captured.err
+    run_error, figure_error = captured.err.splitlines()[-2:]
+    assert run_error.startswith(
+        f"error: reacher-easy / qt-tdm failed (rc 2; {log}): invalid agent.attention='cudnn'")
+    assert figure_error == f"error: nothing to plot for --figure {fig}: no finished run in {out}"
+    assert not fig.exists()
 
 
 def test_a_name_given_twice_is_one_task():
@@ -213,6 +217,17 @@ def reference_only(tmp_path_factory):
     return out, argv
 
 
+def test_agents_none_prints_each_tasks_random_reference(reference_only, tmp_path, capsys):
+    out = tmp_path / "s"
+    shutil.copytree(reference_only[0], out)
+    assert study.main(reference_only[1] + ["--out", str(out)]) == 0
+    ref = json.loads((out / "reacher-easy" / "random.json").read_text())
+    returns = np.array(ref["returns"], dtype=np.float64)
+    assert capsys.readouterr().out == (
+        f"reacher-easy: random return {returns.mean():.1f} +- {returns.std():.1f} over 2 "
+        f"episodes ({out / 'reacher-easy' / 'random.json'})\n")
+
+
 @pytest.mark.parametrize("change, field", [(["--random-episodes", "3"], "episodes"),
                                            (["--set", "env.episode_env_steps=80"], "env")])
 def test_random_json_is_reused_only_for_the_same_episodes_and_env(
@@ -258,8 +273,10 @@ def test_a_finished_run_is_reused_only_for_the_same_flags(
     finished_run(out, set=["env.episode_env_steps=40"])
     nothing_trains(monkeypatch)
     argv = finished_argv(out)
-    assert study.main(argv) == 0  # the same request: reused
-    assert "| reacher-easy | qt-tdm | 960 | 3.5 |" in capsys.readouterr().out
+    assert study.main(argv) == 0  # the same request: reused, and said to be
+    out_text = capsys.readouterr().out
+    assert "| reacher-easy | qt-tdm | 960 | 3.5 |" in out_text
+    assert "reacher-easy / qt-tdm: finished earlier, kept (rc 0, 1.0 min)\n" in out_text
     assert study.main(argv + change) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ")
