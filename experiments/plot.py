@@ -14,7 +14,7 @@ import csv
 import json
 import math
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +53,20 @@ class Run:
     metric: str
     curves: dict[int, list[tuple[int, float]]]  # seed -> [(env_step, value)], steps ascending
     setting: str = ""  # the config but for the budget and env.workers: runs pool only if equal
+    logs: dict[int, int] = field(default_factory=dict)  # seed -> hash of its rows in both logs
+
+
+def _seed_logs(path: Path) -> dict[int, int]:
+    """Each seed's rows of eval.csv and metrics.csv, hashed: equal only for one seed's copies."""
+    rows: dict[int, list] = defaultdict(list)
+    for table in ("eval.csv", "metrics.csv"):
+        try:
+            with open(path / table, newline="") as f:
+                for row in csv.DictReader(f):
+                    rows[row.get("seed")].append((table, tuple(row.items())))
+        except OSError:  # a run that has not written this log yet
+            continue
+    return {int(seed): hash(tuple(r)) for seed, r in rows.items() if str(seed).isdigit()}
 
 
 def load_run(path: Path, metric: str | None = None) -> Run:
@@ -94,7 +108,7 @@ def load_run(path: Path, metric: str | None = None) -> Run:
     # several envs per seed (metrics.csv): their mean per env step
     curves = {seed: [(step, float(np.mean(vs))) for step, vs in sorted(by_step.items())]
               for seed, by_step in values.items()}
-    return Run(path, task, agent, metric, curves, setting)
+    return Run(path, task, agent, metric, curves, setting, _seed_logs(path))
 
 
 def aggregate(curves: dict):
@@ -141,22 +155,23 @@ def group_curves(runs: list[Run]) -> list[tuple[str, dict]]:
 
 
 def _pool_seeds(runs: list[Run]) -> dict:
-    """The seeds of runs of one setting: a seed whose curve another run already holds (a copy,
-    a finished twin of a resumed run) counts once; a seed id held with other values (another code
-    version?) is kept, and both cases are said."""
+    """The seeds of runs of one setting: a seed whose whole log another run already holds (a
+    copy, a finished twin of a resumed run) counts once; a seed id held with other values
+    (another code version?) is kept, and both cases are said."""
     pooled: dict[tuple[int, int], list] = {}
+    logs: dict[tuple[int, int], int | None] = {}  # the same keys: each pooled seed's logs
     for r in runs:
         copies, others = [], []
         for s, pts in r.curves.items():
             same_id = [k for k in pooled if k[0] == s]
-            if any(pooled[k] == pts for k in same_id):
+            if any(logs[k] == r.logs.get(s) for k in same_id):  # its curve, too, is a copy
                 copies.append(s)
                 continue
             if same_id:
                 others.append(s)
-            pooled[(s, len(same_id))] = pts
+            pooled[(s, len(same_id))], logs[(s, len(same_id))] = pts, r.logs.get(s)
         if copies:
-            inform(f"warning: {r.path} repeats the curves of seed(s) {_ids(copies)} that another "
+            inform(f"warning: {r.path} repeats the logs of seed(s) {_ids(copies)} that another "
                    f"run named holds: each counts once")
         if others:
             inform(f"warning: {r.path} and another run of its setting both hold seed(s) "

@@ -117,15 +117,25 @@ def test_a_run_named_twice_counts_once(tmp_path, monkeypatch, close_figures):
     assert "(1 seed)" in label and list(y) == [1.0, 2.0]
 
 
-def test_a_seed_two_runs_hold_counts_once_if_its_curves_are_equal(tmp_path, capsys, close_figures):
+def test_a_seed_two_runs_hold_counts_once_if_its_logs_are_equal(tmp_path, capsys, close_figures):
     """A resumed run and its uninterrupted twin (same setting, seeds 0 and 1, equal logs): 2
-    seeds, not 4; the same seed with other values stays, and either case is said."""
+    seeds, not 4; the same seed with other values stays, and either case is said. Other values
+    anywhere in a seed's logs make another seed even where the plotted curve is the same (an
+    all-0% success curve)."""
     evals = [(0, 500, 1.0, 0), (0, 1000, 2.0, 0), (1, 500, 3.0, 0), (1, 1000, 8.0, 0)]
-    a, twin = make_run(tmp_path, "a", evals=evals), make_run(tmp_path, "twin", evals=evals)
+    train = [(0, 0, 500, 4.0), (1, 0, 500, 6.0)]
+    a = make_run(tmp_path, "a", evals=evals, metrics=train)
+    twin = make_run(tmp_path, "twin", evals=evals, metrics=train)
     ((label, (x, y, _)),) = curves(plot.figure([a, twin]).axes[0]).items()
     assert label == "qt-tdm (2 seeds)" and list(y) == [2.0, 5.0]
     err = capsys.readouterr().err
-    assert f"warning: {twin} repeats the curves of seed(s) 0, 1" in err
+    assert f"warning: {twin} repeats the logs of seed(s) 0, 1" in err
+    trained_apart = make_run(tmp_path, "apart", evals=evals, metrics=[(0, 0, 500, 4.0),
+                                                                       (1, 0, 500, 7.0)])
+    ((label, (x, y, _)),) = curves(plot.figure([a, trained_apart]).axes[0]).items()
+    assert label == "qt-tdm (3 seeds)" and np.allclose(y, [7 / 3, 6.0])
+    assert f"warning: {trained_apart} and another run of its setting both hold seed(s) 1" in (
+        capsys.readouterr().err)
     other = make_run(tmp_path, "other", evals=[(1, 500, 5.0, 0), (1, 1000, 2.0, 0)])
     ((label, (x, y, _)),) = curves(plot.figure([a, other]).axes[0]).items()
     assert label == "qt-tdm (3 seeds)" and list(y) == [3.0, 4.0]
