@@ -3,8 +3,8 @@
 # compile times recorded there. Rows print as JSON lines to each step's log under $OUT (default
 # bench-out) as they finish (a run cut short keeps what it measured).
 #   bash experiments/gpu_benchmarks.sh [full|envs|short]
-# `envs` stops after the simulator's steps; `short` (a lease of under 20 minutes) runs first
-# the steps no lease has measured yet; `full` adds float32 planning at every batch, batch 8,
+# `envs` stops after the simulator's steps; `short` (a lease of under 20 minutes) runs the steps
+# no lease has measured yet (as of 2026-12-22); `full` adds float32 planning at every batch, batch 8,
 # horizon 9 and the no-cache variant.
 set -uo pipefail
 OUT=${OUT:-bench-out}
@@ -38,17 +38,33 @@ train() {
 planning_f32() { step planning_f32 150 $P --batch 64,1 --precision float32 --json "$OUT/planning_f32.json"; }
 # the agent step measured whole (one training iteration: 500 decisions, each with its update),
 # not summed from the two rows above; the preset's float32, as a run trains
-train_loop() {
-  step train_loop 420 python -m experiments.bench_train --task walker-walk --seeds 1 --precision float32 \
-    --updates 20 --decisions 10 --loop 1 --repeats 2 --json "$OUT/train_loop.json"
+train_loop() {  # [name limit extra flags...]: by default MJX, as the preset
+  local name=${1:-train_loop} limit=${2:-420}; shift $(( $# < 2 ? $# : 2 ))
+  step "$name" "$limit" python -m experiments.bench_train --task walker-walk --seeds 1 --precision float32 \
+    --updates 20 --decisions 10 --loop 1 --repeats 2 "$@" --json "$OUT/$name.json"
+}
+# the agent step whole on MuJoCo C (the simulator for few seeds: 1 ms per walker decision on the
+# 2026-12-22 H100 host against MJX's 58-85 ms), and 8 seeds first (its row never fit a limit)
+train_loop_c() { train_loop train_loop_c 300 --set env.simulator=mujoco; }
+train8() {
+  step train8 300 python -m experiments.bench_train --task walker-walk --seeds 8 --precision bfloat16 \
+    --updates 20 --decisions 10 --json "$OUT/train8.json"
+}
+# batch-64 bf16 planning profiled with XLA's optimised HLO dumped by the same process, so that the
+# profile's fusion names (loop_multiply_fusion_26: 15% of a decision) can be read as ops
+planning_hlo() {
+  step planning_hlo 200 env XLA_FLAGS="--xla_dump_to=$OUT/hlo --xla_dump_hlo_as_text" \
+    $P --batch 64 --precision bfloat16 --json "$OUT/planning_hlo.json"
+  find "$OUT/hlo" -type f ! -name "*after_optimizations.txt" -delete 2>/dev/null
+  find "$OUT/hlo" -type d -empty -delete 2>/dev/null
 }
 if [[ $full == short ]]; then  # a lease of under 20 minutes: what no lease has measured yet first
-  envs_host; train_loop; train; planning_bf16; envs
+  train_loop_c; train8; planning_hlo; planning_f32; envs_graphs
   exit 0
 fi
 envs; envs_host; envs_graphs
 [[ $full == envs ]] && exit 0
-planning_bf16; train; planning_f32; train_loop
+planning_bf16; train; planning_f32; train_loop; train_loop_c; train8
 if [[ $full == full ]]; then
   step planning_more 480 $P --batch 8,64,256 --precision float32,bfloat16 --horizons 3,9 --json "$OUT/planning_more.json"
   step planning_nocache 150 $P --batch 1,64 --precision bfloat16 --kv-cache off --json "$OUT/planning_nocache.json"
