@@ -171,6 +171,16 @@ def _abstract(template):
     return jax.tree.map(one, template)
 
 
+def _why(e: Exception) -> str:
+    """An orbax failure in a few words: its type, and its message's first line when it has one
+    (orbax raises bare `Exception`s, whose type alone says nothing)."""
+    line = next((ln.strip() for ln in str(e).splitlines() if ln.strip()), "")
+    line = line.split(" See full TensorStore details")[0]  # a bound method's repr follows
+    if len(line) > 200:
+        line = line[:200] + " ..."
+    return f"{type(e).__name__}: {line}" if line else type(e).__name__
+
+
 def _restore_step(m: ocp.CheckpointManager, path: pathlib.Path, step: int, template):
     # Each failure is raised outside its `except` so that orbax's exception, and through its
     # traceback the coroutines it left behind, are freed here, inside `_quiet`.
@@ -178,7 +188,7 @@ def _restore_step(m: ocp.CheckpointManager, path: pathlib.Path, step: int, templ
     try:
         meta = m.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
     except Exception as e:  # orbax raises many types for damaged files
-        failure = f"{path} is damaged: its metadata does not read ({type(e).__name__})"
+        failure = f"{path} is damaged: its metadata does not read ({_why(e)})"
     if failure:
         raise CheckpointError(failure)
     if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
@@ -210,7 +220,7 @@ def _restore_step(m: ocp.CheckpointManager, path: pathlib.Path, step: int, templ
             state=ocp.args.StandardRestore(_abstract(template)))).state
     except Exception as e:
         failure = (f"{path} is damaged or truncated: orbax could not read its state "
-                   f"({type(e).__name__})")
+                   f"({_why(e)})")
     if failure:
         raise CheckpointError(failure)
     for (where, _, _, crc), leaf in zip(saved, _leaves(state)[0]):

@@ -364,7 +364,10 @@ def test_missing_directory_and_checkpoint(tmp_path):
     assert issubclass(ckpt.CheckpointError, ValueError)
 
 
-@pytest.mark.parametrize("damage,words", [(flip_byte, "checksum"), (truncate, "damaged")])
+@pytest.mark.parametrize("damage,words", [
+    (flip_byte, "checksum"),
+    # orbax raises a bare Exception here: the reason must carry its message, not only its type
+    (truncate, r"damaged.*\(Exception: Encountered error while reading array index.*\)$")])
 def test_damaged_data_file_is_detected(tmp_path, damage, words):
     state, path = saved(tmp_path)
     damage(path)
