@@ -56,17 +56,40 @@ class Run:
     logs: dict[int, int] = field(default_factory=dict)  # seed -> hash of its rows in both logs
 
 
-def _seed_logs(path: Path) -> dict[int, int]:
-    """Each seed's rows of eval.csv and metrics.csv, hashed: equal only for one seed's copies."""
+def _read_log(table: Path) -> tuple[list[str], list[dict]] | None:
+    """A log's columns and rows; None when the run has not written it yet (still compiling, or stopped
+    before its first rows)."""
+    try:
+        with open(table, newline="") as f:
+            reader = csv.DictReader(f)
+            rows = list(reader)
+    except FileNotFoundError:
+        return None
+    except OSError as e:
+        raise ValueError(f"cannot read {table}: {e.strerror or e}") from None
+    return list(reader.fieldnames or ()), rows
+
+
+def _seed_logs(logs: dict[str, tuple | None]) -> dict[int, int]:
+    """Each seed's rows of both logs, hashed: equal only for one seed's copies."""
     rows: dict[int, list] = defaultdict(list)
-    for table in ("eval.csv", "metrics.csv"):
-        try:
-            with open(path / table, newline="") as f:
-                for row in csv.DictReader(f):
-                    rows[row.get("seed")].append((table, tuple(row.items())))
-        except OSError:  # a run that has not written this log yet
-            continue
+    for table, log in logs.items():
+        for row in log[1] if log else ():
+            rows[row.get("seed")].append((table, tuple(row.items())))
     return {int(seed): hash(tuple(r)) for seed, r in rows.items() if str(seed).isdigit()}
+
+
+def _runs_below(path: Path) -> str:
+    """Where the runs are when `path` holds them deeper (a study's OUT/<task>/<agent>/run)."""
+    for depth in (1, 2, 3):
+        pattern = "/".join(["*"] * depth)
+        found = sorted(c.parent for c in path.glob(f"{pattern}/config.json"))
+        if found:
+            if depth > 1 and len({f.name for f in found}) == 1:  # a study's */*/run: not its logs
+                pattern = "/".join(["*"] * (depth - 1) + [found[0].name])
+            names = ", ".join(str(f) for f in found[:3]) + (", ..." if len(found) > 3 else "")
+            return f"; the runs below it ({len(found)}: {names}) are named as {path}/{pattern}"
+    return ""
 
 
 def load_run(path: Path, metric: str | None = None) -> Run:
@@ -74,7 +97,8 @@ def load_run(path: Path, metric: str | None = None) -> Run:
     path = Path(path)
     cfg_path = path / "config.json"
     if not cfg_path.is_file():
-        raise ValueError(f"{path} is not a run directory: it has no config.json")
+        raise ValueError(f"{path} is not a run directory: it has no config.json"
+                         + _runs_below(path))
     try:
         config = json.loads(cfg_path.read_text())["config"]
         task, agent = config["task"], config["agent"]["kind"]
@@ -83,32 +107,29 @@ def load_run(path: Path, metric: str | None = None) -> Run:
     except (OSError, KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{cfg_path} is not a run's config ({type(e).__name__}: {e})") from None
     metric = metric or default_metric(task)
+    logs = {name: _read_log(path / name) for name in ("eval.csv", "metrics.csv")}
     table = path / ("eval.csv" if metric in EVAL_METRICS else "metrics.csv")
-    if not table.is_file():  # still compiling, or stopped before its first rows
+    if logs[table.name] is None:
         return Run(path, task, agent, metric, {}, setting)
+    columns, rows = logs[table.name]
+    if metric not in columns:
+        raise ValueError(f"{table} has no {metric} column")
     scale = 100.0 if metric in _PERCENT else 1.0
     values: dict[int, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
-    try:
-        with open(table, newline="") as f:
-            reader = csv.DictReader(f)
-            if reader.fieldnames is None or metric not in reader.fieldnames:
-                raise ValueError(f"{table} has no {metric} column")
-            for n, row in enumerate(reader, start=2):
-                text = row.get(metric) or ""
-                if text == "":
-                    continue
-                try:
-                    v, seed, step = float(text), int(row["seed"]), int(row["env_step"])
-                except (KeyError, TypeError, ValueError):
-                    raise ValueError(f"{table}, line {n}: not a row of a run's log") from None
-                if math.isfinite(v):
-                    values[seed][step].append(scale * v)
-    except OSError as e:
-        raise ValueError(f"cannot read {table}: {e.strerror or e}") from None
+    for n, row in enumerate(rows, start=2):
+        text = row.get(metric) or ""
+        if text == "":
+            continue
+        try:
+            v, seed, step = float(text), int(row["seed"]), int(row["env_step"])
+        except (KeyError, TypeError, ValueError):
+            raise ValueError(f"{table}, line {n}: not a row of a run's log") from None
+        if math.isfinite(v):
+            values[seed][step].append(scale * v)
     # several envs per seed (metrics.csv): their mean per env step
     curves = {seed: [(step, float(np.mean(vs))) for step, vs in sorted(by_step.items())]
               for seed, by_step in values.items()}
-    return Run(path, task, agent, metric, curves, setting, _seed_logs(path))
+    return Run(path, task, agent, metric, curves, setting, _seed_logs(logs))
 
 
 def aggregate(curves: dict):
@@ -191,10 +212,27 @@ def _why_empty(r: Run) -> str:
     return f"(its {r.agent!r} agent trains no {model.upper()})"
 
 
+def _random_reference(run: Run) -> tuple[Path, float, int] | None:
+    """A study's random-actions reference for a run of it (OUT/<task>/<agent>/run beside
+    OUT/<task>/random.json), in the run's metric: (its file, mean, episodes); None elsewhere."""
+    ref_path = run.path.parent.parent / "random.json"
+    column = {"return_mean": "returns", "success_rate": "successes"}.get(run.metric)
+    if column is None or run.path.parent.parent.name != run.task or not ref_path.is_file():
+        return None
+    try:
+        values = json.loads(ref_path.read_text())[column]
+        mean = float(np.mean(values)) * (100.0 if run.metric in _PERCENT else 1.0)
+    except (OSError, KeyError, TypeError, ValueError) as e:
+        inform(f"warning: {ref_path} is not a random reference ({type(e).__name__}); left out")
+        return None
+    return ref_path, mean, len(values)
+
+
 def figure(run_dirs: list[Path], metric: str | None = None):
     """The matplotlib Figure of the runs' curves. Raises ValueError when there is nothing to plot.
 
-    Runs without any value of the metric are left out (and named on stderr).
+    Runs without any value of the metric are left out (and named on stderr). Runs of a study
+    draw their task's random-actions reference as a dotted line.
     """
     import matplotlib
 
@@ -239,6 +277,11 @@ def figure(run_dirs: list[Path], metric: str | None = None):
                                       marker=None if j < len(_STYLES) else marker)
                     ax.fill_between(steps, mean - std, mean + std, color=line.get_color(),
                                     alpha=0.2)
+        refs = {r[0]: r for runs in groups[task].values() for run in runs
+                if (r := _random_reference(run)) is not None}
+        for i, (_, mean, episodes) in enumerate(sorted(refs.values())):
+            ax.axhline(mean, color="0.4", linestyle=":", linewidth=1.2,
+                       label=None if i else f"random actions ({episodes} episodes)")
         ax.set_title(task)
         ax.set_xlabel("env steps")
         shown = metric or default_metric(task)  # load_run's choice: one metric per task

@@ -287,3 +287,37 @@ def test_a_model_metric_of_an_agent_without_that_model_says_so(tmp_path, capsys)
     (err,) = capsys.readouterr().err.strip().splitlines()
     assert f"{qt_run} has no tdm_loss values (its 'qt' agent trains no TDM)" in err
     assert f"{young} has no tdm_loss values yet" in err
+
+
+def test_a_folder_of_runs_names_where_they_are(tmp_path, capsys):
+    """`plot runs/study` (a study's OUT) is not a run: the error names the runs three levels
+    down and the pattern that names them all."""
+    study = tmp_path / "study"
+    for task in ("walker-walk", "cheetah-run"):
+        make_run(study, f"{task}/qt-tdm/run", task=task, evals=[(0, 400, 1.0, 0)])
+    assert plot.main([str(study), "--out", str(tmp_path / "f.png")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {study} is not a run directory"), err
+    assert f"{study}/cheetah-run/qt-tdm/run, {study}/walker-walk/qt-tdm/run" in err[0]
+    assert err[0].endswith(f"are named as {study}/*/*/run"), err[0]
+    assert not (tmp_path / "f.png").exists()
+
+
+def test_runs_of_a_study_draw_their_tasks_random_reference(tmp_path, saved):
+    """A run at OUT/<task>/<agent>/run draws OUT/<task>/random.json's mean in the panel's metric
+    (returns as they are; MetaWorld successes in percent); a run outside a study draws none."""
+    study = tmp_path / "study"
+    cheetah = make_run(study, "cheetah-run/qt-tdm/run", evals=[(0, 400, 30.0, 0), (0, 800, 40, 0)])
+    hammer = make_run(study, "mw-hammer/qt-tdm/run", task="mw-hammer",
+                      evals=[(0, 400, 0.0, 0.5), (0, 800, 1.0, 1.0)])
+    (study / "cheetah-run" / "random.json").write_text(json.dumps(
+        {"returns": [10.0, 20.0, 36.0], "successes": [0, 0, 0], "episodes": 3}))
+    (study / "mw-hammer" / "random.json").write_text(json.dumps(
+        {"returns": [5.0] * 4, "successes": [0, 1, 0, 0], "episodes": 4}))
+    alone = make_run(tmp_path, "reacher", task="reacher-easy", evals=[(0, 400, 1.0, 0)])
+    assert plot.main([str(cheetah), str(hammer), str(alone), "--out",
+                      str(tmp_path / "f.png")]) == 0
+    panels = {ax.get_title(): curves(ax) for ax in saved[-1].axes if ax.get_title()}
+    assert np.allclose(panels["cheetah-run"]["random actions (3 episodes)"][1], 22.0)
+    assert np.allclose(panels["mw-hammer"]["random actions (4 episodes)"][1], 25.0)
+    assert not any(k.startswith("random") for k in panels["reacher-easy"])
