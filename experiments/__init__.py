@@ -112,17 +112,28 @@ def lock_out(out: Path) -> int:
         raise ValueError(f"--out {out} is a file, not a directory: give a directory path")
     check_writable(out, f"to --out {out}")
     fd = os.open(out, os.O_RDONLY)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
+    held = _flock(fd, fcntl.LOCK_EX)
+    if held is False:
         os.close(fd)
         raise ValueError(f"--out {out} is in use: another train (or study) process is writing "
                          "into it; let it finish or stop it first (it checkpoints on Ctrl-C), "
-                         "or give another --out") from None
-    except OSError as e:  # a file system without flock (some network mounts): run unguarded
-        inform(f"warning: cannot lock --out {out} ({e.strerror or e}): a second train or study "
-               "writing into it would not be refused")
+                         "or give another --out")
+    if held is None:  # some network mounts: run unguarded
+        inform(f"warning: cannot lock --out {out} (its file system has no flock): a second "
+               "train or study writing into it would not be refused")
     return fd
+
+
+def _flock(fd: int, kind: int) -> bool | None:
+    """Takes a `kind` lock on `fd` without waiting: True if taken, False if another process
+    holds a lock that excludes it, None on a file system without flock."""
+    try:
+        fcntl.flock(fd, kind | fcntl.LOCK_NB)
+        return True
+    except BlockingIOError:
+        return False
+    except OSError:
+        return None
 
 
 def as_flag(message: str, args) -> str:
@@ -136,18 +147,13 @@ def as_flag(message: str, args) -> str:
 
 
 def in_use(out: Path) -> bool:
-    """Whether a train or study holds `out`'s lock now."""
+    """Whether a train or study holds `out`'s lock now (never, where flock is missing)."""
     try:
         fd = os.open(out, os.O_RDONLY)
     except OSError:
         return False
     try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-        return False
-    except BlockingIOError:
-        return True
-    except OSError:  # a file system without flock: no train could lock it either
-        return False
+        return _flock(fd, fcntl.LOCK_SH) is False
     finally:
         os.close(fd)
 
