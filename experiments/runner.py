@@ -320,11 +320,15 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
         try:
             if resume:  # once the old run's logs are checked and cut
                 write_config(out, trainer, seeds, command or {}, used)
-            compiled = {chunk_at(start): run_fn.lower(states, jnp.int32(start),
-                                                      chunk_at(start)).compile()}
-            eval_compiled = eval_fn.lower(states, jnp.int32(start)).compile()
+            lowered = (run_fn.lower(states, jnp.int32(start), chunk_at(start)),
+                       eval_fn.lower(states, jnp.int32(start)))
+            t1 = time.perf_counter()
+            compiled, eval_compiled = ({chunk_at(start): lowered[0].compile()},
+                                       lowered[1].compile())
             stop.compiling = False
-            say(f"compiled in {time.perf_counter() - t0:.1f} s")
+            # tracing is Python's share, paid again at a start the compilation cache serves
+            now = time.perf_counter()
+            say(f"compiled in {now - t0:.1f} s ({t1 - t0:.1f} s tracing, {now - t1:.1f} s XLA)")
             bar = _Progress(s, start, progress, say, cfg.task in registry.names("metaworld"))
             it = start
             every = cfg.train.checkpoint_every

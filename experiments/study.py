@@ -271,12 +271,15 @@ def main(argv=None) -> int:
     p.add_argument("--agents", default="qt-tdm",
                    help="all, none (random references only), or comma-separated agents (qt-tdm, "
                         "tdm, qt)")
-    p.add_argument("--preset", default="tiny", choices=tuple(SIZE_PRESETS))
-    p.add_argument("--seeds", type=positive_int, default=2)
+    p.add_argument("--preset", default="tiny", choices=tuple(SIZE_PRESETS),
+                   help="model and schedule sizes of every run (default: tiny)")
+    p.add_argument("--seeds", type=positive_int, default=2, help="seeds per run (default: 2)")
     p.add_argument("--env-steps", type=positive_int,
                    help="budget for every task (default: BUDGETS)")
-    p.add_argument("--random-episodes", type=positive_int, default=16)
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    p.add_argument("--random-episodes", type=positive_int, default=16,
+                   help="episodes of uniformly random actions per task (default: 16)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="a config field for every run, as experiments.train takes it")
     p.add_argument("--out", type=Path, required=True, help="study directory")
     p.add_argument("--report", type=Path, help="write the markdown table here")
     p.add_argument("--figure", type=Path, help="write the learning curves here (experiments.plot)")

@@ -40,7 +40,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--chunk", type=integer, default=1, help="iterations (episodes per env) per device call")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--force", action="store_true", help="delete an existing --out and start afresh")
-    p.add_argument("--no-tensorboard", action="store_true")
+    p.add_argument("--no-tensorboard", action="store_true", help="write no TensorBoard events (tb/)")
     p.add_argument("--no-progress", action="store_true", help="plain log lines instead of a bar")
     p.add_argument("--no-compile-cache", action="store_true",
                    help=f"do not use the persistent compilation cache (${CACHE_ENV} or "
