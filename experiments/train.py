@@ -217,6 +217,24 @@ class CacheHits:
         return "compiled afresh (now cached)"
 
 
+# Below this many MJX lanes MuJoCo C is the faster walker on an H100 (13x at 16, MJX 1.8x at
+# 1024: BENCHMARKS.md); the crossover between them is not measured
+_MJX_PAYS_FROM = 256
+
+
+def simulator_hint(config: ExperimentConfig, seeds: int, platform: str) -> str | None:
+    """A note for a contact-rich DMC task run on MJX on a GPU with few lanes, where MuJoCo C
+    on the host is many times faster; None elsewhere."""
+    lanes = seeds * config.train.envs_per_seed
+    if (platform != "gpu" or config.env.simulator not in (None, "mjx") or lanes >= _MJX_PAYS_FROM
+            or config.task not in ("walker-walk", "cheetah-run")):
+        return None
+    return (f"note: {config.task} steps MJX on the GPU, {lanes} lane(s): one walker decision "
+            "took 58-85 ms there against 1.1 ms on MuJoCo C on an H100 host; --set "
+            f"env.simulator=mujoco is the faster simulator below about {_MJX_PAYS_FROM} lanes "
+            "(BENCHMARKS.md)")
+
+
 def list_tasks() -> int:
     from envs import registry
 
@@ -242,6 +260,7 @@ def main(argv=None) -> int:
             if (why := plan.config.agent.unused(key)) is not None:
                 inform(f"note: --set {key} has no effect: {why}")
         import envs  # after the flags are checked: importing the simulators takes seconds
+        import jax
         from qttdm_jax.train import make_train
 
         env = envs.make(plan.config.task, **plan.config.env.overrides())
@@ -250,6 +269,8 @@ def main(argv=None) -> int:
         if (total := s.iterations * s.env_steps_per_iteration) != plan.config.train.env_steps:
             inform(f"note: train.env_steps={plan.config.train.env_steps} is not a whole number "
                    f"of iterations (an episode of every env): the run takes {total} env steps")
+        if hint := simulator_hint(plan.config, len(plan.seeds), jax.default_backend()):
+            inform(hint)
         saved_trainer = None if plan.saved is None else make_train(plan.saved, env)
         lock.take()
         out = prepare_out(args)

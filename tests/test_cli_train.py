@@ -661,6 +661,25 @@ def test_a_budget_rounded_up_to_whole_episodes_is_noted(tmp_path, capsys):
     assert "train.env_steps=1000 is not a whole number" in err and "takes 1120 env steps" in err
 
 
+def test_the_simulator_hint_is_given_only_where_mujoco_c_is_measured_faster():
+    """On a GPU, walker and cheetah on MJX with fewer than 256 lanes (seeds x envs) are told of
+    MuJoCo C; not on a CPU, not on MuJoCo C already, not reacher or MetaWorld, not 256 lanes."""
+    from qttdm_jax.config import make_config
+
+    walker = make_config("walker-walk", "qt-tdm", "paper")
+    hint = cli.simulator_hint(walker, 3, "gpu")
+    assert hint and "3 lane(s)" in hint and "--set env.simulator=mujoco" in hint
+    assert cli.simulator_hint(make_config("cheetah-run", "qt", "tiny"), 255, "gpu")
+    assert cli.simulator_hint(walker, 256, "gpu") is None
+    assert cli.simulator_hint(walker, 3, "cpu") is None
+    c = make_config("walker-walk", "qt-tdm", "paper", ["env.simulator=mujoco"])
+    assert cli.simulator_hint(c, 3, "gpu") is None
+    assert cli.simulator_hint(make_config("walker-walk", "qt-tdm", "paper",
+                                          ["train.envs_per_seed=64"]), 4, "gpu") is None
+    for task in ("reacher-easy", "mw-hammer"):
+        assert cli.simulator_hint(make_config(task, "qt-tdm", "paper"), 1, "gpu") is None
+
+
 def _files(run):
     return {p.relative_to(run): p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
 
