@@ -54,6 +54,7 @@ class Run:
     curves: dict[int, list[tuple[int, float]]]  # seed -> [(env_step, value)], steps ascending
     setting: str = ""  # the config but for the budget and env.workers: runs pool only if equal
     logs: dict[int, int] = field(default_factory=dict)  # seed -> hash of its rows in both logs
+    env: dict = field(default_factory=dict)  # its env overrides but workers (a random.json's)
 
 
 def _read_log(table: Path) -> tuple[list[str], list[dict]] | None:
@@ -62,12 +63,14 @@ def _read_log(table: Path) -> tuple[list[str], list[dict]] | None:
     try:
         with open(table, newline="") as f:
             reader = csv.DictReader(f)
-            rows = list(reader)
+            # an empty file has no header: its fieldnames are read here, while f is open
+            return list(reader.fieldnames or ()), list(reader)
     except FileNotFoundError:
         return None
     except OSError as e:
         raise ValueError(f"cannot read {table}: {e.strerror or e}") from None
-    return list(reader.fieldnames or ()), rows
+    except (csv.Error, UnicodeDecodeError) as e:
+        raise ValueError(f"{table} is not a run's log ({type(e).__name__}: {e})") from None
 
 
 def _seed_logs(logs: dict[str, tuple | None]) -> dict[int, int]:
@@ -76,7 +79,8 @@ def _seed_logs(logs: dict[str, tuple | None]) -> dict[int, int]:
     for table, log in logs.items():
         for row in log[1] if log else ():
             rows[row.get("seed")].append((table, tuple(row.items())))
-    return {int(seed): hash(tuple(r)) for seed, r in rows.items() if str(seed).isdigit()}
+    # repr: a row longer than its header holds its extra fields as a list, which has no hash
+    return {int(seed): hash(repr(r)) for seed, r in rows.items() if str(seed).isdigit()}
 
 
 def _runs_below(path: Path) -> str:
@@ -85,10 +89,13 @@ def _runs_below(path: Path) -> str:
         pattern = "/".join(["*"] * depth)
         found = sorted(c.parent for c in path.glob(f"{pattern}/config.json"))
         if found:
-            if depth > 1 and len({f.name for f in found}) == 1:  # a study's */*/run: not its logs
+            if len({f.name for f in found}) == 1:  # a study's */*/run, not its logs beside
                 pattern = "/".join(["*"] * (depth - 1) + [found[0].name])
             names = ", ".join(str(f) for f in found[:3]) + (", ..." if len(found) > 3 else "")
-            return f"; the runs below it ({len(found)}: {names}) are named as {path}/{pattern}"
+            # a pattern only when it names these runs alone (a failed run has no config.json)
+            named = sorted(path.glob(pattern)) == found
+            return (f"; the runs below it ({len(found)}: {names})"
+                    + (f" are named as {path}/{pattern}" if named else ""))
     return ""
 
 
@@ -102,6 +109,8 @@ def load_run(path: Path, metric: str | None = None) -> Run:
     try:
         config = json.loads(cfg_path.read_text())["config"]
         task, agent = config["task"], config["agent"]["kind"]
+        env = {k: v for k, v in (config.get("env") or {}).items()
+               if v is not None and k != "workers"}
         setting = json.dumps({k: v for k, v in flat(config).items() if k not in RESUMABLE},
                              sort_keys=True)
     except (OSError, KeyError, TypeError, ValueError) as e:
@@ -110,7 +119,7 @@ def load_run(path: Path, metric: str | None = None) -> Run:
     logs = {name: _read_log(path / name) for name in ("eval.csv", "metrics.csv")}
     table = path / ("eval.csv" if metric in EVAL_METRICS else "metrics.csv")
     if logs[table.name] is None:
-        return Run(path, task, agent, metric, {}, setting)
+        return Run(path, task, agent, metric, {}, setting, env=env)
     columns, rows = logs[table.name]
     if metric not in columns:
         raise ValueError(f"{table} has no {metric} column")
@@ -129,7 +138,7 @@ def load_run(path: Path, metric: str | None = None) -> Run:
     # several envs per seed (metrics.csv): their mean per env step
     curves = {seed: [(step, float(np.mean(vs))) for step, vs in sorted(by_step.items())]
               for seed, by_step in values.items()}
-    return Run(path, task, agent, metric, curves, setting, _seed_logs(logs))
+    return Run(path, task, agent, metric, curves, setting, _seed_logs(logs), env)
 
 
 def aggregate(curves: dict):
@@ -212,20 +221,30 @@ def _why_empty(r: Run) -> str:
     return f"(its {r.agent!r} agent trains no {model.upper()})"
 
 
-def _random_reference(run: Run) -> tuple[Path, float, int] | None:
+def _random_reference(run: Run, warned: set) -> tuple[Path, float, int] | None:
     """A study's random-actions reference for a run of it (OUT/<task>/<agent>/run beside
-    OUT/<task>/random.json), in the run's metric: (its file, mean, episodes); None elsewhere."""
-    ref_path = run.path.parent.parent / "random.json"
+    OUT/<task>/random.json, of the run's task and env), in the run's metric: (its file, mean,
+    episodes); None elsewhere. A file that is no reference is named once (`warned`)."""
+    ref_path = run.path.resolve().parent.parent / "random.json"
     column = {"return_mean": "returns", "success_rate": "successes"}.get(run.metric)
-    if column is None or run.path.parent.parent.name != run.task or not ref_path.is_file():
+    if column is None or not ref_path.is_file():
         return None
     try:
-        values = json.loads(ref_path.read_text())[column]
-        mean = float(np.mean(values)) * (100.0 if run.metric in _PERCENT else 1.0)
-    except (OSError, KeyError, TypeError, ValueError) as e:
-        inform(f"warning: {ref_path} is not a random reference ({type(e).__name__}); left out")
+        ref = json.loads(ref_path.read_text())
+        values = np.asarray(ref[column], dtype=np.float64)
+        if values.ndim != 1 or not values.size or not np.isfinite(values).all():
+            raise ValueError(f"{column} is not a list of finite numbers")
+        task, env = ref.get("task", run.task), dict(ref.get("env") or {})
+    except (OSError, KeyError, TypeError, ValueError, AttributeError) as e:
+        if ref_path not in warned:
+            warned.add(ref_path)
+            inform(f"warning: {ref_path} is not a random reference ({type(e).__name__}: {e}); "
+                   "left out")
         return None
-    return ref_path, mean, len(values)
+    env.pop("workers", None)
+    if task != run.task or env != run.env:  # another task's or another env's episodes
+        return None
+    return ref_path, float(values.mean()) * (100.0 if run.metric in _PERCENT else 1.0), values.size
 
 
 def figure(run_dirs: list[Path], metric: str | None = None):
@@ -254,7 +273,7 @@ def figure(run_dirs: list[Path], metric: str | None = None):
         raise ValueError(f"nothing to plot: {names}")
     for r in empty:
         inform(f"warning: {r.path} has no {r.metric} values {_why_empty(r)}; left out")
-    tasks = sorted(groups)
+    tasks, warned = sorted(groups), set()
     # one colour per agent in every panel; an agent's curves that do not pool (other settings,
     # other steps) differ by line style, then marker, so they never take another agent's colour
     agents = sorted({a for g in groups.values() for a in g})
@@ -278,7 +297,7 @@ def figure(run_dirs: list[Path], metric: str | None = None):
                     ax.fill_between(steps, mean - std, mean + std, color=line.get_color(),
                                     alpha=0.2)
         refs = {r[0]: r for runs in groups[task].values() for run in runs
-                if (r := _random_reference(run)) is not None}
+                if (r := _random_reference(run, warned)) is not None}
         for i, (_, mean, episodes) in enumerate(sorted(refs.values())):
             ax.axhline(mean, color="0.4", linestyle=":", linewidth=1.2,
                        label=None if i else f"random actions ({episodes} episodes)")

@@ -321,3 +321,62 @@ def test_runs_of_a_study_draw_their_tasks_random_reference(tmp_path, saved):
     assert np.allclose(panels["cheetah-run"]["random actions (3 episodes)"][1], 22.0)
     assert np.allclose(panels["mw-hammer"]["random actions (4 episodes)"][1], 25.0)
     assert not any(k.startswith("random") for k in panels["reacher-easy"])
+
+
+def test_an_empty_or_ragged_log_is_named_or_plotted_not_a_traceback(tmp_path, capsys, saved):
+    """A 0-byte eval.csv is a log without the metric's column; a 0-byte metrics.csv, or one
+    with a row longer than its header, does not stop the return_mean figure."""
+    empty = make_run(tmp_path, "empty")
+    (empty / "eval.csv").write_text("")
+    assert plot.main([str(empty), "--out", str(tmp_path / "f.png")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0] == f"error: {empty / 'eval.csv'} has no return_mean column"
+    for name, text in (("no-metrics", ""), ("ragged", None)):
+        d = make_run(tmp_path, name, evals=[(0, 400, 1.0, 0), (0, 800, 2.0, 0)],
+                     metrics=[(0, 0, 400, 3.0)])
+        metrics = d / "metrics.csv"
+        metrics.write_text(text if text is not None else
+                           metrics.read_text() + "0,3,0,800,4.0,0.0,0,extra,fields\n")
+        assert plot.main([str(d), "--out", str(tmp_path / f"{name}.png")]) == 0, name
+        assert np.allclose(curves(saved[-1].axes[0])["qt-tdm (1 seed)"][1], [1.0, 2.0])
+
+
+def test_a_random_reference_of_another_env_or_task_or_a_broken_one_is_not_drawn(
+        tmp_path, monkeypatch, capsys, saved):
+    study = tmp_path / "study"
+    runs = {agent: make_run(study, f"cheetah-run/{agent}/run", agent=agent,
+                            evals=[(0, 400, 30.0, 0), (0, 800, 40, 0)])
+            for agent in ("qt-tdm", "tdm")}
+    ref = study / "cheetah-run" / "random.json"
+
+    def lines(*run_dirs):
+        assert plot.main([*map(str, run_dirs), "--out", str(tmp_path / "f.png")]) == 0
+        return {k: v[1][0] for k, v in curves(saved[-1].axes[0]).items() if "random" in k}
+
+    good = {"task": "cheetah-run", "returns": [10.0, 20.0], "env": {"workers": 4}}
+    ref.write_text(json.dumps(good))  # workers do not change the episodes
+    assert lines(*runs.values()) == {"random actions (2 episodes)": 15.0}
+    monkeypatch.chdir(runs["tdm"].parent)  # a relative path from inside the study
+    assert lines("run") == {"random actions (2 episodes)": 15.0}
+    ref.write_text(json.dumps(dict(good, task="walker-walk")))
+    assert lines(*runs.values()) == {}
+    ref.write_text(json.dumps(dict(good, env={"reward_scale": 2.0})))
+    assert lines(*runs.values()) == {}
+    capsys.readouterr()
+    for broken in ({"returns": 5.0}, {"returns": []}, {"returns": ["a"]}, [1, 2]):
+        ref.write_text(json.dumps(broken))
+        assert lines(*runs.values()) == {}, broken
+        warnings = [ln for ln in capsys.readouterr().err.splitlines() if "random" in ln]
+        assert len(warnings) == 1 and f"{ref} is not a random reference" in warnings[0]
+
+
+def test_the_pattern_given_for_a_folder_of_runs_names_the_runs_alone(tmp_path, capsys):
+    study = tmp_path / "study"
+    run = make_run(study, "cheetah-run/qt-tdm/run", evals=[(0, 400, 1.0, 0)])
+    (run.parent / "study.json").write_text("{}")  # beside the run, as a study writes it
+    assert plot.main([str(run.parent), "--out", str(tmp_path / "f.png")]) == 2
+    assert capsys.readouterr().err.strip().endswith(f"are named as {run.parent}/run")
+    (study / "walker-walk" / "qt-tdm" / "run").mkdir(parents=True)  # failed: no config.json
+    assert plot.main([str(study), "--out", str(tmp_path / "f.png")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.endswith(f"(1: {run})") and "named as" not in err, err
