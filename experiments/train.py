@@ -110,14 +110,24 @@ def _resume_plan(args, out: Path, extra: list[str]) -> Plan:
     from qttdm_jax import checkpoint
 
     if checkpoint.latest_step(out / "checkpoints") is None:
-        logged = (out / "metrics.csv").is_file() and len(
-            (out / "metrics.csv").read_text().splitlines()) > 1
         raise ValueError(f"nothing to resume: no checkpoint in {out / 'checkpoints'} " + (
-            "although metrics.csv logs iterations: the run was stopped before its first "
-            "checkpoint (a second Ctrl-C, a kill), or its checkpoints were moved or deleted; "
-            "--force would start afresh and delete those logs" if logged else
+            "although metrics.csv logs iterations: " + _NO_CHECKPOINT + "; --force would start "
+            "afresh and delete those logs" if _logged(out) else
             "(the run stopped before its first one; start it again with --force)"))
     return Plan(config, seeds, saved, saved_json.get("command", {}))
+
+
+_NO_CHECKPOINT = ("the run was stopped before its first checkpoint (a second Ctrl-C, a kill), "
+                  "or its checkpoints were moved or deleted")
+
+
+def _logged(out: Path) -> bool:
+    """Whether the run's metrics.csv holds rows (iterations ran), not its header alone."""
+    try:
+        with open(out / "metrics.csv") as f:
+            return sum(1 for _ in zip(range(2), f)) > 1
+    except OSError:
+        return False
 
 
 def resolve(args) -> Plan:
@@ -166,8 +176,10 @@ def prepare_out(args) -> Path:
             from qttdm_jax import checkpoint
 
             if not checkpoint.all_steps(out / "checkpoints"):  # --resume would be refused too
-                raise ValueError(f"{out} already holds a run, stopped before its first "
-                                 "checkpoint: use --force to delete it and start again")
+                raise ValueError(f"{out} already holds a run without checkpoints: " + (
+                    f"metrics.csv logs iterations ({_NO_CHECKPOINT}); --force would delete "
+                    "those logs and start again" if _logged(out) else
+                    "it stopped before its first one; use --force to delete it and start again"))
             raise ValueError(f"{out} already holds a run: use --resume to continue it or --force "
                              "to delete it and start again")
         for entry in out.iterdir():  # the contents: `out` may be a link to another disk
@@ -217,8 +229,9 @@ class CacheHits:
         return "compiled afresh (now cached)"
 
 
-# Below this many MJX lanes MuJoCo C is the faster walker on an H100 (13x at 16, MJX 1.8x at
-# 1024: BENCHMARKS.md); the crossover between them is not measured
+# Below this many lanes MuJoCo C is taken to be the faster walker simulator on a GPU: on an H100
+# it was 13x MJX at 16 lanes and MJX 1.8x it at 1024 (BENCHMARKS.md); they cross in between,
+# near 230 lanes if MJX grew linearly from 16, which is not measured
 _MJX_PAYS_FROM = 256
 
 

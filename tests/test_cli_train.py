@@ -614,11 +614,19 @@ def test_a_run_without_a_checkpoint_is_told_to_use_force_not_resume(full_run, tm
     stopped = tmp_path / "stopped"
     stopped.mkdir()
     (stopped / "config.json").write_text("{}")
-    for out, words in ((stopped, "stopped before its first checkpoint: use --force"),
+    # a finished run whose checkpoints were moved away: its logs are what --force would lose
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    (moved / "config.json").write_text("{}")
+    (moved / "metrics.csv").write_text((full_run / "metrics.csv").read_text())
+    for out, words in ((stopped, "without checkpoints: it stopped before its first one; use "
+                                 "--force"),
+                       (moved, "metrics.csv logs iterations .*moved or deleted.*--force would "
+                               "delete those logs"),
                        (full_run, "use --resume to continue it or --force")):
         with pytest.raises(ValueError, match=words):
             cli.prepare_out(cli.parse_args(args_for(out)))
-    assert (stopped / "config.json").is_file()
+    assert (stopped / "config.json").is_file() and (moved / "metrics.csv").is_file()
 
 
 def test_resume_refuses_a_budget_given_as_set(full_run, capsys):
@@ -862,6 +870,32 @@ def test_a_signal_during_the_compile_stops_at_once():
     assert res.stderr.strip().splitlines()[-1] == (
         "received SIGINT during the compile: stopping now, nothing new to checkpoint; none was "
         "saved yet: start the run again with --force")
+
+
+def test_sigterm_while_a_train_compiles_stops_it_at_once(tmp_path):
+    """The command as a scheduler stops it: SIGTERM a few seconds after the start line, while
+    its program compiles (a minute here), ends it within seconds, with nothing checkpointed and
+    the next step named; the run loop (`stop.compiling`) is what tells the compile apart."""
+    out = tmp_path / "compiling"
+    cmd = [sys.executable, "-m", "experiments.train"] + args_for(out, "--no-compile-cache")
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=subprocess_env(), stderr=subprocess.PIPE, text=True)
+    try:
+        for line in proc.stderr:
+            if "seed(s) on" in line:  # the line before the signal handlers and the compile
+                break
+        time.sleep(3.0)
+        assert proc.poll() is None, "the run ended before its compile was signalled"
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        err = proc.stderr.read()
+        proc.wait(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert time.monotonic() - t0 < 20, "it waited for the compile"
+    assert "received SIGTERM during the compile: stopping now" in err, err
+    assert "start the run again with --force" in err and "compiled in" not in err
+    assert not any((out / "checkpoints").glob("*")) and (out / "config.json").is_file()
 
 
 def test_one_signal_delivered_twice_at_once_is_one_request():
