@@ -92,10 +92,12 @@ def _drift_warning(env, drift, say) -> None:
     from envs.core import BaseEnv
 
     drift, tolerance = np.asarray(drift, np.float64), env.unwrapped.replay_tolerance
-    off = np.flatnonzero(drift > tolerance)
+    off = np.flatnonzero(~(drift <= tolerance))  # NaN (a replay whose physics blew up) too
     if off.size:
         say(f"warning: the replayed episode drifted from the evaluated one from decision "
-            f"{off[0] + 1} of {drift.size} on (observations differ by up to {drift.max():.3g}): "
+            f"{off[0] + 1} of {drift.size} on (observations differ by up to "
+            f"{np.max(drift, initial=0.0, where=~np.isnan(drift)):.3g}"
+            f"{', and are NaN at some' if np.isnan(drift).any() else ''}): "
             "the frames from there are not the episode whose return is printed"
             + ("; env.simulator=mujoco replays exactly" if tolerance > BaseEnv.replay_tolerance
                else ""))  # MJX's DMC tasks: their host twins replay exactly

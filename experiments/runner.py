@@ -315,7 +315,7 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
         write_config(out, trainer, seeds, command or {}, used)
     logs = _Logs(out, seeds, start, resume, tensorboard, evals_at, s.envs, say)
     t0, bar = time.perf_counter(), None
-    with _Stop(say) as stop:  # from the compile on, which a signal cannot interrupt either
+    with _Stop(say) as stop:  # from the compile on: a compiled chunk would hold a handler
         stop.saved = start if resume else None
         try:
             if resume:  # once the old run's logs are checked and cut

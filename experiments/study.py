@@ -393,7 +393,7 @@ def study(args, tasks: list[str], agents: list[str], out: Path, references: dict
         runs = [d / "run" for d in sorted(out.glob("*/*")) if _run_done(d)]
         if runs:
             plot(runs, args.figure)
-        else:  # every run failed (plot's own message would name no run)
+        else:  # every run failed, or none trains (--agents none): plot would name no run
             failed.append(f"nothing to plot for --figure {args.figure}: no finished run in {out}")
     for line in failed:
         inform("error: " + line)

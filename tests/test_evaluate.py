@@ -262,6 +262,10 @@ def test_an_mjx_replay_that_drifts_says_from_which_decision_on():
                     "the episode whose return is printed; env.simulator=mujoco replays exactly"]
     evaluate._drift_warning(env, [0.0, 9e-3], said.append)  # within MJX's float32 tolerance
     assert len(said) == 1
+    evaluate._drift_warning(env, [0.0, float("nan"), 0.5], said.append)  # physics blown up
+    assert said[1].startswith("warning: the replayed episode drifted from the evaluated one "
+                              "from decision 2 of 3 on (observations differ by up to 0.5, and "
+                              "are NaN at some): "), said[1]
 
 
 def test_metaworld_video_replays_the_episode_exactly(tmp_path):
