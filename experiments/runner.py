@@ -226,12 +226,13 @@ class _Logs:
 
 
 class _Progress:
-    """A tqdm bar, or (for logs and detached runs) a plain line every 30 s and at evaluations."""
+    """A tqdm bar, or (for logs and detached runs) a plain line every 30 s and at evaluations.
+    Evaluations are lines of their own in both: a bar's suffix is overwritten."""
 
     def __init__(self, schedule, start: int, bar: bool, say, success: bool):
-        self.s, self.say, self.success = schedule, say, success  # success: MetaWorld's metric
+        self.s, self._say, self.success = schedule, say, success  # success: MetaWorld's metric
         self.t0, self.steps, self.last = time.perf_counter(), 0, 0.0
-        self.bar = None
+        self.bar, self.final = None, ""
         if bar:
             from tqdm import tqdm
 
@@ -239,27 +240,44 @@ class _Progress:
                             initial=start * schedule.env_steps_per_iteration, unit="step",
                             unit_scale=True, dynamic_ncols=True, file=sys.stderr)
 
+    def say(self, msg: str) -> None:
+        """A line above the bar (the bar is redrawn under it), from any thread."""
+        if self.bar is None:
+            self._say(msg)
+            return
+        with self.bar.external_write_mode(file=sys.stderr):
+            self._say(msg.lstrip("\n"))
+
     def update(self, it: int, n: int, metrics, evals) -> None:
         self.steps += n * self.s.env_steps_per_iteration
         now = time.perf_counter()
         rate = self.steps / (now - self.t0)
         ret = float(np.nanmean(metrics["episode_return"][:, -1]))
-        ev = ""  # each seed's evaluation, as the bar and the line give it
+        ev = ""  # each seed's evaluation, in seed order
         if evals:
-            ev = ", eval " + " ".join(f"{e['return_mean']:.1f}" for e in evals)
+            ev = " ".join(f"{e['return_mean']:.1f}" for e in evals)
             if self.success:
                 ev += ", success " + " ".join(f"{100 * e['success_rate']:.0f}%" for e in evals)
+            ids = (f"seed {evals[0]['seed']}" if len(evals) == 1 else
+                   f"seeds {evals[0]['seed']}..{evals[-1]['seed']}")
+            self.final = f"; last evaluation ({ids}): return {ev}"
         if self.bar is not None:
-            self.bar.set_postfix_str(f"return {ret:.1f}, {rate:.0f} steps/s{ev}")
+            # one redraw, with the new count and suffix together
+            self.bar.set_postfix_str(f"return {ret:.1f}, {rate:.0f} steps/s", refresh=False)
             self.bar.update(n * self.s.env_steps_per_iteration)
+            if evals:
+                self.say(f"evaluation at {it * self.s.env_steps_per_iteration} env steps "
+                         f"({ids}): return {ev}")
         elif evals or now - self.last > 30 or it >= self.s.iterations:
             self.last = now
-            self.say(f"iteration {it}/{self.s.iterations}: {it * self.s.env_steps_per_iteration} "
-                     f"env steps, {rate:.0f} env steps/s (per seed), return {ret:.1f}{ev}")
+            self._say(f"iteration {it}/{self.s.iterations}: {it * self.s.env_steps_per_iteration} "
+                      f"env steps, {rate:.0f} env steps/s (per seed), return {ret:.1f}"
+                      + (f", eval {ev}" if ev else ""))
 
     def close(self) -> float:
         if self.bar is not None:
             self.bar.close()
+            self.bar = None
         return time.perf_counter() - self.t0
 
 
@@ -330,6 +348,7 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
             now = time.perf_counter()
             say(f"compiled in {now - t0:.1f} s ({t1 - t0:.1f} s tracing, {now - t1:.1f} s XLA)")
             bar = _Progress(s, start, progress, say, cfg.task in registry.names("metaworld"))
+            stop._say = bar.say  # a signal's line above the bar, not glued to it
             it = start
             every = cfg.train.checkpoint_every
             while it < s.iterations:
@@ -355,7 +374,7 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
                         "buffer_episodes": s.buffer_episodes})
                     stop.saved = it
                 if stopping is not None:
-                    say(f"stopped at iteration {it}; checkpoint saved: continue with --resume")
+                    bar.say(f"stopped at iteration {it}; checkpoint saved: continue with --resume")
                     return 128 + stopping
         finally:
             elapsed = bar.close() if bar is not None else 0.0
@@ -363,5 +382,5 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
     done = (it - start) * s.env_steps_per_iteration
     rate = done / max(elapsed, 1e-9)
     say(f"done: {done} env steps per seed in {elapsed:.1f} s ({rate:.0f} env steps/s per seed, "
-        f"{rate * len(seeds):.0f} over the {len(seeds)} seed(s))")
+        f"{rate * len(seeds):.0f} over the {len(seeds)} seed(s)){bar.final}")
     return 0

@@ -629,6 +629,19 @@ def test_a_run_without_a_checkpoint_is_told_to_use_force_not_resume(full_run, tm
     assert (stopped / "config.json").is_file() and (moved / "metrics.csv").is_file()
 
 
+def test_out_alone_on_a_run_is_sent_to_resume_not_asked_for_a_task(full_run, tmp_path, capsys):
+    """`train --out DIR` on an existing run: the README's resume needs no --task, so the
+    refusal names --resume first; without a run there, --task's values are listed."""
+    before = (full_run / "config.json").read_text()
+    code, err = run_cli_error(["--out", str(full_run)], capsys)
+    assert code == 2 and err.strip() == (
+        f"error: --task is required for a new run, and {full_run} already holds one: add "
+        "--resume to continue it (its task and settings come from its config.json)")
+    assert (full_run / "config.json").read_text() == before
+    code, err = run_cli_error(["--out", str(tmp_path / "new")], capsys)
+    assert code == 2 and "--task is required: accepted values are walker-walk" in err
+
+
 def test_resume_refuses_a_budget_given_as_set(full_run, capsys):
     before = (full_run / "config.json").read_text()
     code, err = run_cli_error(["--out", str(full_run), "--resume", "--set",
@@ -997,8 +1010,9 @@ def test_a_restored_run_lowers_to_the_fresh_runs_program(full_run):
 @pytest.mark.parametrize("metaworld", [False, True])
 @pytest.mark.parametrize("bar", [False, True])
 def test_the_log_line_of_an_evaluation_gives_metaworlds_success_rate(metaworld, bar, capsys):
-    """MetaWorld's metric is the success rate: its evaluation lines, and the progress bar, give
-    it per seed beside the return; DMC's give the return alone."""
+    """MetaWorld's metric is the success rate: its evaluation lines give it per seed beside the
+    return; DMC's give the return alone. Under a bar the evaluation is a line of its own (the
+    bar's suffix is overwritten), at the bar's new count, and the done line repeats it."""
     from types import SimpleNamespace
 
     from experiments.runner import _Progress
@@ -1007,17 +1021,17 @@ def test_the_log_line_of_an_evaluation_gives_metaworlds_success_rate(metaworld, 
     progress = _Progress(SimpleNamespace(iterations=10, env_steps_per_iteration=200), 0, bar,
                          lines.append, metaworld)
     metrics = {"episode_return": np.array([[1.0, 3.0], [2.0, 5.0]])}
-    evals = [{"return_mean": 12.5, "success_rate": 0.5},
-             {"return_mean": 40.0, "success_rate": 1 / 3}]
+    evals = [{"seed": 3, "return_mean": 12.5, "success_rate": 0.5},
+             {"seed": 4, "return_mean": 40.0, "success_rate": 1 / 3}]
     progress.update(2, 2, metrics, evals)
     progress.close()
+    success = ", success 50% 33%" if metaworld else ""
+    (line,) = lines
     if bar:
-        assert lines == []
-        line = capsys.readouterr().err.strip().split("\r")[-1]
-        assert " 400/2.00k " in line, line
+        assert line == f"evaluation at 400 env steps (seeds 3..4): return 12.5 40.0{success}"
+        drawn = capsys.readouterr().err.strip().split("\r")[-1]
+        assert " 400/2.00k " in drawn and "return 4.0, " in drawn and "eval" not in drawn, drawn
     else:
-        (line,) = lines
         assert line.startswith("iteration 2/10: 400 env steps, ")
-    assert "return 4.0, " in line and ", eval 12.5 40.0" in line
-    assert (line.endswith(", success 50% 33%") if metaworld and not bar
-            else ", success 50% 33%" in line if metaworld else "success" not in line), line
+        assert "return 4.0, " in line and line.endswith(f", eval 12.5 40.0{success}"), line
+    assert progress.final == f"; last evaluation (seeds 3..4): return 12.5 40.0{success}"
