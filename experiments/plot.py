@@ -58,8 +58,8 @@ class Run:
 
 
 def _read_log(table: Path) -> tuple[list[str], list[dict]] | None:
-    """A log's columns and rows; None when the run has not written it yet (still compiling, or stopped
-    before its first rows)."""
+    """A log's columns and rows; None when the run has not written it yet (still compiling, or
+    stopped before its first rows)."""
     try:
         with open(table, newline="") as f:
             reader = csv.DictReader(f)
@@ -93,6 +93,8 @@ def _runs_below(path: Path) -> str:
                 pattern = "/".join(["*"] * (depth - 1) + [found[0].name])
             names = ", ".join(str(f) for f in found[:3]) + (", ..." if len(found) > 3 else "")
             # a pattern only when it names these runs alone (a failed run has no config.json)
+            if len(found) == 1:
+                return f"; give the run below it: {found[0]}"
             named = sorted(path.glob(pattern)) == found
             return (f"; the runs below it ({len(found)}: {names})"
                     + (f" are named as {path}/{pattern}" if named else ""))
@@ -103,6 +105,8 @@ def load_run(path: Path, metric: str | None = None) -> Run:
     """One run directory's curves of `metric` (None: the task's default)."""
     path = Path(path)
     cfg_path = path / "config.json"
+    if not path.exists():
+        raise ValueError(f"{path} does not exist: give run directories (from experiments.train)")
     if not cfg_path.is_file():
         raise ValueError(f"{path} is not a run directory: it has no config.json"
                          + _runs_below(path))

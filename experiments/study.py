@@ -13,6 +13,7 @@ flags: a changed one is refused). A task's random reference is `OUT/<task>/rando
 
 from __future__ import annotations
 
+import collections
 import csv
 import json
 import os
@@ -33,6 +34,13 @@ from qttdm_jax.config import AGENTS, RESUMABLE, SIZE_PRESETS, TASKS
 # a decision costs the same everywhere, so tasks with less action repeat (walker: 2) get fewer.
 BUDGETS = {"walker-walk": 30_000, "cheetah-run": 50_000, "reacher-easy": 50_000,
            **{t: 50_000 for t in TASKS if t.startswith("mw-")}}
+def _budgets_text() -> str:
+    """BUDGETS in words: the exceptions by name, then the most common budget."""
+    common = collections.Counter(BUDGETS.values()).most_common(1)[0][0]
+    named = [f"{t} {b}" for t, b in BUDGETS.items() if b != common]
+    return ", ".join(named + [f"the others {common} env steps"])
+
+
 # Evaluation for the study: more episodes than `tiny`'s 2, so that a sparse task can be judged.
 EVAL = ["train.eval_every=5000", "train.eval_episodes=6"]
 
@@ -249,6 +257,10 @@ def report(out: Path) -> str:
                 f"{' / '.join(f'{100 * s:.0f}%' for s in succ) if mw else '-'} | {rand} | "
                 f"{rand_s} | {verdict} | {rec['wall_s'] / 60:.1f} min ({rec['cpu_s'] / 60:.0f} "
                 f"CPU-min) |")
+    if len(lines) > 2:
+        lines += ["", "Beats random: a seed's final evaluation return is above the random "
+                  "return's mean + 2 std; MetaWorld's success k/n counts the seeds whose success "
+                  "rate is above random's."]
     return "\n".join(lines) + "\n"
 
 
@@ -267,15 +279,17 @@ def _names(text: str, valid: tuple[str, ...], flag: str) -> list[str]:
 
 def main(argv=None) -> int:
     p = Parser(prog="python -m experiments.study", description=__doc__.split("\n")[0])
-    p.add_argument("--tasks", default="all", help="all, none, or comma-separated task names")
+    p.add_argument("--tasks", default="all",
+                   help="all (the default: the nine tasks, hours on a CPU), none, or "
+                        "comma-separated task names")
     p.add_argument("--agents", default="qt-tdm",
                    help="all, none (random references only), or comma-separated agents (qt-tdm, "
-                        "tdm, qt)")
+                        "tdm, qt; default qt-tdm)")
     p.add_argument("--preset", default="tiny", choices=tuple(SIZE_PRESETS),
                    help="model and schedule sizes of every run (default: tiny)")
     p.add_argument("--seeds", type=positive_int, default=2, help="seeds per run (default: 2)")
     p.add_argument("--env-steps", type=positive_int,
-                   help="budget for every task (default: BUDGETS)")
+                   help=f"budget for every task (default: {_budgets_text()})")
     p.add_argument("--random-episodes", type=positive_int, default=16,
                    help="episodes of uniformly random actions per task (default: 16)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
@@ -386,13 +400,16 @@ def study(args, tasks: list[str], agents: list[str], out: Path, references: dict
     if agents or table.count("\n") > 2:  # not a header alone after --agents none
         print(table)
     if args.report:
-        args.report.write_text(table)
+        with replacing(args.report) as tmp:  # whole or not at all
+            tmp.write_text(table)
+        print(f"table: {args.report}", flush=True)
     if args.figure:
         from experiments.plot import plot
 
         runs = [d / "run" for d in sorted(out.glob("*/*")) if _run_done(d)]
         if runs:
             plot(runs, args.figure)
+            print(f"figure: {args.figure}", flush=True)
         else:  # every run failed, or none trains (--agents none): plot would name no run
             failed.append(f"nothing to plot for --figure {args.figure}: no finished run in {out}")
     for line in failed:

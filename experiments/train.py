@@ -27,20 +27,29 @@ CACHE_ENV = "QTTDM_COMPILE_CACHE"
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = Parser(prog="python -m experiments.train", description=__doc__.split("\n")[0])
-    p.add_argument("--task", choices=TASKS, help="one of the paper's nine tasks")
+    p.add_argument("--task", choices=TASKS,
+                   help="one of the paper's nine tasks (required unless --resume)")
     p.add_argument("--agent", choices=AGENTS, help="qt-tdm (default), tdm or qt")
-    p.add_argument("--seeds", type=integer, help="number of seeds (0 .. seeds-1 + --seed-offset); default 1")
+    p.add_argument("--seeds", type=integer,
+                   help="number of seeds, numbered from --seed-offset on (default 1)")
     p.add_argument("--seed-offset", type=integer, default=None, help="first seed (default 0)")
-    p.add_argument("--env-steps", type=integer, help="budget in env steps (default: the paper's)")
+    p.add_argument("--env-steps", type=integer,
+                   help="budget in env steps (default: the preset's: paper 500K for DMC and 1M "
+                        "for MetaWorld, tiny 20K)")
     p.add_argument("--out", help="run directory")
-    p.add_argument("--preset", choices=tuple(SIZE_PRESETS), help="paper (default) or tiny")
+    p.add_argument("--preset", choices=tuple(SIZE_PRESETS),
+                   help="paper (default: the paper's model sizes, a GPU run) or tiny (about 1%% "
+                        "of the parameters, a CPU run)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config field; repeatable")
     p.add_argument("--envs-per-seed", type=integer, help="parallel envs per seed (paper: 1)")
-    p.add_argument("--chunk", type=integer, default=1, help="iterations (episodes per env) per device call")
+    p.add_argument("--chunk", type=integer, default=1,
+                   help="iterations (episodes per env) per device call (default 1)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
-    p.add_argument("--force", action="store_true", help="delete an existing --out and start afresh")
-    p.add_argument("--no-tensorboard", action="store_true", help="write no TensorBoard events (tb/)")
+    p.add_argument("--force", action="store_true",
+                   help="delete an existing --out and start afresh")
+    p.add_argument("--no-tensorboard", action="store_true",
+                   help="write no TensorBoard events (tb/)")
     p.add_argument("--no-progress", action="store_true", help="plain log lines instead of a bar")
     p.add_argument("--no-compile-cache", action="store_true",
                    help=f"do not use the persistent compilation cache (${CACHE_ENV} or "
@@ -150,6 +159,10 @@ def resolve(args) -> Plan:
             raise ValueError("--resume and --force exclude each other: choose one")
         return _resume_plan(args, out, extra)
     if args.task is None:
+        if (out / "config.json").is_file():  # `--out DIR` alone: the run there was meant
+            raise ValueError(f"--task is required for a new run, and {out} already holds one: "
+                             "add --resume to continue it (its task and settings come from its "
+                             "config.json)")
         raise ValueError("--task is required: accepted values are " + ", ".join(TASKS))
     if args.env_steps is not None:
         extra.append(f"train.env_steps={args.env_steps}")

@@ -375,8 +375,12 @@ def test_the_pattern_given_for_a_folder_of_runs_names_the_runs_alone(tmp_path, c
     run = make_run(study, "cheetah-run/qt-tdm/run", evals=[(0, 400, 1.0, 0)])
     (run.parent / "study.json").write_text("{}")  # beside the run, as a study writes it
     assert plot.main([str(run.parent), "--out", str(tmp_path / "f.png")]) == 2
-    assert capsys.readouterr().err.strip().endswith(f"are named as {run.parent}/run")
-    (study / "walker-walk" / "qt-tdm" / "run").mkdir(parents=True)  # failed: no config.json
+    assert capsys.readouterr().err.strip().endswith(f"; give the run below it: {run}")
+    other = make_run(study, "walker-walk/qt-tdm/run", task="walker-walk")
+    (study / "reacher-easy" / "qt-tdm" / "run").mkdir(parents=True)  # failed: no config.json
     assert plot.main([str(study), "--out", str(tmp_path / "f.png")]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.endswith(f"(1: {run})") and "named as" not in err, err
+    assert err.endswith(f"(2: {run}, {other})") and "named as" not in err, err
+    assert plot.main([str(tmp_path / "nope"), "--out", str(tmp_path / "f.png")]) == 2
+    assert capsys.readouterr().err.strip() == (f"error: {tmp_path / 'nope'} does not exist: give "
+                                               "run directories (from experiments.train)")

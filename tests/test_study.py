@@ -405,7 +405,9 @@ def test_the_report_counts_the_seeds_above_random_mean_plus_two_std(tmp_path):
     # MetaWorld: random succeeds in 1 of 4 episodes (25%); a seed's success must exceed it
     _hand_made_run(tmp_path, "mw-hammer", [(10.0, 0.25), (20.0, 0.5)], [4.0, 6.0, 4.0, 6.0],
                    [0.0, 1.0, 0.0, 0.0])
-    rows = [ln.split(" | ") for ln in study.report(tmp_path).splitlines()[2:]]
+    table = study.report(tmp_path)
+    rows = [ln.split(" | ") for ln in table.splitlines()[2:] if ln.startswith("|")]
+    assert "above the random return's mean + 2 std" in table.splitlines()[-1]
     assert [r[0] for r in rows] == ["| reacher-easy", "| mw-hammer"]
     reacher, hammer = rows
     assert reacher[2:8] == ["800", "2.5 / 3.5 / 3.0", "-", "1.0 +- 1.0", "-", "1/3 seeds"]
