@@ -35,7 +35,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                                                  "train.eval_episodes)")
     p.add_argument("--seed", type=int_in(0, 2**32 - 1), default=0,
                    help="evaluation randomness (default 0: the run's own evaluation stream)")
-    p.add_argument("--video", help="also record the first episode of the first seed (.mp4 or .gif)")
+    p.add_argument("--video", help="also record one seed's first episode (.mp4 or .gif)")
+    p.add_argument("--video-seed", type=integer,
+                   help="the seed whose episode --video records (default: the run's first)")
     p.add_argument("--no-compile-cache", action="store_true",
                    help="do not use the persistent compilation cache")
     return p.parse_args(argv)
@@ -200,6 +202,11 @@ def main(argv=None) -> int:
         from experiments.runlog import read_run_config
 
         _, config, seeds = read_run_config(out)
+        if args.video_seed is not None and video is None:
+            raise ValueError("--video-seed chooses the episode of --video: give --video too")
+        if args.video_seed is not None and args.video_seed not in seeds:
+            raise ValueError(f"invalid --video-seed={args.video_seed}: accepted values are the "
+                             f"run's seeds {', '.join(map(str, seeds))}")
         if video is not None:
             check_video_path(video)
             os.environ.setdefault("MUJOCO_GL", "egl")  # headless; read once, at MuJoCo's import
@@ -261,16 +268,19 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
         print(line, flush=True)
     if video is None:
         return 0
-    return _record(trainer, states, i, ev, args.seed, seeds[0], video)
+    shown = seeds[0] if args.video_seed is None else args.video_seed
+    return _record(trainer, states, i, ev, args.seed, seeds.index(shown), shown, video)
 
 
-def _record(trainer, states, i: int, ev: dict, seed: int, first_seed: int, video: Path) -> int:
+def _record(trainer, states, i: int, ev: dict, seed: int, si: int, shown: int,
+            video: Path) -> int:
+    """The video of the first evaluation episode of the run's seed `shown` (index `si`)."""
     from qttdm_jax import bins
 
-    k_reset = trainer.evaluation_reset_key(_eval_keys(states, seed)[0], i)
-    actions = np.asarray(bins.from_bins(ev["eval_first_actions"][0],
+    k_reset = trainer.evaluation_reset_key(_eval_keys(states, seed)[si], i)
+    actions = np.asarray(bins.from_bins(ev["eval_first_actions"][si],
                                         trainer.config.agent.num_bins))
-    obs = ev["eval_first_obs"][0][1:]
+    obs = ev["eval_first_obs"][si][1:]
     env = trainer.env
     try:
         render = render_metaworld if _is_metaworld(trainer) else render_dmc
@@ -284,10 +294,10 @@ def _record(trainer, states, i: int, ev: dict, seed: int, first_seed: int, video
         write_video(video, frames, fps)
     except OSError as e:
         return fail(f"cannot write --video {video}: {e.strerror or e}")
-    line = (f"video: seed {first_seed}, episode 0, return {float(ev['eval_returns'][0][0]):.3f}, "
+    line = (f"video: seed {shown}, episode 0, return {float(ev['eval_returns'][si][0]):.3f}, "
             f"{len(frames)} frames (one per decision) at {fps:.3g} fps -> {video}")
     if _is_metaworld(trainer):
-        line += f" (success at the end: {bool(ev['eval_successes'][0][0] > 0)})"
+        line += f" (success at the end: {bool(ev['eval_successes'][si][0] > 0)})"
     print(line)
     return 0
 

@@ -119,6 +119,21 @@ def test_a_config_json_that_is_not_a_runs_is_named(text, tmp_path, capsys):
     assert f"{tmp_path / 'config.json'} is not a run's config" in err and "Traceback" not in err
 
 
+def test_a_video_seed_must_be_one_of_the_runs_and_come_with_a_video(tmp_path, capsys):
+    from qttdm_jax.config import make_config
+
+    (tmp_path / "config.json").write_text(json.dumps(
+        {"config": make_config("reacher-easy", preset="tiny").to_dict(), "seeds": [3, 4]}))
+    video = str(tmp_path / "v.gif")
+    assert evaluate.main(["--out", str(tmp_path), "--video", video, "--video-seed", "0"]) == 2
+    assert _error(capsys) == ("error: invalid --video-seed=0: accepted values are the run's "
+                              "seeds 3, 4")
+    assert evaluate.main(["--out", str(tmp_path), "--video-seed", "4"]) == 2
+    assert _error(capsys) == ("error: --video-seed chooses the episode of --video: give --video "
+                              "too")
+    assert not (tmp_path / "v.gif").exists()
+
+
 def test_a_video_path_that_is_a_folder_is_named_as_one(tmp_path):
     for folder in (tmp_path, tmp_path / "clips.gif"):  # with and without a video's suffix
         folder.mkdir(exist_ok=True)
@@ -226,9 +241,10 @@ def test_video_of_the_first_episode(run, evaluated):
     # .mp4 needs the [video] extra (PyAV); without it the same episode is checked as a .gif
     name = "videos/episode.mp4" if _has_pyav() else "videos/episode.gif"
     # as a user runs it: MUJOCO_GL unset (the command picks EGL before MuJoCo is imported)
+    # seed 1's episode (the run has seeds 0 and 1): --video-seed picks it out of the batch
     p = subprocess.run([sys.executable, "-m", "experiments.evaluate", "--out", run.name,
-                        "--video", name], cwd=run.parent, env=subprocess_env(),
-                       capture_output=True, text=True, timeout=900)
+                        "--video", name, "--video-seed", "1"], cwd=run.parent,
+                       env=subprocess_env(), capture_output=True, text=True, timeout=900)
     assert p.returncode == 0, p.stderr
     decisions = json.loads((run / "config.json").read_text())["env"]["episode_length"]
     assert decisions == 40
@@ -241,9 +257,9 @@ def test_video_of_the_first_episode(run, evaluated):
 
     # the numbers printed alongside are the in-process ones (same program, same checkpoint)
     assert results(p.stdout) == results(evaluated[0])
-    # ... and the video's episode is one of that evaluation's two: their returns are mean +- std
-    mean, std = results(p.stdout)[0]
-    video_return = float(re.search(r"^video: seed 0, episode 0, return (\S+),", p.stdout,
+    # ... and the video's episode is one of seed 1's two: their returns are its mean +- std
+    mean, std = results(p.stdout)[1]
+    video_return = float(re.search(r"^video: seed 1, episode 0, return (\S+),", p.stdout,
                                    re.M).group(1))
     assert min(abs(video_return - (mean + std)), abs(video_return - (mean - std))) < 2e-3
     assert "drifted" not in p.stderr, p.stderr  # the replay is the evaluated episode
