@@ -49,7 +49,8 @@ class _Stop:
     REPEAT_S = 1.0
 
     def __init__(self, say: Callable[[str], None]):
-        self.signal, self._old, self._say, self._at = None, {}, say, 0.0
+        self.signal, self._old, self._at = None, {}, 0.0
+        self.say = say  # where its lines go: the runner points it at the bar once there is one
         self.compiling = True  # then chunks, whose ends are where a run checkpoints
         self.saved = None  # the iteration of the newest checkpoint, once there is one
 
@@ -81,16 +82,16 @@ class _Stop:
     def _heard(self, signum: int) -> None:
         name, now = signal.Signals(signum).name, time.monotonic()
         if self.signal is None and self.compiling:  # nothing new to save: no wait for the compile
-            self._say(f"\nreceived {name} during the compile: stopping now, nothing new to "
+            self.say(f"\nreceived {name} during the compile: stopping now, nothing new to "
                       "checkpoint; " + self._next())
             os._exit(128 + signum)
         if self.signal is None:
             self.signal, self._at = signum, now
-            self._say(f"\nreceived {name}: checkpointing after this chunk (send again, 1 s or "
+            self.say(f"\nreceived {name}: checkpointing after this chunk (send again, 1 s or "
                       "more later, to stop at once, losing the iterations since the last "
                       "checkpoint)")
         elif now - self._at >= self.REPEAT_S:
-            self._say(f"received {name}, a second signal: stopping without a checkpoint; "
+            self.say(f"received {name}, a second signal: stopping without a checkpoint; "
                       + self._next())
             os._exit(128 + signum)
 
@@ -348,7 +349,7 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
             now = time.perf_counter()
             say(f"compiled in {now - t0:.1f} s ({t1 - t0:.1f} s tracing, {now - t1:.1f} s XLA)")
             bar = _Progress(s, start, progress, say, cfg.task in registry.names("metaworld"))
-            stop._say = bar.say  # a signal's line above the bar, not glued to it
+            stop.say = bar.say  # a signal's line above the bar, not glued to it
             it = start
             every = cfg.train.checkpoint_every
             while it < s.iterations:

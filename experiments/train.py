@@ -18,11 +18,23 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+from envs import registry
 from experiments import OutLock, Parser, as_flag, fail, inform, integer, run_main, set_keys
-from qttdm_jax.config import (AGENTS, SIZE_PRESETS, TASKS, ExperimentConfig, differences, flat,
-                              make_config, override)
+from qttdm_jax.config import (AGENTS, SIZE_PRESETS, TASK_PRESETS, TASKS, ExperimentConfig,
+                              differences, flat, make_config, override)
 
 CACHE_ENV = "QTTDM_COMPILE_CACHE"
+
+
+def _budgets_text() -> str:
+    """The presets' env-step budgets in words, read from the config's tables."""
+    per_suite = []
+    for label, suite in (("DMC", "dmc"), ("MetaWorld", "metaworld")):
+        budgets = sorted({TASK_PRESETS[t]["train.env_steps"] for t in registry.names(suite)})
+        per_suite.append(f"{label} {'/'.join(map(str, budgets))}")
+    sized = [f"{name} {over['train.env_steps']}" for name, over in SIZE_PRESETS.items()
+             if "train.env_steps" in over]
+    return f"the preset's: paper {' and '.join(per_suite)}, " + ", ".join(sized)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -34,8 +46,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="number of seeds, numbered from --seed-offset on (default 1)")
     p.add_argument("--seed-offset", type=integer, default=None, help="first seed (default 0)")
     p.add_argument("--env-steps", type=integer,
-                   help="budget in env steps (default: the preset's: paper 500K for DMC and 1M "
-                        "for MetaWorld, tiny 20K)")
+                   help=f"budget in env steps (default: {_budgets_text()})")
     p.add_argument("--out", help="run directory")
     p.add_argument("--preset", choices=tuple(SIZE_PRESETS),
                    help="paper (default: the paper's model sizes, a GPU run) or tiny (about 1%% "
@@ -253,7 +264,7 @@ def simulator_hint(config: ExperimentConfig, seeds: int, platform: str) -> str |
     on the host is many times faster; None elsewhere."""
     lanes = seeds * config.train.envs_per_seed
     if (platform != "gpu" or config.env.simulator not in (None, "mjx") or lanes >= _MJX_PAYS_FROM
-            or config.task not in ("walker-walk", "cheetah-run")):
+            or not registry.spec(config.task).contact_rich):
         return None
     return (f"note: {config.task} steps MJX on the GPU, {lanes} lane(s): one walker decision "
             "took 58-85 ms there against 1.1 ms on MuJoCo C on an H100 host; --set "
@@ -262,8 +273,6 @@ def simulator_hint(config: ExperimentConfig, seeds: int, platform: str) -> str |
 
 
 def list_tasks() -> int:
-    from envs import registry
-
     print(f"{'task':<22} {'obs':>4} {'act':>4} {'repeat':>7} {'decisions/episode':>18}")
     for name in TASKS:
         s = registry.spec(name)

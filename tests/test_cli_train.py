@@ -1035,3 +1035,11 @@ def test_the_log_line_of_an_evaluation_gives_metaworlds_success_rate(metaworld, 
         assert line.startswith("iteration 2/10: 400 env steps, ")
         assert "return 4.0, " in line and line.endswith(f", eval 12.5 40.0{success}"), line
     assert progress.final == f"; last evaluation (seeds 3..4): return 12.5 40.0{success}"
+
+
+def test_help_gives_the_presets_budgets(capsys):
+    """The paper's budgets (500K env steps on DMC, 1M on MetaWorld) and tiny's 20K."""
+    with pytest.raises(SystemExit):
+        cli.parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: the preset's: paper DMC 500000 and MetaWorld 1000000, tiny 20000)" in text
