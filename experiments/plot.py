@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import Parser, check_output, fail, inform, replacing, run_main
+from experiments import Parser, check_output, fail, inform, reference, replacing, run_main
 from experiments.runlog import EVAL_COLUMNS, METRICS_COLUMNS
 from qttdm_jax.config import AGENT_KINDS, RESUMABLE, flat
 from qttdm_jax.update import MODEL_OF
@@ -234,19 +234,14 @@ def _random_reference(run: Run, warned: set) -> tuple[Path, float, int] | None:
     if column is None or not ref_path.is_file():
         return None
     try:
-        ref = json.loads(ref_path.read_text())
-        values = np.asarray(ref[column], dtype=np.float64)
-        if values.ndim != 1 or not values.size or not np.isfinite(values).all():
-            raise ValueError(f"{column} is not a list of finite numbers")
-        task, env = ref.get("task", run.task), dict(ref.get("env") or {})
-    except (OSError, KeyError, TypeError, ValueError, AttributeError) as e:
+        ref = reference.read(ref_path, (column,))
+    except ValueError as e:
         if ref_path not in warned:
             warned.add(ref_path)
-            inform(f"warning: {ref_path} is not a random reference ({type(e).__name__}: {e}); "
-                   "left out")
+            inform(f"warning: {e}; left out")
         return None
-    env.pop("workers", None)
-    if task != run.task or env != run.env:  # another task's or another env's episodes
+    values = ref[column]
+    if ref["task"] not in (None, run.task) or ref["env"] != run.env:  # another task's or env's
         return None
     return ref_path, float(values.mean()) * (100.0 if run.metric in _PERCENT else 1.0), values.size
 

@@ -24,10 +24,9 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from experiments import (OutLock, Parser, as_flag, check_output, fail, inform, positive_int,
-                         replacing, run_main, set_keys)
+                         reference, replacing, run_main, set_keys)
+from experiments.reference import random_reference
 from qttdm_jax.config import AGENTS, RESUMABLE, SIZE_PRESETS, TASKS
 
 # Env steps per task sized to a short CPU run of the `tiny` preset with 2 seeds (BENCHMARKS.md):
@@ -43,51 +42,6 @@ def _budgets_text() -> str:
 
 # Evaluation for the study: more episodes than `tiny`'s 2, so that a sparse task can be judged.
 EVAL = ["train.eval_every=5000", "train.eval_episodes=6"]
-
-
-def random_reference(task: str, episodes: int, seed: int = 0, hold: tuple[int, float] | None = None,
-                     **env_overrides) -> dict:
-    """Returns and last-step successes of `episodes` episodes of uniform random actions.
-
-    The env is `envs.make(task, **env_overrides)` with its wrappers (action repeat, episode
-    limit), run as one jitted, vmapped `lax.scan`: the simulator alone, no agent code.
-    `hold=(dim, value)` keeps action dimension `dim` at `value` (e.g. a gripper held closed)
-    and draws the others at random, which tells what one dimension alone is worth.
-    """
-    import jax
-    import jax.numpy as jnp
-
-    import envs
-
-    env = envs.make(task, **env_overrides)
-    if hold is not None:
-        from qttdm_jax import checks
-
-        pair = isinstance(hold, (tuple, list)) and len(hold) == 2
-        dim, value = hold if pair else (None, None)
-        checks.require(pair and checks.is_int(dim) and 0 <= dim < env.action_size
-                       and checks.TYPES[float][0](value) and -1.0 <= value <= 1.0, "hold", hold,
-                       f"(dim, value) with dim in 0..{env.action_size - 1} and value in [-1, 1]")
-
-    def episode(key):
-        k_reset, k_act = jax.random.split(key)
-
-        def step(state, k):
-            a = jax.random.uniform(k, (env.action_size,), minval=-1.0, maxval=1.0)
-            if hold is not None:
-                a = a.at[hold[0]].set(hold[1])
-            state = env.step(state, a)
-            return state, (state.reward, state.info["success"])
-
-        _, (rewards, success) = jax.lax.scan(step, env.reset(k_reset),
-                                             jax.random.split(k_act, env.episode_length))
-        return jnp.sum(rewards), success[-1]
-
-    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
-    ret, succ = jax.jit(jax.vmap(episode))(keys)
-    return {"task": task, "episodes": episodes, "returns": np.asarray(ret).tolist(),
-            "successes": np.asarray(succ).tolist(), "env": env_overrides,
-            **({"hold": list(hold)} if hold is not None else {})}
 
 
 def _run_done(run: Path) -> bool:
@@ -218,12 +172,6 @@ def _final_evals(run_dir: Path) -> tuple[int, list[dict]]:
     return last, sorted((r for r in rows if int(r["env_step"]) == last), key=lambda r: int(r["seed"]))
 
 
-def _random_summary(ref: dict) -> tuple[str, str]:
-    """A random reference's return (mean +- std) and success rate, as the outputs give them."""
-    return (f"{np.mean(ref['returns']):.1f} +- {np.std(ref['returns']):.1f}",
-            f"{100 * np.mean(ref['successes']):.0f}%")
-
-
 def report(out: Path) -> str:
     """The markdown table of every finished run under `out`."""
     lines = ["| task | agent | env steps | final eval return per seed | success per seed | "
@@ -231,7 +179,12 @@ def report(out: Path) -> str:
              "|---|---|---|---|---|---|---|---|---|"]
     for task in TASKS:
         ref_path = out / task / "random.json"
-        ref = json.loads(ref_path.read_text()) if ref_path.is_file() else None
+        ref = None
+        if ref_path.is_file():
+            try:
+                ref = reference.read(ref_path)
+            except ValueError as e:
+                inform(f"warning: {e}; the table gives '?' for its random columns")
         for agent in AGENTS:
             run = out / task / agent
             if not _run_done(run):
@@ -242,8 +195,8 @@ def report(out: Path) -> str:
             succ = [float(r["success_rate"]) for r in rows]
             mw = task.startswith("mw-")
             if ref is not None:
-                rr, rs = np.array(ref["returns"]), np.array(ref["successes"])
-                rand, rand_s = _random_summary(ref)
+                rr, rs = ref["returns"], ref["successes"]
+                rand, rand_s = reference.summary(ref)
                 rand_s = rand_s if mw else "-"
                 # a seed beats random when its evaluation mean is above random's mean + 2 std
                 beats = sum(x > rr.mean() + 2 * rr.std() for x in rets)
@@ -377,8 +330,8 @@ def study(args, tasks: list[str], agents: list[str], out: Path, references: dict
             with replacing(ref_path) as tmp:
                 tmp.write_text(json.dumps(ref))
         if not agents:  # --agents none: the references are what was asked for
-            ref = json.loads(ref_path.read_text())
-            ret, success = _random_summary(ref)
+            ref = reference.read(ref_path)
+            ret, success = reference.summary(ref)
             success = f", success {success}" if task.startswith("mw-") else ""
             print(f"{task}: random return {ret}{success} over {ref['episodes']} episodes "
                   f"({ref_path})", flush=True)

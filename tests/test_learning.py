@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.study import random_reference
+from experiments.reference import random_reference
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 import envs
-from experiments import study
-from experiments.study import random_reference
+from experiments import reference, study
+from experiments.reference import random_reference
 from qttdm_jax.config import TASKS
 from helpers import ROOT, SMALL, read_csv, subprocess_env
 
@@ -414,3 +414,32 @@ def test_the_report_counts_the_seeds_above_random_mean_plus_two_std(tmp_path):
     assert hammer[2:8] == ["800", "10.0 / 20.0", "25% / 50%", "5.0 +- 1.0", "25%",
                            "2/2 seeds; success 1/2"]
     assert reacher[8] == "1.5 min (1 CPU-min) |"
+
+
+def test_a_broken_random_json_gives_question_marks_and_one_warning(tmp_path, capsys):
+    _hand_made_run(tmp_path, "reacher-easy", [(2.5, 0.0)], [0.0, 2.0], [0.0, 0.0])
+    ref = tmp_path / "reacher-easy" / "random.json"
+    ref.write_text('{"returns": [1.0, "x"], "successes": [0.0, 0.0]}')
+    table = study.report(tmp_path)
+    row = [ln.split(" | ") for ln in table.splitlines()[2:] if ln.startswith("| reacher")][0]
+    assert row[2:8] == ["800", "2.5", "-", "?", "?", "?"]
+    err = capsys.readouterr().err
+    assert err.count("warning:") == 1 and f"{ref} is not a random reference" in err
+
+
+def test_reading_a_random_reference_drops_workers_and_names_a_broken_file(tmp_path):
+    path = tmp_path / "random.json"
+    path.write_text(json.dumps({"task": "mw-hammer", "episodes": 2, "returns": [1, 3],
+                                "successes": [0, 1], "env": {"workers": 8, "reward_scale": 0.5}}))
+    ref = reference.read(path)
+    assert ref["task"] == "mw-hammer" and ref["episodes"] == 2
+    assert ref["env"] == {"reward_scale": 0.5}  # workers do not change the episodes
+    assert ref["returns"].tolist() == [1.0, 3.0] and ref["successes"].tolist() == [0.0, 1.0]
+    assert reference.summary(ref) == ("2.0 +- 1.0", "50%")
+    for broken in ('{"returns": [1.0]}', '{"returns": [], "successes": []}',
+                   '{"returns": [NaN], "successes": [0]}', "[1, 2]", "not json"):
+        path.write_text(broken)
+        with pytest.raises(ValueError, match=f"{path} is not a random reference"):
+            reference.read(path)
+    path.write_text('{"returns": [4.0]}')  # plot reads the metric's column alone
+    assert reference.read(path, ("returns",))["returns"].tolist() == [4.0]
