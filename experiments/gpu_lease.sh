@@ -13,7 +13,8 @@
 # passes to gpu_benchmarks.sh for the long set or the simulator's steps alone, "none" skips the
 # benchmarks, "metaworld" runs the MetaWorld worker-process benchmark on the CPU cores alone,
 # "metaworld-run" it and then the run, without the GPU set. The run's command is LEASE_TRAIN_ARGS (default: the paper preset,
-# qt-tdm, 3 seeds, 500K env steps, on MuJoCo C: MJX's seed phase alone took 58 ms per decision),
+# qt-tdm, 3 seeds, 500K env steps, on MuJoCo C: MJX's seed phase alone took 58 ms per decision;
+# an evaluation of 4 episodes every 5K env steps: one of the paper's 10 took 2-3 iterations' time),
 # the MetaWorld benchmark's LEASE_MW_ARGS.
 # What comes back: $OUT/summary.txt (also printed) and $OUT/lease.tar.gz (benchmark JSONs and
 # logs, the run's config.json, metrics.csv, eval.csv and log).
@@ -62,7 +63,7 @@ start)
   if [[ -z ${LEASE_NO_SITE:-} ]]; then export PYTHONPATH=/tmp/site:$PWD; fi
   python -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"
   bench=${2:-}
-  train_args=${LEASE_TRAIN_ARGS:---task walker-walk --agent qt-tdm --seeds 3 --env-steps 500000 --set env.simulator=mujoco}
+  train_args=${LEASE_TRAIN_ARGS:---task walker-walk --agent qt-tdm --seeds 3 --env-steps 500000 --set env.simulator=mujoco --set train.eval_every=5000 --set train.eval_episodes=4}
   mw_args=${LEASE_MW_ARGS:---task mw-hammer --batch 16,64 --steps 100 --workers 1,8,16 --repeats 2}
   cat > "$L/driver.sh" <<EOF
 cd "$PWD"

@@ -233,6 +233,9 @@ class _Progress:
     def __init__(self, schedule, start: int, bar: bool, say, success: bool):
         self.s, self._say, self.success = schedule, say, success  # success: MetaWorld's metric
         self.t0, self.steps, self.last = time.perf_counter(), 0, 0.0
+        # a rate over the steps since the last line (or update, under a bar), not since the
+        # start: the seed phase runs many times faster and would hold a cumulative rate up
+        self._since = (self.t0, 0)
         self.bar, self.final = None, ""
         if bar:
             from tqdm import tqdm
@@ -249,10 +252,12 @@ class _Progress:
         with self.bar.external_write_mode(file=sys.stderr):
             self._say(msg.lstrip("\n"))
 
-    def update(self, it: int, n: int, metrics, evals) -> None:
+    def update(self, it: int, n: int, metrics, evals, eval_s: float = 0.0) -> None:
+        """After iterations it-n..it-1; `evals`, if any, took `eval_s` seconds (shown: at the
+        paper's sizes an evaluation costs several training iterations)."""
         self.steps += n * self.s.env_steps_per_iteration
         now = time.perf_counter()
-        rate = self.steps / (now - self.t0)
+        rate = (self.steps - self._since[1]) / max(now - self._since[0], 1e-9)
         ret = float(np.nanmean(metrics["episode_return"][:, -1]))
         ev = ""  # each seed's evaluation, in seed order
         if evals:
@@ -263,17 +268,18 @@ class _Progress:
                    f"seeds {evals[0]['seed']}..{evals[-1]['seed']}")
             self.final = f"; last evaluation ({ids}): return {ev}"
         if self.bar is not None:
+            self._since = (now, self.steps)
             # one redraw, with the new count and suffix together
             self.bar.set_postfix_str(f"return {ret:.1f}, {rate:.0f} steps/s", refresh=False)
             self.bar.update(n * self.s.env_steps_per_iteration)
             if evals:
                 self.say(f"evaluation at {it * self.s.env_steps_per_iteration} env steps "
-                         f"({ids}): return {ev}")
+                         f"({ids}, {eval_s:.1f} s): return {ev}")
         elif evals or now - self.last > 30 or it >= self.s.iterations:
-            self.last = now
+            self.last, self._since = now, (now, self.steps)
             self._say(f"iteration {it}/{self.s.iterations}: {it * self.s.env_steps_per_iteration} "
-                      f"env steps, {rate:.0f} env steps/s (per seed), return {ret:.1f}"
-                      + (f", eval {ev}" if ev else ""))
+                      f"env steps, {rate:.0f} env steps/s (per seed, since the last line), "
+                      f"return {ret:.1f}" + (f", eval {ev} ({eval_s:.1f} s)" if ev else ""))
 
     def close(self) -> float:
         if self.bar is not None:
@@ -358,13 +364,14 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
                     compiled[n] = run_fn.lower(states, jnp.int32(it), n).compile()
                 states, m = compiled[n](states, jnp.int32(it))
                 m = jax.device_get(m)
-                evals = []
+                evals, eval_s = [], time.perf_counter()
                 if it + n - 1 in evals_at:
                     ev = eval_compiled(states, jnp.int32(it + n - 1))
                     evals = rows_from_eval(jax.device_get(ev), seeds)
+                eval_s = time.perf_counter() - eval_s
                 logs.write(rows_from_metrics(m, seeds), evals)
                 it += n
-                bar.update(it, n, m, evals)
+                bar.update(it, n, m, evals, eval_s)
                 _check_skipped(m, seeds, it, cfg.train.max_skipped_updates, stop.saved)
                 stopping = stop.signal  # once: the listener may set it at any moment
                 if it >= s.iterations or stopping is not None or (

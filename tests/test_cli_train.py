@@ -1023,17 +1023,17 @@ def test_the_log_line_of_an_evaluation_gives_metaworlds_success_rate(metaworld, 
     metrics = {"episode_return": np.array([[1.0, 3.0], [2.0, 5.0]])}
     evals = [{"seed": 3, "return_mean": 12.5, "success_rate": 0.5},
              {"seed": 4, "return_mean": 40.0, "success_rate": 1 / 3}]
-    progress.update(2, 2, metrics, evals)
+    progress.update(2, 2, metrics, evals, 2.5)
     progress.close()
     success = ", success 50% 33%" if metaworld else ""
     (line,) = lines
     if bar:
-        assert line == f"evaluation at 400 env steps (seeds 3..4): return 12.5 40.0{success}"
+        assert line == f"evaluation at 400 env steps (seeds 3..4, 2.5 s): return 12.5 40.0{success}"
         drawn = capsys.readouterr().err.strip().split("\r")[-1]
         assert " 400/2.00k " in drawn and "return 4.0, " in drawn and "eval" not in drawn, drawn
     else:
         assert line.startswith("iteration 2/10: 400 env steps, ")
-        assert "return 4.0, " in line and line.endswith(f", eval 12.5 40.0{success}"), line
+        assert "return 4.0, " in line and line.endswith(f", eval 12.5 40.0{success} (2.5 s)"), line
     assert progress.final == f"; last evaluation (seeds 3..4): return 12.5 40.0{success}"
 
 
@@ -1043,3 +1043,24 @@ def test_help_gives_the_presets_budgets(capsys):
         cli.parse_args(["--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "(default: the preset's: paper DMC 500000 and MetaWorld 1000000, tiny 20000)" in text
+
+
+def test_a_log_lines_rate_counts_the_steps_since_the_last_line(monkeypatch):
+    """Iterations of 1000 env steps: the first in 1 s (a seed phase), the next two in 100 s
+    each. The line after them gives 10 env steps/s, not the 14.9 of the whole run so far."""
+    from types import SimpleNamespace
+
+    from experiments import runner
+
+    clock = iter([0.0, 1.0, 101.0, 201.0])
+    monkeypatch.setattr(runner.time, "perf_counter", lambda: next(clock))
+    lines = []
+    progress = runner._Progress(SimpleNamespace(iterations=10, env_steps_per_iteration=1000), 0,
+                                False, lines.append, False)
+    metrics = {"episode_return": np.array([[1.0]])}
+    evals = [{"seed": 0, "return_mean": 5.0, "success_rate": 0.0}]
+    progress.update(1, 1, metrics, evals, 0.5)  # a line: 1000 env steps in 1 s
+    progress.update(2, 1, metrics, [])  # 100 s after it: a line (more than 30 s)
+    progress.update(3, 1, metrics, [])
+    assert [ln.split(", ")[1] for ln in lines] == [
+        "1000 env steps/s (per seed", "10 env steps/s (per seed", "10 env steps/s (per seed"]
