@@ -27,9 +27,9 @@ class TaskSpec:
     module: str
     factory: str
     args: tuple = ()  # positional arguments of the factory before the overrides
-    # a body in contact with a floor: MJX's solver at a few lanes costs many times MuJoCo C's on
-    # the host (BENCHMARKS.md: walker and cheetah, not reacher); `train` says so on a GPU
-    contact_rich: bool = False
+    # measured: at a few lanes MuJoCo C on the host steps it many times faster than MJX on a GPU
+    # (BENCHMARKS.md: walker, and cheetah on a CPU; not reacher); `train` says so on a GPU
+    host_faster_at_few_lanes: bool = False
 
     @property
     def episode_length(self) -> int:
@@ -47,9 +47,9 @@ def _mw(task: str) -> TaskSpec:
 
 _TASKS: dict[str, TaskSpec] = {
     "walker-walk": TaskSpec("dmc", 24, 6, 2, 1000, "envs.dmc.walker", "WalkerWalk",
-                            contact_rich=True),
+                            host_faster_at_few_lanes=True),
     "cheetah-run": TaskSpec("dmc", 17, 6, 4, 1000, "envs.dmc.cheetah", "CheetahRun",
-                            contact_rich=True),
+                            host_faster_at_few_lanes=True),
     "reacher-easy": TaskSpec("dmc", 6, 2, 4, 1000, "envs.dmc.reacher", "ReacherEasy"),
     **{f"mw-{t}": _mw(t) for t in ("drawer-open", "plate-slide", "reach-wall", "hammer",
                                    "door-unlock", "button-press-wall")},

@@ -83,16 +83,16 @@ class _Stop:
         name, now = signal.Signals(signum).name, time.monotonic()
         if self.signal is None and self.compiling:  # nothing new to save: no wait for the compile
             self.say(f"\nreceived {name} during the compile: stopping now, nothing new to "
-                      "checkpoint; " + self._next())
+                     "checkpoint; " + self._next())
             os._exit(128 + signum)
         if self.signal is None:
             self.signal, self._at = signum, now
             self.say(f"\nreceived {name}: checkpointing after this chunk (send again, 1 s or "
-                      "more later, to stop at once, losing the iterations since the last "
-                      "checkpoint)")
+                     "more later, to stop at once, losing the iterations since the last "
+                     "checkpoint)")
         elif now - self._at >= self.REPEAT_S:
             self.say(f"received {name}, a second signal: stopping without a checkpoint; "
-                      + self._next())
+                     + self._next())
             os._exit(128 + signum)
 
     def _next(self) -> str:
@@ -233,9 +233,10 @@ class _Progress:
     def __init__(self, schedule, start: int, bar: bool, say, success: bool):
         self.s, self._say, self.success = schedule, say, success  # success: MetaWorld's metric
         self.t0, self.steps, self.last = time.perf_counter(), 0, 0.0
-        # a rate over the steps since the last line (or update, under a bar), not since the
-        # start: the seed phase runs many times faster and would hold a cumulative rate up
-        self._since = (self.t0, 0)
+        # the training rate since the last line (or update, under a bar), evaluations not
+        # counted: since the start, the seed phase (many times faster) would hold it up, and
+        # an evaluation costs several iterations at the paper's sizes
+        self._since, self._eval_s = (self.t0, 0), 0.0
         self.bar, self.final = None, ""
         if bar:
             from tqdm import tqdm
@@ -257,7 +258,8 @@ class _Progress:
         paper's sizes an evaluation costs several training iterations)."""
         self.steps += n * self.s.env_steps_per_iteration
         now = time.perf_counter()
-        rate = (self.steps - self._since[1]) / max(now - self._since[0], 1e-9)
+        self._eval_s += eval_s
+        rate = (self.steps - self._since[1]) / max(now - self._since[0] - self._eval_s, 1e-9)
         ret = float(np.nanmean(metrics["episode_return"][:, -1]))
         ev = ""  # each seed's evaluation, in seed order
         if evals:
@@ -268,7 +270,7 @@ class _Progress:
                    f"seeds {evals[0]['seed']}..{evals[-1]['seed']}")
             self.final = f"; last evaluation ({ids}): return {ev}"
         if self.bar is not None:
-            self._since = (now, self.steps)
+            self._since, self._eval_s = (now, self.steps), 0.0
             # one redraw, with the new count and suffix together
             self.bar.set_postfix_str(f"return {ret:.1f}, {rate:.0f} steps/s", refresh=False)
             self.bar.update(n * self.s.env_steps_per_iteration)
@@ -276,10 +278,11 @@ class _Progress:
                 self.say(f"evaluation at {it * self.s.env_steps_per_iteration} env steps "
                          f"({ids}, {eval_s:.1f} s): return {ev}")
         elif evals or now - self.last > 30 or it >= self.s.iterations:
-            self.last, self._since = now, (now, self.steps)
+            self.last, self._since, self._eval_s = now, (now, self.steps), 0.0
             self._say(f"iteration {it}/{self.s.iterations}: {it * self.s.env_steps_per_iteration} "
                       f"env steps, {rate:.0f} env steps/s (per seed, since the last line), "
-                      f"return {ret:.1f}" + (f", eval {ev} ({eval_s:.1f} s)" if ev else ""))
+                      f"return {ret:.1f}"
+                      + (f"; evaluation ({eval_s:.1f} s): return {ev}" if ev else ""))
 
     def close(self) -> float:
         if self.bar is not None:

@@ -181,8 +181,9 @@ def report(out: Path) -> str:
         ref_path = out / task / "random.json"
         ref = None
         if ref_path.is_file():
-            try:
-                ref = reference.read(ref_path)
+            try:  # DMC's table gives no success rate: its file needs none
+                ref = reference.read(ref_path, reference.COLUMNS if task.startswith("mw-")
+                                     else ("returns",))
             except ValueError as e:
                 inform(f"warning: {e}; the table gives '?' for its random columns")
         for agent in AGENTS:
@@ -195,14 +196,15 @@ def report(out: Path) -> str:
             succ = [float(r["success_rate"]) for r in rows]
             mw = task.startswith("mw-")
             if ref is not None:
-                rr, rs = ref["returns"], ref["successes"]
+                rr = ref["returns"]
                 rand, rand_s = reference.summary(ref)
                 rand_s = rand_s if mw else "-"
                 # a seed beats random when its evaluation mean is above random's mean + 2 std
                 beats = sum(x > rr.mean() + 2 * rr.std() for x in rets)
                 verdict = f"{beats}/{len(rets)} seeds"
                 if mw:
-                    verdict += f"; success {sum(s > rs.mean() for s in succ)}/{len(succ)}"
+                    rs = ref["successes"].mean()
+                    verdict += f"; success {sum(s > rs for s in succ)}/{len(succ)}"
             else:
                 rand, rand_s, verdict = "?", "?", "?"
             lines.append(
@@ -303,7 +305,8 @@ def check_request(args, tasks: list[str], agents: list[str], out: Path) -> dict[
         env = make_config(task, preset=args.preset, overrides=args.set).env.overrides()
         references[task] = {"env": json.loads(json.dumps(env)), "episodes": args.random_episodes}
         ref_path = out / task / "random.json"
-        if ref_path.is_file():
+        if ref_path.is_file():  # a reference that is no reference, before anything trains
+            reference.read(ref_path)
             _check_same(ref_path, json.loads(ref_path.read_text()), references[task], ref_path)
         for agent in agents:
             config = make_config(task, agent, args.preset, EVAL + args.set)

@@ -28,11 +28,17 @@ CACHE_ENV = "QTTDM_COMPILE_CACHE"
 
 def _budgets_text() -> str:
     """The presets' env-step budgets in words, read from the config's tables."""
+    def short(n: int) -> str:  # 500000 -> 500K
+        for unit, size in (("M", 10**6), ("K", 10**3)):
+            if n % size == 0:
+                return f"{n // size}{unit}"
+        return str(n)
+
     per_suite = []
     for label, suite in (("DMC", "dmc"), ("MetaWorld", "metaworld")):
         budgets = sorted({TASK_PRESETS[t]["train.env_steps"] for t in registry.names(suite)})
-        per_suite.append(f"{label} {'/'.join(map(str, budgets))}")
-    sized = [f"{name} {over['train.env_steps']}" for name, over in SIZE_PRESETS.items()
+        per_suite.append(f"{label} {'/'.join(map(short, budgets))}")
+    sized = [f"{name} {short(over['train.env_steps'])}" for name, over in SIZE_PRESETS.items()
              if "train.env_steps" in over]
     return f"the preset's: paper {' and '.join(per_suite)}, " + ", ".join(sized)
 
@@ -260,14 +266,14 @@ _MJX_PAYS_FROM = 256
 
 
 def simulator_hint(config: ExperimentConfig, seeds: int, platform: str) -> str | None:
-    """A note for a contact-rich DMC task run on MJX on a GPU with few lanes, where MuJoCo C
-    on the host is many times faster; None elsewhere."""
+    """A note for a DMC task that MuJoCo C steps many times faster at a few lanes
+    (`host_faster_at_few_lanes`), run on MJX on a GPU with few lanes; None elsewhere."""
     lanes = seeds * config.train.envs_per_seed
     if (platform != "gpu" or config.env.simulator not in (None, "mjx") or lanes >= _MJX_PAYS_FROM
-            or not registry.spec(config.task).contact_rich):
+            or not registry.spec(config.task).host_faster_at_few_lanes):
         return None
-    return (f"note: {config.task} steps MJX on the GPU, {lanes} lane(s): one walker decision "
-            "took 58-85 ms there against 1.1 ms on MuJoCo C on an H100 host; --set "
+    return (f"note: {config.task} steps MJX on the GPU, {lanes} lane(s) (walker, measured: 58-85 "
+            "ms per decision there against 1.1 ms on MuJoCo C on an H100 host); --set "
             f"env.simulator=mujoco is the faster simulator below about {_MJX_PAYS_FROM} lanes "
             "(BENCHMARKS.md)")
 

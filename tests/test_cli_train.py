@@ -1033,7 +1033,8 @@ def test_the_log_line_of_an_evaluation_gives_metaworlds_success_rate(metaworld, 
         assert " 400/2.00k " in drawn and "return 4.0, " in drawn and "eval" not in drawn, drawn
     else:
         assert line.startswith("iteration 2/10: 400 env steps, ")
-        assert "return 4.0, " in line and line.endswith(f", eval 12.5 40.0{success} (2.5 s)"), line
+        assert "return 4.0; " in line, line
+        assert line.endswith(f"; evaluation (2.5 s): return 12.5 40.0{success}"), line
     assert progress.final == f"; last evaluation (seeds 3..4): return 12.5 40.0{success}"
 
 
@@ -1042,12 +1043,15 @@ def test_help_gives_the_presets_budgets(capsys):
     with pytest.raises(SystemExit):
         cli.parse_args(["--help"])
     text = " ".join(capsys.readouterr().out.split())
-    assert "(default: the preset's: paper DMC 500000 and MetaWorld 1000000, tiny 20000)" in text
+    assert "(default: the preset's: paper DMC 500K and MetaWorld 1M, tiny 20K)" in text
 
 
-def test_a_log_lines_rate_counts_the_steps_since_the_last_line(monkeypatch):
+@pytest.mark.parametrize("bar", [False, True])
+def test_a_log_lines_rate_counts_the_training_steps_since_the_last_line(bar, monkeypatch):
     """Iterations of 1000 env steps: the first in 1 s (a seed phase), the next two in 100 s
-    each. The line after them gives 10 env steps/s, not the 14.9 of the whole run so far."""
+    each, of which the second spent 60 s evaluating. Each line gives 1000 env steps/s, then 10,
+    then 25 (1000 in 40 s of training), not the whole run's 14.9 or the 10 that counting the
+    evaluation would give; under a bar, the suffix gives the same rates."""
     from types import SimpleNamespace
 
     from experiments import runner
@@ -1056,11 +1060,17 @@ def test_a_log_lines_rate_counts_the_steps_since_the_last_line(monkeypatch):
     monkeypatch.setattr(runner.time, "perf_counter", lambda: next(clock))
     lines = []
     progress = runner._Progress(SimpleNamespace(iterations=10, env_steps_per_iteration=1000), 0,
-                                False, lines.append, False)
+                                bar, lines.append, False)
     metrics = {"episode_return": np.array([[1.0]])}
     evals = [{"seed": 0, "return_mean": 5.0, "success_rate": 0.0}]
-    progress.update(1, 1, metrics, evals, 0.5)  # a line: 1000 env steps in 1 s
-    progress.update(2, 1, metrics, [])  # 100 s after it: a line (more than 30 s)
-    progress.update(3, 1, metrics, [])
-    assert [ln.split(", ")[1] for ln in lines] == [
-        "1000 env steps/s (per seed", "10 env steps/s (per seed", "10 env steps/s (per seed"]
+    rates = []
+    for it, (ev, ev_s) in enumerate([(evals, 0.0), ([], 0.0), (evals, 60.0)], 1):
+        progress.update(it, 1, metrics, ev, ev_s)
+        if bar:
+            rates.append(progress.bar.postfix.split(", ")[1])
+    if bar:
+        assert rates == ["1000 steps/s", "10 steps/s", "25 steps/s"]
+    else:
+        assert [ln.split(", ")[1] for ln in lines] == [
+            "1000 env steps/s (per seed", "10 env steps/s (per seed", "25 env steps/s (per seed"]
+        assert lines[2].endswith("; evaluation (60.0 s): return 5.0")

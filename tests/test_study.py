@@ -1,4 +1,4 @@
-"""`experiments.study`: random_reference against a Python loop over the same env and keys; the
+"""`experiments.study` and `experiments.reference`: random_reference against a Python loop over the same env and keys; the
 command line's checks before anything trains, its reuse of stored records, its Ctrl-C."""
 
 import json
@@ -441,5 +441,27 @@ def test_reading_a_random_reference_drops_workers_and_names_a_broken_file(tmp_pa
         path.write_text(broken)
         with pytest.raises(ValueError, match=f"{path} is not a random reference"):
             reference.read(path)
+    path.write_text('{"returns": [1.0, 2.0], "successes": [0.0], "episodes": 2}')
+    with pytest.raises(ValueError, match="episodes 2 and returns, successes of 2 and 1 disagree"):
+        reference.read(path)
     path.write_text('{"returns": [4.0]}')  # plot reads the metric's column alone
     assert reference.read(path, ("returns",))["returns"].tolist() == [4.0]
+    assert reference.read(path, ("returns",))["episodes"] == 1
+
+
+def test_a_dmc_report_needs_no_random_successes(tmp_path):
+    _hand_made_run(tmp_path, "reacher-easy", [(2.5, 0.0)], [0.0, 2.0], [0.0, 0.0])
+    (tmp_path / "reacher-easy" / "random.json").write_text('{"returns": [0.0, 2.0]}')
+    row = [ln.split(" | ") for ln in study.report(tmp_path).splitlines() if ln.startswith("| r")]
+    assert row[0][2:8] == ["800", "2.5", "-", "1.0 +- 1.0", "-", "0/1 seeds"]
+
+
+def test_a_broken_random_json_is_an_error_line_before_anything_trains(tmp_path, monkeypatch,
+                                                                     capsys):
+    monkeypatch.setattr(study, "train_one", lambda *a, **k: pytest.fail("trained"))
+    (tmp_path / "reacher-easy").mkdir()
+    ref = tmp_path / "reacher-easy" / "random.json"
+    ref.write_text("[1, 2]")
+    assert study.main(["--tasks", "reacher-easy", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert f"{ref} is not a random reference" in err and "Traceback" not in err
