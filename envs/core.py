@@ -133,9 +133,6 @@ class BaseEnv(Env):
     # Whether it steps through host callbacks, which keep a program out of JAX's persistent
     # compilation cache
     host_callbacks: bool = False
-    # How far (in observations) an episode replayed in another compiled program may drift from
-    # the recorded one before evaluate's video says so: simulators on the host replay exactly
-    replay_tolerance: float = 1e-4
 
 
 class Wrapper(Env):

@@ -7,9 +7,10 @@ one vmapped program. Seed 0 is the run's own evaluation stream at the checkpoint
 a checkpoint taken at an evaluation point, with the config's episode count, it repeats eval.csv's
 row of that point; any other `--seed S` folds S into the run key.
 
-`--video` records the first evaluated episode of the first seed, one frame per decision: its
-actions replayed from the same reset, on the MJX env for DMC tasks (rendered through
-`mjx.get_data`), on a separate deterministic host simulator for MetaWorld tasks.
+`--video` records the first evaluated episode of the first seed (or of `--video-seed`), one frame
+per decision: for DMC tasks the evaluated states themselves, which the evaluation program returns
+(MJX's through `mjx.get_data`); for MetaWorld tasks its actions replayed from the same reset on a
+separate deterministic host simulator.
 """
 
 from __future__ import annotations
@@ -26,6 +27,9 @@ from experiments import (Parser, check_writable, fail, in_use, inform, int_in, i
 VIDEO_SUFFIXES = (".mp4", ".gif")
 FRAME_HEIGHT, FRAME_WIDTH = 240, 320  # dm_control's default render size
 METAWORLD_CAMERA = "corner2"  # MetaWorld's corner cameras are rolled by 180 degrees: turned back
+# a MetaWorld replay's observations within this of the evaluated ones are the same episode (the
+# host simulator is deterministic: float32 observations agree to their rounding)
+REPLAY_TOLERANCE = 1e-4
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -71,15 +75,15 @@ def _eval_keys(states, seed: int):
     return jax.vmap(lambda k: jax.random.fold_in(k, seed))(states.key)
 
 
-def evaluate_states(trainer, states, iteration: int, seed: int = 0) -> dict:
+def evaluate_states(trainer, states, iteration: int, seed: int = 0, record: bool = False) -> dict:
     """`Trainer.evaluate` of every seed of `states` ([S]-stacked) after iteration `iteration`,
-    with the evaluation randomness of `seed` (the run's own evaluation program); host numpy
-    arrays [S, ...]."""
+    with the evaluation randomness of `seed` (the run's own evaluation program; `record` adds
+    the first episode's states); host numpy arrays [S, ...]."""
     import jax
     import jax.numpy as jnp
 
     states = states.replace(key=_eval_keys(states, seed))
-    fn = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None)))
+    fn = jax.jit(jax.vmap(lambda st, i: trainer.evaluate(st, i, record), in_axes=(0, None)))
     return jax.device_get(fn(states, jnp.int32(iteration)))
 
 
@@ -88,39 +92,24 @@ def _is_metaworld(trainer) -> bool:
 
 
 # ---- rendering --------------------------------------------------------------------------------
-def _drift_warning(env, drift, say) -> None:
+def _drift_warning(drift, say) -> None:
     """Says from which decision the replay (what the video shows) leaves the evaluated episode;
     `drift` [T] is each decision's largest observation difference."""
-    from envs.core import BaseEnv
-
-    drift, tolerance = np.asarray(drift, np.float64), env.unwrapped.replay_tolerance
-    off = np.flatnonzero(~(drift <= tolerance))  # NaN (a replay whose physics blew up) too
+    drift = np.asarray(drift, np.float64)
+    off = np.flatnonzero(~(drift <= REPLAY_TOLERANCE))  # NaN (a replay whose physics blew up) too
     if off.size:
         say(f"warning: the replayed episode drifted from the evaluated one from decision "
             f"{off[0] + 1} of {drift.size} on (observations differ by up to "
             f"{np.max(drift, initial=0.0, where=~np.isnan(drift)):.3g}"
             f"{', and are NaN at some' if np.isnan(drift).any() else ''}): "
-            "the frames from there are not the episode whose return is printed"
-            + ("; env.simulator=mujoco replays exactly" if tolerance > BaseEnv.replay_tolerance
-               else ""))  # MJX's DMC tasks: their host twins replay exactly
+            "the frames from there are not the episode whose return is printed")
 
 
-def render_dmc(env, reset_key, actions, obs, say) -> list:
-    """Frames [H, W, 3] uint8 of a DMC episode, replayed on its env (MJX or MuJoCo C): its reset
-    from `reset_key`, then `actions` [T, N]. Says so when the replay's observations drift from
-    `obs` [T, M]."""
-    import jax
+def render_dmc(env, data) -> list:
+    """Frames [H, W, 3] uint8 of a DMC episode from its env's state data after each decision
+    (`data`, leaves [T, ...], as `Trainer.evaluate(..., record=True)` returns it)."""
     import mujoco
 
-    @jax.jit
-    def replay(key, acts):
-        def step(s, a):
-            s = env.step(s, a)
-            return s, (s.data, s.obs)
-        return jax.lax.scan(step, env.reset(key), acts)[1]
-
-    data, replayed = replay(reset_key, np.asarray(actions, np.float32))
-    _drift_warning(env, np.max(np.abs(np.asarray(replayed) - obs), axis=-1, initial=0.0), say)
     model, host = env.unwrapped.replayed(data)
     camera = 0 if model.ncam > 0 else -1  # dm_control's tracking "side" / reacher's "fixed"
     frames = []
@@ -155,7 +144,7 @@ def render_metaworld(env, reset_key, actions, obs, say) -> list:
                 frames.append(renderer.render()[::-1, ::-1].copy())
     finally:
         sim.close()
-    _drift_warning(env, drift, say)
+    _drift_warning(drift, say)
     return frames
 
 
@@ -259,7 +248,8 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
     print(f"{config.task} / {config.agent.kind}: {episodes} evaluation episode(s) per seed after "
           f"{iteration} iteration(s) ({iteration * s.env_steps_per_iteration} env steps), "
           f"evaluation seed {args.seed}")
-    ev = evaluate_states(trainer, states, i, args.seed)
+    # a DMC video draws the evaluated states: the program returns them (MetaWorld replays)
+    ev = evaluate_states(trainer, states, i, args.seed, record=video is not None and not mw)
     for si, seed in enumerate(seeds):
         line = (f"seed {seed}: return {float(ev['eval_return_mean'][si]):.3f} +- "
                 f"{float(ev['eval_return_std'][si]):.3f}")
@@ -277,14 +267,17 @@ def _record(trainer, states, i: int, ev: dict, seed: int, si: int, shown: int,
     """The video of the first evaluation episode of the run's seed `shown` (index `si`)."""
     from qttdm_jax import bins
 
-    k_reset = trainer.evaluation_reset_key(_eval_keys(states, seed)[si], i)
-    actions = np.asarray(bins.from_bins(ev["eval_first_actions"][si],
-                                        trainer.config.agent.num_bins))
-    obs = ev["eval_first_obs"][si][1:]
     env = trainer.env
     try:
-        render = render_metaworld if _is_metaworld(trainer) else render_dmc
-        frames = render(env, k_reset, actions, obs, inform)
+        if _is_metaworld(trainer):
+            k_reset = trainer.evaluation_reset_key(_eval_keys(states, seed)[si], i)
+            actions = np.asarray(bins.from_bins(ev["eval_first_actions"][si],
+                                                trainer.config.agent.num_bins))
+            frames = render_metaworld(env, k_reset, actions, ev["eval_first_obs"][si][1:], inform)
+        else:
+            import jax
+
+            frames = render_dmc(env, jax.tree.map(lambda x: x[si], ev["eval_first_data"]))
     except Exception as e:  # no GL context (EGL/OSMesa missing), or the renderer failed
         return fail(f"cannot render the episode ({type(e).__name__}: {e}); rendering needs a "
                     f"working MUJOCO_GL backend (egl or osmesa; now "

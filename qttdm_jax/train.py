@@ -116,14 +116,16 @@ class Trainer:
         )
 
     # -- acting ------------------------------------------------------------------------------
-    def _episode(self, params, key: jax.Array, explore: bool, random_phase=False, decision0=0):
+    def _episode(self, params, key: jax.Array, explore: bool, random_phase=False, decision0=0,
+                 record=False):
         """One episode of one env: uniform random bins while `random_phase` (the seed phase; a
         traced bool shared by all seeds), else planning with exploration (`explore`, training;
         epsilon-greedy at the rate of the run's decision `decision0 + t`) or without. The cond
         per decision wraps the action only, so the episode holds one copy of the simulator step.
         Returns (obs [T+1, M], action_bins [T, N], reward [T], success [] of the last step,
         physics_error [] bool: the simulator diverged, after which the env holds its last finite
-        observation with reward 0 until the episode ends).
+        observation with reward 0 until the episode ends); with `record`, also the env's state
+        data after each decision [T, ...], what a video draws.
         """
         cfg, env, K = self.config, self.env, self.config.agent.num_bins
         k_reset, k_steps = _reset_and_steps(key)
@@ -152,17 +154,17 @@ class Trainer:
             else:
                 a, ps = jax.lax.cond(random_phase, uniform, plan, ps, es.obs, kt, t)
             nxt = env.step(es, bins.from_bins(a, K))
-            return (nxt, ps), (nxt.obs, a, nxt.reward, nxt.info["success"],
-                               nxt.info["physics_error"])
+            out = (nxt.obs, a, nxt.reward, nxt.info["success"], nxt.info["physics_error"])
+            return (nxt, ps), out + ((nxt.data,) if record else ())
 
-        _, (obs, acts, rew, succ, err) = jax.lax.scan(
+        _, (obs, acts, rew, succ, err, *data) = jax.lax.scan(
             step, (s0, p0), jnp.arange(self.schedule.episode_length))
-        return jnp.concatenate([s0.obs[None], obs]), acts, rew, succ[-1], jnp.any(err)
+        return (jnp.concatenate([s0.obs[None], obs]), acts, rew, succ[-1], jnp.any(err), *data)
 
     def _collect(self, params, key: jax.Array, count: int, explore: bool, random_phase=False,
-                 decision0=0):
-        return jax.vmap(lambda k: self._episode(params, k, explore, random_phase, decision0))(
-            _episode_keys(key, count))
+                 decision0=0, record=False):
+        return jax.vmap(lambda k: self._episode(params, k, explore, random_phase, decision0,
+                                                record))(_episode_keys(key, count))
 
     def evaluation_reset_key(self, run_key: jax.Array, i) -> jax.Array:
         """The reset key of the first episode of `evaluate(state, i)` for `state.key == run_key`
@@ -208,26 +210,30 @@ class Trainer:
         )
         return state.replace(learner=learner, buffer=buffer, iteration=i + 1), metrics
 
-    def evaluate(self, state: RunState, i: jax.Array) -> dict[str, jax.Array]:
+    def evaluate(self, state: RunState, i: jax.Array, record: bool = False
+                 ) -> dict[str, jax.Array]:
         """`eval_episodes` deterministic episodes with the current parameters after iteration i:
         eval_return_mean, eval_return_std, eval_success (mean of the last step's success),
         iteration and env_step; each episode's return and success (eval_returns, eval_successes
         [eval_episodes]); the first episode's action bins [T, N] and observations [T+1, M]
-        (eval_first_actions, eval_first_obs), which `experiments.evaluate` replays for a video:
-        the video must come from this program, as a planner's episode on MJX follows how XLA
-        compiled it. `i` is 0-based: after a run of n iterations, i = n - 1 (as `train` does),
-        not `state.iteration` (= n)."""
+        (eval_first_actions, eval_first_obs). With `record` (static), also that episode's env
+        state data after each decision (eval_first_data, leaves [T, ...]): a video drawn from
+        it shows the evaluated episode itself, where a replay on MJX, another compiled program,
+        may part from it. `i` is 0-based: after a run of n iterations, i = n - 1 (as `train`
+        does), not `state.iteration` (= n)."""
         self.check_state(state)
         s = self.schedule
-        obs, acts, r, sc, _ = self._collect(state.learner.acting_params,
-                                            evaluation_key(state.key, i),
-                                            self.config.train.eval_episodes, False)
+        obs, acts, r, sc, _, *data = self._collect(state.learner.acting_params,
+                                                   evaluation_key(state.key, i),
+                                                   self.config.train.eval_episodes, False,
+                                                   record=record)
         ret = jnp.sum(r, axis=-1)
+        first = {"eval_first_data": jax.tree.map(lambda x: x[0], data[0])} if record else {}
         return dict(iteration=jnp.asarray(i, jnp.int32),
                     env_step=(jnp.asarray(i, jnp.int32) + 1) * s.env_steps_per_iteration,
                     eval_return_mean=jnp.mean(ret), eval_return_std=jnp.std(ret),
                     eval_success=jnp.mean(sc), eval_returns=ret, eval_successes=sc,
-                    eval_first_actions=acts[0], eval_first_obs=obs[0])
+                    eval_first_actions=acts[0], eval_first_obs=obs[0], **first)
 
     # -- drivers -----------------------------------------------------------------------------
     def check_state(self, state: RunState) -> None:

@@ -262,23 +262,21 @@ def test_video_of_the_first_episode(run, evaluated):
     video_return = float(re.search(r"^video: seed 1, episode 0, return (\S+),", p.stdout,
                                    re.M).group(1))
     assert min(abs(video_return - (mean + std)), abs(video_return - (mean - std))) < 2e-3
-    assert "drifted" not in p.stderr, p.stderr  # the replay is the evaluated episode
+    assert "drifted" not in p.stderr, p.stderr  # the evaluated states drawn, not a replay
 
 
-def test_an_mjx_replay_that_drifts_says_from_which_decision_on():
-    """An MJX replay (its own compiled program) may part from the evaluated episode late (a
-    cheetah at decision 226 of 250 seen): the video's frames after it are another episode."""
-    import envs
-
+def test_a_replay_that_drifts_says_from_which_decision_on():
+    """A MetaWorld video replays the episode on another simulator: where its observations part
+    from the evaluated ones by more than REPLAY_TOLERANCE (or turn NaN), the frames from there
+    are another episode, and the warning names the decision."""
     said = []
-    env = envs.make("cheetah-run")
-    evaluate._drift_warning(env, [0.0, 3e-3, 0.02, 0.8], said.append)
+    evaluate._drift_warning([0.0, 5e-5, 2e-3, 0.8], said.append)
     assert said == ["warning: the replayed episode drifted from the evaluated one from decision 3 "
                     "of 4 on (observations differ by up to 0.8): the frames from there are not "
-                    "the episode whose return is printed; env.simulator=mujoco replays exactly"]
-    evaluate._drift_warning(env, [0.0, 9e-3], said.append)  # within MJX's float32 tolerance
+                    "the episode whose return is printed"]
+    evaluate._drift_warning([0.0, 9e-5], said.append)  # within float32 rounding
     assert len(said) == 1
-    evaluate._drift_warning(env, [0.0, float("nan"), 0.5], said.append)  # physics blown up
+    evaluate._drift_warning([0.0, float("nan"), 0.5], said.append)  # physics blown up
     assert said[1].startswith("warning: the replayed episode drifted from the evaluated one "
                               "from decision 2 of 3 on (observations differ by up to 0.5, and "
                               "are NaN at some): "), said[1]
@@ -340,9 +338,7 @@ def test_mujoco_simulator_video_draws_what_the_mjx_port_draws(tmp_path):
         "ref = mjx.get_data(port.unwrapped.mj_model, jax.jit(episode, static_argnums=0)(port))",
         "for a, b in zip(ours, ref):",
         "    np.testing.assert_allclose(a.geom_xpos, b.geom_xpos, atol=1e-4)",
-        "said = []",
-        "obs = np.zeros((6, host.observation_size), np.float32)",
-        "f = np.stack(evaluate.render_dmc(host, key, acts, obs, said.append)).astype(np.int16)",
+        "f = np.stack(evaluate.render_dmc(host, episode(host))).astype(np.int16)",
         "assert f.shape == (6, evaluate.FRAME_HEIGHT, evaluate.FRAME_WIDTH, 3)",
         "assert f.mean() > 10 and np.abs(f - f[:1]).max() > 50  # drawn, and the arm moves",
         "print('ok')",

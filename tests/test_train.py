@@ -149,6 +149,28 @@ def test_evaluation_reset_key_is_the_first_evaluation_episodes(trainer, runs):
     assert not np.allclose(np.asarray(other), m["eval_first_obs"][:, -1, 0])
 
 
+def test_a_recording_evaluation_returns_the_states_of_its_own_first_episode(trainer, runs):
+    """What a DMC video draws: with record=True the evaluation returns episode 0's MJX states;
+    reacher's observation formula (dm_control's, tested against it in test_envs_dmc) applied to
+    each of them gives that episode's observations, and recording changes no result."""
+    state, _ = runs["01"]
+    i = jnp.int32(trainer.schedule.eval_iterations[0])
+    plain = jax.device_get(jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None)))(state, i))
+    rec = jax.device_get(jax.jit(jax.vmap(lambda st, j: trainer.evaluate(st, j, True),
+                                          in_axes=(0, None)))(state, i))
+    assert set(rec) - set(plain) == {"eval_first_data"}
+    for k in plain:
+        np.testing.assert_array_equal(rec[k], plain[k], err_msg=k)
+    base = trainer.env.unwrapped
+    for si in range(len(state.key)):
+        data = jax.tree.map(lambda x: x[si], rec["eval_first_data"])
+        obs = np.asarray(jax.vmap(base._observe)(data))
+        assert obs.shape[0] == trainer.schedule.episode_length
+        np.testing.assert_allclose(obs, rec["eval_first_obs"][si][1:], atol=1e-6)
+    # and the states are those of one episode: the fingertip moves between decisions
+    assert np.abs(np.diff(np.asarray(rec["eval_first_data"].qpos[0]), axis=0)).max() > 1e-3
+
+
 def test_observation_statistics_cover_every_stored_observation(runs, trainer):
     """The tiny preset normalises observations: its running statistics after the run equal
     numpy's mean and std over all observations in the replay buffer."""

@@ -125,9 +125,6 @@ class DMCEnv(BaseEnv):
     [M]` and `_reward(data) -> []`; `_success(data, reward)` defaults to 0.
     """
 
-    # MJX's float32 steps compiled apart differ in the last bits, which contacts grow over an
-    # episode (8.6e-4 after 40 cheetah decisions seen); a replay of another episode is O(1) off
-    replay_tolerance = 1e-2
     n_sub_steps: int
     init_low: np.ndarray
     init_high: np.ndarray
