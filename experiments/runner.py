@@ -241,9 +241,12 @@ class _Progress:
         if bar:
             from tqdm import tqdm
 
+            # without tqdm's own rate: it counts the evaluations, the suffix's does not
             self.bar = tqdm(total=schedule.iterations * schedule.env_steps_per_iteration,
                             initial=start * schedule.env_steps_per_iteration, unit="step",
-                            unit_scale=True, dynamic_ncols=True, file=sys.stderr)
+                            unit_scale=True, dynamic_ncols=True, file=sys.stderr,
+                            bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} "
+                                       "[{elapsed}<{remaining}{postfix}]")
 
     def say(self, msg: str) -> None:
         """A line above the bar (the bar is redrawn under it), from any thread."""
@@ -272,17 +275,17 @@ class _Progress:
         if self.bar is not None:
             self._since, self._eval_s = (now, self.steps), 0.0
             # one redraw, with the new count and suffix together
-            self.bar.set_postfix_str(f"return {ret:.1f}, {rate:.0f} steps/s", refresh=False)
+            self.bar.set_postfix_str(f"training return {ret:.1f}, {rate:.0f} steps/s",
+                                     refresh=False)
             self.bar.update(n * self.s.env_steps_per_iteration)
-            if evals:
-                self.say(f"evaluation at {it * self.s.env_steps_per_iteration} env steps "
-                         f"({ids}, {eval_s:.1f} s): return {ev}")
         elif evals or now - self.last > 30 or it >= self.s.iterations:
             self.last, self._since, self._eval_s = now, (now, self.steps), 0.0
             self._say(f"iteration {it}/{self.s.iterations}: {it * self.s.env_steps_per_iteration} "
                       f"env steps, {rate:.0f} env steps/s (per seed, since the last line), "
-                      f"return {ret:.1f}"
-                      + (f"; evaluation ({eval_s:.1f} s): return {ev}" if ev else ""))
+                      f"training return {ret:.1f}")
+        if evals:  # a line of its own in both modes, as grep finds it
+            self.say(f"evaluation at {it * self.s.env_steps_per_iteration} env steps "
+                     f"({ids}, {eval_s:.1f} s): return {ev}")
 
     def close(self) -> float:
         if self.bar is not None:
@@ -341,21 +344,24 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
         f"starting at iteration {start}")
     if not resume:  # from here on the directory is a run (--force and --resume know it)
         write_config(out, trainer, seeds, command or {}, used)
-    logs = _Logs(out, seeds, start, resume, tensorboard, evals_at, s.envs, say)
-    t0, bar = time.perf_counter(), None
+    t0, bar, logs = time.perf_counter(), None, None
     with _Stop(say) as stop:  # from the compile on: a compiled chunk would hold a handler
         stop.saved = start if resume else None
         try:
-            if resume:  # once the old run's logs are checked and cut
-                write_config(out, trainer, seeds, command or {}, used)
             lowered = (run_fn.lower(states, jnp.int32(start), chunk_at(start)),
                        eval_fn.lower(states, jnp.int32(start)))
             t1 = time.perf_counter()
             compiled, eval_compiled = ({chunk_at(start): lowered[0].compile()},
                                        lowered[1].compile())
             stop.compiling = False
-            # tracing is Python's share, paid again at a start the compilation cache serves
             now = time.perf_counter()
+            # a resume's config (its budget, its devices) and its logs cut to the checkpoint
+            # (an extension drops the old final evaluation) once compiled: a resume stopped
+            # in its compile leaves the run as it was
+            if resume:
+                write_config(out, trainer, seeds, command or {}, used)
+            logs = _Logs(out, seeds, start, resume, tensorboard, evals_at, s.envs, say)
+            # tracing is Python's share, paid again at a start the compilation cache serves
             say(f"compiled in {now - t0:.1f} s ({t1 - t0:.1f} s tracing, {now - t1:.1f} s XLA)")
             bar = _Progress(s, start, progress, say, cfg.task in registry.names("metaworld"))
             stop.say = bar.say  # a signal's line above the bar, not glued to it
@@ -389,9 +395,10 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
                     return 128 + stopping
         finally:
             elapsed = bar.close() if bar is not None else 0.0
-            logs.close()
+            if logs is not None:
+                logs.close()
     done = (it - start) * s.env_steps_per_iteration
     rate = done / max(elapsed, 1e-9)
-    say(f"done: {done} env steps per seed in {elapsed:.1f} s ({rate:.0f} env steps/s per seed, "
-        f"{rate * len(seeds):.0f} over the {len(seeds)} seed(s)){bar.final}")
+    say(f"done: {done} env steps per seed in {elapsed:.1f} s after the compile ({rate:.0f} env "
+        f"steps/s per seed, {rate * len(seeds):.0f} over the {len(seeds)} seed(s)){bar.final}")
     return 0

@@ -81,29 +81,33 @@ def test_extending_a_run_whose_budget_is_off_the_evaluation_grid_equals_the_larg
 
 
 @pytest.mark.slow
-def test_a_grown_resume_killed_before_its_first_checkpoint_resumes_again(full_run, direct_1280,
-                                                                        tmp_path):
-    """`--resume --env-steps` rewrites config.json with the larger budget before it compiles;
-    killed then, the run's checkpoints still hold the smaller replay buffer. The next `--resume`
-    must restore them, and the finished run equal the larger budget run at once."""
+def test_a_grown_resume_killed_before_its_first_checkpoint_leaves_the_run_as_it_was(
+        full_run, direct_1280, tmp_path, capsys):
+    """`--resume --env-steps` killed during its compile changes nothing: config.json keeps the
+    old budget (a resume writes it once compiled), so a plain `--resume` finds the run complete,
+    and the budget may be given again, or not at all; given again, the run ends equal to the
+    larger budget's run at once."""
     import shutil
 
     grown = tmp_path / "grown"
     shutil.copytree(full_run, grown)
     saved = sorted(p.name for p in (grown / "checkpoints").iterdir())
+    before = (grown / "config.json").read_text()
     cmd = [sys.executable, "-m", "experiments.train", "--out", str(grown), "--resume",
            "--env-steps", "1280", "--no-progress"]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=subprocess_env(), stderr=subprocess.PIPE, text=True)
-    config = grown / "config.json"
-    deadline = time.time() + 600
-    while (json.loads(config.read_text())["config"]["train"]["env_steps"] != 1280
-           and proc.poll() is None and time.time() < deadline):
-        time.sleep(0.05)
+    for line in proc.stderr:  # the header: the compile starts after it
+        if "starting at iteration" in line:
+            break
     proc.kill()
     proc.communicate(timeout=60)
-    assert json.loads(config.read_text())["config"]["train"]["env_steps"] == 1280
+    assert (grown / "config.json").read_text() == before
     assert sorted(p.name for p in (grown / "checkpoints").iterdir()) == saved
+    capsys.readouterr()
     assert cli.main(["--out", str(grown), "--resume", "--no-progress"]) == 0
+    assert "run already complete" in capsys.readouterr().err
+    _assert_same_logs(grown, full_run)
+    assert cli.main(["--out", str(grown), "--resume", "--env-steps", "1280", "--no-progress"]) == 0
     _assert_same_logs(grown, direct_1280)
 
 
@@ -1026,15 +1030,17 @@ def test_the_log_line_of_an_evaluation_gives_metaworlds_success_rate(metaworld, 
     progress.update(2, 2, metrics, evals, 2.5)
     progress.close()
     success = ", success 50% 33%" if metaworld else ""
-    (line,) = lines
+    evaluation = f"evaluation at 400 env steps (seeds 3..4, 2.5 s): return 12.5 40.0{success}"
     if bar:
-        assert line == f"evaluation at 400 env steps (seeds 3..4, 2.5 s): return 12.5 40.0{success}"
+        assert lines == [evaluation]
         drawn = capsys.readouterr().err.strip().split("\r")[-1]
-        assert " 400/2.00k " in drawn and "return 4.0, " in drawn and "eval" not in drawn, drawn
-    else:
-        assert line.startswith("iteration 2/10: 400 env steps, ")
-        assert "return 4.0; " in line, line
-        assert line.endswith(f"; evaluation (2.5 s): return 12.5 40.0{success}"), line
+        assert " 400/2.00k " in drawn and "training return 4.0, " in drawn, drawn
+        assert "eval" not in drawn and "step/s" not in drawn, drawn  # tqdm's own rate is off
+    else:  # the same evaluation line, after the iteration's
+        iteration, line = lines
+        assert iteration.startswith("iteration 2/10: 400 env steps, ")
+        assert iteration.endswith(", training return 4.0"), iteration
+        assert line == evaluation
     assert progress.final == f"; last evaluation (seeds 3..4): return 12.5 40.0{success}"
 
 
@@ -1067,10 +1073,11 @@ def test_a_log_lines_rate_counts_the_training_steps_since_the_last_line(bar, mon
     for it, (ev, ev_s) in enumerate([(evals, 0.0), ([], 0.0), (evals, 60.0)], 1):
         progress.update(it, 1, metrics, ev, ev_s)
         if bar:
-            rates.append(progress.bar.postfix.split(", ")[1])
+            rates.append(progress.bar.postfix.split(", ")[1])  # after "training return"
     if bar:
         assert rates == ["1000 steps/s", "10 steps/s", "25 steps/s"]
     else:
-        assert [ln.split(", ")[1] for ln in lines] == [
+        iterations = [ln for ln in lines if ln.startswith("iteration")]
+        assert [ln.split(", ")[1] for ln in iterations] == [
             "1000 env steps/s (per seed", "10 env steps/s (per seed", "25 env steps/s (per seed"]
-        assert lines[2].endswith("; evaluation (60.0 s): return 5.0")
+    assert lines[-1] == "evaluation at 3000 env steps (seed 0, 60.0 s): return 5.0"
