@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments import Parser, check_output, fail, inform, reference, replacing, run_main
-from experiments.runlog import EVAL_COLUMNS, METRICS_COLUMNS
+from experiments.runlog import EVAL_COLUMNS, METRICS_COLUMNS, runs_below
 from qttdm_jax.config import AGENT_KINDS, RESUMABLE, flat
 from qttdm_jax.update import MODEL_OF
 
@@ -83,24 +83,6 @@ def _seed_logs(logs: dict[str, tuple | None]) -> dict[int, int]:
     return {int(seed): hash(repr(r)) for seed, r in rows.items() if str(seed).isdigit()}
 
 
-def _runs_below(path: Path) -> str:
-    """Where the runs are when `path` holds them deeper (a study's OUT/<task>/<agent>/run)."""
-    for depth in (1, 2, 3):
-        pattern = "/".join(["*"] * depth)
-        found = sorted(c.parent for c in path.glob(f"{pattern}/config.json"))
-        if found:
-            if len({f.name for f in found}) == 1:  # a study's */*/run, not its logs beside
-                pattern = "/".join(["*"] * (depth - 1) + [found[0].name])
-            names = ", ".join(str(f) for f in found[:3]) + (", ..." if len(found) > 3 else "")
-            # a pattern only when it names these runs alone (a failed run has no config.json)
-            if len(found) == 1:
-                return f"; give the run below it: {found[0]}"
-            named = sorted(path.glob(pattern)) == found
-            return (f"; the runs below it ({len(found)}: {names})"
-                    + (f" are named as {path}/{pattern}" if named else ""))
-    return ""
-
-
 def load_run(path: Path, metric: str | None = None) -> Run:
     """One run directory's curves of `metric` (None: the task's default)."""
     path = Path(path)
@@ -109,7 +91,7 @@ def load_run(path: Path, metric: str | None = None) -> Run:
         raise ValueError(f"{path} does not exist: give run directories (from experiments.train)")
     if not cfg_path.is_file():
         raise ValueError(f"{path} is not a run directory: it has no config.json"
-                         + _runs_below(path))
+                         + runs_below(path))
     try:
         config = json.loads(cfg_path.read_text())["config"]
         task, agent = config["task"], config["agent"]["kind"]

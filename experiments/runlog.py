@@ -43,8 +43,11 @@ def read_run_config(out: Path) -> tuple[dict, Any, list[int]]:
     from qttdm_jax.config import ExperimentConfig
 
     path = Path(out) / "config.json"
+    if not Path(out).exists():
+        raise ValueError(f"{out} does not exist: give a run directory (from experiments.train)")
     if not path.is_file():
-        raise ValueError(f"{out} is not a run directory: {path} does not exist")
+        raise ValueError(f"{out} is not a run directory: {path} does not exist"
+                         + runs_below(Path(out), one=True))
     try:
         saved = json.loads(path.read_text())
         config = ExperimentConfig.from_dict(saved["config"])
@@ -54,6 +57,28 @@ def read_run_config(out: Path) -> tuple[dict, Any, list[int]]:
     if not seeds:
         raise ValueError(f"{path} lists no seeds")
     return saved, config, seeds
+
+
+def runs_below(path: Path, one: bool = False) -> str:
+    """Where the runs are when `path` holds them deeper (a study's OUT/<task>/<agent>/run), for
+    an error about `path`: to give the one a command takes (`one`), or to pass them all."""
+    for depth in (1, 2, 3):
+        pattern = "/".join(["*"] * depth)
+        found = sorted(c.parent for c in path.glob(f"{pattern}/config.json"))
+        if not found:
+            continue
+        if len(found) == 1:
+            return f"; give the run below it: {found[0]}"
+        if len({f.name for f in found}) == 1:  # a study's */*/run, not its logs beside
+            pattern = "/".join(["*"] * (depth - 1) + [found[0].name])
+        names = ", ".join(str(f) for f in found[:3]) + (", ..." if len(found) > 3 else "")
+        if one:
+            return f"; give one of the runs below it ({len(found)}: {names})"
+        # a pattern only when it names these runs alone (a failed run has no config.json)
+        named = sorted(path.glob(pattern)) == found
+        return (f"; pass the runs below it ({len(found)}: {names})"
+                + (f", e.g. as {path}/{pattern}" if named else ""))
+    return ""
 
 
 def format_table(rows: list[dict[str, Any]], columns: Iterable[str]) -> str:

@@ -8,6 +8,7 @@ target updates) live in `TASK_PRESETS`.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 from dataclasses import dataclass, field
 from typing import Any, Iterable
 
@@ -335,6 +336,15 @@ SIZE_PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+def _did_you_mean(key: str, keys: list[str]) -> str:
+    """" (did you mean 'planner.horizon'?)" for the nearest key, by spelling or by its name alone
+    (`horizon` for planner.horizon); "" when none is near."""
+    name = key.rpartition(".")[2]
+    near = (difflib.get_close_matches(key, keys, n=1, cutoff=0.75)
+            or [k for k in keys if k.rpartition(".")[2] == name][:1])
+    return f" (did you mean {near[0]!r}?)" if near else ""
+
+
 _BOOLS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
 
 
@@ -368,14 +378,17 @@ def _assignment(config: ExperimentConfig, assignment: str | tuple[str, Any]):
     if key == "task":
         return None, key, value
     section, _, name = key.partition(".")
+    every = [f"{sec}.{f.name}" for sec in _SECTIONS for f in dataclasses.fields(getattr(config, sec))]
     if section not in _SECTIONS:
-        raise ValueError(f"unknown config section {section!r} in {key!r}: accepted keys are "
-                         f"section.key with section one of {', '.join(_SECTIONS)}")
+        where = f" in {key!r}" if name else ""
+        raise ValueError(f"unknown config section {section!r}{where}{_did_you_mean(key, every)}: "
+                         f"accepted keys are section.key with section one of "
+                         f"{', '.join(_SECTIONS)}")
     sub = getattr(config, section)
     fields = {f.name for f in dataclasses.fields(sub)}
     if name not in fields:
-        raise ValueError(f"unknown config key {key!r}: accepted keys in {section!r} are "
-                         f"{', '.join(sorted(fields))}")
+        raise ValueError(f"unknown config key {key!r}{_did_you_mean(key, every)}: accepted keys "
+                         f"in {section!r} are {', '.join(sorted(fields))}")
     if parse:
         value = _parse_value(key, value, checks.type_hints(type(sub))[name])
     return section, name, value

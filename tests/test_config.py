@@ -219,3 +219,20 @@ def test_the_task_and_agent_are_not_overrides(assignment, flag):
 def test_fields_an_agent_never_reads_are_named(agent, key, words):
     why = make_config("reacher-easy", agent, "tiny").agent.unused(key)
     assert why is None if words is None else words in why
+
+
+@pytest.mark.parametrize("assignment, near", [
+    ("planner.horizn=3", "planner.horizon"),  # a typo
+    ("tdm.n_layers=2", "tdm.n_layer"),
+    ("planer.horizon=3", "planner.horizon"),  # a typo in the section
+    ("horizon=3", "planner.horizon"),  # the name alone: the one key so named
+])
+def test_an_unknown_key_names_the_nearest_one(assignment, near):
+    with pytest.raises(ValueError, match=f"did you mean '{near}'"):
+        override(make_config("walker-walk"), assignment)
+
+
+def test_a_key_near_none_gets_no_suggestion():
+    with pytest.raises(ValueError) as err:
+        override(make_config("walker-walk"), "foo.bar=1")
+    assert "did you mean" not in str(err.value)

@@ -134,6 +134,18 @@ def test_a_video_seed_must_be_one_of_the_runs_and_come_with_a_video(tmp_path, ca
     assert not (tmp_path / "v.gif").exists()
 
 
+def test_a_folder_of_runs_names_them(tmp_path, capsys):
+    for name in ("a", "b"):
+        (tmp_path / "runs" / name).mkdir(parents=True)
+        (tmp_path / "runs" / name / "config.json").write_text("{}")
+    assert evaluate.main(["--out", str(tmp_path / "runs")]) == 2
+    assert _error(capsys).endswith(f"; give one of the runs below it (2: {tmp_path}/runs/a, "
+                                   f"{tmp_path}/runs/b)")
+    (tmp_path / "runs" / "b" / "config.json").unlink()
+    assert evaluate.main(["--out", str(tmp_path / "runs")]) == 2
+    assert _error(capsys).endswith(f"; give the run below it: {tmp_path}/runs/a")
+
+
 def test_a_video_path_that_is_a_folder_is_named_as_one(tmp_path):
     for folder in (tmp_path, tmp_path / "clips.gif"):  # with and without a video's suffix
         folder.mkdir(exist_ok=True)
@@ -146,7 +158,8 @@ def test_clean_errors(run, tmp_path, capsys):
     assert evaluate.main(["--out", str(tmp_path)]) == 2
     assert "is not a run directory" in _error(capsys)
     assert evaluate.main(["--out", str(tmp_path / "missing")]) == 2
-    assert "is not a run directory" in _error(capsys)
+    assert _error(capsys) == (f"error: {tmp_path / 'missing'} does not exist: give a run "
+                              "directory (from experiments.train)")
     assert evaluate.main(["--out", str(run), "--episodes", "0"]) == 2
     assert "invalid --episodes=0" in _error(capsys)
     (tmp_path / "a-file").write_text("x")

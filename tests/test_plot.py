@@ -299,7 +299,7 @@ def test_a_folder_of_runs_names_where_they_are(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"error: {study} is not a run directory"), err
     assert f"{study}/cheetah-run/qt-tdm/run, {study}/walker-walk/qt-tdm/run" in err[0]
-    assert err[0].endswith(f"are named as {study}/*/*/run"), err[0]
+    assert err[0].endswith(f", e.g. as {study}/*/*/run"), err[0]
     assert not (tmp_path / "f.png").exists()
 
 
@@ -380,7 +380,7 @@ def test_the_pattern_given_for_a_folder_of_runs_names_the_runs_alone(tmp_path, c
     (study / "reacher-easy" / "qt-tdm" / "run").mkdir(parents=True)  # failed: no config.json
     assert plot.main([str(study), "--out", str(tmp_path / "f.png")]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.endswith(f"(2: {run}, {other})") and "named as" not in err, err
+    assert err.endswith(f"(2: {run}, {other})") and "e.g. as" not in err, err
     assert plot.main([str(tmp_path / "nope"), "--out", str(tmp_path / "f.png")]) == 2
     assert capsys.readouterr().err.strip() == (f"error: {tmp_path / 'nope'} does not exist: give "
                                                "run directories (from experiments.train)")
