@@ -15,6 +15,7 @@ import collections
 import os
 import re
 import shutil
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -346,7 +347,8 @@ def _train(args, plan: Plan, trainer, saved_trainer, out: Path) -> int:
 
         return run_training(trainer, plan.seeds, out, states, start, chunk=args.chunk,
                             resume=plan.saved is not None, tensorboard=not args.no_tensorboard,
-                            progress=not args.no_progress, command=plan.command, say=say)
+                            progress=not args.no_progress and sys.stderr.isatty(),
+                            command=plan.command, say=say)
     except (checkpoint.CheckpointError, FloatingPointError) as e:  # the latter: diverged
         return fail(e)
     except OSError as e:  # a log or checkpoint write (disk full): what was saved is intact
