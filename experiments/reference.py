@@ -69,15 +69,14 @@ def read(path: Path, columns: tuple[str, ...] = COLUMNS) -> dict:
             if values.ndim != 1 or not values.size or not np.isfinite(values).all():
                 raise ValueError(f"{column} is not a list of finite numbers")
             out[column] = values
-        sizes = {out[c].size for c in columns}
-        episodes = ref.get("episodes", *sizes) if len(sizes) == 1 else None
-        if sizes and (episodes is None or episodes != next(iter(sizes))):
+        # the episode count is each column's length, and the file's own count if it gives one
+        out["episodes"] = ref.get("episodes", out[columns[0]].size if columns else None)
+        if any(out[c].size != out["episodes"] for c in columns):
             raise ValueError(f"episodes {ref.get('episodes')!r} and {', '.join(columns)} of "
                              f"{' and '.join(str(out[c].size) for c in columns)} disagree")
     except (OSError, KeyError, TypeError, ValueError, AttributeError) as e:
         raise ValueError(f"{path} is not a random reference ({type(e).__name__}: {e})") from None
     out["env"].pop("workers", None)
-    out["episodes"] = episodes if columns else ref.get("episodes")
     return out
 
 
