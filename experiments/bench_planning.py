@@ -22,10 +22,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import (Parser, check_output, fail, names_of, positive_int, positive_ints,
+from experiments import (Parser, check_output, fail, int_in, names_of, positive_int, positive_ints,
                          run_main, set_keys)
 from experiments.describe import task_sizes
-from experiments.gpuprofile import device_profile
+from experiments.gpuprofile import device_profile, gpu_turn
 from experiments.runlog import format_table, write_json_atomic
 from qttdm_jax import flops, models, normalizer, planner, qt, tdm
 from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS, make_config, override
@@ -52,12 +52,13 @@ def timed(fn, *args, repeats: int = 3):
     t0 = time.perf_counter()
     jax.block_until_ready(fn(*args))
     first = time.perf_counter() - t0
-    jax.block_until_ready(fn(*args))
     times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+    with gpu_turn():  # the compile above runs beside other benchmarks, the timing alone
         jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times.append(time.perf_counter() - t0)
     return first, float(np.median(times))
 
 
@@ -98,13 +99,14 @@ def bench_one(config, batch: int, decisions: int, repeats: int, profile: bool = 
             "tflops": batch * per_decision / t / 1e12, "compile_s": compile_s,
             "flops_per_decision": per_decision}
     if profile:
-        prof = device_profile(compiled, params, obs, keys)
+        prof = device_profile(compiled, params, obs, keys, hlo_text=compiled.as_text())
         if prof:
             row.update(kernels_per_decision=prof["kernels"] / decisions,
                        gpu_busy_ms_per_decision=prof["busy_ms"] / decisions,
                        mean_kernel_us=prof["mean_kernel_us"],
                        gpu_busy_fraction=prof["busy_ms"] / prof["wall_ms"],
-                       top_kernels=prof["top_kernels"])
+                       top_kernels=prof["top_kernels"],
+                       **({"by_scope": prof["by_scope"]} if "by_scope" in prof else {}))
     return row
 
 
@@ -133,7 +135,7 @@ def plot(results: list[dict], path: str, title: str) -> None:
 
 
 def parser(module: str, doc: str, *, precision: str, decisions: int, repeats: int,
-           profile: str) -> argparse.ArgumentParser:
+           profile: str, least_decisions: int = 1) -> argparse.ArgumentParser:
     """The options that bench_planning and bench_train share, with this tool's defaults."""
     p = Parser(prog=f"python -m {module}", description=doc.split("\n")[0])
     p.add_argument("--task", default="walker-walk", choices=TASKS)
@@ -142,8 +144,9 @@ def parser(module: str, doc: str, *, precision: str, decisions: int, repeats: in
                    help="compute dtypes (float32 and/or bfloat16), comma-separated")
     p.add_argument("--preset", default="paper", choices=tuple(SIZE_PRESETS))
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
-    p.add_argument("--decisions", type=positive_int, default=decisions,
-                   help="decisions per timed call")
+    p.add_argument("--decisions", type=int_in(least_decisions), default=decisions,
+                   help="decisions per timed call" + (" (0: none timed)" if least_decisions == 0
+                                                      else ""))
     p.add_argument("--repeats", type=positive_int, default=repeats)
     p.add_argument("--profile", action="store_true", help=profile)
     p.add_argument("--json", help="write the results here")

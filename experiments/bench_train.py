@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 
 import jax
 import jax.numpy as jnp
@@ -52,27 +53,30 @@ def bench(trainer, num_seeds: int, updates: int, decisions: int, loop: int, repe
             return trainer.learner_fns.update(l, buf, jax.random.fold_in(key, j))
         return jax.lax.scan(one, learner, jnp.arange(updates))
 
-    f_upd = jax.jit(jax.vmap(many_updates))
-    first, t = timed(f_upd, states.learner, buffers, keys, repeats=repeats)
-    row.update(update_compile_s=first - t, ms_per_update=1e3 * t / updates,
+    t0 = time.perf_counter()
+    f_upd = jax.jit(jax.vmap(many_updates)).lower(states.learner, buffers, keys).compile()
+    compile_s = time.perf_counter() - t0
+    t = timed(f_upd, states.learner, buffers, keys, repeats=repeats)[1]
+    row.update(update_compile_s=compile_s, ms_per_update=1e3 * t / updates,
                updates_per_s=num_seeds * updates / t,
                update_tflops=num_seeds * updates * flops.update(
                    trainer.tdm_spec if config.agent.uses_tdm else None,
                    trainer.qt_spec if config.agent.uses_qt else None)["flops"] / t / 1e12)
     if profile:
-        prof = device_profile(f_upd, states.learner, buffers, keys)
+        prof = device_profile(f_upd, states.learner, buffers, keys, hlo_text=f_upd.as_text())
         if prof:
             row.update(update_kernels=prof["kernels"] / updates,
                        update_gpu_busy_fraction=prof["busy_ms"] / prof["wall_ms"],
-                       update_top_kernels=prof["top_kernels"])
+                       update_top_kernels=prof["top_kernels"],
+                       update_by_scope=[dict(r, ms=r["ms"] / updates) for r in prof["by_scope"]])
 
-    obs = jax.vmap(lambda k: env.reset(k).obs)(keys)
-
-    f_act = jax.jit(jax.vmap(decision_scan(config, trainer.models, trainer.action_size,
-                                           decisions)))
-    first, t = timed(f_act, states.learner.acting_params, obs, keys, repeats=repeats)
-    row.update(decision_compile_s=first - t, ms_per_decision=1e3 * t / decisions,
-               decisions_per_s=num_seeds * decisions / t)
+    if decisions:
+        obs = jax.vmap(lambda k: env.reset(k).obs)(keys)
+        f_act = jax.jit(jax.vmap(decision_scan(config, trainer.models, trainer.action_size,
+                                               decisions)))
+        first, t = timed(f_act, states.learner.acting_params, obs, keys, repeats=repeats)
+        row.update(decision_compile_s=first - t, ms_per_decision=1e3 * t / decisions,
+                   decisions_per_s=num_seeds * decisions / t)
 
     if loop:
         run = jax.jit(jax.vmap(trainer.run, in_axes=(0, None, None)), static_argnums=2)
@@ -93,6 +97,7 @@ COLUMNS = ("seeds", "precision", "ms_per_update", "updates_per_s", "update_tflop
 
 def main(argv=None) -> int:
     p = parser("experiments.bench_train", __doc__, precision="float32,bfloat16", decisions=20,
+               least_decisions=0,
                repeats=3, profile="also trace one update call: kernels, GPU-busy fraction, "
                                   "top kernels")
     p.add_argument("--seeds", type=positive_ints, default=[1, 8],

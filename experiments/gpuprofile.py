@@ -4,22 +4,118 @@
 timeline: the number of kernels (and copies) and the time the GPU was busy with at least one of
 them. Busy time far below the call's wall time means the call waits on launches and the host
 (latency-bound); busy time close to it means the kernels themselves are the cost, and their FLOP
-rate against the chip's says whether arithmetic or memory bounds them.
+rate against the chip's says whether arithmetic or memory bounds them. Given the compiled
+program's HLO text, it also says which part of the model each kernel's time belongs to: the
+`jax.named_scope`s of the ops that XLA fused into it, forward or backward.
 """
 
 from __future__ import annotations
 
+import collections
+import contextlib
+import fcntl
 import glob
+import os
+import re
 import tempfile
 import time
 
 import jax
 
+LOCK_ENV = "QTTDM_BENCH_LOCK"
 
-def device_profile(fn, *args) -> dict:
-    """{"wall_ms", "kernels", "busy_ms", "mean_kernel_us", "top_kernels"}; empty off-GPU."""
-    jax.block_until_ready(fn(*args))  # compiled and warm
-    with tempfile.TemporaryDirectory() as d:
+
+@contextlib.contextmanager
+def gpu_turn():
+    """Hold the file lock named by $QTTDM_BENCH_LOCK (if set) while timing: benchmarks started
+    side by side on one GPU compile at once but take turns on the card."""
+    path = os.environ.get(LOCK_ENV)
+    if not path:
+        yield
+        return
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _key(name: str) -> str:
+    """A kernel's or HLO instruction's name as both spell it (XLA names a fusion's kernel after
+    the instruction, with '_' for '.')."""
+    return name.lstrip("%").replace(".", "_")
+
+
+_WRAPPED = re.compile(r"^\w+\((.*)\)$")
+_NOT_SCOPES = {"main", "while", "body", "cond", "checkpoint", "remat", "pjit", "closed_call",
+               "scan", "fori_loop"}
+
+
+def scope_of(op_name: str) -> str:
+    """'tdm_step/attention [backward]' from an op's metadata op_name such as
+    'jit(update)/transpose(jvp(tdm_step))/attention/dot_general': the named scopes, each
+    unwrapped from the transformations around it, without the jitted function's name, the
+    loop bodies and the primitive."""
+    scopes = []
+    for part in op_name.split("/")[1:-1]:
+        while (m := _WRAPPED.match(part)):
+            part = m.group(1)
+        if part and part not in _NOT_SCOPES and (not scopes or scopes[-1] != part):
+            scopes.append(part)
+    side = "backward" if "transpose(" in op_name else "forward"
+    return f"{'/'.join(scopes) or '(unscoped)'} [{side}]"
+
+
+def hlo_scopes(hlo_text: str) -> dict[str, str]:
+    """Instruction name (`_key`) -> the scope that most of its ops belong to, for every
+    instruction of an optimised HLO module's text (a fusion counts the ops it calls)."""
+    comp_ops: dict[str, list[str]] = collections.defaultdict(list)  # computation -> op_names
+    calls: dict[str, list[str]] = {}  # instruction -> called computations
+    own: dict[str, str] = {}  # instruction -> its own op_name
+    comp = None
+    for line in hlo_text.splitlines():
+        s = line.strip()
+        head = re.match(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{$", s)
+        if head and " = " not in s.split("{")[0]:
+            comp = head.group(1)
+            continue
+        m = re.match(r"^(?:ROOT\s+)?%?([\w.\-]+)\s*=", s)
+        if not m:
+            continue
+        name = _key(m.group(1))
+        op = re.search(r'op_name="([^"]*)"', s)
+        if op:
+            own[name] = op.group(1)
+            if comp is not None:
+                comp_ops[comp].append(op.group(1))
+        called = re.findall(r"(?:calls|to_apply|body|condition)=%?([\w.\-]+)", s)
+        if called:
+            calls[name] = called
+
+    def ops_below(c: str, seen: set) -> list[str]:
+        if c in seen:
+            return []
+        seen.add(c)
+        return list(comp_ops.get(c, []))
+
+    out = {}
+    for name in set(own) | set(calls):
+        ops, seen = [], set()
+        for c in calls.get(name, []):
+            ops += ops_below(c, seen)
+        ops = ops or ([own[name]] if name in own else [])
+        if ops:
+            out[name] = collections.Counter(map(scope_of, ops)).most_common(1)[0][0]
+    return out
+
+
+def device_profile(fn, *args, hlo_text: str | None = None) -> dict:
+    """{"wall_ms", "kernels", "busy_ms", "mean_kernel_us", "top_kernels"}, and with `hlo_text`
+    (the compiled program's `as_text()`) "by_scope": GPU milliseconds per named scope and pass;
+    empty off-GPU."""
+    with tempfile.TemporaryDirectory() as d, gpu_turn():
+        jax.block_until_ready(fn(*args))  # compiled and warm
         with jax.profiler.trace(d):
             t0 = time.perf_counter()
             jax.block_until_ready(fn(*args))
@@ -37,8 +133,9 @@ def device_profile(fn, *args) -> dict:
                     continue
                 for e in line.events:
                     spans.append((e.start_ns, e.start_ns + e.duration_ns))
-                    n, t = by_name.get(e.name, (0, 0.0))
-                    by_name[e.name] = (n + 1, t + e.duration_ns)
+                    op = dict(e.stats).get("hlo_op") or e.name
+                    n, t, _ = by_name.get(e.name, (0, 0.0, op))
+                    by_name[e.name] = (n + 1, t + e.duration_ns, op)
     if not spans:
         return {}
     spans.sort()
@@ -46,7 +143,22 @@ def device_profile(fn, *args) -> dict:
     for s, e in spans:  # the length of the union of the spans
         busy += max(0, e - max(s, end))
         end = max(end, e)
-    return {"wall_ms": 1e3 * wall, "kernels": len(spans), "busy_ms": busy / 1e6,
-            "mean_kernel_us": sum(e - s for s, e in spans) / 1e3 / len(spans),
-            "top_kernels": [{"name": k[:120], "count": n, "ms": t / 1e6} for k, (n, t)
-                            in sorted(by_name.items(), key=lambda kv: -kv[1][1])[:20]]}
+    scopes = hlo_scopes(hlo_text) if hlo_text else {}
+
+    def scope(kernel: str, op: str) -> str:
+        return scopes.get(_key(op)) or scopes.get(_key(kernel)) or "(not in the HLO)"
+
+    ranked = sorted(by_name.items(), key=lambda kv: -kv[1][1])
+    out = {"wall_ms": 1e3 * wall, "kernels": len(spans), "busy_ms": busy / 1e6,
+           "mean_kernel_us": sum(e - s for s, e in spans) / 1e3 / len(spans),
+           "top_kernels": [{"name": k[:120], "count": n, "ms": t / 1e6,
+                            **({"scope": scope(k, op)} if scopes else {})}
+                           for k, (n, t, op) in ranked[:30]]}
+    if scopes:
+        per: dict[str, list] = collections.defaultdict(lambda: [0, 0.0])
+        for k, (n, t, op) in by_name.items():
+            per[scope(k, op)][0] += n
+            per[scope(k, op)][1] += t / 1e6
+        out["by_scope"] = [{"scope": s, "kernels": n, "ms": ms}
+                           for s, (n, ms) in sorted(per.items(), key=lambda kv: -kv[1][1])]
+    return out

@@ -233,24 +233,30 @@ def _block(spec, p, h, k_old, v_old, old_valid, bits):
     """
     B, T, D = h.shape
     dt = spec.compute_dtype
-    qkv = dense(p["qkv"], layer_norm(p["ln1"], h), dt).reshape(B, T, 3, spec.n_head, spec.head_dim)
-    q, k_new, v_new = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
     S = 0 if k_old is None else k_old.shape[1]
     site = [] if bits is None else _split(bits, _site_shapes(spec, B, T, S))
     attn_bits = site.pop(0) if bits is not None and spec.attn_pdrop > 0 else None
-    if spec.attention == "einsum" or attn_bits is not None:
-        att = _attend_einsum(spec, q, k_new, v_new, k_old, v_old, old_valid, attn_bits)
-    else:
-        att = _attend_dpa(spec, q, k_new, v_new, k_old, v_old, old_valid)
-    a = dense(p["proj"], att.reshape(B, T, D), dt, jnp.float32)
-    if site:
-        a = dropout_bits(a, spec.resid_pdrop, site[0])
-    h = h + a
-    m = jax.nn.gelu(dense(p["fc"], layer_norm(p["ln2"], h), dt), approximate=False)
-    m = dense(p["out"], m, dt, jnp.float32)
-    if site:
-        m = dropout_bits(m, spec.resid_pdrop, site[1])
-    h = h + m
+    # named scopes label the kernels of a device profile (experiments/gpuprofile.py)
+    with jax.named_scope("qkv"):
+        qkv = dense(p["qkv"], layer_norm(p["ln1"], h), dt)
+        qkv = qkv.reshape(B, T, 3, spec.n_head, spec.head_dim)
+    q, k_new, v_new = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+    with jax.named_scope("attention"):
+        if spec.attention == "einsum" or attn_bits is not None:
+            att = _attend_einsum(spec, q, k_new, v_new, k_old, v_old, old_valid, attn_bits)
+        else:
+            att = _attend_dpa(spec, q, k_new, v_new, k_old, v_old, old_valid)
+    with jax.named_scope("proj"):
+        a = dense(p["proj"], att.reshape(B, T, D), dt, jnp.float32)
+        if site:
+            a = dropout_bits(a, spec.resid_pdrop, site[0])
+        h = h + a
+    with jax.named_scope("mlp"):
+        m = jax.nn.gelu(dense(p["fc"], layer_norm(p["ln2"], h), dt), approximate=False)
+        m = dense(p["out"], m, dt, jnp.float32)
+        if site:
+            m = dropout_bits(m, spec.resid_pdrop, site[1])
+        h = h + m
     return h, k_new, v_new
 
 
@@ -304,7 +310,8 @@ def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=Non
         S = 0 if k_old is None else k_old.shape[2]
         per_layer = sum(math.prod(sh) for sh in _site_shapes(spec, B, T, S))
         n_emb = B * T * D
-        bits = jax.random.bits(key, (n_emb + L * per_layer,), jnp.uint16)
+        with jax.named_scope("dropout_rng"):
+            bits = jax.random.bits(key, (n_emb + L * per_layer,), jnp.uint16)
         h = dropout_bits(h, spec.embd_pdrop, bits[:n_emb].reshape(h.shape))
         layer_bits = bits[n_emb:].reshape(L, per_layer)
 

@@ -127,7 +127,8 @@ def _terminal_value(cfg, models, params, final_obs, key):
     for "tdm"."""
     if not cfg.agent.terminal_value:
         return None
-    _, value = models.greedy(params, final_obs, key, 0.0)
+    with jax.named_scope("terminal_value"):
+        _, value = models.greedy(params, final_obs, key, 0.0)
     return value
 
 
@@ -139,7 +140,8 @@ def sequence_returns(cfg: ExperimentConfig, models: Models, params: Any, obs: ja
     """
     batch = bins.shape[0]
     obs0 = jnp.broadcast_to(obs, (batch,) + obs.shape)
-    next_obs, reward = models.rollout(params, obs0, bins)
+    with jax.named_scope("rollout"):
+        next_obs, reward = models.rollout(params, obs0, bins)
     for name, x, shape in (("next_obs", next_obs, (batch, bins.shape[1], obs.shape[0])),
                            ("reward", reward, (batch, bins.shape[1]))):
         if tuple(x.shape) != shape:
@@ -243,7 +245,8 @@ def _plan(cfg: ExperimentConfig, models: Models, params, pstate: PlannerState, o
     if use_qt:
         # random bins in evaluation too: they make the J_QT proposals differ (the QT is
         # deterministic), as the authors' code does
-        qt_bins, qt_f = qt_sequences(cfg, models, params, obs, k_qt, p.qt_random_prob)
+        with jax.named_scope("qt_sequences"):
+            qt_bins, qt_f = qt_sequences(cfg, models, params, obs, k_qt, p.qt_random_prob)
     init_std = jnp.full(pstate.mean.shape, p.init_std, jnp.float32)
 
     def iteration(i, carry):

@@ -193,7 +193,8 @@ def loss(spec: QTSpec, params, target_params, batch, key=None):
     `sum_{b != taken} Q(b)^2 / (K-1)` (non-taken bins pushed to 0). `key` enables dropout.
     Returns `(scalar, metrics)`.
     """
-    targets = td_targets(spec, target_params, batch)
+    with jax.named_scope("qt_targets"):
+        targets = td_targets(spec, target_params, batch)
     bins = batch["action_bins"].astype(jnp.int32)
     q = q_values(spec, params, batch["obs"], bins, key=key, train=key is not None)  # [2, B, N, K]
     q_taken = jnp.take_along_axis(q, bins[None, :, :, None], axis=-1)[..., 0]  # [2, B, N]

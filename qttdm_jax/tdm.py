@@ -123,9 +123,11 @@ def heads(spec: TDMSpec, params, h, *, key=None, train=False):
     if train and rate > 0:
         # Both heads' dropout masks from one draw (one random site to compile).
         shape = (2, spec.cfg.head_layers) + h.shape[:-1] + (spec.cfg.head_hidden,)
-        bits = jax.random.bits(key, shape, jnp.uint16)
-    next_obs = _mlp(params["state_head"], h, dt, rate, bits[0])
-    reward = _mlp(params["reward_head"], h, dt, rate, bits[1])[..., 0]
+        with jax.named_scope("dropout_rng"):
+            bits = jax.random.bits(key, shape, jnp.uint16)
+    with jax.named_scope("tdm_heads"):
+        next_obs = _mlp(params["state_head"], h, dt, rate, bits[0])
+        reward = _mlp(params["reward_head"], h, dt, rate, bits[1])[..., 0]
     return next_obs, reward
 
 

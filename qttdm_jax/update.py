@@ -112,19 +112,22 @@ def make_learner(config: ExperimentConfig, tdm_spec, qt_spec, total_updates: int
     def update(learner: Learner, buffer: replay.Buffer, key: jax.Array):
         k_seg, k_tdm, k_nstep, k_qt = jax.random.split(key, 4)
         args = {}
-        if agent.uses_tdm:
-            seg = replay.sample_segments(buffer, k_seg, t.batch_size, t.context_steps, sampling)
-            args["tdm"] = (model_inputs(config, learner.obs_stats, seg, ("obs",)), k_tdm)
-        if agent.uses_qt:
-            batch = replay.sample_nstep(buffer, k_nstep, q.batch_size, q.n_step, agent.discount,
-                                        sampling)
-            batch = model_inputs(config, learner.obs_stats, batch, ("obs", "next_obs"))
-            args["qt"] = (learner.target_qt, batch, k_qt)
+        with jax.named_scope("replay"):
+            if agent.uses_tdm:
+                seg = replay.sample_segments(buffer, k_seg, t.batch_size, t.context_steps,
+                                             sampling)
+                args["tdm"] = (model_inputs(config, learner.obs_stats, seg, ("obs",)), k_tdm)
+            if agent.uses_qt:
+                batch = replay.sample_nstep(buffer, k_nstep, q.batch_size, q.n_step,
+                                            agent.discount, sampling)
+                batch = model_inputs(config, learner.obs_stats, batch, ("obs", "next_obs"))
+                args["qt"] = (learner.target_qt, batch, k_qt)
         params, opt_state = dict(learner.params), dict(learner.opt_state)
         finite, metrics = jnp.ones((), jnp.bool_), {}
         for name, a in args.items():
-            loss, aux, grads, params[name], opt_state[name] = steps[name](
-                params[name], opt_state[name], *a)
+            with jax.named_scope(f"{name}_step"):
+                loss, aux, grads, params[name], opt_state[name] = steps[name](
+                    params[name], opt_state[name], *a)
             finite &= _all_finite(loss, grads)
             metrics.update({f"{name}_loss": loss,
                             f"{name}_grad_norm": optax.tree_utils.tree_norm(grads)})
