@@ -15,15 +15,24 @@ from qttdm_jax.qt import QTSpec
 from qttdm_jax.tdm import TDMSpec
 
 
-def gpt_forward(spec: GPTSpec, new_tokens: int, prefix_tokens: int = 0) -> int:
-    """One GPT call over `new_tokens` tokens appended after `prefix_tokens` cached ones.
+def gpt_forward(spec: GPTSpec, new_tokens: int, prefix_tokens: int = 0,
+                rows: range | None = None) -> int:
+    """One GPT call over `new_tokens` tokens appended after `prefix_tokens` cached ones, whose
+    output is read at the chunk positions `rows` (default all; `gpt.apply`'s rows).
 
-    Per layer: QKV 6TD^2 + output projection 2TD^2 + MLP 16TD^2, plus attention 4D per
-    (query, key) pair, with T*P + T(T+1)/2 causal pairs.
+    Per layer and token: QKV 6D^2, output projection 2D^2 and MLP 16D^2, plus attention 4D per
+    causal (query, key) pair, chunk position i scoring P + i + 1 keys; the last layer does the
+    QKV of every token and the rest for `rows` only.
     """
     T, P, D = new_tokens, prefix_tokens, spec.d_model
-    pairs = T * P + T * (T + 1) // 2
-    return spec.n_layer * (24 * T * D * D + 4 * D * pairs)
+    rows = range(T) if rows is None else rows
+
+    def attention(positions):
+        return 4 * D * sum(P + i + 1 for i in positions)
+
+    layer = 24 * T * D * D + attention(range(T))
+    last = 6 * T * D * D + 18 * len(rows) * D * D + attention(rows)
+    return (spec.n_layer - 1) * layer + last
 
 
 def _mlp(sizes) -> int:
@@ -38,10 +47,11 @@ def tdm_heads(spec: TDMSpec) -> int:
 
 
 def tdm_forward(spec: TDMSpec, steps: int) -> int:
-    """`tdm.forward` over one segment of `steps` steps (heads at every step)."""
+    """`tdm.forward` over one segment of `steps` steps (heads at every step, read at each step's
+    last token)."""
     n = spec.tokens_per_step
     return (steps * 2 * spec.obs_size * spec.cfg.d_model
-            + gpt_forward(spec.gpt_spec, steps * n)
+            + gpt_forward(spec.gpt_spec, steps * n, rows=range(n - 1, steps * n, n))
             + steps * tdm_heads(spec))
 
 
@@ -50,9 +60,12 @@ def tdm_rollout(spec: TDMSpec, horizon: int, use_cache: bool = True) -> int:
     H calls over the whole (t+1)(N+1)-token prefix; heads once per step either way."""
     n, emb = spec.tokens_per_step, 2 * spec.obs_size * spec.cfg.d_model
     if use_cache:
-        calls = (emb + gpt_forward(spec.gpt_spec, n, t * n) for t in range(horizon))
+        calls = (emb + gpt_forward(spec.gpt_spec, n, t * n, range(n - 1, n))
+                 for t in range(horizon))
     else:
-        calls = ((t + 1) * emb + gpt_forward(spec.gpt_spec, (t + 1) * n) for t in range(horizon))
+        calls = ((t + 1) * emb + gpt_forward(spec.gpt_spec, (t + 1) * n,
+                                             rows=range((t + 1) * n - 1, (t + 1) * n))
+                 for t in range(horizon))
     return sum(calls) + horizon * tdm_heads(spec)
 
 

@@ -172,17 +172,22 @@ def dropout_bits(x, rate: float, bits):
     return jnp.where(keep, x / (1.0 - rate), jnp.zeros((), x.dtype)).astype(x.dtype)
 
 
-def _attend_einsum(spec, q, k_new, v_new, k_old, v_old, old_valid, drop_bits):
-    """Softmax attention of the chunk over [cached prefix | chunk].
+def _causal(rows: slice, T: int):
+    """[R, T] bool: query row i of the chunk (the rows `rows` of T) sees chunk tokens j <= i."""
+    return jnp.arange(T)[rows][:, None] >= jnp.arange(T)[None, :]
 
-    q, k_new, v_new: [B, T, H, hd]; k_old, v_old: [B, S, H, hd] or None; old_valid: [S] bool, or
-    None when every cached slot is filled.
+
+def _attend_einsum(spec, q, k_new, v_new, k_old, v_old, old_valid, drop_bits, rows):
+    """Softmax attention of the chunk's query rows `rows` over [cached prefix | chunk].
+
+    q: [B, R, H, hd] (R rows of the chunk); k_new, v_new: [B, T, H, hd]; k_old, v_old:
+    [B, S, H, hd] or None; old_valid: [S] bool, or None when every cached slot is filled.
     """
-    T = q.shape[1]
+    T = k_new.shape[1]
     scale = 1.0 / math.sqrt(spec.head_dim)
     f32 = jnp.float32
     neg = jnp.finfo(f32).min
-    causal = jnp.tril(jnp.ones((T, T), bool))
+    causal = _causal(rows, T)
     logits = jnp.einsum("bthd,bshd->bhts", q, k_new, preferred_element_type=f32) * scale
     logits = jnp.where(causal, logits, neg)
     if k_old is not None:
@@ -201,33 +206,36 @@ def _attend_einsum(spec, q, k_new, v_new, k_old, v_old, old_valid, drop_bits):
             + jnp.einsum("bhts,bshd->bthd", probs[..., S:], v_new))
 
 
-def _attend_dpa(spec, q, k_new, v_new, k_old, v_old, old_valid):
+def _attend_dpa(spec, q, k_new, v_new, k_old, v_old, old_valid, rows):
     """The same attention through `jax.nn.dot_product_attention` (no dropout)."""
-    if k_old is None:
+    T, R = k_new.shape[1], q.shape[1]
+    if k_old is None and R == T:
         return jax.nn.dot_product_attention(q, k_new, v_new, is_causal=True,
                                             implementation=spec.attention)
-    T = q.shape[1]
+    if k_old is None:
+        return jax.nn.dot_product_attention(q, k_new, v_new, mask=_causal(rows, T)[None, None],
+                                            implementation=spec.attention)
     k = jnp.concatenate([k_old, k_new], axis=1)
     v = jnp.concatenate([v_old, v_new], axis=1)
     S = k_old.shape[1]
     valid = jnp.ones((S,), bool) if old_valid is None else old_valid
-    mask = jnp.concatenate([jnp.broadcast_to(valid[None, :], (T, S)),
-                            jnp.tril(jnp.ones((T, T), bool))], axis=1)
+    mask = jnp.concatenate([jnp.broadcast_to(valid[None, :], (R, S)), _causal(rows, T)], axis=1)
     return jax.nn.dot_product_attention(q, k, v, mask=mask[None, None],
                                         implementation=spec.attention)
 
 
 def _site_shapes(spec: GPTSpec, B: int, T: int, S: int) -> list[tuple[int, ...]]:
     """Shapes of one layer's dropout sites: attention probabilities over S + T keys, and the two
-    residual branches."""
+    residual branches (all T rows; a layer computing fewer rows reads its rows of them)."""
     shapes = [(B, T, spec.d_model), (B, T, spec.d_model)]
     if spec.attn_pdrop > 0:
         shapes.insert(0, (B, spec.n_head, T, S + T))
     return shapes
 
 
-def _block(spec, p, h, k_old, v_old, old_valid, bits):
-    """One pre-LN block. h: [B, T, D] float32 -> (h, k_new, v_new [B, T, H, hd]).
+def _block(spec, p, h, k_old, v_old, old_valid, bits, rows=slice(None)):
+    """One pre-LN block. h: [B, T, D] float32 -> (h [B, R, D], k_new, v_new [B, T, H, hd]):
+    keys and values of every token, the output of the chunk's rows `rows` (R of them) only.
 
     bits: None (no dropout) or this layer's flat uint16 random bits for its dropout sites.
     """
@@ -235,19 +243,21 @@ def _block(spec, p, h, k_old, v_old, old_valid, bits):
     dt = spec.compute_dtype
     S = 0 if k_old is None else k_old.shape[1]
     site = [] if bits is None else _split(bits, _site_shapes(spec, B, T, S))
-    attn_bits = site.pop(0) if bits is not None and spec.attn_pdrop > 0 else None
+    attn_bits = site.pop(0)[:, :, rows] if bits is not None and spec.attn_pdrop > 0 else None
+    site = [b[:, rows] for b in site]
     # named scopes label the kernels of a device profile (experiments/gpuprofile.py)
     with jax.named_scope("qkv"):
         qkv = dense(p["qkv"], layer_norm(p["ln1"], h), dt)
         qkv = qkv.reshape(B, T, 3, spec.n_head, spec.head_dim)
-    q, k_new, v_new = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+    q, k_new, v_new = qkv[:, rows, 0], qkv[:, :, 1], qkv[:, :, 2]
+    h = h[:, rows]
     with jax.named_scope("attention"):
         if spec.attention == "einsum" or attn_bits is not None:
-            att = _attend_einsum(spec, q, k_new, v_new, k_old, v_old, old_valid, attn_bits)
+            att = _attend_einsum(spec, q, k_new, v_new, k_old, v_old, old_valid, attn_bits, rows)
         else:
-            att = _attend_dpa(spec, q, k_new, v_new, k_old, v_old, old_valid)
+            att = _attend_dpa(spec, q, k_new, v_new, k_old, v_old, old_valid, rows)
     with jax.named_scope("proj"):
-        a = dense(p["proj"], att.reshape(B, T, D), dt, jnp.float32)
+        a = dense(p["proj"], att.reshape(h.shape), dt, jnp.float32)
         if site:
             a = dropout_bits(a, spec.resid_pdrop, site[0])
         h = h + a
@@ -263,9 +273,11 @@ def _block(spec, p, h, k_old, v_old, old_valid, bits):
 # ----------------------------------------------------------------------------- forward
 
 def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=None,
-          train: bool = False):
-    """`(y [B, T, D] float32 after the final LayerNorm, cache or None)` of token embeddings
-    `x [B, T, D]` (no positions): token i gets position `offset + i`, offset the cache's filled
+          train: bool = False, rows: slice = slice(None)):
+    """`(y [B, R, D] float32 after the final LayerNorm, cache or None)` of token embeddings
+    `x [B, T, D]` (no positions), for the chunk's rows `rows` (a static slice, default all T):
+    the last layer computes only those, since every other output is never read (keys and values
+    are every token's). Token i gets position `offset + i`, offset the cache's filled
     length (0 without a cache, the chunk then a whole causal sequence, T <= max_len). With a cache
     the chunk is appended after the cached prefix and the returned cache holds it too; the caller
     keeps `length + T` within its slots (checked when the length is concrete; a traced overflow
@@ -321,7 +333,8 @@ def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=Non
         ko = None if k_old is None else k_old[l]
         vo = None if v_old is None else v_old[l]
         lb = None if layer_bits is None else layer_bits[l]
-        h, kn, vn = _block(spec, p, h, ko, vo, old_valid, lb)
+        h, kn, vn = _block(spec, p, h, ko, vo, old_valid, lb,
+                           rows if l == L - 1 else slice(None))
         ks.append(kn)
         vs.append(vn)
     y = layer_norm(params["ln_f"], h)

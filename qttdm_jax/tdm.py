@@ -148,9 +148,9 @@ def forward(spec: TDMSpec, params, obs, action_bins, *, key=None, train=False):
     if T > spec.cfg.context_steps:
         checks.fail("T (steps)", T, f"at most tdm.context_steps={spec.cfg.context_steps}")
     k_gpt, k_head = jax.random.split(key) if key is not None else (None, None)
-    y, _ = gpt.apply(spec.gpt_spec, params["gpt"], tokens(spec, params, obs, action_bins),
-                     key=k_gpt, train=train)
-    h = y.reshape(B, T, spec.tokens_per_step, -1)[:, :, -1]
+    n = spec.tokens_per_step
+    h, _ = gpt.apply(spec.gpt_spec, params["gpt"], tokens(spec, params, obs, action_bins),
+                     key=k_gpt, train=train, rows=slice(n - 1, None, n))  # [B, T, D]
     return heads(spec, params, h, key=k_head, train=train)
 
 
@@ -201,8 +201,8 @@ def rollout_step(spec: TDMSpec, params, cache: gpt.Cache, obs_t, action_bins_t):
     -> `(next_obs [B, M], reward [B], cache)`.
     """
     x = tokens(spec, params, obs_t[:, None], action_bins_t[:, None])
-    y, cache = gpt.apply(spec.gpt_spec, params["gpt"], x, cache=cache)
-    next_obs, reward = heads(spec, params, y[:, -1])
+    y, cache = gpt.apply(spec.gpt_spec, params["gpt"], x, cache=cache, rows=slice(-1, None))
+    next_obs, reward = heads(spec, params, y[:, 0])
     return next_obs, reward, cache
 
 
@@ -225,8 +225,8 @@ def rollout(spec: TDMSpec, params, obs0, action_bins, *, use_cache: bool = True)
             s, r, cache = rollout_step(spec, params, cache, s, action_bins[:, t])
         else:
             x = tokens(spec, params, jnp.stack([obs0] + states, axis=1), action_bins[:, :t + 1])
-            y, _ = gpt.apply(spec.gpt_spec, params["gpt"], x)
-            s, r = heads(spec, params, y[:, -1])
+            y, _ = gpt.apply(spec.gpt_spec, params["gpt"], x, rows=slice(-1, None))
+            s, r = heads(spec, params, y[:, 0])
         states.append(s)
         rewards.append(r)
     return jnp.stack(states, axis=1), jnp.stack(rewards, axis=1)

@@ -55,6 +55,35 @@ def test_causality(variant):
         assert np.abs(y2[b, j:] - y[b, j:]).min() > 0  # later tokens do change
 
 
+@pytest.mark.parametrize("variant", [{}, {"attention": "xla"}])
+@pytest.mark.parametrize("rows", [slice(2, None, 3), slice(-1, None), slice(0, 1)])
+def test_rows_are_the_full_outputs_at_those_rows(variant, rows):
+    """`rows` (the last layer computing only the outputs read) gives the full forward's outputs
+    at those rows: without a cache, after a cached prefix, and in training with dropout (the
+    same random bits at each kept element)."""
+    spec = gpt.GPTSpec(2, 2, 16, 12, **variant)
+    params = make(spec)
+    x = randn(2, 9, 16)
+    full = np.asarray(apply(spec, params, x)[0])
+    # a slice is no static argument (unhashable before Python 3.12): closed over
+    at_rows = jax.jit(lambda p, x: gpt.apply(spec, p, x, rows=rows)[0])
+    np.testing.assert_allclose(np.asarray(at_rows(params, x)), full[:, rows], atol=1e-5)
+    cache = gpt.apply(spec, params, x[:, :3], cache=gpt.init_cache(spec, 2))[1]
+    y_full, c_full = gpt.apply(spec, params, x[:, 3:], cache=cache)
+    y_rows, c_rows = gpt.apply(spec, params, x[:, 3:], cache=cache, rows=rows)
+    np.testing.assert_allclose(np.asarray(y_rows), np.asarray(y_full)[:, rows], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(c_rows.k), np.asarray(c_full.k), atol=1e-6)
+    if variant:
+        return
+    drop = gpt.GPTSpec(2, 2, 16, 12, embd_pdrop=0.2, attn_pdrop=0.3, resid_pdrop=0.2)
+    key = jax.random.key(3)
+    full = np.asarray(apply(drop, params, x, key=key, train=True)[0])
+    assert np.abs(full - np.asarray(apply(drop, params, x)[0])).max() > 1e-3  # dropout acts
+    got = jax.jit(lambda p, x, k: gpt.apply(drop, p, x, key=k, train=True, rows=rows)[0])(
+        params, x, key)
+    np.testing.assert_allclose(np.asarray(got), full[:, rows], atol=1e-5)
+
+
 @pytest.mark.parametrize("variant", [{}, {"attention": "xla", "input_ln": True}])
 def test_chunked_cache_equals_full_recompute(variant):
     spec = gpt.GPTSpec(2, 4, 32, 16, **variant)

@@ -305,13 +305,18 @@ def test_rollout_and_update_flops_hand_counts():
     assert flops.gpt_forward(g, 2, 2) == 2 * per_token + 7 * 16
     heads = 2 * (4 * 8 + 8 * 3) + 2 * (4 * 8 + 8 * 1)  # state head + reward head
     emb = 2 * 3 * 4
-    cached = (emb + 2 * per_token + 3 * 16 + heads) + (emb + 2 * per_token + 7 * 16 + heads)
+    # the (only, so last) layer computes every token's QKV (96) but the projection and MLP
+    # (288) and attention only for the rows read: a step's last token, scoring P + 2 keys
+    qkv, rest = 2 * 4 * 12, 2 * 4 * 4 + 2 * (4 * 16 + 16 * 4)
+    assert flops.gpt_forward(g, 2, 2, rows=range(1, 2)) == 2 * qkv + rest + 4 * 16
+    cached = (emb + 2 * qkv + rest + 2 * 16 + heads) + (emb + 2 * qkv + rest + 4 * 16 + heads)
     assert flops.tdm_rollout(spec, 2) == cached
-    # without cache, step 1 recomputes all 4 tokens (pairs 1+2+3+4 = 10) and both state tokens
-    recompute = (emb + 2 * per_token + 3 * 16 + heads) + (2 * emb + 4 * per_token + 10 * 16 + heads)
+    # without cache, step 1 recomputes all 4 tokens' QKV and both state tokens, reads token 3
+    recompute = (emb + 2 * qkv + rest + 2 * 16 + heads) + (2 * emb + 4 * qkv + rest + 4 * 16
+                                                           + heads)
     assert flops.tdm_rollout(spec, 2, use_cache=False) == recompute
-    # update: 3 x (forward over 2 steps with heads at both) x batch
-    fwd = 2 * emb + 4 * per_token + 10 * 16 + 2 * heads
+    # update: 3 x (forward over 2 steps, read at tokens 1 and 3: 2 + 4 pairs) x batch
+    fwd = 2 * emb + 4 * qkv + 2 * rest + 6 * 16 + 2 * heads
     assert flops.update(spec, None, tdm_batch=7)["flops"] == 3 * 7 * fwd
 
 
@@ -372,10 +377,11 @@ def test_walker_planning_and_update_flops_near_reference_estimates():
     # the 24 QT-sampled sequences are built and scored once per decision, as the planner does
     assert p["context_tokens_per_rollout"] == 21 and p["rollouts"] == 6 * 512 + 24
     assert p["tdm_calls"] == 6 * 3 + 3 and p["qt_calls"] == 6 * 6 + (3 + 1) * 6
-    # the orders of magnitude expected for the paper's sizes: about 0.6 TFLOP per decision with
-    # the cache, 1.1 without; about 2 per update
-    assert 0.5e12 < p["flops"] < 0.7e12 and 1.0e12 < p["flops_without_cache"] < 1.3e12
-    assert 1.6e12 < d["update_flops"] < 2.2e12
+    # the orders of magnitude expected for the paper's sizes: about 0.5 TFLOP per decision with
+    # the cache, 0.9 without; about 1.6 per update (the last layer computing only the rows read:
+    # 0.56, 1.1 and 1.9 before)
+    assert 0.45e12 < p["flops"] < 0.55e12 and 0.85e12 < p["flops_without_cache"] < 1.0e12
+    assert 1.5e12 < d["update_flops"] < 1.8e12
     assert cfg.planner.use_kv_cache
 
 
