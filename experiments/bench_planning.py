@@ -48,12 +48,13 @@ def _params(config, tdm_spec, qt_spec, batch: int):
 
 def timed(fn, *args, repeats: int = 3):
     """(compile+first-call seconds, median seconds of `repeats` further calls after one more
-    untimed one: the call right after compiling runs slower, on CPU by up to 3x)."""
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
+    untimed one: the call right after compiling runs slower, on CPU by up to 3x). The calls
+    take their turn on the card (`gpu_turn`): compile `fn` before, to compile beside others."""
     times = []
-    with gpu_turn():  # the compile above runs beside other benchmarks, the timing alone
+    with gpu_turn():
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        first = time.perf_counter() - t0
         jax.block_until_ready(fn(*args))
         for _ in range(repeats):
             t0 = time.perf_counter()

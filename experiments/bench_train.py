@@ -72,21 +72,27 @@ def bench(trainer, num_seeds: int, updates: int, decisions: int, loop: int, repe
 
     if decisions:
         obs = jax.vmap(lambda k: env.reset(k).obs)(keys)
+        t0 = time.perf_counter()
         f_act = jax.jit(jax.vmap(decision_scan(config, trainer.models, trainer.action_size,
-                                               decisions)))
-        first, t = timed(f_act, states.learner.acting_params, obs, keys, repeats=repeats)
-        row.update(decision_compile_s=first - t, ms_per_decision=1e3 * t / decisions,
+                                               decisions))).lower(
+            states.learner.acting_params, obs, keys).compile()
+        compile_s = time.perf_counter() - t0
+        t = timed(f_act, states.learner.acting_params, obs, keys, repeats=repeats)[1]
+        row.update(decision_compile_s=compile_s, ms_per_decision=1e3 * t / decisions,
                    decisions_per_s=num_seeds * decisions / t)
 
     if loop:
-        run = jax.jit(jax.vmap(trainer.run, in_axes=(0, None, None)), static_argnums=2)
         # Start past the seed phase so every iteration plans and updates.
         start = jnp.int32(-(-config.train.seed_steps // (s.episode_length * s.envs)))
         states = states.replace(buffer=jax.vmap(replay.add_batch, in_axes=(0, None, None, None))(
             states.buffer, buffer.obs, buffer.action_bins, buffer.reward))
-        first, t = timed(lambda st: run(st, start, loop), states, repeats=1)
+        t0 = time.perf_counter()
+        run = jax.jit(jax.vmap(trainer.run, in_axes=(0, None, None)), static_argnums=2).lower(
+            states, start, loop).compile()
+        compile_s = time.perf_counter() - t0
+        t = timed(lambda st: run(st, start), states, repeats=1)[1]
         agent_steps = loop * s.episode_length * s.envs
-        row.update(loop_compile_s=first - t, ms_per_agent_step=1e3 * t / agent_steps,
+        row.update(loop_compile_s=compile_s, ms_per_agent_step=1e3 * t / agent_steps,
                    env_steps_per_s=num_seeds * agent_steps * s.action_repeat / t)
     return row
 

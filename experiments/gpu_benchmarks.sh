@@ -2,7 +2,7 @@
 # The GPU figures of BENCHMARKS.md in one command; each step's time limit is sized to the H100
 # compile times recorded there. Rows print as JSON lines to each step's log under $OUT (default
 # bench-out) as they finish (a run cut short keeps what it measured).
-#   bash experiments/gpu_benchmarks.sh [full|envs|short|probe]
+#   bash experiments/gpu_benchmarks.sh [full|envs|short|probe|compare]
 # `envs` stops after the simulator's steps; `short` (a lease of under 20 minutes) runs the steps
 # no lease has measured yet (as of 2026-12-22); `full` adds float32 planning at every batch, batch 8,
 # horizon 9 and the no-cache variant.
@@ -85,7 +85,37 @@ probe() {
   step train8 300 python -m experiments.bench_train --task walker-walk --seeds 8 --precision bfloat16 \
     --updates 20 --decisions 10 --json "$OUT/train8.json"
 }
+# `compare`: before/after rows of one change, each timed alone. Every step first compiles side by
+# side with the others into a persistent compilation cache, then runs again in turn, alone on the
+# host and the card, from that cache (a compile beside the timed step slowed the latency-bound
+# batch-1 decision by 17% in the probe). The baseline is the package in .lease-baseline/ (e.g.
+# `git archive REV qttdm_jax | tar x -C .lease-baseline`), under this checkout's benchmarks.
+compare() {
+  export JAX_COMPILATION_CACHE_DIR=$OUT/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 \
+    JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=-1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+  local U="python -m experiments.bench_train --task walker-walk --seeds 1 --updates 20 --decisions 0"
+  local D="python -m experiments.bench_planning --task walker-walk --decisions 10 --repeats 5"
+  local base="env PYTHONPATH=$PWD/.lease-baseline:$PYTHONPATH" notriton="env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false"
+  local -a steps=(
+    "upd_bf16|$U --precision bfloat16 --profile"
+    "upd_bf16_base|$base $U --precision bfloat16"
+    "upd_bf16_notriton|$notriton $U --precision bfloat16 --profile"
+    "upd_f32|$U --precision float32"
+    "upd_f32_notriton|$notriton $U --precision float32"
+    "dec_bf16|$D --batch 1,64 --precision bfloat16 --profile"
+    "dec_bf16_base|$base $D --batch 1,64 --precision bfloat16"
+    "dec_bf16_notriton|$notriton $D --batch 1,64 --precision bfloat16 --profile"
+    "dec_f32|$D --batch 1,64 --precision float32"
+  )
+  local s
+  for s in "${steps[@]}"; do step "warm_${s%%|*}" 420 ${s#*|} --json "$OUT/warm_${s%%|*}.json" & done
+  # the whole agent step on MuJoCo C compiles its host callbacks afresh each time (no cache)
+  QTTDM_BENCH_LOCK=$OUT/gpu.lock train_loop train_loop_c 540 --set env.simulator=mujoco &
+  wait
+  for s in "${steps[@]}"; do step "${s%%|*}" 120 ${s#*|} --json "$OUT/${s%%|*}.json"; done
+}
 if [[ $full == probe ]]; then probe; exit 0; fi
+if [[ $full == compare ]]; then compare; exit 0; fi
 if [[ $full == short ]]; then  # a lease of under 20 minutes: what no lease has measured yet first
   train_loop_c; train8; planning_hlo; planning_f32; envs_graphs
   exit 0

@@ -9,7 +9,7 @@
 #
 # First call of a lease:  bash experiments/gpu_lease.sh start && bash experiments/gpu_lease.sh poll 470
 # Every next call, at once after the last returns:  bash experiments/gpu_lease.sh poll 540
-# (carry .gpu-site.tar.gz, built by ../shared/gpu/make_gpu_site.sh). BENCH_ARG: "full", "short", "probe" or "envs"
+# (carry .gpu-site.tar.gz, built by ../shared/gpu/make_gpu_site.sh). BENCH_ARG: "full", "short", "probe", "compare" or "envs"
 # passes to gpu_benchmarks.sh for the long set or the simulator's steps alone, "none" skips the
 # benchmarks, "metaworld" runs the MetaWorld worker-process benchmark on the CPU cores alone,
 # "metaworld-run" it and then the run, without the GPU set. The run's command is LEASE_TRAIN_ARGS (default: the paper preset,
@@ -58,7 +58,7 @@ start)
   # The device tool copies the working tree afresh on every call, replacing the directory this
   # runs from; the driver runs from its own copy, or MetaWorld's process pool (which needs a
   # working directory) and any relative path break at the next poll (seen 2026-12-15).
-  rm -rf "$L/code" && mkdir -p "$L/code" && cp -r qttdm_jax envs experiments pyproject.toml "$L/code/"
+  rm -rf "$L/code" && mkdir -p "$L/code" && cp -r qttdm_jax envs experiments pyproject.toml $(ls -d .lease-baseline 2>/dev/null) "$L/code/"
   cd "$L/code" || exit 1
   if [[ -z ${LEASE_NO_SITE:-} ]]; then export PYTHONPATH=/tmp/site:$PWD; fi
   python -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"
@@ -116,7 +116,7 @@ stop)  # [SECONDS]: how long the run may take to checkpoint (default 480)
   summary
   ;;
 *)
-  echo "usage: bash experiments/gpu_lease.sh start [full|short|probe|envs|none|metaworld|metaworld-run] | poll [SECONDS] | stop" >&2
+  echo "usage: bash experiments/gpu_lease.sh start [full|short|probe|compare|envs|none|metaworld|metaworld-run] | poll [SECONDS] | stop" >&2
   exit 2
   ;;
 esac

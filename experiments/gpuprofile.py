@@ -49,7 +49,7 @@ def _key(name: str) -> str:
 
 _WRAPPED = re.compile(r"^\w+\((.*)\)$")
 _NOT_SCOPES = {"main", "while", "body", "cond", "checkpoint", "remat", "pjit", "closed_call",
-               "scan", "fori_loop"}
+               "scan", "fori_loop", "eval_jaxpr"}
 
 
 def scope_of(op_name: str) -> str:
