@@ -111,6 +111,8 @@ compare() {
   for s in "${steps[@]}"; do step "warm_${s%%|*}" 420 ${s#*|} --json "$OUT/warm_${s%%|*}.json" & done
   # the whole agent step on MuJoCo C compiles its host callbacks afresh each time (no cache)
   QTTDM_BENCH_LOCK=$OUT/gpu.lock train_loop train_loop_c 540 --set env.simulator=mujoco &
+  QTTDM_BENCH_LOCK=$OUT/gpu.lock XLA_FLAGS=--xla_gpu_enable_triton_gemm=false \
+    train_loop train_loop_c_notriton 540 --set env.simulator=mujoco &
   wait
   for s in "${steps[@]}"; do step "${s%%|*}" 120 ${s#*|} --json "$OUT/${s%%|*}.json"; done
 }
