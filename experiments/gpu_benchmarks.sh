@@ -92,7 +92,8 @@ probe() {
 # `git archive REV qttdm_jax | tar x -C .lease-baseline`), under this checkout's benchmarks.
 compare() {
   export JAX_COMPILATION_CACHE_DIR=$OUT/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 \
-    JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=-1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+    JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=-1 XLA_PYTHON_CLIENT_PREALLOCATE=false \
+    QTTDM_BENCH_LOCK=$OUT/gpu.lock
   local U="python -m experiments.bench_train --task walker-walk --seeds 1 --updates 20 --decisions 0"
   local D="python -m experiments.bench_planning --task walker-walk --decisions 10 --repeats 5"
   local base="env PYTHONPATH=$PWD/.lease-baseline:$PYTHONPATH" notriton="env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false"
@@ -110,7 +111,7 @@ compare() {
   local s
   for s in "${steps[@]}"; do step "warm_${s%%|*}" 420 ${s#*|} --json "$OUT/warm_${s%%|*}.json" & done
   # the whole agent step on MuJoCo C compiles its host callbacks afresh each time (no cache)
-  QTTDM_BENCH_LOCK=$OUT/gpu.lock train_loop train_loop_c 540 --set env.simulator=mujoco &
+  train_loop train_loop_c 540 --set env.simulator=mujoco &
   QTTDM_BENCH_LOCK=$OUT/gpu.lock XLA_FLAGS=--xla_gpu_enable_triton_gemm=false \
     train_loop train_loop_c_notriton 540 --set env.simulator=mujoco &
   wait
