@@ -96,7 +96,10 @@ compare() {
     QTTDM_BENCH_LOCK=$OUT/gpu.lock
   local U="python -m experiments.bench_train --task walker-walk --seeds 1 --updates 20 --decisions 0"
   local D="python -m experiments.bench_planning --task walker-walk --decisions 10 --repeats 5"
-  local base="env PYTHONPATH=$PWD/.lease-baseline:$PYTHONPATH" notriton="env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false"
+  # `python -m` puts the working directory first on sys.path (before PYTHONPATH), so the
+  # baseline runs from its own directory, holding its package and this checkout's benchmarks
+  [[ -d .lease-baseline ]] && cp -r experiments envs .lease-baseline/
+  local base="env -C $PWD/.lease-baseline" notriton="env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false"
   local -a steps=(
     "upd_bf16|$U --precision bfloat16 --profile"
     "upd_bf16_base|$base $U --precision bfloat16"

@@ -43,7 +43,7 @@ summary() {
     if [[ -f $L/run/eval.csv ]]; then echo "-- eval.csv"; cat "$L/run/eval.csv"; fi
   } > "$OUT/summary.txt" 2>&1
   cat "$OUT/summary.txt"
-  tar czf "$OUT/lease.tar.gz" -C "$L" --exclude=run/checkpoints --exclude=run/tb --exclude=out \
+  tar czf "$OUT/lease.tar.gz" -C "$L" --exclude=run/checkpoints --exclude=run/tb --exclude=out --exclude=bench/jaxcache \
     $(cd "$L" && ls -d bench bench.log run run.log phase 2>/dev/null) 2>/dev/null
 }
 

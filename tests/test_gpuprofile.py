@@ -1,0 +1,76 @@
+"""gpuprofile: kernels attributed to named scopes through the compiled HLO, and the card's turns.
+
+References: op names and an HLO module written by hand, and the HLO that XLA:CPU compiles for a
+GPT's gradient (the scopes of gpt.py must reach it, forward and backward)."""
+
+import fcntl
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from experiments import gpuprofile
+from qttdm_jax import gpt
+
+
+def test_scope_of_unwraps_transformations_and_names_the_pass():
+    f = gpuprofile.scope_of
+    assert f("jit(update)/transpose(jvp(tdm_step))/attention/dot_general") == \
+        "tdm_step/attention [backward]"
+    assert f("jit(update)/tdm_step/jvp(dropout_rng)/while/body/closed_call/add") == \
+        "tdm_step/dropout_rng [forward]"
+    assert f("jit(many)/vmap(while)/body/eval_jaxpr/tdm_step/tdm_step/mlp/mul") == \
+        "tdm_step/mlp [forward]"
+    assert f("jit(f)/add") == "(unscoped) [forward]"
+
+
+HLO = """HloModule jit_f, entry_computation_layout={()->f32[4]}
+
+%fused_computation.3 (param_0: f32[4]) -> f32[4] {
+  %param_0 = f32[4]{0} parameter(0)
+  %a = f32[4]{0} multiply(%param_0, %param_0), metadata={op_name="jit(f)/jvp(step)/mlp/mul"}
+  %b = f32[4]{0} add(%a, %a), metadata={op_name="jit(f)/jvp(step)/mlp/add"}
+  ROOT %c = f32[4]{0} exponential(%b), metadata={op_name="jit(f)/jvp(step)/attention/exp"}
+}
+
+ENTRY %main.9 () -> f32[4] {
+  %p = f32[4]{0} constant({1, 2, 3, 4})
+  %loop_multiply_fusion.3 = f32[4]{0} fusion(%p), kind=kLoop, calls=%fused_computation.3, metadata={op_name="jit(f)/jvp(step)/attention/exp"}
+  ROOT %custom-call.1 = f32[4]{0} custom-call(%loop_multiply_fusion.3), custom_call_target="__cublas$gemm", metadata={op_name="jit(f)/transpose(jvp(step))/qkv/dot_general"}
+}
+"""
+
+
+def test_hlo_scopes_give_a_fusion_the_scope_of_most_of_its_ops():
+    scopes = gpuprofile.hlo_scopes(HLO)
+    # the kernel is named loop_multiply_fusion_3: '.' becomes '_'; two of its three ops are mlp
+    assert scopes["loop_multiply_fusion_3"] == "step/mlp [forward]"
+    assert scopes["custom-call_1"] == "step/qkv [backward]"
+
+
+def test_the_scopes_of_the_gpt_reach_the_compiled_program():
+    spec = gpt.GPTSpec(n_layer=1, n_head=2, d_model=16, max_len=8)
+    params = gpt.init(spec, jax.random.key(0))
+    x = jnp.ones((2, 8, 16))
+
+    def loss(p):
+        return jnp.sum(gpt.apply(spec, p, x)[0] ** 2)
+
+    text = jax.jit(jax.grad(loss)).lower(params).compile().as_text()
+    found = set(gpuprofile.hlo_scopes(text).values())
+    for scope in ("qkv", "attention", "proj", "mlp"):
+        assert any(s.startswith(scope + " [forward]") for s in found), (scope, found)
+    assert any(s.endswith("[backward]") and "mlp" in s for s in found), found
+
+
+def test_gpu_turn_holds_the_named_lock(tmp_path, monkeypatch):
+    path = tmp_path / "gpu.lock"
+    monkeypatch.setenv(gpuprofile.LOCK_ENV, str(path))
+    with gpuprofile.gpu_turn():
+        with open(path) as other, pytest.raises(BlockingIOError):
+            fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    with open(path) as other:  # released after the turn
+        fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    monkeypatch.delenv(gpuprofile.LOCK_ENV)
+    with gpuprofile.gpu_turn():  # no lock named: nothing to wait for
+        pass
