@@ -226,17 +226,33 @@ class _Logs:
                 log.close()
 
 
+class _Rate:
+    """Env steps per second of training since the window opened, evaluation seconds left out:
+    since the start, the seed phase (many times faster) would hold it up, and an evaluation
+    costs several iterations at the paper's sizes."""
+
+    def __init__(self, now: float):
+        self.restart(now)
+
+    def restart(self, now: float) -> None:
+        self.t, self.steps, self.eval_s = now, 0, 0.0
+
+    def add(self, steps: int, eval_s: float) -> None:
+        self.steps += steps
+        self.eval_s += eval_s
+
+    def per_s(self, now: float) -> float:
+        return self.steps / max(now - self.t - self.eval_s, 1e-9)
+
+
 class _Progress:
     """A tqdm bar, or (for logs and detached runs) a plain line every 30 s and at evaluations.
     Evaluations are lines of their own in both: a bar's suffix is overwritten."""
 
     def __init__(self, schedule, start: int, bar: bool, say, success: bool):
         self.s, self._say, self.success = schedule, say, success  # success: MetaWorld's metric
-        self.t0, self.steps, self.last = time.perf_counter(), 0, 0.0
-        # the training rate since the last line (or update, under a bar), evaluations not
-        # counted: since the start, the seed phase (many times faster) would hold it up, and
-        # an evaluation costs several iterations at the paper's sizes
-        self._since, self._eval_s = (self.t0, 0), 0.0
+        self.t0, self.last = time.perf_counter(), 0.0
+        self._rate = _Rate(self.t0)  # since the last line (or update, under a bar)
         self.bar, self.final = None, ""
         if bar:
             from tqdm import tqdm
@@ -259,10 +275,9 @@ class _Progress:
     def update(self, it: int, n: int, metrics, evals, eval_s: float = 0.0) -> None:
         """After iterations it-n..it-1; `evals`, if any, took `eval_s` seconds (shown: at the
         paper's sizes an evaluation costs several training iterations)."""
-        self.steps += n * self.s.env_steps_per_iteration
         now = time.perf_counter()
-        self._eval_s += eval_s
-        rate = (self.steps - self._since[1]) / max(now - self._since[0] - self._eval_s, 1e-9)
+        self._rate.add(n * self.s.env_steps_per_iteration, eval_s)
+        rate = self._rate.per_s(now)
         ret = float(np.nanmean(metrics["episode_return"][:, -1]))
         ev = ""  # each seed's evaluation, in seed order
         if evals:
@@ -273,13 +288,14 @@ class _Progress:
                    f"seeds {evals[0]['seed']}..{evals[-1]['seed']}")
             self.final = f"; last evaluation ({ids}): return {ev}"
         if self.bar is not None:
-            self._since, self._eval_s = (now, self.steps), 0.0
+            self._rate.restart(now)
             # one redraw, with the new count and suffix together
             self.bar.set_postfix_str(f"training return {ret:.1f}, {rate:.0f} steps/s",
                                      refresh=False)
             self.bar.update(n * self.s.env_steps_per_iteration)
         elif evals or now - self.last > 30 or it >= self.s.iterations:
-            self.last, self._since, self._eval_s = now, (now, self.steps), 0.0
+            self.last = now
+            self._rate.restart(now)
             self._say(f"iteration {it}/{self.s.iterations}: {it * self.s.env_steps_per_iteration} "
                       f"env steps, {rate:.0f} env steps/s (per seed, since the last line), "
                       f"training return {ret:.1f}")

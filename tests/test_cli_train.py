@@ -1081,3 +1081,17 @@ def test_a_log_lines_rate_counts_the_training_steps_since_the_last_line(bar, mon
         assert [ln.split(", ")[1] for ln in iterations] == [
             "1000 env steps/s (per seed", "10 env steps/s (per seed", "25 env steps/s (per seed"]
     assert lines[-1] == "evaluation at 3000 env steps (seed 0, 60.0 s): return 5.0"
+
+
+def test_the_progress_rate_counts_training_since_the_last_line_only():
+    """1000 env steps over 10 s of which 6 s were an evaluation: 250 steps/s; after a restart
+    the window holds only what came since."""
+    from experiments.runner import _Rate
+
+    r = _Rate(100.0)
+    r.add(600, 0.0)
+    r.add(400, 6.0)
+    assert r.per_s(110.0) == pytest.approx(250.0)
+    r.restart(110.0)
+    r.add(1000, 0.0)
+    assert r.per_s(112.0) == pytest.approx(500.0)
