@@ -27,7 +27,7 @@ from pathlib import Path
 from experiments import (OutLock, Parser, as_flag, check_output, fail, inform, positive_int,
                          reference, replacing, run_main, set_keys)
 from experiments.reference import random_reference
-from qttdm_jax.config import AGENTS, RESUMABLE, SIZE_PRESETS, TASKS
+from qttdm_jax.config import AGENTS, RESUMABLE, SIZE_PRESETS, TASKS, ExperimentConfig
 
 # Env steps per task sized to a short CPU run of the `tiny` preset with 2 seeds (BENCHMARKS.md):
 # a decision costs the same everywhere, so tasks with less action repeat (walker: 2) get fewer.
@@ -172,6 +172,18 @@ def _final_evals(run_dir: Path) -> tuple[int, list[dict]]:
     return last, sorted((r for r in rows if int(r["env_step"]) == last), key=lambda r: int(r["seed"]))
 
 
+def _env_overrides(run_dir: Path) -> dict | None:
+    """The env overrides (but workers, which do not change the episodes) a run trained with,
+    as a reference stores them; None when its config.json does not say."""
+    try:
+        saved = json.loads((run_dir / "config.json").read_text())["config"]
+        env = ExperimentConfig.from_dict(saved).env.overrides()
+    except (OSError, KeyError, TypeError, ValueError):
+        return None
+    env.pop("workers", None)
+    return json.loads(json.dumps(env))
+
+
 def report(out: Path) -> str:
     """The markdown table of every finished run under `out`."""
     lines = ["| task | agent | env steps | final eval return per seed | success per seed | "
@@ -186,24 +198,33 @@ def report(out: Path) -> str:
                                      else ("returns",))
             except ValueError as e:
                 inform(f"warning: {e}; the table gives '?' for its random columns")
+            if ref is not None and ref["task"] not in (None, task):
+                inform(f"warning: {ref_path} is {ref['task']}'s reference, not {task}'s; the "
+                       "table gives '?' for its random columns")
+                ref = None
         for agent in AGENTS:
             run = out / task / agent
             if not _run_done(run):
                 continue
             rec = json.loads((run / "study.json").read_text())
             step, rows = _final_evals(run / "run")
+            env, row_ref = _env_overrides(run / "run"), ref
+            if ref is not None and env is not None and env != ref["env"]:
+                inform(f"warning: {ref_path} was drawn with env {ref['env']}, but {run} trained "
+                       f"with {env}; the table gives '?' for its random columns")
+                row_ref = None
             rets = [float(r["return_mean"]) for r in rows]
             succ = [float(r["success_rate"]) for r in rows]
             mw = task.startswith("mw-")
-            if ref is not None:
-                rr = ref["returns"]
-                rand, rand_s = reference.summary(ref)
+            if row_ref is not None:
+                rr = row_ref["returns"]
+                rand, rand_s = reference.summary(row_ref)
                 rand_s = rand_s if mw else "-"
                 # a seed beats random when its evaluation mean is above random's mean + 2 std
                 beats = sum(x > rr.mean() + 2 * rr.std() for x in rets)
                 verdict = f"{beats}/{len(rets)} seeds"
                 if mw:
-                    rs = ref["successes"].mean()
+                    rs = row_ref["successes"].mean()
                     verdict += f"; success {sum(s > rs for s in succ)}/{len(succ)}"
             else:
                 rand, rand_s, verdict = "?", "?", "?"

@@ -427,6 +427,35 @@ def test_a_broken_random_json_gives_question_marks_and_one_warning(tmp_path, cap
     assert err.count("warning:") == 1 and f"{ref} is not a random reference" in err
 
 
+def test_a_reference_of_another_task_or_env_gives_question_marks(tmp_path, capsys):
+    """The report takes a random.json's figures only for its task and the env the run trained
+    in (a copied file, or a run of `--set env.action_repeat=4`, would compare with the wrong
+    random actions)."""
+    from qttdm_jax.config import make_config
+
+    _hand_made_run(tmp_path, "reacher-easy", [(2.5, 0.0)], [0.0, 2.0], [0.0, 0.0])
+    ref = tmp_path / "reacher-easy" / "random.json"
+    run = tmp_path / "reacher-easy" / "qt-tdm" / "run"
+    (run / "config.json").write_text(json.dumps({"config": make_config("reacher-easy").to_dict()}))
+
+    def row():
+        table = study.report(tmp_path)
+        return [ln.split(" | ") for ln in table.splitlines()[2:] if ln.startswith("| reacher")][0]
+
+    for other, warned in (({"task": "walker-walk"}, "walker-walk's reference, not reacher-easy's"),
+                          ({"task": "reacher-easy", "env": {"action_repeat": 4}},
+                           "drawn with env {'action_repeat': 4}")):
+        ref.write_text(json.dumps({"returns": [0.0, 2.0], "successes": [0.0, 0.0], **other}))
+        assert row()[5:8] == ["?", "?", "?"]
+        err = capsys.readouterr().err
+        assert err.count("warning:") == 1 and warned in err, err
+    # the same task and env (workers aside): the figures are used
+    ref.write_text(json.dumps({"task": "reacher-easy", "returns": [0.0, 2.0],
+                               "successes": [0.0, 0.0], "env": {"workers": 4}}))
+    assert row()[5:8] == ["1.0 +- 1.0", "-", "0/1 seeds"]
+    assert "warning" not in capsys.readouterr().err
+
+
 def test_reading_a_random_reference_drops_workers_and_names_a_broken_file(tmp_path):
     path = tmp_path / "random.json"
     path.write_text(json.dumps({"task": "mw-hammer", "episodes": 2, "returns": [1, 3],
