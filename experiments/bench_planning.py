@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import os
 import sys
 import time
 
@@ -25,7 +26,7 @@ import numpy as np
 from experiments import (Parser, check_output, fail, int_in, names_of, positive_int, positive_ints,
                          run_main, set_keys)
 from experiments.describe import task_sizes
-from experiments.gpuprofile import device_profile, gpu_turn
+from experiments.gpuprofile import device_profile, gpu_turn, per_call
 from experiments.runlog import format_table, write_json_atomic
 from qttdm_jax import flops, models, normalizer, planner, qt, tdm
 from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS, make_config, override
@@ -46,21 +47,26 @@ def _params(config, tdm_spec, qt_spec, batch: int):
     return jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(0), batch))
 
 
-def timed(fn, *args, repeats: int = 3):
-    """(compile+first-call seconds, median seconds of `repeats` further calls after one more
-    untimed one: the call right after compiling runs slower, on CPU by up to 3x). The calls
-    take their turn on the card (`gpu_turn`): compile `fn` before, to compile beside others."""
+def compiled(fn, *args, **static):
+    """(`fn` compiled for `args`, seconds the compile took): compiled ahead, beside other
+    benchmarks, and then timed in its turn on the card."""
+    t0 = time.perf_counter()
+    out = jax.jit(fn, static_argnames=tuple(static)).lower(*args, **static).compile()
+    return out, time.perf_counter() - t0
+
+
+def timed(fn, *args, repeats: int = 3) -> float:
+    """The median seconds of `repeats` calls after two untimed ones (the first call after a
+    compile runs slower, on CPU by up to 3x), all in their turn on the card (`gpu_turn`)."""
     times = []
     with gpu_turn():
-        t0 = time.perf_counter()
         jax.block_until_ready(fn(*args))
-        first = time.perf_counter() - t0
         jax.block_until_ready(fn(*args))
         for _ in range(repeats):
             t0 = time.perf_counter()
             jax.block_until_ready(fn(*args))
             times.append(time.perf_counter() - t0)
-    return first, float(np.median(times))
+    return float(np.median(times))
 
 
 def decision_scan(config, bundle, action_size: int, decisions: int):
@@ -82,11 +88,9 @@ def bench_one(config, batch: int, decisions: int, repeats: int, profile: bool = 
     obs = jax.random.normal(jax.random.PRNGKey(1), (batch, M))
     keys = jax.random.split(jax.random.PRNGKey(2), batch)
 
-    fn = jax.jit(jax.vmap(decision_scan(config, bundle, N, decisions)))
-    t0 = time.perf_counter()
-    compiled = fn.lower(params, obs, keys).compile()
-    compile_s = time.perf_counter() - t0
-    t = timed(compiled, params, obs, keys, repeats=repeats)[1] / decisions  # after a warm-up
+    fn, compile_s = compiled(jax.vmap(decision_scan(config, bundle, N, decisions)), params, obs,
+                             keys)
+    t = timed(fn, params, obs, keys, repeats=repeats) / decisions
     if not config.agent.plans:
         per_decision = flops.qt_greedy(qt_spec)
     else:
@@ -100,14 +104,15 @@ def bench_one(config, batch: int, decisions: int, repeats: int, profile: bool = 
             "tflops": batch * per_decision / t / 1e12, "compile_s": compile_s,
             "flops_per_decision": per_decision}
     if profile:
-        prof = device_profile(compiled, params, obs, keys, hlo_text=compiled.as_text())
+        prof = device_profile(fn, params, obs, keys, hlo_text=fn.as_text())
         if prof:
             row.update(kernels_per_decision=prof["kernels"] / decisions,
                        gpu_busy_ms_per_decision=prof["busy_ms"] / decisions,
                        mean_kernel_us=prof["mean_kernel_us"],
                        gpu_busy_fraction=prof["busy_ms"] / prof["wall_ms"],
                        top_kernels=prof["top_kernels"],
-                       **({"by_scope": prof["by_scope"]} if "by_scope" in prof else {}))
+                       **({"by_scope": per_call(prof["by_scope"], decisions)}
+                          if "by_scope" in prof else {}))
     return row
 
 
@@ -167,7 +172,11 @@ def dump(args, results: list[dict], **extra) -> None:
     """Write `--json` (the common keys and `extra`), if given: after each row, so that a run cut
     short (a lease's time limit) keeps what it measured."""
     if args.json:
-        write_json_atomic(args.json, {"device": jax.devices()[0].device_kind, "task": args.task,
+        import qttdm_jax
+
+        write_json_atomic(args.json, {"device": jax.devices()[0].device_kind,
+                                      "package": os.path.dirname(qttdm_jax.__file__),
+                                      "task": args.task,
                                       "agent": args.agent, "preset": args.preset,
                                       "overrides": args.set, "results": results, **extra})
 

@@ -13,15 +13,15 @@ from __future__ import annotations
 
 import json
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
 
 import envs
 from experiments import check_output, fail, int_in, positive_int, positive_ints, run_main
-from experiments.bench_planning import decision_scan, dump, parser, refuse_set_of, report, timed
-from experiments.gpuprofile import device_profile
+from experiments.bench_planning import (compiled, decision_scan, dump, parser, refuse_set_of,
+                                        report, timed)
+from experiments.gpuprofile import device_profile, per_call
 from qttdm_jax import flops, replay
 from qttdm_jax import train as train_lib
 from qttdm_jax.config import make_config
@@ -53,10 +53,8 @@ def bench(trainer, num_seeds: int, updates: int, decisions: int, loop: int, repe
             return trainer.learner_fns.update(l, buf, jax.random.fold_in(key, j))
         return jax.lax.scan(one, learner, jnp.arange(updates))
 
-    t0 = time.perf_counter()
-    f_upd = jax.jit(jax.vmap(many_updates)).lower(states.learner, buffers, keys).compile()
-    compile_s = time.perf_counter() - t0
-    t = timed(f_upd, states.learner, buffers, keys, repeats=repeats)[1]
+    f_upd, compile_s = compiled(jax.vmap(many_updates), states.learner, buffers, keys)
+    t = timed(f_upd, states.learner, buffers, keys, repeats=repeats)
     row.update(update_compile_s=compile_s, ms_per_update=1e3 * t / updates,
                updates_per_s=num_seeds * updates / t,
                update_tflops=num_seeds * updates * flops.update(
@@ -68,16 +66,14 @@ def bench(trainer, num_seeds: int, updates: int, decisions: int, loop: int, repe
             row.update(update_kernels=prof["kernels"] / updates,
                        update_gpu_busy_fraction=prof["busy_ms"] / prof["wall_ms"],
                        update_top_kernels=prof["top_kernels"],
-                       update_by_scope=[dict(r, ms=r["ms"] / updates) for r in prof["by_scope"]])
+                       update_by_scope=per_call(prof["by_scope"], updates))
 
     if decisions:
         obs = jax.vmap(lambda k: env.reset(k).obs)(keys)
-        t0 = time.perf_counter()
-        f_act = jax.jit(jax.vmap(decision_scan(config, trainer.models, trainer.action_size,
-                                               decisions))).lower(
-            states.learner.acting_params, obs, keys).compile()
-        compile_s = time.perf_counter() - t0
-        t = timed(f_act, states.learner.acting_params, obs, keys, repeats=repeats)[1]
+        f_act, compile_s = compiled(
+            jax.vmap(decision_scan(config, trainer.models, trainer.action_size, decisions)),
+            states.learner.acting_params, obs, keys)
+        t = timed(f_act, states.learner.acting_params, obs, keys, repeats=repeats)
         row.update(decision_compile_s=compile_s, ms_per_decision=1e3 * t / decisions,
                    decisions_per_s=num_seeds * decisions / t)
 
@@ -86,11 +82,9 @@ def bench(trainer, num_seeds: int, updates: int, decisions: int, loop: int, repe
         start = jnp.int32(-(-config.train.seed_steps // (s.episode_length * s.envs)))
         states = states.replace(buffer=jax.vmap(replay.add_batch, in_axes=(0, None, None, None))(
             states.buffer, buffer.obs, buffer.action_bins, buffer.reward))
-        t0 = time.perf_counter()
-        run = jax.jit(jax.vmap(trainer.run, in_axes=(0, None, None)), static_argnums=2).lower(
-            states, start, loop).compile()
-        compile_s = time.perf_counter() - t0
-        t = timed(lambda st: run(st, start), states, repeats=1)[1]
+        run, compile_s = compiled(lambda st, i, *, n: jax.vmap(trainer.run, in_axes=(0, None, None))(
+            st, i, n), states, start, n=loop)
+        t = timed(run, states, start, repeats=1)
         agent_steps = loop * s.episode_length * s.envs
         row.update(loop_compile_s=compile_s, ms_per_agent_step=1e3 * t / agent_steps,
                    env_steps_per_s=num_seeds * agent_steps * s.action_repeat / t)

@@ -7,7 +7,7 @@
 # no lease has measured yet (as of 2026-12-22); `full` adds float32 planning at every batch, batch 8,
 # horizon 9 and the no-cache variant.
 set -uo pipefail
-OUT=${OUT:-bench-out}
+OUT=$(realpath -m "${OUT:-bench-out}")  # absolute: the baseline runs from its own directory
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
 full=${1:-}
@@ -98,7 +98,11 @@ compare() {
   local D="python -m experiments.bench_planning --task walker-walk --decisions 10 --repeats 5"
   # `python -m` puts the working directory first on sys.path (before PYTHONPATH), so the
   # baseline runs from its own directory, holding its package and this checkout's benchmarks
-  [[ -d .lease-baseline ]] && cp -r experiments envs .lease-baseline/
+  if [[ ! -d .lease-baseline/qttdm_jax ]]; then
+    echo "compare: no baseline package in .lease-baseline/qttdm_jax (git archive REV qttdm_jax | tar x -C .lease-baseline)" >&2
+    return 2
+  fi
+  cp -r experiments envs .lease-baseline/  # each row's JSON names the package it timed
   local base="env -C $PWD/.lease-baseline" notriton="env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false"
   local -a steps=(
     "upd_bf16|$U --precision bfloat16 --profile"
@@ -115,13 +119,12 @@ compare() {
   for s in "${steps[@]}"; do step "warm_${s%%|*}" 420 ${s#*|} --json "$OUT/warm_${s%%|*}.json" & done
   # the whole agent step on MuJoCo C compiles its host callbacks afresh each time (no cache)
   train_loop train_loop_c 540 --set env.simulator=mujoco &
-  QTTDM_BENCH_LOCK=$OUT/gpu.lock XLA_FLAGS=--xla_gpu_enable_triton_gemm=false \
-    train_loop train_loop_c_notriton 540 --set env.simulator=mujoco &
+  XLA_FLAGS=--xla_gpu_enable_triton_gemm=false train_loop train_loop_c_notriton 540 --set env.simulator=mujoco &
   wait
   for s in "${steps[@]}"; do step "${s%%|*}" 120 ${s#*|} --json "$OUT/${s%%|*}.json"; done
 }
 if [[ $full == probe ]]; then probe; exit 0; fi
-if [[ $full == compare ]]; then compare; exit 0; fi
+if [[ $full == compare ]]; then compare; exit; fi
 if [[ $full == short ]]; then  # a lease of under 20 minutes: what no lease has measured yet first
   train_loop_c; train8; planning_hlo; planning_f32; envs_graphs
   exit 0

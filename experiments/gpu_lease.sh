@@ -9,7 +9,8 @@
 #
 # First call of a lease:  bash experiments/gpu_lease.sh start && bash experiments/gpu_lease.sh poll 470
 # Every next call, at once after the last returns:  bash experiments/gpu_lease.sh poll 540
-# (carry .gpu-site.tar.gz, built by ../shared/gpu/make_gpu_site.sh). BENCH_ARG: "full", "short", "probe", "compare" or "envs"
+# (carry .gpu-site.tar.gz, built by ../shared/gpu/make_gpu_site.sh; for "compare" also the
+# gitignored .lease-baseline/ holding the package to compare against). BENCH_ARG: "full", "short", "probe", "compare" or "envs"
 # passes to gpu_benchmarks.sh for the long set or the simulator's steps alone, "none" skips the
 # benchmarks, "metaworld" runs the MetaWorld worker-process benchmark on the CPU cores alone,
 # "metaworld-run" it and then the run, without the GPU set. The run's command is LEASE_TRAIN_ARGS (default: the paper preset,

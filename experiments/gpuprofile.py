@@ -61,6 +61,8 @@ def scope_of(op_name: str) -> str:
     for part in op_name.split("/")[1:-1]:
         while (m := _WRAPPED.match(part)):
             part = m.group(1)
+        if "->" in part:  # an einsum's subscripts: the op, not a scope
+            continue
         if part and part not in _NOT_SCOPES and (not scopes or scopes[-1] != part):
             scopes.append(part)
     side = "backward" if "transpose(" in op_name else "forward"
@@ -93,33 +95,33 @@ def hlo_scopes(hlo_text: str) -> dict[str, str]:
         if called:
             calls[name] = called
 
-    def ops_below(c: str, seen: set) -> list[str]:
-        if c in seen:
-            return []
-        seen.add(c)
-        return list(comp_ops.get(c, []))
-
     out = {}
     for name in set(own) | set(calls):
-        ops, seen = [], set()
-        for c in calls.get(name, []):
-            ops += ops_below(c, seen)
+        # the ops of the computations it calls (a fusion's body), else its own
+        ops = [op for c in dict.fromkeys(calls.get(name, [])) for op in comp_ops.get(c, [])]
         ops = ops or ([own[name]] if name in own else [])
         if ops:
             out[name] = collections.Counter(map(scope_of, ops)).most_common(1)[0][0]
     return out
 
 
+def per_call(by_scope: list[dict], calls: int) -> list[dict]:
+    """`by_scope` of a traced call that made `calls` decisions or updates, per decision or
+    update."""
+    return [dict(r, kernels=r["kernels"] / calls, ms=r["ms"] / calls) for r in by_scope]
+
+
 def device_profile(fn, *args, hlo_text: str | None = None) -> dict:
     """{"wall_ms", "kernels", "busy_ms", "mean_kernel_us", "top_kernels"}, and with `hlo_text`
     (the compiled program's `as_text()`) "by_scope": GPU milliseconds per named scope and pass;
     empty off-GPU."""
-    with tempfile.TemporaryDirectory() as d, gpu_turn():
-        jax.block_until_ready(fn(*args))  # compiled and warm
-        with jax.profiler.trace(d):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(*args))
-            wall = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory() as d:
+        with gpu_turn():  # the card's turn for the calls only, not for reading the trace
+            jax.block_until_ready(fn(*args))  # compiled and warm
+            with jax.profiler.trace(d):
+                t0 = time.perf_counter()
+                jax.block_until_ready(fn(*args))
+                wall = time.perf_counter() - t0
         files = glob.glob(f"{d}/**/*.xplane.pb", recursive=True)
         if not files:
             return {}
@@ -133,9 +135,10 @@ def device_profile(fn, *args, hlo_text: str | None = None) -> dict:
                     continue
                 for e in line.events:
                     spans.append((e.start_ns, e.start_ns + e.duration_ns))
+                    # a library kernel (cuBLAS) serves many instructions: one entry each
                     op = dict(e.stats).get("hlo_op") or e.name
-                    n, t, _ = by_name.get(e.name, (0, 0.0, op))
-                    by_name[e.name] = (n + 1, t + e.duration_ns, op)
+                    n, t = by_name.get((e.name, op), (0, 0.0))
+                    by_name[(e.name, op)] = (n + 1, t + e.duration_ns)
     if not spans:
         return {}
     spans.sort()
@@ -153,10 +156,10 @@ def device_profile(fn, *args, hlo_text: str | None = None) -> dict:
            "mean_kernel_us": sum(e - s for s, e in spans) / 1e3 / len(spans),
            "top_kernels": [{"name": k[:120], "count": n, "ms": t / 1e6,
                             **({"scope": scope(k, op)} if scopes else {})}
-                           for k, (n, t, op) in ranked[:30]]}
+                           for (k, op), (n, t) in ranked[:30]]}
     if scopes:
         per: dict[str, list] = collections.defaultdict(lambda: [0, 0.0])
-        for k, (n, t, op) in by_name.items():
+        for (k, op), (n, t) in by_name.items():
             per[scope(k, op)][0] += n
             per[scope(k, op)][1] += t / 1e6
         out["by_scope"] = [{"scope": s, "kernels": n, "ms": ms}

@@ -209,7 +209,7 @@ def _attend_einsum(spec, q, k_new, v_new, k_old, v_old, old_valid, drop_bits, ro
 def _attend_dpa(spec, q, k_new, v_new, k_old, v_old, old_valid, rows):
     """The same attention through `jax.nn.dot_product_attention` (no dropout)."""
     T, R = k_new.shape[1], q.shape[1]
-    if k_old is None and R == T:
+    if k_old is None and range(T)[rows] == range(T):
         return jax.nn.dot_product_attention(q, k_new, v_new, is_causal=True,
                                             implementation=spec.attention)
     if k_old is None:
@@ -286,6 +286,8 @@ def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=Non
     """
     B, T, D = x.shape
     check_last("x", x, spec.d_model, "d_model")
+    if not isinstance(rows, slice) or not len(range(T)[rows]):
+        checks.fail("rows", rows, f"slices selecting at least one of the chunk's {T} tokens")
     if T > spec.max_len:
         checks.fail("x.shape[1]", T, f"lengths <= max_len={spec.max_len}")
     needs_key = train and max(spec.embd_pdrop, spec.attn_pdrop, spec.resid_pdrop) > 0

@@ -56,7 +56,8 @@ def test_causality(variant):
 
 
 @pytest.mark.parametrize("variant", [{}, {"attention": "xla"}])
-@pytest.mark.parametrize("rows", [slice(2, None, 3), slice(-1, None), slice(0, 1)])
+@pytest.mark.parametrize("rows", [slice(2, None, 3), slice(-1, None), slice(0, 1),
+                                  slice(None, None, -1)])
 def test_rows_are_the_full_outputs_at_those_rows(variant, rows):
     """`rows` (the last layer computing only the outputs read) gives the full forward's outputs
     at those rows: without a cache, after a cached prefix, and in training with dropout (the
@@ -70,9 +71,13 @@ def test_rows_are_the_full_outputs_at_those_rows(variant, rows):
     np.testing.assert_allclose(np.asarray(at_rows(params, x)), full[:, rows], atol=1e-5)
     cache = gpt.apply(spec, params, x[:, :3], cache=gpt.init_cache(spec, 2))[1]
     y_full, c_full = gpt.apply(spec, params, x[:, 3:], cache=cache)
-    y_rows, c_rows = gpt.apply(spec, params, x[:, 3:], cache=cache, rows=rows)
-    np.testing.assert_allclose(np.asarray(y_rows), np.asarray(y_full)[:, rows], atol=1e-5)
-    np.testing.assert_allclose(np.asarray(c_rows.k), np.asarray(c_full.k), atol=1e-6)
+    # the filled length static (a Python int) and traced (after a jit boundary: masked slots)
+    for length in (cache.length, jnp.asarray(cache.length)):
+        y_rows, c_rows = jax.jit(lambda p, x, c: gpt.apply(spec, p, x, cache=c, rows=rows))(
+            params, x[:, 3:], cache._replace(length=length))
+        np.testing.assert_allclose(np.asarray(y_rows), np.asarray(y_full)[:, rows], atol=1e-5)
+        for got, want in ((c_rows.k, c_full.k), (c_rows.v, c_full.v)):
+            np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-6)
     if variant:
         return
     drop = gpt.GPTSpec(2, 2, 16, 12, embd_pdrop=0.2, attn_pdrop=0.3, resid_pdrop=0.2)
@@ -82,6 +87,13 @@ def test_rows_are_the_full_outputs_at_those_rows(variant, rows):
     got = jax.jit(lambda p, x, k: gpt.apply(drop, p, x, key=k, train=True, rows=rows)[0])(
         params, x, key)
     np.testing.assert_allclose(np.asarray(got), full[:, rows], atol=1e-5)
+
+
+def test_rows_that_are_no_slice_or_select_nothing_are_refused():
+    params = make(SPEC)
+    for bad in (-1, [0, 2], slice(5, 2)):
+        with pytest.raises(ValueError, match="invalid rows=.*slices selecting at least one"):
+            gpt.apply(SPEC, params, np.zeros((1, 4, 16), np.float32), rows=bad)
 
 
 @pytest.mark.parametrize("variant", [{}, {"attention": "xla", "input_ln": True}])

@@ -72,5 +72,11 @@ def test_gpu_turn_holds_the_named_lock(tmp_path, monkeypatch):
     with open(path) as other:  # released after the turn
         fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
     monkeypatch.delenv(gpuprofile.LOCK_ENV)
-    with gpuprofile.gpu_turn():  # no lock named: nothing to wait for
-        pass
+    path.unlink()
+    with gpuprofile.gpu_turn():  # no lock named: nothing to wait for, no file made
+        assert not path.exists()
+
+
+def test_per_call_divides_kernels_and_milliseconds():
+    rows = [{"scope": "mlp [forward]", "kernels": 40, "ms": 8.0}]
+    assert gpuprofile.per_call(rows, 20) == [{"scope": "mlp [forward]", "kernels": 2.0, "ms": 0.4}]
