@@ -19,8 +19,8 @@ import jax.numpy as jnp
 
 import envs
 from experiments import check_output, fail, int_in, positive_int, positive_ints, run_main
-from experiments.bench_planning import (compiled, decision_scan, dump, parser, refuse_set_of,
-                                        report, timed)
+from experiments.bench_planning import (_not_timed, compiled, decision_scan, dump, parser,
+                                        refuse_set_of, report, timed)
 from experiments.gpuprofile import device_profile, per_call
 from qttdm_jax import flops, replay
 from qttdm_jax import train as train_lib
@@ -39,7 +39,7 @@ def _random_buffer(trainer, key, episodes: int):
 
 
 def bench(trainer, num_seeds: int, updates: int, decisions: int, loop: int, repeats: int,
-          profile: bool = False):
+          profile: bool = False, compile_only: bool = False):
     config, env = trainer.config, trainer.env
     keys = train_lib.seed_keys(range(num_seeds))
     states = jax.jit(jax.vmap(trainer.init))(keys)
@@ -47,6 +47,8 @@ def bench(trainer, num_seeds: int, updates: int, decisions: int, loop: int, repe
     buffers = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_seeds,) + x.shape), buffer)
     s = trainer.schedule
     row = {"seeds": num_seeds, "precision": config.agent.compute_dtype}
+    timed_ = _not_timed if compile_only else timed
+    profile = profile and not compile_only
 
     def many_updates(learner, buf, key):
         def one(l, j):
@@ -54,7 +56,7 @@ def bench(trainer, num_seeds: int, updates: int, decisions: int, loop: int, repe
         return jax.lax.scan(one, learner, jnp.arange(updates))
 
     f_upd, compile_s = compiled(jax.vmap(many_updates), states.learner, buffers, keys)
-    t = timed(f_upd, states.learner, buffers, keys, repeats=repeats)
+    t = timed_(f_upd, states.learner, buffers, keys, repeats=repeats)
     row.update(update_compile_s=compile_s, ms_per_update=1e3 * t / updates,
                updates_per_s=num_seeds * updates / t,
                update_tflops=num_seeds * updates * flops.update(
@@ -73,7 +75,7 @@ def bench(trainer, num_seeds: int, updates: int, decisions: int, loop: int, repe
         f_act, compile_s = compiled(
             jax.vmap(decision_scan(config, trainer.models, trainer.action_size, decisions)),
             states.learner.acting_params, obs, keys)
-        t = timed(f_act, states.learner.acting_params, obs, keys, repeats=repeats)
+        t = timed_(f_act, states.learner.acting_params, obs, keys, repeats=repeats)
         row.update(decision_compile_s=compile_s, ms_per_decision=1e3 * t / decisions,
                    decisions_per_s=num_seeds * decisions / t)
 
@@ -84,7 +86,7 @@ def bench(trainer, num_seeds: int, updates: int, decisions: int, loop: int, repe
             states.buffer, buffer.obs, buffer.action_bins, buffer.reward))
         run, compile_s = compiled(lambda st, i, *, n: jax.vmap(trainer.run, in_axes=(0, None, None))(
             st, i, n), states, start, n=loop)
-        t = timed(run, states, start, repeats=1)
+        t = timed_(run, states, start, repeats=1)
         agent_steps = loop * s.episode_length * s.envs
         row.update(loop_compile_s=compile_s, ms_per_agent_step=1e3 * t / agent_steps,
                    env_steps_per_s=num_seeds * agent_steps * s.action_repeat / t)
@@ -121,7 +123,7 @@ def main(argv=None) -> int:
     for trainer in trainers:
         for n in args.seeds:
             results.append(bench(trainer, n, args.updates, args.decisions, args.loop, args.repeats,
-                                 args.profile))
+                                 args.profile, args.compile_only))
             print(json.dumps(results[-1]), file=sys.stderr, flush=True)
             dump(args, results)
     report(args, results, COLUMNS)

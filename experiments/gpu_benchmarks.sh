@@ -103,23 +103,26 @@ compare() {
     return 2
   fi
   cp -r experiments envs .lease-baseline/  # each row's JSON names the package it timed
-  local base="env -C $PWD/.lease-baseline" notriton="env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false"
+  local base="env -C $PWD/.lease-baseline"
+  local graphs="env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE"
+  # (2026-12-22: cuBLAS-only matrix products, --xla_gpu_enable_triton_gemm=false, were slower)
   local -a steps=(
     "upd_bf16|$U --precision bfloat16 --profile"
     "upd_bf16_base|$base $U --precision bfloat16"
-    "upd_bf16_notriton|$notriton $U --precision bfloat16 --profile"
     "upd_f32|$U --precision float32"
-    "upd_f32_notriton|$notriton $U --precision float32"
     "dec_bf16|$D --batch 1,64 --precision bfloat16 --profile"
     "dec_bf16_base|$base $D --batch 1,64 --precision bfloat16"
-    "dec_bf16_notriton|$notriton $D --batch 1,64 --precision bfloat16 --profile"
+    "dec_bf16_unroll|$D --batch 1,64 --precision bfloat16 --set planner.unroll_iterations=true"
+    "dec_bf16_graphs|$graphs $D --batch 1 --precision bfloat16"
+    "dec_bf16_unroll_graphs|$graphs $D --batch 1 --precision bfloat16 --set planner.unroll_iterations=true"
     "dec_f32|$D --batch 1,64 --precision float32"
   )
   local s
-  for s in "${steps[@]}"; do step "warm_${s%%|*}" 420 ${s#*|} --json "$OUT/warm_${s%%|*}.json" & done
+  for s in "${steps[@]}"; do
+    step "warm_${s%%|*}" 480 ${s#*|} --compile-only --json "$OUT/warm_${s%%|*}.json" &
+  done
   # the whole agent step on MuJoCo C compiles its host callbacks afresh each time (no cache)
   train_loop train_loop_c 540 --set env.simulator=mujoco &
-  XLA_FLAGS=--xla_gpu_enable_triton_gemm=false train_loop train_loop_c_notriton 540 --set env.simulator=mujoco &
   wait
   for s in "${steps[@]}"; do step "${s%%|*}" 120 ${s#*|} --json "$OUT/${s%%|*}.json"; done
 }
