@@ -57,13 +57,19 @@ def random_reference(task: str, episodes: int, seed: int = 0, hold: tuple[int, f
             **({"hold": list(hold)} if hold is not None else {})}
 
 
+def episodes_env(env: dict) -> dict:
+    """Env overrides as a reference is keyed by them: JSON values, without workers (which do not
+    change the episodes)."""
+    return {k: v for k, v in json.loads(json.dumps(env)).items() if k != "workers"}
+
+
 def read(path: Path, columns: tuple[str, ...] = COLUMNS) -> dict:
     """The reference in `path`: its "task" (None if unnamed), "env" overrides (but workers,
     which do not change the episodes), "episodes" and each of `columns` as a 1-D float array.
     ValueError naming the file when it is not a reference."""
     try:
         ref = json.loads(Path(path).read_text())
-        out = {"task": ref.get("task"), "env": dict(ref.get("env") or {})}
+        out = {"task": ref.get("task"), "env": episodes_env(ref.get("env") or {})}
         for column in columns:
             values = np.asarray(ref[column], dtype=np.float64)
             if values.ndim != 1 or not values.size or not np.isfinite(values).all():
@@ -76,7 +82,6 @@ def read(path: Path, columns: tuple[str, ...] = COLUMNS) -> dict:
                              f"{' and '.join(str(out[c].size) for c in columns)} disagree")
     except (OSError, KeyError, TypeError, ValueError, AttributeError) as e:
         raise ValueError(f"{path} is not a random reference ({type(e).__name__}: {e})") from None
-    out["env"].pop("workers", None)
     return out
 
 

@@ -177,11 +177,9 @@ def _env_overrides(run_dir: Path) -> dict | None:
     as a reference stores them; None when its config.json does not say."""
     try:
         saved = json.loads((run_dir / "config.json").read_text())["config"]
-        env = ExperimentConfig.from_dict(saved).env.overrides()
+        return reference.episodes_env(ExperimentConfig.from_dict(saved).env.overrides())
     except (OSError, KeyError, TypeError, ValueError):
         return None
-    env.pop("workers", None)
-    return json.loads(json.dumps(env))
 
 
 def report(out: Path) -> str:

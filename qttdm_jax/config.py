@@ -378,16 +378,19 @@ def _assignment(config: ExperimentConfig, assignment: str | tuple[str, Any]):
     if key == "task":
         return None, key, value
     section, _, name = key.partition(".")
-    every = [f"{sec}.{f.name}" for sec in _SECTIONS for f in dataclasses.fields(getattr(config, sec))]
+    def near() -> str:  # only for an error: every key, for the nearest one
+        return _did_you_mean(key, [f"{sec}.{f.name}" for sec in _SECTIONS
+                                   for f in dataclasses.fields(getattr(config, sec))])
+
     if section not in _SECTIONS:
         where = f" in {key!r}" if name else ""
-        raise ValueError(f"unknown config section {section!r}{where}{_did_you_mean(key, every)}: "
+        raise ValueError(f"unknown config section {section!r}{where}{near()}: "
                          f"accepted keys are section.key with section one of "
                          f"{', '.join(_SECTIONS)}")
     sub = getattr(config, section)
     fields = {f.name for f in dataclasses.fields(sub)}
     if name not in fields:
-        raise ValueError(f"unknown config key {key!r}{_did_you_mean(key, every)}: accepted keys "
+        raise ValueError(f"unknown config key {key!r}{near()}: accepted keys "
                          f"in {section!r} are {', '.join(sorted(fields))}")
     if parse:
         value = _parse_value(key, value, checks.type_hints(type(sub))[name])
