@@ -27,8 +27,7 @@ class TaskSpec:
     module: str
     factory: str
     args: tuple = ()  # positional arguments of the factory before the overrides
-    # measured: at a few lanes MuJoCo C on the host steps it many times faster than MJX on a GPU
-    # (BENCHMARKS.md: walker, and cheetah on a CPU; not reacher); `train` says so on a GPU
+    # MuJoCo C steps it faster than MJX at a few lanes (BENCHMARKS.md); `train` says so on a GPU
     host_faster_at_few_lanes: bool = False
 
     @property

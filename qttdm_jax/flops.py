@@ -1,10 +1,10 @@
 """Analytic FLOP counts of the models, a planning decision and a training update (printed for a
 configuration by `python -m experiments.describe`).
 
-Convention: a multiply-add is 2 FLOPs; only matrix products count (the O(T*D) rest is 4-9% of
-XLA's own count at the `paper` sizes, 25-40% at `tiny`'s narrow widths); attention is counted
-causally (token i of a chunk after P cached tokens scores P+i+1 keys), per sequence (batch 1)
-unless a batch is named.
+Convention: a multiply-add is 2 FLOPs; only matrix products count (not the O(T*D) rest, which
+tests/test_tdm.py bounds against XLA's cost analysis);
+attention is counted causally (token i of a chunk after P cached tokens scores P+i+1 keys), per
+sequence (batch 1) unless a batch is named.
 """
 
 from __future__ import annotations
@@ -12,20 +12,20 @@ from __future__ import annotations
 from qttdm_jax.config import PlannerConfig
 from qttdm_jax.gpt import GPTSpec
 from qttdm_jax.qt import QTSpec
-from qttdm_jax.tdm import TDMSpec
+from qttdm_jax.tdm import LAST_ROW, TDMSpec, step_rows
 
 
 def gpt_forward(spec: GPTSpec, new_tokens: int, prefix_tokens: int = 0,
-                rows: range | None = None) -> int:
+                rows: slice | None = None) -> int:
     """One GPT call over `new_tokens` tokens appended after `prefix_tokens` cached ones, whose
-    output is read at the chunk positions `rows` (default all; `gpt.apply`'s rows).
+    output is read at the chunk positions `rows` (default all; the slice `gpt.apply` takes).
 
     Per layer and token: QKV 6D^2, output projection 2D^2 and MLP 16D^2, plus attention 4D per
     causal (query, key) pair, chunk position i scoring P + i + 1 keys; the last layer does the
     QKV of every token and the rest for `rows` only.
     """
     T, P, D = new_tokens, prefix_tokens, spec.d_model
-    rows = range(T) if rows is None else rows
+    rows = range(T)[slice(None) if rows is None else rows]
 
     def attention(positions):
         return 4 * D * sum(P + i + 1 for i in positions)
@@ -51,7 +51,7 @@ def tdm_forward(spec: TDMSpec, steps: int) -> int:
     last token)."""
     n = spec.tokens_per_step
     return (steps * 2 * spec.obs_size * spec.cfg.d_model
-            + gpt_forward(spec.gpt_spec, steps * n, rows=range(n - 1, steps * n, n))
+            + gpt_forward(spec.gpt_spec, steps * n, rows=step_rows(spec))
             + steps * tdm_heads(spec))
 
 
@@ -60,11 +60,10 @@ def tdm_rollout(spec: TDMSpec, horizon: int, use_cache: bool = True) -> int:
     H calls over the whole (t+1)(N+1)-token prefix; heads once per step either way."""
     n, emb = spec.tokens_per_step, 2 * spec.obs_size * spec.cfg.d_model
     if use_cache:
-        calls = (emb + gpt_forward(spec.gpt_spec, n, t * n, range(n - 1, n))
+        calls = (emb + gpt_forward(spec.gpt_spec, n, t * n, LAST_ROW)
                  for t in range(horizon))
     else:
-        calls = ((t + 1) * emb + gpt_forward(spec.gpt_spec, (t + 1) * n,
-                                             rows=range((t + 1) * n - 1, (t + 1) * n))
+        calls = ((t + 1) * emb + gpt_forward(spec.gpt_spec, (t + 1) * n, rows=LAST_ROW)
                  for t in range(horizon))
     return sum(calls) + horizon * tdm_heads(spec)
 

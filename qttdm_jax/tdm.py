@@ -94,6 +94,16 @@ def action_tokens(spec: TDMSpec, params, action_bins):
     return table[jnp.arange(spec.action_size), action_bins.astype(jnp.int32)]
 
 
+# The GPT rows the heads read (`gpt.apply`'s `rows`; flops.py counts with the same slices): in a
+# forward over whole steps each step's last action token, in a rollout step its last token.
+LAST_ROW = slice(-1, None)
+
+
+def step_rows(spec: TDMSpec) -> slice:
+    """Each step's last action token, in a chunk of whole steps."""
+    return slice(spec.tokens_per_step - 1, None, spec.tokens_per_step)
+
+
 def tokens(spec: TDMSpec, params, obs, action_bins):
     """`obs [B, T, M]`, `action_bins [B, T, N]` -> `[B, T*(N+1), D]` ordered
     `[s_0, a_0^1..a_0^N, s_1, ...]`."""
@@ -148,9 +158,8 @@ def forward(spec: TDMSpec, params, obs, action_bins, *, key=None, train=False):
     if T > spec.cfg.context_steps:
         checks.fail("T (steps)", T, f"at most tdm.context_steps={spec.cfg.context_steps}")
     k_gpt, k_head = jax.random.split(key) if key is not None else (None, None)
-    n = spec.tokens_per_step
     h, _ = gpt.apply(spec.gpt_spec, params["gpt"], tokens(spec, params, obs, action_bins),
-                     key=k_gpt, train=train, rows=slice(n - 1, None, n))  # [B, T, D]
+                     key=k_gpt, train=train, rows=step_rows(spec))  # [B, T, D]
     return heads(spec, params, h, key=k_head, train=train)
 
 
@@ -201,7 +210,7 @@ def rollout_step(spec: TDMSpec, params, cache: gpt.Cache, obs_t, action_bins_t):
     -> `(next_obs [B, M], reward [B], cache)`.
     """
     x = tokens(spec, params, obs_t[:, None], action_bins_t[:, None])
-    y, cache = gpt.apply(spec.gpt_spec, params["gpt"], x, cache=cache, rows=slice(-1, None))
+    y, cache = gpt.apply(spec.gpt_spec, params["gpt"], x, cache=cache, rows=LAST_ROW)
     next_obs, reward = heads(spec, params, y[:, 0])
     return next_obs, reward, cache
 
@@ -225,7 +234,7 @@ def rollout(spec: TDMSpec, params, obs0, action_bins, *, use_cache: bool = True)
             s, r, cache = rollout_step(spec, params, cache, s, action_bins[:, t])
         else:
             x = tokens(spec, params, jnp.stack([obs0] + states, axis=1), action_bins[:, :t + 1])
-            y, _ = gpt.apply(spec.gpt_spec, params["gpt"], x, rows=slice(-1, None))
+            y, _ = gpt.apply(spec.gpt_spec, params["gpt"], x, rows=LAST_ROW)
             s, r = heads(spec, params, y[:, 0])
         states.append(s)
         rewards.append(r)

@@ -308,7 +308,7 @@ def test_rollout_and_update_flops_hand_counts():
     # the (only, so last) layer computes every token's QKV (96) but the projection and MLP
     # (288) and attention only for the rows read: a step's last token, scoring P + 2 keys
     qkv, rest = 2 * 4 * 12, 2 * 4 * 4 + 2 * (4 * 16 + 16 * 4)
-    assert flops.gpt_forward(g, 2, 2, rows=range(1, 2)) == 2 * qkv + rest + 4 * 16
+    assert flops.gpt_forward(g, 2, 2, rows=slice(1, 2)) == 2 * qkv + rest + 4 * 16
     cached = (emb + 2 * qkv + rest + 2 * 16 + heads) + (emb + 2 * qkv + rest + 4 * 16 + heads)
     assert flops.tdm_rollout(spec, 2) == cached
     # without cache, step 1 recomputes all 4 tokens' QKV and both state tokens, reads token 3

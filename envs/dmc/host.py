@@ -1,13 +1,12 @@
 """The DMC tasks on MuJoCo C (`env.simulator=mujoco`): dm_control's own task code, on the host.
 
-MJX on a GPU pays a latency for every kernel and every trip of the solver's loops, so one seed's
-walker decision costs tens of ms there (BENCHMARKS.md) where MuJoCo C takes half a ms; for the few
-environments of a training run the host is the faster simulator. The state lives in JAX as
-MuJoCo's own state vector (float64, carried bit for bit as int32 pairs) beside the model values a
-reset edits (reacher's target), so a step is a pure function of its inputs: `jax.pure_callback`,
-safe under vmap, `lax.cond`, replay and resume. Physics, observation and reward are dm_control's;
-a reset replays the MJX port's draws (`sample_init`, dm_control's order) through dm_control's own
-`initialize_episode`, so a key gives the same episode on both simulators up to float32.
+For the few environments of a training run the host is the faster simulator (BENCHMARKS.md). The
+state lives in JAX as MuJoCo's own state vector (float64, carried bit for bit as int32 pairs)
+beside the model values a reset edits (reacher's target), so a step is a pure function of its
+inputs: `jax.pure_callback`, safe under vmap, `lax.cond`, replay and resume. Physics, observation
+and reward are dm_control's; a reset replays the MJX port's draws (`sample_init`, dm_control's
+order) through dm_control's own `initialize_episode`, so a key gives the same episode on both
+simulators up to float32.
 """
 
 from __future__ import annotations
