@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments import Parser, check_output, fail, inform, reference, replacing, run_main
-from experiments.runlog import EVAL_COLUMNS, METRICS_COLUMNS, runs_below
+from experiments.runlog import EVAL_COLUMNS, METRICS_COLUMNS, read_log, runs_below
 from qttdm_jax.config import AGENT_KINDS, RESUMABLE, flat
 from qttdm_jax.update import MODEL_OF
 
@@ -59,12 +59,9 @@ class Run:
 
 def _read_log(table: Path) -> tuple[list[str], list[dict]] | None:
     """A log's columns and rows; None when the run has not written it yet (still compiling, or
-    stopped before its first rows)."""
+    stopped before its first rows: no file, or an empty one)."""
     try:
-        with open(table, newline="") as f:
-            reader = csv.DictReader(f)
-            # an empty file has no header: its fieldnames are read here, while f is open
-            return list(reader.fieldnames or ()), list(reader)
+        return read_log(table) if table.stat().st_size else None
     except FileNotFoundError:
         return None
     except OSError as e:
@@ -79,7 +76,7 @@ def _seed_logs(logs: dict[str, tuple | None]) -> dict[int, int]:
     for table, log in logs.items():
         for row in log[1] if log else ():
             rows[row.get("seed")].append((table, tuple(row.items())))
-    # repr: a row longer than its header holds its extra fields as a list, which has no hash
+    # repr: one hashable text of the rows
     return {int(seed): hash(repr(r)) for seed, r in rows.items() if str(seed).isdigit()}
 
 
@@ -102,8 +99,15 @@ def load_run(path: Path, metric: str | None = None) -> Run:
     except (OSError, KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{cfg_path} is not a run's config ({type(e).__name__}: {e})") from None
     metric = metric or default_metric(task)
-    logs = {name: _read_log(path / name) for name in ("eval.csv", "metrics.csv")}
     table = path / ("eval.csv" if metric in EVAL_METRICS else "metrics.csv")
+    logs = {}
+    for name in ("eval.csv", "metrics.csv"):
+        try:
+            logs[name] = _read_log(path / name)
+        except ValueError:  # a broken row: an error in the log plotted, else only unhashed
+            if name == table.name:
+                raise
+            logs[name] = None
     if logs[table.name] is None:
         return Run(path, task, agent, metric, {}, setting, env=env)
     columns, rows = logs[table.name]
@@ -286,6 +290,8 @@ def figure(run_dirs: list[Path], metric: str | None = None):
         ax.set_xlabel("env steps")
         shown = metric or default_metric(task)  # load_run's choice: one metric per task
         ax.set_ylabel(_LABELS.get(shown, shown))
+        if shown in _PERCENT:  # the whole 0-100 scale, as the paper's panels: a flat 0 reads as 0
+            ax.set_ylim(-3, 103)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     for ax in list(axes.flat)[len(tasks):]:

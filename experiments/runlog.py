@@ -107,6 +107,28 @@ def check_columns(path: Path, columns: Iterable[str]) -> None:
                          f"{want!r}")
 
 
+def _whole_lines(path: Path) -> list[str]:
+    """The lines of a log that end in their newline: the last element of the split is "" after
+    a final newline, or a torn line without one (a write cut short), left out either way."""
+    with open(path, newline="") as f:
+        return f.read().split("\n")[:-1]
+
+
+def read_log(path: Path) -> tuple[list[str], list[dict[str, str]]]:
+    """A log as `CsvLog` writes it: its columns and its whole rows, ([], []) for an empty file.
+    A last line without its newline (a write cut short) is left out, as a resume drops it; any
+    other row of the wrong length is a ValueError naming its line."""
+    lines = _whole_lines(path)
+    if not lines:
+        return [], []
+    header, *body = csv.reader(lines)
+    for n, fields in enumerate(body, start=2):
+        if len(fields) != len(header):
+            raise ValueError(f"{path}, line {n}: {len(fields)} fields under a header of "
+                             f"{len(header)}: not a row of a run's log")
+    return header, [dict(zip(header, fields)) for fields in body]
+
+
 class CsvLog:
     """An append-only CSV whose rows carry an `iteration` column."""
 
@@ -121,11 +143,8 @@ class CsvLog:
         """Keep only whole rows of iterations < `iterations` (a torn last line is dropped too),
         and, if given, `among` them; returns how many rows are kept."""
         self._f.close()
-        with open(self.path, newline="") as f:
-            text = f.read()
+        lines = _whole_lines(self.path)
         check_columns(self.path, self.columns)
-        # The last element is "" after a final newline, or a torn line without one: drop it.
-        lines = text.split("\n")[:-1]
         header = ",".join(self.columns)
         col = self.columns.index("iteration")
         among = None if among is None else set(among)
@@ -208,8 +227,7 @@ class TensorBoard:
         self._open()
 
         def read(path):
-            with open(path, newline="") as f:
-                return [{k: _number(v) for k, v in r.items()} for r in csv.DictReader(f)]
+            return [{k: _number(v) for k, v in r.items()} for r in read_log(path)[1]]
         self.write(read(metrics_csv), read(eval_csv))
 
     def write(self, rows: list[dict[str, Any]], evals: list[dict[str, Any]]) -> None:

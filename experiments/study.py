@@ -14,7 +14,6 @@ flags: a changed one is refused). A task's random reference is `OUT/<task>/rando
 from __future__ import annotations
 
 import collections
-import csv
 import json
 import os
 import resource
@@ -27,6 +26,7 @@ from pathlib import Path
 from experiments import (OutLock, Parser, as_flag, check_output, fail, inform, positive_int,
                          reference, replacing, run_main, set_keys)
 from experiments.reference import random_reference
+from experiments.runlog import read_log
 from qttdm_jax.config import AGENTS, RESUMABLE, SIZE_PRESETS, TASKS, ExperimentConfig
 
 # Env steps per task sized to a short CPU run of the `tiny` preset with 2 seeds (BENCHMARKS.md):
@@ -164,8 +164,11 @@ def _request(preset: str, seeds: int, env_steps: int, extra: list[str]) -> dict:
 
 
 def _final_evals(run_dir: Path) -> tuple[int, list[dict]]:
-    with open(run_dir / "eval.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
+    """The env step of a run's last evaluation and its rows, one per seed; (0, []) if none."""
+    try:
+        _, rows = read_log(run_dir / "eval.csv")
+    except FileNotFoundError:
+        return 0, []
     if not rows:
         return 0, []
     last = max(int(r["env_step"]) for r in rows)
@@ -187,6 +190,7 @@ def report(out: Path) -> str:
     lines = ["| task | agent | env steps | final eval return per seed | success per seed | "
              "random return (mean +- std) | random success | beats random | wall-clock (CPU) |",
              "|---|---|---|---|---|---|---|---|---|"]
+    unrun = []  # (task, reference) of the tasks with a reference and no finished run
     for task in TASKS:
         ref_path = out / task / "random.json"
         ref = None
@@ -200,12 +204,18 @@ def report(out: Path) -> str:
                 inform(f"warning: {ref_path} is {ref['task']}'s reference, not {task}'s; the "
                        "table gives '?' for its random columns")
                 ref = None
+        if ref is not None and not any(_run_done(out / task / a) for a in AGENTS):
+            unrun.append((task, ref))
         for agent in AGENTS:
             run = out / task / agent
             if not _run_done(run):
                 continue
             rec = json.loads((run / "study.json").read_text())
             step, rows = _final_evals(run / "run")
+            if not rows:  # finished, yet its log was emptied or deleted since
+                inform(f"warning: {run / 'run' / 'eval.csv'} holds no evaluation; the table "
+                       "leaves the run out")
+                continue
             env, row_ref = _env_overrides(run / "run"), ref
             if ref is not None and env is not None and env != ref["env"]:
                 inform(f"warning: {ref_path} was drawn with env {ref['env']}, but {run} trained "
@@ -231,10 +241,19 @@ def report(out: Path) -> str:
                 f"{' / '.join(f'{100 * s:.0f}%' for s in succ) if mw else '-'} | {rand} | "
                 f"{rand_s} | {verdict} | {rec['wall_s'] / 60:.1f} min ({rec['cpu_s'] / 60:.0f} "
                 f"CPU-min) |")
-    if len(lines) > 2:
+    if len(lines) == 2 and unrun:  # no run to tabulate: the references alone
+        lines = []
+    elif len(lines) > 2:
         lines += ["", "Beats random: a seed's final evaluation return is above the random "
                   "return's mean + 2 std; MetaWorld's success k/n counts the seeds whose success "
                   "rate is above random's."]
+    if unrun:  # what `--agents none` computes: the references alone
+        lines += ([""] if lines else []) + ["Random references of the tasks without a "
+                                            "finished run:", ""]
+        lines += ["| task | random return (mean +- std) | random success | episodes |",
+                  "|---|---|---|---|"]
+        lines += [f"| {task} | {' | '.join(reference.summary(ref))} | {ref['episodes']} |"
+                  for task, ref in unrun]
     return "\n".join(lines) + "\n"
 
 
@@ -372,7 +391,7 @@ def study(args, tasks: list[str], agents: list[str], out: Path, references: dict
                 failed.append(f"{task} / {agent} failed (rc {rec['rc']}; {log}): "
                               + (errors[-1].removeprefix("error: ") if errors else "see the log"))
     table = report(out)
-    if agents or table.count("\n") > 2:  # not a header alone after --agents none
+    if agents or any(_run_done(d) for d in out.glob("*/*")):  # --agents none printed its lines
         print(table)
     if args.report:
         with replacing(args.report) as tmp:  # whole or not at all

@@ -202,6 +202,8 @@ def test_metaworld_default_is_success_rate_in_percent(tmp_path, close_figures):
     ax = plot.figure([d]).axes[0]
     ((_, (x, y, _)),) = curves(ax).items()
     assert list(y) == [50.0, 100.0] and "success" in ax.get_ylabel()
+    flat = plot.figure([make_run(tmp_path, "mw0", task="mw-hammer", evals=[(0, 400, 5.0, 0.0)])])
+    assert flat.axes[0].get_ylim() == (-3, 103)  # a lone 0% on the 0-100 scale, not 0 +- 0.04
 
 
 def test_unknown_metric_is_a_clear_error(tmp_path, capsys):
@@ -324,13 +326,15 @@ def test_runs_of_a_study_draw_their_tasks_random_reference(tmp_path, saved):
 
 
 def test_an_empty_or_ragged_log_is_named_or_plotted_not_a_traceback(tmp_path, capsys, saved):
-    """A 0-byte eval.csv is a log without the metric's column; a 0-byte metrics.csv, or one
-    with a row longer than its header, does not stop the return_mean figure."""
+    """A 0-byte eval.csv (a run stopped between creating its log and writing the header) has no
+    values yet, as a missing one: the other runs are drawn (it stopped the whole figure with "no
+    return_mean column"); a 0-byte metrics.csv, or one with a row longer than its header, does
+    not stop the return_mean figure."""
     empty = make_run(tmp_path, "empty")
     (empty / "eval.csv").write_text("")
-    assert plot.main([str(empty), "--out", str(tmp_path / "f.png")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0] == f"error: {empty / 'eval.csv'} has no return_mean column"
+    other = make_run(tmp_path, "other", evals=[(0, 400, 1.0, 0)])
+    assert plot.main([str(other), str(empty), "--out", str(tmp_path / "f.png")]) == 0
+    assert f"warning: {empty} has no return_mean values yet" in capsys.readouterr().err
     for name, text in (("no-metrics", ""), ("ragged", None)):
         d = make_run(tmp_path, name, evals=[(0, 400, 1.0, 0), (0, 800, 2.0, 0)],
                      metrics=[(0, 0, 400, 3.0)])
@@ -384,3 +388,21 @@ def test_the_pattern_given_for_a_folder_of_runs_names_the_runs_alone(tmp_path, c
     assert plot.main([str(tmp_path / "nope"), "--out", str(tmp_path / "f.png")]) == 2
     assert capsys.readouterr().err.strip() == (f"error: {tmp_path / 'nope'} does not exist: give "
                                                "run directories (from experiments.train)")
+
+
+def test_a_torn_or_short_row_is_no_value(tmp_path, capsys, saved):
+    """A last line cut short without its newline (a write interrupted) is left out, as a resume
+    drops it: its first digit was drawn as seed 1's return (2.0 for 225.2). A short row inside
+    the log is an error naming its line, not a value read from the wrong column."""
+    d = make_run(tmp_path, "torn", evals=[(0, 400, 1.0, 0), (1, 400, 3.0, 0), (0, 800, 5.0, 0)])
+    (d / "eval.csv").write_text((d / "eval.csv").read_text() + "1,7,800,2")
+    assert plot.main([str(d), "--out", str(tmp_path / "f.png")]) == 0
+    # seed 1 has not reached 800, so the seeds' curves are drawn each on its own steps
+    drawn = {label.rsplit(" ", 1)[-1]: c[:2] for label, c in curves(saved[-1].axes[0]).items()}
+    assert list(drawn["1"][0]) == [400] and np.allclose(drawn["1"][1], [3.0]), drawn
+    assert list(drawn["0"][0]) == [400, 800] and np.allclose(drawn["0"][1], [1.0, 5.0])
+    (d / "eval.csv").write_text((d / "eval.csv").read_text() + "\n")  # now a whole short row
+    assert plot.main([str(d), "--out", str(tmp_path / "g.png")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"error: {d / 'eval.csv'}, line 5: 4 fields under a header of 6: not a row "
+                   "of a run's log"], err

@@ -416,6 +416,21 @@ def test_the_report_counts_the_seeds_above_random_mean_plus_two_std(tmp_path):
     assert reacher[8] == "1.5 min (1 CPU-min) |"
 
 
+def test_a_run_whose_eval_log_was_damaged_is_left_out_or_named(tmp_path, capsys):
+    """A finished run's eval.csv emptied since is left out with a warning (the table showed it
+    at 0 env steps); a torn last line is dropped (the report ended in a TypeError traceback)."""
+    _hand_made_run(tmp_path, "reacher-easy", [(2.5, 0.0), (3.5, 0.0)], [0.0, 2.0], [0.0, 0.0])
+    _hand_made_run(tmp_path, "cheetah-run", [(7.0, 0.0)], [0.0, 2.0], [0.0, 0.0])
+    log = tmp_path / "reacher-easy" / "qt-tdm" / "run" / "eval.csv"
+    log.write_text(log.read_text() + "1,6,1200,9")  # seed 1's next evaluation, cut short
+    (tmp_path / "cheetah-run" / "qt-tdm" / "run" / "eval.csv").write_text("")
+    rows = [ln.split(" | ") for ln in study.report(tmp_path).splitlines()[2:]
+            if ln.startswith("|")]
+    assert [r[:4] for r in rows] == [["| reacher-easy", "qt-tdm", "800", "2.5 / 3.5"]], rows
+    err = capsys.readouterr().err
+    assert "cheetah-run/qt-tdm/run/eval.csv holds no evaluation; the table leaves the run out" in err
+
+
 def test_a_broken_random_json_gives_question_marks_and_one_warning(tmp_path, capsys):
     _hand_made_run(tmp_path, "reacher-easy", [(2.5, 0.0)], [0.0, 2.0], [0.0, 0.0])
     ref = tmp_path / "reacher-easy" / "random.json"
@@ -494,3 +509,29 @@ def test_a_broken_random_json_is_an_error_line_before_anything_trains(tmp_path, 
     assert study.main(["--tasks", "reacher-easy", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert f"{ref} is not a random reference" in err and "Traceback" not in err
+
+
+def test_a_figure_of_the_finished_runs_is_drawn(tmp_path, capsys):
+    """--figure plots the finished runs under OUT (a hand-made one here, with --tasks none):
+    study calls plot with the task's default metric."""
+    out = tmp_path / "s"
+    _hand_made_run(out, "reacher-easy", [(2.5, 0.0)], [0.0, 2.0], [0.0, 0.0])
+    (out / "reacher-easy" / "qt-tdm" / "run" / "config.json").write_text(json.dumps(
+        {"config": {"task": "reacher-easy", "agent": {"kind": "qt-tdm"}}}))
+    fig = tmp_path / "fig.png"
+    assert study.main(["--tasks", "none", "--out", str(out), "--figure", str(fig)]) == 0
+    assert f"figure: {fig}" in capsys.readouterr().out
+    assert fig.read_bytes().startswith(b"\x89PNG")
+
+
+def test_agents_none_reports_the_random_references(reference_only, tmp_path, capsys):
+    """--agents none --report: the table file holds each task's reference (no run to tabulate)."""
+    out, table = tmp_path / "s", tmp_path / "t.md"
+    shutil.copytree(reference_only[0], out)
+    assert study.main(reference_only[1] + ["--out", str(out), "--report", str(table)]) == 0
+    returns = np.array(json.loads((out / "reacher-easy" / "random.json").read_text())["returns"])
+    text = table.read_text()
+    rows = [ln for ln in text.splitlines() if ln.startswith("| reacher-easy")]
+    assert rows == [f"| reacher-easy | {returns.mean():.1f} +- {returns.std():.1f} | - | 2 |"]
+    assert "| agent |" not in text  # no empty table of runs above it
+    assert "| reacher-easy" not in capsys.readouterr().out  # it printed its line, not the table
