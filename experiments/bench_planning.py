@@ -147,20 +147,35 @@ def plot(results: list[dict], path: str, title: str) -> None:
     plt.close(fig)
 
 
+class _WithDefaults(argparse.HelpFormatter):
+    """--help gives each flag's default: a bare call times the paper's sizes, a GPU's work."""
+
+    def _get_help_string(self, action):
+        d = action.default
+        if d is None or isinstance(d, bool) or d == [] or d == argparse.SUPPRESS:
+            return action.help
+        text = ",".join(map(str, d)) if isinstance(d, list) else str(d)
+        return f"{action.help} (default: {text.replace('%', '%%')})"
+
+
 def parser(module: str, doc: str, *, precision: str, decisions: int, repeats: int,
            profile: str, least_decisions: int = 1) -> argparse.ArgumentParser:
     """The options that bench_planning and bench_train share, with this tool's defaults."""
-    p = Parser(prog=f"python -m {module}", description=doc.split("\n")[0])
-    p.add_argument("--task", default="walker-walk", choices=TASKS)
-    p.add_argument("--agent", default="qt-tdm", choices=AGENTS)
+    p = Parser(prog=f"python -m {module}", description=doc.split("\n")[0],
+               formatter_class=_WithDefaults)
+    p.add_argument("--task", default="walker-walk", choices=TASKS, help="the task's sizes")
+    p.add_argument("--agent", default="qt-tdm", choices=AGENTS, help="the agent")
     p.add_argument("--precision", default=precision,
                    help="compute dtypes (float32 and/or bfloat16), comma-separated")
-    p.add_argument("--preset", default="paper", choices=tuple(SIZE_PRESETS))
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    p.add_argument("--preset", default="paper", choices=tuple(SIZE_PRESETS),
+                   help="model and planner sizes (tiny: a CPU's)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="config override (repeatable)")
     p.add_argument("--decisions", type=int_in(least_decisions), default=decisions,
                    help="decisions per timed call" + (" (0: none timed)" if least_decisions == 0
                                                       else ""))
-    p.add_argument("--repeats", type=positive_int, default=repeats)
+    p.add_argument("--repeats", type=positive_int, default=repeats,
+                   help="timed calls; their median is reported")
     p.add_argument("--profile", action="store_true", help=profile)
     p.add_argument("--compile-only", action="store_true",
                    help="compile every program (into JAX's compilation cache, when one is set) "

@@ -1,11 +1,11 @@
 """Throughput of the training loop: updates/s, decisions/s and env steps/s, for 1..S seeds.
 
-    python -m experiments.bench_train --task walker-walk --seeds 1,8 [--precision bfloat16]
-        [--set section.key=value ...] [--preset tiny] [--loop] [--json out.json]
+    python -m experiments.bench_train --task walker-walk --seeds 1,8 [--precision float32]
+        [--set section.key=value ...] [--preset tiny] [--loop N] [--json out.json]
 
 Per (seeds, precision), each timed after a warm-up around a blocking call of a jitted,
 seed-vmapped program: update, a `lax.scan` of `--updates` TDM+QT updates from random episodes;
-decision, a scan of `--decisions` training decisions (exploration on); with `--loop`, whole
+decision, a scan of `--decisions` training decisions (exploration on); with `--loop N`, N whole
 training iterations (collect, store, one update per decision): env steps/s, ms per agent step.
 """
 
@@ -104,7 +104,7 @@ def main(argv=None) -> int:
                                   "top kernels")
     p.add_argument("--seeds", type=positive_ints, default=[1, 8],
                    help="comma-separated seed counts")
-    p.add_argument("--updates", type=positive_int, default=20)
+    p.add_argument("--updates", type=positive_int, default=20, help="updates per timed call")
     p.add_argument("--loop", type=int_in(0), default=0,
                    help="training iterations to time (0: skip)")
     args = p.parse_args(argv)

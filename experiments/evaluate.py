@@ -219,6 +219,8 @@ def main(argv=None) -> int:
 
 
 def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
+    import jax
+
     from experiments.runner import restore_run
     from experiments.train import compile_cache
     from qttdm_jax import checkpoint
@@ -249,7 +251,14 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
           f"{iteration} iteration(s) ({iteration * s.env_steps_per_iteration} env steps), "
           f"evaluation seed {args.seed}")
     # a DMC video draws the evaluated states: the program returns them (MetaWorld replays)
-    ev = evaluate_states(trainer, states, i, args.seed, record=video is not None and not mw)
+    try:
+        ev = evaluate_states(trainer, states, i, args.seed, record=video is not None and not mw)
+    except jax.errors.JaxRuntimeError as e:  # the episodes run as one batch
+        if "RESOURCE_EXHAUSTED" not in str(e):
+            raise
+        return fail(f"--episodes {episodes}: the episodes of every seed run at once, and "
+                    f"{episodes} do not fit in the device's memory (XLA: "
+                    f"{str(e).splitlines()[0]}): give fewer")
     for si, seed in enumerate(seeds):
         line = (f"seed {seed}: return {float(ev['eval_return_mean'][si]):.3f} +- "
                 f"{float(ev['eval_return_std'][si]):.3f}")

@@ -162,6 +162,11 @@ def test_clean_errors(run, tmp_path, capsys):
                               "directory (from experiments.train)")
     assert evaluate.main(["--out", str(run), "--episodes", "0"]) == 2
     assert "invalid --episodes=0" in _error(capsys)
+    # the episodes run as one batch: a billion ended in XLA's allocator traceback
+    assert evaluate.main(["--out", str(run), "--episodes", "1000000000"]) == 2
+    err = _error(capsys)
+    assert err.startswith("error: --episodes 1000000000: the episodes of every seed run at "
+                          "once") and "Out of memory" in err and err.endswith("give fewer"), err
     (tmp_path / "a-file").write_text("x")
     assert evaluate.main(["--out", str(run), "--video", str(tmp_path / "a-file" / "v.mp4")]) == 2
     assert "cannot write --video" in _error(capsys)
