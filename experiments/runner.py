@@ -7,6 +7,7 @@ end at every evaluation point.
 from __future__ import annotations
 
 import dataclasses
+import importlib.metadata
 import platform
 import os
 import signal
@@ -167,6 +168,17 @@ def _check_matches(got, saved_trainer, seeds, config_path: Path) -> None:
                               f"train.env_steps={saved_trainer.config.train.env_steps}: {fix}")
 
 
+# What a run's numbers depend on beyond the config: the simulators and the learning libraries.
+_RECORDED_PACKAGES = ("jax", "jaxlib", "flax", "optax", "mujoco", "mujoco-mjx", "metaworld")
+
+
+def _version(package: str) -> str | None:
+    try:
+        return importlib.metadata.version(package)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
 def write_config(out: Path, trainer, seeds, command: dict, devices) -> None:
     """config.json: the run, and what this start of it ran on (`devices`: the seeds' mesh)."""
     env = trainer.env
@@ -178,8 +190,9 @@ def write_config(out: Path, trainer, seeds, command: dict, devices) -> None:
         "schedule": dataclasses.asdict(trainer.schedule),
         "env": {"observation_size": env.observation_size, "action_size": env.action_size,
                 "action_repeat": env.action_repeat, "episode_length": env.episode_length},
-        "devices": [str(d) for d in devices],
-        "versions": {"python": platform.python_version(), "jax": jax.__version__},
+        "devices": [f"{d} ({d.device_kind})" for d in devices],
+        "versions": {"python": platform.python_version(),
+                     **{name: _version(name) for name in _RECORDED_PACKAGES}},
     })
 
 
@@ -326,7 +339,8 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
                  command: dict | None = None, say: Callable[[str], None] = inform) -> int:
     """Run iterations start .. end of `trainer`'s schedule from `states` ([S]-stacked), logging
     into `out` and checkpointing into `out/checkpoints`. Returns the process exit code (0, or
-    128 + the signal that stopped it after its checkpoint)."""
+    128 + the signal that stopped it after its checkpoint; 0 where that signal came during the
+    last chunk, since the run is then complete)."""
     cfg, s = trainer.config, trainer.schedule
     ckpt_dir = out / "checkpoints"
     shardable = trainer.env.unwrapped.shardable
@@ -406,7 +420,9 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
                         "env_steps": it * s.env_steps_per_iteration, "config": cfg.to_dict(),
                         "buffer_episodes": s.buffer_episodes})
                     stop.saved = it
-                if stopping is not None:
+                if stopping is not None and it >= s.iterations:  # nothing left to resume
+                    bar.say(f"the run ended with iteration {it}, its last: finishing")
+                elif stopping is not None:
                     bar.say(f"stopped at iteration {it}; checkpoint saved: continue with --resume")
                     return 128 + stopping
         finally:

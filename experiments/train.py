@@ -260,9 +260,7 @@ class CacheHits:
         return "compiled afresh (now cached)"
 
 
-# Below this many lanes MuJoCo C is taken to be the faster walker simulator on a GPU: on an H100
-# it was 13x MJX at 16 lanes and MJX 1.8x it at 1024 (BENCHMARKS.md); they cross in between,
-# near 230 lanes if MJX grew linearly from 16, which is not measured
+# Below this many lanes MuJoCo C is taken to be the faster walker simulator on a GPU (BENCHMARKS.md)
 _MJX_PAYS_FROM = 256
 
 
@@ -277,6 +275,15 @@ def simulator_hint(config: ExperimentConfig, seeds: int, platform: str) -> str |
             "ms per decision there against 1.1 ms on MuJoCo C on an H100 host); --set "
             f"env.simulator=mujoco is the faster simulator below about {_MJX_PAYS_FROM} lanes "
             "(BENCHMARKS.md)")
+
+
+def size_hint(preset: str, platform: str) -> str | None:
+    """A note for the `paper` preset on a CPU, which it is not sized for; None elsewhere."""
+    if preset != "paper" or platform != "cpu":
+        return None
+    return ("note: the paper preset (the default) is sized for a GPU: on a CPU it is slow, and a "
+            "walker-walk run of it with planner.horizon=9 was killed for lack of memory on a "
+            "24 GiB machine; --preset tiny is the size for a CPU (README)")
 
 
 def list_tasks() -> int:
@@ -311,8 +318,10 @@ def main(argv=None) -> int:
         if (total := s.iterations * s.env_steps_per_iteration) != plan.config.train.env_steps:
             inform(f"note: train.env_steps={plan.config.train.env_steps} is not a whole number "
                    f"of iterations (an episode of every env): the run takes {total} env steps")
-        if hint := simulator_hint(plan.config, len(plan.seeds), jax.default_backend()):
-            inform(hint)
+        for hint in (simulator_hint(plan.config, len(plan.seeds), jax.default_backend()),
+                     size_hint(plan.command.get("preset"), jax.default_backend())):
+            if hint:
+                inform(hint)
         saved_trainer = None if plan.saved is None else make_train(plan.saved, env)
         lock.take()
         out = prepare_out(args)

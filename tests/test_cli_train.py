@@ -7,6 +7,8 @@ import subprocess
 import sys
 import time
 
+import jax
+import mujoco
 import numpy as np
 import pytest
 
@@ -37,6 +39,10 @@ def _assert_same_logs(a, b):
 def test_run_directory_contents(full_run):
     config = json.loads((full_run / "config.json").read_text())
     assert config["config"]["task"] == "reacher-easy" and config["seeds"] == [0, 1]
+    # what the numbers depend on beyond the config: the card's kind and the simulator's version
+    assert config["devices"] == [f"{d} ({d.device_kind})" for d in jax.devices()[:1]]
+    assert config["versions"]["mujoco"] == mujoco.__version__
+    assert config["versions"]["jax"] == jax.__version__
     rows = read_csv(full_run / "metrics.csv")
     assert len(rows) == 2 * 6  # 2 seeds x 6 episodes
     assert {r["seed"] for r in rows} == {"0", "1"}
@@ -159,6 +165,34 @@ def test_interrupt_and_resume_equals_uninterrupted(full_run, tmp_path):
     assert cli.main(["--out", str(out), "--resume", "--no-progress"]) == 0
     assert read_csv(out / "metrics.csv") == read_csv(full_run / "metrics.csv")
     assert read_csv(out / "eval.csv") == read_csv(full_run / "eval.csv")
+
+
+@pytest.mark.slow
+def test_a_signal_during_the_last_chunk_finishes_the_run(tmp_path):
+    """A Ctrl-C heard in the last chunk came too late to stop anything: the run exited 130 with
+    "continue with --resume", which then said "run already complete"; a script took the run for
+    a failed one. One chunk is the whole run here, so the signal lands in the last."""
+    out = tmp_path / "last"
+    sets = [s for s in SMALL if not s.startswith("train.eval_every=")] + ["train.eval_every=960"]
+    cmd = [sys.executable, "-m", "experiments.train"] + args_for(out, "--chunk", "6", sets=sets)
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=subprocess_env(), stderr=subprocess.PIPE, text=True)
+    try:
+        err = ""
+        for line in proc.stderr:
+            err += line
+            if line.startswith("compiled in"):  # the one chunk (6 iterations) starts now
+                proc.send_signal(signal.SIGINT)
+                break
+        err += proc.stderr.read()
+        proc.wait(timeout=600)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert "received SIGINT: checkpointing after this chunk" in err, err
+    assert "the run ended with iteration 6, its last" in err and "done: 960 env steps" in err, err
+    assert "--resume" not in err.split("received SIGINT")[1], err
+    assert len(read_csv(out / "metrics.csv")) == 6 and len(read_csv(out / "eval.csv")) == 1
+    assert (out / "checkpoints" / "6").is_dir()
 
 
 @pytest.mark.slow
@@ -703,6 +737,28 @@ def test_the_simulator_hint_is_given_only_where_mujoco_c_is_measured_faster():
                                           ["train.envs_per_seed=64"]), 4, "gpu") is None
     for task in ("reacher-easy", "mw-hammer"):
         assert cli.simulator_hint(make_config(task, "qt-tdm", "paper"), 1, "gpu") is None
+
+
+def test_the_paper_preset_on_a_cpu_is_told_of_tiny(tmp_path):
+    """The README's commands run the default `paper` preset; on a CPU a user's walker run of it
+    was killed for lack of memory after a 6-minute compile, with nothing said beforehand. The
+    note comes before the compile; --preset tiny and a GPU are not told."""
+    cmd = [sys.executable, "-m", "experiments.train", "--task", "reacher-easy", "--out",
+           str(tmp_path / "paper"), "--no-progress", "--no-compile-cache"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=subprocess_env(), stderr=subprocess.PIPE, text=True)
+    try:
+        err = ""
+        for line in proc.stderr:
+            err += line
+            if "seed(s) on" in line:  # the start line: the notes are above it
+                break
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=60)
+    finally:
+        proc.kill()
+    assert "note: the paper preset (the default) is sized for a GPU" in err, err
+    assert "--preset tiny is the size for a CPU" in err
+    assert cli.size_hint("tiny", "cpu") is None and cli.size_hint("paper", "gpu") is None
 
 
 def _files(run):
