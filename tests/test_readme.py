@@ -24,6 +24,26 @@ def test_readme_has_the_two_set_up_commands():
     assert 'pip install -e ".[dev]"' in ci and "python -m pytest -q\n" in ci
 
 
+def test_the_model_table_gives_what_describe_counts():
+    """The README's table of the `paper` walker-walk agent: parameters, sequential calls and FLOPs
+    as `describe` counts them (a table left at an older model's figures fails here)."""
+    from experiments.describe import describe
+
+    d, plan = describe("walker-walk"), describe("walker-walk")["planning"]
+
+    def cell(row):
+        return re.search(rf"^\| {re.escape(row)} \| ([^|]*) \|", README, re.M).group(1).strip()
+
+    assert cell("TDM parameters") == f"{d['tdm_params']:,}"
+    assert cell("QT parameters") == f"{d['qt_params']:,}"
+    assert cell("total") == f"{d['total_params']:,}"
+    assert cell("sequential transformer calls per decision").startswith(
+        f"{plan['tdm_calls']} TDM + {plan['qt_calls']} QT ")
+    assert cell("FLOPs per decision").startswith(
+        f"{plan['flops'] / 1e12:.2f} TFLOP ({plan['flops_without_cache'] / 1e12:.2f} without")
+    assert cell("FLOPs per update (batch 512 x 20 steps)") == f"{d['update_flops'] / 1e12:.2f} TFLOP"
+
+
 @pytest.mark.slow
 def test_set_up_command_runs_as_written(set_up_run):
     """The first set-up command from a fresh working directory, relative --out and all (the
