@@ -8,9 +8,10 @@ a checkpoint taken at an evaluation point, with the config's episode count, it r
 row of that point; any other `--seed S` folds S into the run key.
 
 `--video` records the first evaluated episode of the first seed (or of `--video-seed`), one frame
-per decision: for DMC tasks the evaluated states themselves, which the evaluation program returns
-(MJX's through `mjx.get_data`); for MetaWorld tasks its actions replayed from the same reset on a
-separate deterministic host simulator.
+per decision: for DMC tasks the states of the evaluation run again by the program that also
+returns them (MJX's through `mjx.get_data`), a warning where its rounding lets the episode part
+from the evaluated one; for MetaWorld tasks its actions replayed from the same reset on a
+separate deterministic host simulator. The returns printed are always the evaluation's own.
 """
 
 from __future__ import annotations
@@ -250,15 +251,22 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
     print(f"{config.task} / {config.agent.kind}: {episodes} evaluation episode(s) per seed after "
           f"{iteration} iteration(s) ({iteration * s.env_steps_per_iteration} env steps), "
           f"evaluation seed {args.seed}")
-    # a DMC video draws the evaluated states: the program returns them (MetaWorld replays)
-    try:
-        ev = evaluate_states(trainer, states, i, args.seed, record=video is not None and not mw)
-    except jax.errors.JaxRuntimeError as e:  # the episodes run as one batch
-        if "RESOURCE_EXHAUSTED" not in str(e):
-            raise
-        return fail(f"--episodes {episodes}: the episodes of every seed run at once, and "
-                    f"{episodes} do not fit in the device's memory (XLA: "
-                    f"{str(e).splitlines()[0]}): give fewer")
+
+    def run(record: bool):
+        try:
+            return evaluate_states(trainer, states, i, args.seed, record=record)
+        except jax.errors.JaxRuntimeError as e:  # the episodes run as one batch
+            if "RESOURCE_EXHAUSTED" not in str(e):
+                raise
+            fail(f"--episodes {episodes}: the episodes of every seed run at once, and "
+                 f"{episodes} do not fit in the device's memory (XLA: "
+                 f"{str(e).splitlines()[0]}): give fewer")
+            return None
+
+    # the printed numbers are always the program behind eval.csv's: the one that also returns
+    # the states a DMC video draws is another compile, whose rounding may part from it
+    if (ev := run(False)) is None:
+        return 2
     for si, seed in enumerate(seeds):
         line = (f"seed {seed}: return {float(ev['eval_return_mean'][si]):.3f} +- "
                 f"{float(ev['eval_return_std'][si]):.3f}")
@@ -268,12 +276,17 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
     if video is None:
         return 0
     shown = seeds[0] if args.video_seed is None else args.video_seed
-    return _record(trainer, states, i, ev, args.seed, seeds.index(shown), shown, video)
+    if (drawn := ev if mw else run(True)) is None:  # MetaWorld replays on the host instead
+        return 2
+    return _record(trainer, states, i, drawn, args.seed, seeds.index(shown), shown, video,
+                   evaluated_return=float(ev["eval_returns"][seeds.index(shown)][0]))
 
 
 def _record(trainer, states, i: int, ev: dict, seed: int, si: int, shown: int,
-            video: Path) -> int:
-    """The video of the first evaluation episode of the run's seed `shown` (index `si`)."""
+            video: Path, evaluated_return: float) -> int:
+    """The video of the first evaluation episode of the run's seed `shown` (index `si`), from
+    `ev`, the recording program's evaluation; `evaluated_return` is that episode's return as
+    the printed numbers' program computed it."""
     from qttdm_jax import bins
 
     env = trainer.env
@@ -296,12 +309,24 @@ def _record(trainer, states, i: int, ev: dict, seed: int, si: int, shown: int,
         write_video(video, frames, fps)
     except OSError as e:
         return fail(f"cannot write --video {video}: {e.strerror or e}")
-    line = (f"video: seed {shown}, episode 0, return {float(ev['eval_returns'][si][0]):.3f}, "
+    drawn = float(ev["eval_returns"][si][0])
+    line = (f"video: seed {shown}, episode 0, return {drawn:.3f}, "
             f"{len(frames)} frames (one per decision) at {fps:.3g} fps -> {video}")
     if _is_metaworld(trainer):
         line += f" (success at the end: {bool(ev['eval_successes'][si][0] > 0)})"
     print(line)
+    parted_warning(drawn, evaluated_return, inform)
     return 0
+
+
+def parted_warning(drawn: float, evaluated: float, say) -> None:
+    """Says so when the video's episode (return `drawn`) is not the evaluated episode 0 whose
+    return the printed numbers hold (`evaluated`, to the 3 decimals printed)."""
+    if not abs(drawn - evaluated) < 5e-4:  # NaN too
+        say(f"warning: the video's episode returned {drawn:.3f} where the evaluated episode 0 "
+            f"returned {evaluated:.3f}: the program that keeps the states to draw rounds "
+            "differently, and the episode parted from the evaluated one (the numbers above "
+            "are the evaluation's, as in eval.csv)")
 
 
 if __name__ == "__main__":

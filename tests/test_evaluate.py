@@ -283,6 +283,22 @@ def test_video_of_the_first_episode(run, evaluated):
     assert "drifted" not in p.stderr, p.stderr  # the evaluated states drawn, not a replay
 
 
+def test_a_drawn_episode_that_parted_from_the_evaluated_one_is_named():
+    """A DMC video's states come from a second compile: where its episode 0 returned other than
+    the evaluated episode 0 (the printed numbers' program) by more than the printed 3 decimals,
+    the warning gives both returns; within them, or equal, nothing is said."""
+    said = []
+    evaluate.parted_warning(15.5651, 15.5653, said.append)
+    evaluate.parted_warning(17.0, 17.0, said.append)
+    assert said == []
+    evaluate.parted_warning(14.2, 17.168, said.append)
+    evaluate.parted_warning(float("nan"), 3.0, said.append)  # the drawn physics blew up
+    assert len(said) == 2 and said[0].startswith(
+        "warning: the video's episode returned 14.200 where the evaluated episode 0 returned "
+        "17.168: "), said
+    assert "returned nan where" in said[1]
+
+
 def test_a_replay_that_drifts_says_from_which_decision_on():
     """A MetaWorld video replays the episode on another simulator: where its observations part
     from the evaluated ones by more than REPLAY_TOLERANCE (or turn NaN), the frames from there
