@@ -96,7 +96,11 @@ def check_writable(folder, what: str) -> None:
         with tempfile.NamedTemporaryFile(dir=folder, prefix=".write-test-"):
             pass
     except OSError as e:
-        raise ValueError(f"cannot write {what}: {e.strerror or e}") from None
+        # a file where a folder should be: mkdir says only "File exists" or "Not a directory"
+        blocking = next((f for f in (folder, *folder.parents) if f.exists() and not f.is_dir()),
+                        None)
+        why = f"{blocking} is a file, not a folder" if blocking else e.strerror or e
+        raise ValueError(f"cannot write {what}: {why}") from None
 
 
 def set_keys(assignments) -> list[str]:

@@ -390,8 +390,8 @@ def study(args, tasks: list[str], agents: list[str], out: Path, references: dict
                 errors = [ln for ln in log.read_text().splitlines() if ln.startswith("error:")]
                 failed.append(f"{task} / {agent} failed (rc {rec['rc']}; {log}): "
                               + (errors[-1].removeprefix("error: ") if errors else "see the log"))
-    table = report(out)
-    if agents or any(_run_done(d) for d in out.glob("*/*")):  # --agents none printed its lines
+    table, runs = report(out), [d / "run" for d in sorted(out.glob("*/*")) if _run_done(d)]
+    if agents or runs:  # --agents none with no run printed its lines above
         print(table)
     if args.report:
         with replacing(args.report) as tmp:  # whole or not at all
@@ -400,7 +400,6 @@ def study(args, tasks: list[str], agents: list[str], out: Path, references: dict
     if args.figure:
         from experiments.plot import plot
 
-        runs = [d / "run" for d in sorted(out.glob("*/*")) if _run_done(d)]
         if runs:
             plot(runs, args.figure)
             print(f"figure: {args.figure}", flush=True)

@@ -250,7 +250,11 @@ def test_unwritable_out_is_a_clean_error(tmp_path, capsys):
     # a parent that cannot be created (a file is in the way): fails for root as well
     assert plot.main([str(d), "--out", str(tmp_path / "a-file" / "fig.png")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: cannot write --out")
+    assert err == [f"error: cannot write --out {tmp_path / 'a-file' / 'fig.png'}: "
+                   f"{tmp_path / 'a-file'} is a file, not a folder"]
+    # ... and deeper below it (mkdir says "Not a directory" there)
+    assert plot.main([str(d), "--out", str(tmp_path / "a-file" / "sub" / "fig.png")]) == 2
+    assert capsys.readouterr().err.strip().endswith(f"{tmp_path / 'a-file'} is a file, not a folder")
     if os.geteuid() != 0:  # root writes into read-only folders
         ro = tmp_path / "ro"
         ro.mkdir()
