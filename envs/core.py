@@ -51,10 +51,10 @@ def positive_int(name: str, value: Any, where: str = "") -> int:
     return value
 
 
-def finite_number(name: str, value: Any) -> float:
-    """`value` as a float if it is a finite int or float (not a bool); else ValueError."""
-    if not _is_a(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"invalid {name}={value!r}: accepted values are finite numbers")
+def positive_number(name: str, value: Any, where: str = "") -> float:
+    """`value` as a float if it is a finite int or float > 0 (not a bool); else ValueError."""
+    if not _is_a(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise ValueError(f"invalid {name}={value!r}{where}: accepted values are finite numbers > 0")
     return float(value)
 
 

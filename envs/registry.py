@@ -12,7 +12,7 @@ import importlib
 from dataclasses import dataclass
 from typing import Any
 
-from envs.core import Env, finite_number, positive_int
+from envs.core import Env, positive_int, positive_number
 
 
 @dataclass(frozen=True)
@@ -107,7 +107,7 @@ def settings(name: str, overrides: dict[str, Any], prefix: str = "") -> dict[str
         if key in kw:
             positive_int(prefix + key, kw[key], f" for {name}")
     if "reward_scale" in kw:
-        finite_number(prefix + "reward_scale", kw["reward_scale"])
+        positive_number(prefix + "reward_scale", kw["reward_scale"], f" for {name}")
     if kw.get("simulator", "mjx") not in SIMULATORS:
         raise ValueError(f"invalid {prefix}simulator={kw['simulator']!r} for {name}: accepted "
                          f"values are {', '.join(SIMULATORS)}")

@@ -195,9 +195,8 @@ class EnvConfig:
     workers: int | None = None  # MetaWorld simulator processes (None: 1, in this process)
     simulator: str | None = None  # DMC physics: "mjx" (None) or "mujoco" (MuJoCo C on the host)
 
-    def __post_init__(self):
-        checks.section(self, "env", positive="action_repeat episode_env_steps ls_iterations "
-                       "workers reward_scale")
+    def __post_init__(self):  # the values: registry.settings, for the task they apply to
+        checks.section(self, "env")
 
     def overrides(self) -> dict[str, int]:
         return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}

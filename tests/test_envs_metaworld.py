@@ -99,8 +99,11 @@ def test_registry_defaults_and_override_errors():
             envs.make("mw-hammer", **bad)
     with pytest.raises(ValueError, match="episode_env_steps=200.*action_repeat=3"):
         envs.make("mw-plate-slide", action_repeat=3)
+    # a scale of 0 or below would train on no reward or the reverse of it (the config refuses
+    # them as well, with the same message)
     for bad in (dict(action_repeat=0), dict(episode_env_steps=2.5), dict(reward_scale="x"),
-                dict(max_lanes=0), dict(workers=True)):
+                dict(reward_scale=0), dict(reward_scale=-0.5), dict(max_lanes=0),
+                dict(workers=True)):
         with pytest.raises(ValueError, match=f"invalid {next(iter(bad))}="):
             envs.make("mw-reach-wall", **bad)
 
