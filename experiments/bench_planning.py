@@ -32,7 +32,7 @@ from qttdm_jax import flops, models, normalizer, planner, qt, tdm
 from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS, make_config, override
 
 
-def _params(config, tdm_spec, qt_spec, batch: int):
+def _params(tdm_spec, qt_spec, batch: int):
     """Stacked parameters of `batch` agents, perturbed so that no weight is exactly zero."""
     def one(key):
         k1, k2, k3 = jax.random.split(key, 3)
@@ -91,7 +91,7 @@ def bench_one(config, batch: int, decisions: int, repeats: int, profile: bool = 
     M, N = task_sizes(config.task)
     tdm_spec, qt_spec = models.make_specs(config, M, N)
     bundle = models.make_models(config, tdm_spec, qt_spec)
-    params = _params(config, tdm_spec, qt_spec, batch)
+    params = _params(tdm_spec, qt_spec, batch)
     obs = jax.random.normal(jax.random.PRNGKey(1), (batch, M))
     keys = jax.random.split(jax.random.PRNGKey(2), batch)
 

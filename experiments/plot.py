@@ -92,8 +92,8 @@ def load_run(path: Path, metric: str | None = None) -> Run:
     try:
         config = json.loads(cfg_path.read_text())["config"]
         task, agent = config["task"], config["agent"]["kind"]
-        env = {k: v for k, v in (config.get("env") or {}).items()
-               if v is not None and k != "workers"}
+        env = reference.episodes_env({k: v for k, v in (config.get("env") or {}).items()
+                                      if v is not None})
         setting = json.dumps({k: v for k, v in flat(config).items() if k not in RESUMABLE},
                              sort_keys=True)
     except (OSError, KeyError, TypeError, ValueError) as e:
