@@ -57,7 +57,7 @@ def compiled(fn, *args, **static):
 
 def timed(fn, *args, repeats: int = 3) -> float:
     """The median seconds of `repeats` calls after two untimed ones (the first call after a
-    compile runs slower, on CPU by up to 3x), all in their turn on the card (`gpu_turn`)."""
+    compile runs slower), all in their turn on the card (`gpu_turn`)."""
     times = []
     with gpu_turn():
         jax.block_until_ready(fn(*args))

@@ -43,15 +43,15 @@ train_loop() {  # [name limit extra flags...]: by default MJX, as the preset
   step "$name" "$limit" python -m experiments.bench_train --task walker-walk --seeds 1 --precision float32 \
     --updates 20 --decisions 10 --loop 1 --repeats 2 "$@" --json "$OUT/$name.json"
 }
-# the agent step whole on MuJoCo C (the simulator for few seeds: 1 ms per walker decision on the
-# 2026-12-22 H100 host against MJX's 58-85 ms), and 8 seeds first (its row never fit a limit)
+# the agent step whole on MuJoCo C (the faster simulator for few seeds, BENCHMARKS.md), and 8
+# seeds first (its row never fit a limit)
 train_loop_c() { train_loop train_loop_c 300 --set env.simulator=mujoco; }
 train8() {
   step train8 300 python -m experiments.bench_train --task walker-walk --seeds 8 --precision bfloat16 \
     --updates 20 --decisions 10 --json "$OUT/train8.json"
 }
 # batch-64 bf16 planning profiled with XLA's optimised HLO dumped by the same process, so that the
-# profile's fusion names (loop_multiply_fusion_26: 15% of a decision) can be read as ops
+# profile's fusion names (BENCHMARKS.md names the largest) can be read as ops
 planning_hlo() {
   step planning_hlo 200 env XLA_FLAGS="--xla_dump_to=$OUT/hlo --xla_dump_hlo_as_text" \
     $P --batch 64 --precision bfloat16 --json "$OUT/planning_hlo.json"
@@ -87,8 +87,7 @@ probe() {
 }
 # `compare`: before/after rows of one change, each timed alone. Every step first compiles side by
 # side with the others into a persistent compilation cache, then runs again in turn, alone on the
-# host and the card, from that cache (a compile beside the timed step slowed the latency-bound
-# batch-1 decision by 17% in the probe). The baseline is the package in .lease-baseline/ (e.g.
+# host and the card, from that cache (a compile beside a timed step slows it: BENCHMARKS.md). The baseline is the package in .lease-baseline/ (e.g.
 # `git archive REV qttdm_jax | tar x -C .lease-baseline`), under this checkout's benchmarks.
 compare() {
   export JAX_COMPILATION_CACHE_DIR=$OUT/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 \
@@ -105,7 +104,7 @@ compare() {
   cp -r experiments envs .lease-baseline/  # each row's JSON names the package it timed
   local base="env -C $PWD/.lease-baseline"
   local graphs="env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE"
-  # (2026-12-22: cuBLAS-only matrix products, --xla_gpu_enable_triton_gemm=false, were slower)
+  # (no cuBLAS-only row, --xla_gpu_enable_triton_gemm=false: slower, BENCHMARKS.md 2026-12-22)
   local -a steps=(
     "upd_bf16|$U --precision bfloat16 --profile"
     "upd_bf16_base|$base $U --precision bfloat16"

@@ -14,8 +14,8 @@
 # passes to gpu_benchmarks.sh for the long set or the simulator's steps alone, "none" skips the
 # benchmarks, "metaworld" runs the MetaWorld worker-process benchmark on the CPU cores alone,
 # "metaworld-run" it and then the run, without the GPU set. The run's command is LEASE_TRAIN_ARGS (default: the paper preset,
-# qt-tdm, 3 seeds, 500K env steps, on MuJoCo C: MJX's seed phase alone took 58 ms per decision;
-# an evaluation of 4 episodes every 5K env steps: one of the paper's 10 took 2-3 iterations' time),
+# qt-tdm, 3 seeds, 500K env steps, on MuJoCo C, the faster simulator at few seeds; an evaluation
+# of 4 episodes every 5K env steps, as one of the paper's 10 costs iterations: BENCHMARKS.md),
 # the MetaWorld benchmark's LEASE_MW_ARGS.
 # What comes back: $OUT/summary.txt (also printed) and $OUT/lease.tar.gz (benchmark JSONs and
 # logs, the run's config.json, metrics.csv, eval.csv and log).
