@@ -54,6 +54,7 @@ class _Stop:
         self.say = say  # where its lines go: the runner points it at the bar once there is one
         self.compiling = True  # then chunks, whose ends are where a run checkpoints
         self.saved = None  # the iteration of the newest checkpoint, once there is one
+        self.logged = False  # whether metrics.csv holds rows (what a fresh start would delete)
 
     def __enter__(self):
         if threading.current_thread() is not threading.main_thread():
@@ -97,8 +98,11 @@ class _Stop:
             os._exit(128 + signum)
 
     def _next(self) -> str:
-        return (f"--resume continues from iteration {self.saved}" if self.saved is not None
-                else "none was saved yet: start the run again with --force")
+        if self.saved is not None:
+            return f"--resume continues from iteration {self.saved}"
+        return ("none was saved yet: " + ("start the run again with --force (it deletes the "
+                                          "iterations logged)" if self.logged else
+                                          "the same command starts it again"))
 
     def __exit__(self, *exc):
         signal.set_wakeup_fd(self._old_fd)
@@ -409,6 +413,7 @@ def run_training(trainer, seeds, out: Path, states, start: int = 0, *, chunk: in
                     evals = rows_from_eval(jax.device_get(ev), seeds)
                 eval_s = time.perf_counter() - eval_s
                 logs.write(rows_from_metrics(m, seeds), evals)
+                stop.logged = True
                 it += n
                 bar.update(it, n, m, evals, eval_s)
                 _check_skipped(m, seeds, it, cfg.train.max_skipped_updates, stop.saved)

@@ -140,7 +140,8 @@ def _resume_plan(args, out: Path, extra: list[str]) -> Plan:
         raise ValueError(f"nothing to resume: no checkpoint in {out / 'checkpoints'} " + (
             "although metrics.csv logs iterations: " + _NO_CHECKPOINT + "; --force would start "
             "afresh and delete those logs" if _logged(out) else
-            "(the run stopped before its first one; start it again with --force)"))
+            "(the run stopped before it logged an iteration: its first command, without "
+            "--resume, starts it again)"))
     return Plan(config, seeds, saved, saved_json.get("command", {}))
 
 
@@ -206,13 +207,16 @@ def prepare_out(args) -> Path:
         if not args.force:
             from qttdm_jax import checkpoint
 
-            if not checkpoint.all_steps(out / "checkpoints"):  # --resume would be refused too
-                raise ValueError(f"{out} already holds a run without checkpoints: " + (
-                    f"metrics.csv logs iterations ({_NO_CHECKPOINT}); --force would delete "
-                    "those logs and start again" if _logged(out) else
-                    "it stopped before its first one; use --force to delete it and start again"))
-            raise ValueError(f"{out} already holds a run: use --resume to continue it or --force "
-                             "to delete it and start again")
+            if checkpoint.all_steps(out / "checkpoints"):
+                raise ValueError(f"{out} already holds a run: use --resume to continue it or "
+                                 "--force to delete it and start again")
+            if _logged(out):  # --resume would be refused too
+                raise ValueError(f"{out} already holds a run without checkpoints: metrics.csv "
+                                 f"logs iterations ({_NO_CHECKPOINT}); --force would delete "
+                                 "those logs and start again")
+            # stopped in its compile or its first chunk: its config.json is all there is
+            inform(f"note: {out} holds a run stopped before it logged an iteration (no "
+                   "checkpoint, no metrics): starting afresh in its place")
         for entry in out.iterdir():  # the contents: `out` may be a link to another disk
             if entry.is_dir() and not entry.is_symlink():
                 shutil.rmtree(entry)

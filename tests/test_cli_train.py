@@ -646,25 +646,42 @@ def test_force_deletes_only_a_run(tmp_path, capsys):
     assert link.is_symlink() and target.is_dir() and not any(target.iterdir())
 
 
-def test_a_run_without_a_checkpoint_is_told_to_use_force_not_resume(full_run, tmp_path):
+def test_a_run_without_a_checkpoint_is_told_to_use_force_not_resume(full_run, tmp_path, capsys):
     """A run stopped before its first checkpoint: "use --resume" sent the user to a second
-    refusal (nothing to resume) before --force."""
+    refusal (nothing to resume) before --force. One stopped before it logged an iteration (in
+    its compile: a typo seen, a scheduler's SIGTERM) holds nothing to lose: the same command
+    starts it again in its place, without --force."""
     stopped = tmp_path / "stopped"
     stopped.mkdir()
     (stopped / "config.json").write_text("{}")
+    (stopped / "metrics.csv").write_text((full_run / "metrics.csv").read_text().split("\n")[0]
+                                         + "\n")  # the header alone
+    assert cli.prepare_out(cli.parse_args(args_for(stopped))) == stopped
+    assert not any(stopped.iterdir())
+    assert capsys.readouterr().err.strip() == (
+        f"note: {stopped} holds a run stopped before it logged an iteration (no checkpoint, no "
+        "metrics): starting afresh in its place")
     # a finished run whose checkpoints were moved away: its logs are what --force would lose
     moved = tmp_path / "moved"
     moved.mkdir()
     (moved / "config.json").write_text("{}")
     (moved / "metrics.csv").write_text((full_run / "metrics.csv").read_text())
-    for out, words in ((stopped, "without checkpoints: it stopped before its first one; use "
-                                 "--force"),
-                       (moved, "metrics.csv logs iterations .*moved or deleted.*--force would "
+    for out, words in ((moved, "metrics.csv logs iterations .*moved or deleted.*--force would "
                                "delete those logs"),
                        (full_run, "use --resume to continue it or --force")):
         with pytest.raises(ValueError, match=words):
             cli.prepare_out(cli.parse_args(args_for(out)))
-    assert (stopped / "config.json").is_file() and (moved / "metrics.csv").is_file()
+    assert (moved / "metrics.csv").is_file()
+    # --resume on one that logged nothing sends the user to its first command
+    import shutil
+
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    shutil.copy(full_run / "config.json", bare / "config.json")
+    code, err = run_cli_error(["--out", str(bare), "--resume"], capsys)
+    assert code == 2 and err.strip().endswith(
+        "(the run stopped before it logged an iteration: its first command, without --resume, "
+        "starts it again)")
 
 
 def test_out_alone_on_a_run_is_sent_to_resume_not_asked_for_a_task(full_run, tmp_path, capsys):
@@ -866,7 +883,7 @@ def test_a_run_without_its_checkpoints_folder_is_not_called_unstarted(full_run, 
     shutil.rmtree(run / "checkpoints")
     code, err = run_cli_error(["--out", str(run), "--resume"], capsys)
     assert code == 2 and "although metrics.csv logs iterations" in err
-    assert "stopped before its first one" not in err
+    assert "stopped before it logged" not in err
 
 
 def test_a_checkpoint_restores_for_an_evaluation_of_other_episodes(full_run):
@@ -911,6 +928,7 @@ f = jax.jit(lambda x, n: jax.lax.fori_loop(0, n, lambda i, y: y * 1.0000001 + 1e
 f(jnp.float32(0), 1).block_until_ready()  # compiled: the next call is one long native call
 with _Stop(lambda m: print(m.strip(), file=sys.stderr, flush=True)) as stop:
     stop.compiling = sys.argv[1] == "compile"  # else as the run loop says once its chunks start
+    stop.logged = sys.argv[1] == "chunk"  # as after a first chunk's rows, before a checkpoint
     for t in map(float, sys.argv[2:]):
         threading.Timer(t, os.kill, (os.getpid(), signal.SIGINT)).start()
     f(jnp.float32(0), 2_000_000_000).block_until_ready()  # seconds, in XLA alone
@@ -930,7 +948,8 @@ def test_signals_are_heard_during_a_chunk_and_a_second_one_stops_at_once():
     assert lines[-2].startswith("received SIGINT: checkpointing after this chunk")
     assert "losing the iterations since the last checkpoint" in lines[-2]
     assert lines[-1].startswith("received SIGINT, a second signal: stopping without a checkpoint")
-    assert "none was saved yet: start the run again with --force" in lines[-1]
+    assert lines[-1].endswith("none was saved yet: start the run again with --force (it "
+                              "deletes the iterations logged)")
 
 
 def test_a_signal_during_the_compile_stops_at_once():
@@ -942,7 +961,7 @@ def test_a_signal_during_the_compile_stops_at_once():
     assert "the long call ended" not in res.stderr
     assert res.stderr.strip().splitlines()[-1] == (
         "received SIGINT during the compile: stopping now, nothing new to checkpoint; none was "
-        "saved yet: start the run again with --force")
+        "saved yet: the same command starts it again")
 
 
 def test_sigterm_while_a_train_compiles_stops_it_at_once(tmp_path):
@@ -967,8 +986,11 @@ def test_sigterm_while_a_train_compiles_stops_it_at_once(tmp_path):
     assert proc.returncode == 128 + signal.SIGTERM, err
     assert time.monotonic() - t0 < 20, "it waited for the compile"
     assert "received SIGTERM during the compile: stopping now" in err, err
-    assert "start the run again with --force" in err and "compiled in" not in err
+    assert "none was saved yet: the same command starts it again" in err
+    assert "compiled in" not in err
     assert not any((out / "checkpoints").glob("*")) and (out / "config.json").is_file()
+    # ... and it does, without --force: the run left nothing but its config.json
+    assert cli.prepare_out(cli.parse_args(args_for(out))) == out and not any(out.iterdir())
 
 
 def test_one_signal_delivered_twice_at_once_is_one_request():
