@@ -65,7 +65,9 @@ def make_schedule(config: ExperimentConfig, env: Env | None = None) -> Schedule:
     random_iterations = math.ceil(t.seed_steps / (T * E))
     checks.require(iterations > random_iterations, "train.env_steps", t.env_steps,
                    f"> {random_iterations * per_iteration} (train.seed_steps={t.seed_steps} "
-                   "decisions: the run would otherwise end inside the random seed phase)")
+                   "decisions: the run would otherwise end inside the random seed phase; a "
+                   "short trial may shorten that phase too, e.g. "
+                   f"train.seed_steps={(iterations - 1) * T * E} for this budget)")
     if config.agent.uses_tdm:
         checks.require(config.tdm.context_steps <= T, "tdm.context_steps",
                        config.tdm.context_steps, f"integers in [1, {T}] (the TDM trains on "

@@ -21,7 +21,7 @@ import pytest
 import envs
 import helpers
 from qttdm_jax import train as train_lib
-from qttdm_jax.config import make_config
+from qttdm_jax.config import make_config, override
 
 SMALL = helpers.SMALL + ["train.env_steps=960"]  # the command-line tests' run
 ITERATIONS = 6
@@ -73,10 +73,14 @@ def test_schedule_arithmetic(trainer):
 
 
 def test_budget_inside_seed_phase_is_rejected():
+    """... and the error names the seed phase that fits the budget: 320 env steps are 2
+    iterations of 40 decisions, so at most 1 iteration's 40 decisions of random actions."""
     config = make_config("reacher-easy", "qt-tdm", "tiny", SMALL + ["train.env_steps=320"])
     env = envs.make(config.task, **config.env.overrides())
-    with pytest.raises(ValueError, match="train.env_steps"):
+    with pytest.raises(ValueError, match=r"train.env_steps.*e\.g\. train.seed_steps=40 for this"):
         train_lib.make_schedule(config, env)
+    s = train_lib.make_schedule(override(config, ("train.seed_steps", 40)), env)
+    assert (s.iterations, s.updates_per_iteration) == (2, 40)
 
 
 def test_bad_env_sizes_are_rejected():
