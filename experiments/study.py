@@ -335,6 +335,13 @@ def check_request(args, tasks: list[str], agents: list[str], out: Path) -> dict[
     for flag, path in (("--report", args.report), ("--figure", args.figure)):
         if path is not None:
             check_output(path, flag, image=flag == "--figure")
+    if args.figure and not agents and not any(_run_done(d) for d in out.glob("*/*")):
+        raise ValueError(f"--figure {args.figure} draws finished runs, and with --agents none "
+                         f"{out} holds none: leave --figure out (--report tabulates the random "
+                         "references alone)")
+    if (out / "config.json").is_file():  # a train's run: a study would write tasks into it
+        raise ValueError(f"--out {out} is a run of experiments.train (it holds config.json): "
+                         "give a study's own directory")
     if "train.env_steps" in set_keys(args.set):  # train's --env-steps would win
         raise ValueError("--set train.env_steps: a study gives each run its budget as "
                          "--env-steps N (default: each task's budget in study.BUDGETS)")

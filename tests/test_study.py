@@ -535,3 +535,28 @@ def test_agents_none_reports_the_random_references(reference_only, tmp_path, cap
     assert rows == [f"| reacher-easy | {returns.mean():.1f} +- {returns.std():.1f} | - | 2 |"]
     assert "| agent |" not in text  # no empty table of runs above it
     assert "| reacher-easy" not in capsys.readouterr().out  # it printed its line, not the table
+
+
+def test_a_figure_of_no_run_and_a_train_run_as_out_are_refused_first(reference_only, tmp_path,
+                                                                     capsys):
+    """--agents none --figure on a folder with no finished run would write its table and then
+    fail: refused before any work. A train's run directory as --out would get task folders
+    written into it, which its train --force later deletes."""
+    out, argv = tmp_path / "s", reference_only[1]
+    shutil.copytree(reference_only[0], out)
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    table, fig = tmp_path / "t.md", tmp_path / "f.png"
+    code = study.main(argv + ["--out", str(out), "--report", str(table), "--figure", str(fig)])
+    assert code == 2 and capsys.readouterr().err.strip() == (
+        f"error: --figure {fig} draws finished runs, and with --agents none {out} holds none: "
+        "leave --figure out (--report tabulates the random references alone)")
+    assert not table.exists() and not fig.exists()
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text("{}")
+    assert study.main(argv + ["--out", str(run)]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"error: --out {run} is a run of experiments.train (it holds config.json): give a "
+        "study's own directory")
+    assert sorted(run.iterdir()) == [run / "config.json"]
