@@ -83,8 +83,10 @@ def main(argv=None) -> int:
     ap = Parser(prog="python -m experiments.describe", description=__doc__,
                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", required=True, help="one of " + ", ".join(TASKS))
-    ap.add_argument("--agent", default="qt-tdm", help="one of " + ", ".join(AGENTS))
-    ap.add_argument("--preset", default="paper", help="one of " + ", ".join(SIZE_PRESETS))
+    ap.add_argument("--agent", default="qt-tdm",
+                    help="one of " + ", ".join(AGENTS) + " (default: qt-tdm)")
+    ap.add_argument("--preset", default="paper",
+                    help="one of " + ", ".join(SIZE_PRESETS) + " (default: paper)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="config override, e.g. planner.horizon=5 (repeatable)")
     args = ap.parse_args(argv)

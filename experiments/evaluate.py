@@ -66,6 +66,22 @@ def check_video_path(video: Path) -> None:
     check_writable(video.parent, f"--video {video}")
 
 
+def _cannot_render(e: Exception) -> str:
+    return (f"cannot render the episode ({type(e).__name__}: {e}); rendering needs a working "
+            f"MUJOCO_GL backend (egl or osmesa; now {os.environ.get('MUJOCO_GL', 'unset')!r})")
+
+
+def check_rendering() -> None:
+    """MuJoCo can open a renderer under this MUJOCO_GL (an empty model's): else ValueError."""
+    import mujoco
+
+    try:
+        with mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 8, 8) as r:
+            r.render()
+    except Exception as e:  # no GL context (EGL/OSMesa missing, glfw without a display)
+        raise ValueError(_cannot_render(e)) from None
+
+
 # ---- evaluation -------------------------------------------------------------------------------
 def _eval_keys(states, seed: int):
     """The run keys that `Trainer.evaluate` folds the evaluation stream from, for --seed."""
@@ -206,6 +222,8 @@ def main(argv=None) -> int:
             raise ValueError(f"no checkpoint in {out / 'checkpoints'}: " + (
                 "the run is still before its first one (a train holds --out)" if in_use(out)
                 else "the run stopped before its first one"))
+        if video is not None:
+            check_rendering()  # before the evaluation, which takes a while
         import envs
 
         env = envs.make(config.task, **config.env.overrides())
@@ -300,10 +318,8 @@ def _record(trainer, states, i: int, ev: dict, seed: int, si: int, shown: int,
             import jax
 
             frames = render_dmc(env, jax.tree.map(lambda x: x[si], ev["eval_first_data"]))
-    except Exception as e:  # no GL context (EGL/OSMesa missing), or the renderer failed
-        return fail(f"cannot render the episode ({type(e).__name__}: {e}); rendering needs a "
-                    f"working MUJOCO_GL backend (egl or osmesa; now "
-                    f"{os.environ.get('MUJOCO_GL', 'unset')!r})")
+    except Exception as e:  # the renderer failed on the episode's own model
+        return fail(_cannot_render(e))
     fps = 1.0 / (env.unwrapped.control_timestep * env.action_repeat)
     try:
         write_video(video, frames, fps)

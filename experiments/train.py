@@ -54,7 +54,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed-offset", type=integer, default=None, help="first seed (default 0)")
     p.add_argument("--env-steps", type=integer,
                    help=f"budget in env steps (default: {_budgets_text()})")
-    p.add_argument("--out", help="run directory")
+    p.add_argument("--out", help="run directory (required, except with --list-tasks)")
     p.add_argument("--preset", choices=tuple(SIZE_PRESETS),
                    help="paper (default: the paper's model sizes, a GPU run) or tiny (about 1%% "
                         "of the parameters, a CPU run)")
@@ -134,6 +134,9 @@ def _resume_plan(args, out: Path, extra: list[str]) -> Plan:
             raise ValueError(f"--env-steps={args.env_steps} is smaller than the run's budget "
                              f"({saved.train.env_steps}): a resumed run can only be extended")
         config = override(config, ("train.env_steps", args.env_steps))
+        if args.env_steps > saved.train.env_steps:
+            inform(f"note: the run's budget grows from {saved.train.env_steps} to "
+                   f"{args.env_steps} env steps")
     from qttdm_jax import checkpoint
 
     if checkpoint.latest_step(out / "checkpoints") is None:

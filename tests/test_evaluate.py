@@ -283,6 +283,20 @@ def test_video_of_the_first_episode(run, evaluated):
     assert "drifted" not in p.stderr, p.stderr  # the evaluated states drawn, not a replay
 
 
+def test_a_backend_that_cannot_render_is_named_before_the_evaluation():
+    """MUJOCO_GL=glfw without a display: the renderer's failure came after the evaluation's
+    compile and run; `check_rendering` (what main calls first) names the backend at once."""
+    script = ("from experiments.evaluate import check_rendering\n"
+              "try:\n    check_rendering()\nexcept ValueError as e:\n    print(e)\n")
+    env = subprocess_env(MUJOCO_GL="glfw")
+    env.pop("DISPLAY", None)
+    p = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.startswith("cannot render the episode (") and p.stdout.strip().endswith(
+        "rendering needs a working MUJOCO_GL backend (egl or osmesa; now 'glfw')"), p.stdout
+
+
 def test_a_drawn_episode_that_parted_from_the_evaluated_one_is_named():
     """A DMC video's states come from a second compile: where its episode 0 returned other than
     the evaluated episode 0 (the printed numbers' program) by more than the printed 3 decimals,
