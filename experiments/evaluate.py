@@ -276,15 +276,16 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
         except jax.errors.JaxRuntimeError as e:  # the episodes run as one batch
             if "RESOURCE_EXHAUSTED" not in str(e):
                 raise
-            fail(f"--episodes {episodes}: the episodes of every seed run at once, and "
-                 f"{episodes} do not fit in the device's memory (XLA: "
-                 f"{str(e).splitlines()[0]}): give fewer")
-            return None
+            raise ValueError(f"--episodes {episodes}: the episodes of every seed run at once, "
+                             f"and {episodes} do not fit in the device's memory (XLA: "
+                             f"{str(e).splitlines()[0]}): give fewer") from None
 
     # the printed numbers are always the program behind eval.csv's: the one that also returns
     # the states a DMC video draws is another compile, whose rounding may part from it
-    if (ev := run(False)) is None:
-        return 2
+    try:
+        ev = run(False)
+    except ValueError as e:
+        return fail(e)
     for si, seed in enumerate(seeds):
         line = (f"seed {seed}: return {float(ev['eval_return_mean'][si]):.3f} +- "
                 f"{float(ev['eval_return_std'][si]):.3f}")
@@ -293,9 +294,11 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
         print(line, flush=True)
     if video is None:
         return 0
+    try:
+        drawn = ev if mw else run(True)  # MetaWorld replays on the host instead
+    except ValueError as e:
+        return fail(e)
     shown = seeds[0] if args.video_seed is None else args.video_seed
-    if (drawn := ev if mw else run(True)) is None:  # MetaWorld replays on the host instead
-        return 2
     return _record(trainer, states, i, drawn, args.seed, seeds.index(shown), shown, video,
                    evaluated_return=float(ev["eval_returns"][seeds.index(shown)][0]))
 

@@ -49,6 +49,11 @@ def _run_done(run: Path) -> bool:
     return info.is_file() and json.loads(info.read_text()).get("rc") == 0
 
 
+def _finished_runs(out: Path) -> list[Path]:
+    """The `task/agent` folders of `out` whose run finished, in order."""
+    return [d for d in sorted(out.glob("*/*")) if _run_done(d)]
+
+
 def _resumable(run_dir: Path) -> bool:
     """Whether the train run in `run_dir` saved a checkpoint to continue from with --resume."""
     from qttdm_jax import checkpoint  # imports jax: only when a run was interrupted
@@ -300,7 +305,7 @@ def main(argv=None) -> int:
     try:
         tasks = _names(args.tasks, TASKS, "--tasks")
         agents = _names(args.agents, AGENTS, "--agents")
-        if not tasks and not any(_run_done(d) for d in out.glob("*/*")):  # a mistyped --out
+        if not tasks and not _finished_runs(out):  # a mistyped --out
             raise ValueError(f"--out {args.out}: no finished study run there (with --tasks none "
                              f"nothing is trained, only OUT's runs reported)")
         if tasks:  # it writes random references, and trains unless --agents none
@@ -335,7 +340,7 @@ def check_request(args, tasks: list[str], agents: list[str], out: Path) -> dict[
     for flag, path in (("--report", args.report), ("--figure", args.figure)):
         if path is not None:
             check_output(path, flag, image=flag == "--figure")
-    if args.figure and not agents and not any(_run_done(d) for d in out.glob("*/*")):
+    if args.figure and not agents and not _finished_runs(out):
         raise ValueError(f"--figure {args.figure} draws finished runs, and with --agents none "
                          f"{out} holds none: leave --figure out (--report tabulates the random "
                          "references alone)")
@@ -397,7 +402,7 @@ def study(args, tasks: list[str], agents: list[str], out: Path, references: dict
                 errors = [ln for ln in log.read_text().splitlines() if ln.startswith("error:")]
                 failed.append(f"{task} / {agent} failed (rc {rec['rc']}; {log}): "
                               + (errors[-1].removeprefix("error: ") if errors else "see the log"))
-    table, runs = report(out), [d / "run" for d in sorted(out.glob("*/*")) if _run_done(d)]
+    table, runs = report(out), [d / "run" for d in _finished_runs(out)]
     if agents or runs:  # --agents none with no run printed its lines above
         print(table)
     if args.report:
