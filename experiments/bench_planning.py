@@ -55,13 +55,13 @@ def compiled(fn, *args, **static):
     return out, time.perf_counter() - t0
 
 
-def timed(fn, *args, repeats: int = 3) -> float:
-    """The median seconds of `repeats` calls after two untimed ones (the first call after a
-    compile runs slower), all in their turn on the card (`gpu_turn`)."""
+def timed(fn, *args, repeats: int = 3, warmups: int = 2) -> float:
+    """The median seconds of `repeats` calls after `warmups` untimed ones (the first call after
+    a compile runs slower), all in their turn on the card (`gpu_turn`)."""
     times = []
     with gpu_turn():
-        jax.block_until_ready(fn(*args))
-        jax.block_until_ready(fn(*args))
+        for _ in range(warmups):
+            jax.block_until_ready(fn(*args))
         for _ in range(repeats):
             t0 = time.perf_counter()
             jax.block_until_ready(fn(*args))
@@ -80,14 +80,7 @@ def decision_scan(config, bundle, action_size: int, decisions: int):
     return run
 
 
-def _not_timed(fn, *args, repeats: int = 3) -> float:
-    """`timed`'s stand-in under --compile-only: the programs only go into the compilation
-    cache (a lease's warm-up, in parallel), so the rows' times are NaN."""
-    return float("nan")
-
-
-def bench_one(config, batch: int, decisions: int, repeats: int, profile: bool = False,
-              compile_only: bool = False) -> dict:
+def bench_one(config, batch: int, decisions: int, repeats: int, profile: bool = False) -> dict:
     M, N = task_sizes(config.task)
     tdm_spec, qt_spec = models.make_specs(config, M, N)
     bundle = models.make_models(config, tdm_spec, qt_spec)
@@ -97,7 +90,7 @@ def bench_one(config, batch: int, decisions: int, repeats: int, profile: bool = 
 
     fn, compile_s = compiled(jax.vmap(decision_scan(config, bundle, N, decisions)), params, obs,
                              keys)
-    t = (_not_timed if compile_only else timed)(fn, params, obs, keys, repeats=repeats) / decisions
+    t = timed(fn, params, obs, keys, repeats=repeats) / decisions
     if not config.agent.plans:
         per_decision = flops.qt_greedy(qt_spec)
     else:
@@ -110,7 +103,7 @@ def bench_one(config, batch: int, decisions: int, repeats: int, profile: bool = 
             "ms_per_decision": 1e3 * t, "decisions_per_s": batch / t,
             "tflops": batch * per_decision / t / 1e12, "compile_s": compile_s,
             "flops_per_decision": per_decision}
-    if profile and not compile_only:
+    if profile:
         prof = device_profile(fn, params, obs, keys, hlo_text=fn.as_text())
         if prof:
             row.update(kernels_per_decision=prof["kernels"] / decisions,
@@ -177,9 +170,6 @@ def parser(module: str, doc: str, *, precision: str, decisions: int, repeats: in
     p.add_argument("--repeats", type=positive_int, default=repeats,
                    help="timed calls; their median is reported")
     p.add_argument("--profile", action="store_true", help=profile)
-    p.add_argument("--compile-only", action="store_true",
-                   help="compile every program (into JAX's compilation cache, when one is set) "
-                        "and time nothing: rows give compile times only")
     p.add_argument("--json", help="write the results here")
     return p
 
@@ -254,8 +244,7 @@ def main(argv=None) -> int:
     results = []
     for c in configs:
         for b in args.batch:
-            results.append(bench_one(c, b, args.decisions, args.repeats, args.profile,
-                                     args.compile_only))
+            results.append(bench_one(c, b, args.decisions, args.repeats, args.profile))
             print(json.dumps(results[-1]), file=sys.stderr, flush=True)
             dump(args, results, precision=args.precision, config=configs[0].to_dict())
     cols = COLUMNS + tuple(k for k in ("kernels_per_decision", "gpu_busy_ms_per_decision",

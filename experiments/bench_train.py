@@ -18,9 +18,9 @@ import jax
 import jax.numpy as jnp
 
 import envs
-from experiments import check_output, fail, int_in, positive_int, positive_ints, run_main
-from experiments.bench_planning import (_not_timed, compiled, decision_scan, dump, parser,
-                                        refuse_set_of, report, timed)
+from experiments import check_output, fail, int_in, positive_ints, run_main
+from experiments.bench_planning import (compiled, decision_scan, dump, parser, refuse_set_of,
+                                        report, timed)
 from experiments.gpuprofile import device_profile, per_call
 from qttdm_jax import flops, replay
 from qttdm_jax import train as train_lib
@@ -39,7 +39,7 @@ def _random_buffer(trainer, key, episodes: int):
 
 
 def bench(trainer, num_seeds: int, updates: int, decisions: int, loop: int, repeats: int,
-          profile: bool = False, compile_only: bool = False):
+          profile: bool = False):
     config, env = trainer.config, trainer.env
     keys = train_lib.seed_keys(range(num_seeds))
     states = jax.jit(jax.vmap(trainer.init))(keys)
@@ -47,35 +47,34 @@ def bench(trainer, num_seeds: int, updates: int, decisions: int, loop: int, repe
     buffers = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_seeds,) + x.shape), buffer)
     s = trainer.schedule
     row = {"seeds": num_seeds, "precision": config.agent.compute_dtype}
-    timed_ = _not_timed if compile_only else timed
-    profile = profile and not compile_only
 
     def many_updates(learner, buf, key):
         def one(l, j):
             return trainer.learner_fns.update(l, buf, jax.random.fold_in(key, j))
         return jax.lax.scan(one, learner, jnp.arange(updates))
 
-    f_upd, compile_s = compiled(jax.vmap(many_updates), states.learner, buffers, keys)
-    t = timed_(f_upd, states.learner, buffers, keys, repeats=repeats)
-    row.update(update_compile_s=compile_s, ms_per_update=1e3 * t / updates,
-               updates_per_s=num_seeds * updates / t,
-               update_tflops=num_seeds * updates * flops.update(
-                   trainer.tdm_spec if config.agent.uses_tdm else None,
-                   trainer.qt_spec if config.agent.uses_qt else None)["flops"] / t / 1e12)
-    if profile:
-        prof = device_profile(f_upd, states.learner, buffers, keys, hlo_text=f_upd.as_text())
-        if prof:
-            row.update(update_kernels=prof["kernels"] / updates,
-                       update_gpu_busy_fraction=prof["busy_ms"] / prof["wall_ms"],
-                       update_top_kernels=prof["top_kernels"],
-                       update_by_scope=per_call(prof["by_scope"], updates))
+    if updates:
+        f_upd, compile_s = compiled(jax.vmap(many_updates), states.learner, buffers, keys)
+        t = timed(f_upd, states.learner, buffers, keys, repeats=repeats)
+        row.update(update_compile_s=compile_s, ms_per_update=1e3 * t / updates,
+                   updates_per_s=num_seeds * updates / t,
+                   update_tflops=num_seeds * updates * flops.update(
+                       trainer.tdm_spec if config.agent.uses_tdm else None,
+                       trainer.qt_spec if config.agent.uses_qt else None)["flops"] / t / 1e12)
+        if profile:
+            prof = device_profile(f_upd, states.learner, buffers, keys, hlo_text=f_upd.as_text())
+            if prof:
+                row.update(update_kernels=prof["kernels"] / updates,
+                           update_gpu_busy_fraction=prof["busy_ms"] / prof["wall_ms"],
+                           update_top_kernels=prof["top_kernels"],
+                           update_by_scope=per_call(prof["by_scope"], updates))
 
     if decisions:
         obs = jax.vmap(lambda k: env.reset(k).obs)(keys)
         f_act, compile_s = compiled(
             jax.vmap(decision_scan(config, trainer.models, trainer.action_size, decisions)),
             states.learner.acting_params, obs, keys)
-        t = timed_(f_act, states.learner.acting_params, obs, keys, repeats=repeats)
+        t = timed(f_act, states.learner.acting_params, obs, keys, repeats=repeats)
         row.update(decision_compile_s=compile_s, ms_per_decision=1e3 * t / decisions,
                    decisions_per_s=num_seeds * decisions / t)
 
@@ -86,7 +85,7 @@ def bench(trainer, num_seeds: int, updates: int, decisions: int, loop: int, repe
             states.buffer, buffer.obs, buffer.action_bins, buffer.reward))
         run, compile_s = compiled(lambda st, i, *, n: jax.vmap(trainer.run, in_axes=(0, None, None))(
             st, i, n), states, start, n=loop)
-        t = timed_(run, states, start, repeats=1)
+        t = timed(run, states, start, repeats=1, warmups=1)
         agent_steps = loop * s.episode_length * s.envs
         row.update(loop_compile_s=compile_s, ms_per_agent_step=1e3 * t / agent_steps,
                    env_steps_per_s=num_seeds * agent_steps * s.action_repeat / t)
@@ -104,11 +103,15 @@ def main(argv=None) -> int:
                                   "top kernels")
     p.add_argument("--seeds", type=positive_ints, default=[1, 8],
                    help="comma-separated seed counts")
-    p.add_argument("--updates", type=positive_int, default=20, help="updates per timed call")
+    p.add_argument("--updates", type=int_in(0), default=20,
+                   help="updates per timed call (0: none timed)")
     p.add_argument("--loop", type=int_in(0), default=0,
                    help="training iterations to time (0: skip)")
     args = p.parse_args(argv)
     try:
+        if not (args.updates or args.decisions or args.loop):
+            raise ValueError("--updates 0, --decisions 0 and --loop 0 time nothing: give one of "
+                             "them a positive count")
         refuse_set_of(args, {"agent.compute_dtype": "--precision"})
         configs = [make_config(args.task, args.agent, args.preset,
                                list(args.set) + [f"agent.compute_dtype={pr}"])
@@ -123,7 +126,7 @@ def main(argv=None) -> int:
     for trainer in trainers:
         for n in args.seeds:
             results.append(bench(trainer, n, args.updates, args.decisions, args.loop, args.repeats,
-                                 args.profile, args.compile_only))
+                                 args.profile))
             print(json.dumps(results[-1]), file=sys.stderr, flush=True)
             dump(args, results)
     report(args, results, COLUMNS)

@@ -2,7 +2,7 @@
 # The GPU figures of BENCHMARKS.md in one command; each step's time limit is sized to the H100
 # compile times recorded there. Rows print as JSON lines to each step's log under $OUT (default
 # bench-out) as they finish (a run cut short keeps what it measured).
-#   bash experiments/gpu_benchmarks.sh [full|envs|short|probe|compare]
+#   bash experiments/gpu_benchmarks.sh [full|envs|short|probe|compare|agent-step]
 # `envs` stops after the simulator's steps; `short` (a lease of under 20 minutes) runs the steps
 # no lease has measured yet (as of 2026-12-22); `full` adds float32 planning at every batch, batch 8,
 # horizon 9 and the no-cache variant.
@@ -85,48 +85,61 @@ probe() {
   step train8 300 python -m experiments.bench_train --task walker-walk --seeds 8 --precision bfloat16 \
     --updates 20 --decisions 10 --json "$OUT/train8.json"
 }
-# `compare`: before/after rows of one change, each timed alone. Every step first compiles side by
-# side with the others into a persistent compilation cache, then runs again in turn, alone on the
-# host and the card, from that cache (a compile beside a timed step slows it: BENCHMARKS.md). The baseline is the package in .lease-baseline/ (e.g.
-# `git archive REV qttdm_jax | tar x -C .lease-baseline`), under this checkout's benchmarks.
+# Rows side by side, each timed alone: every row's process compiles at once (the host's 16
+# cores), waits at a barrier until all have compiled, then times in its turn on the card
+# (gpuprofile.gpu_turn). One program per row: a second compile would run beside another's timing
+# (a compile beside a timed call slows it: BENCHMARKS.md).
+side_by_side() {  # "name|command" ...
+  export QTTDM_BENCH_BARRIER=$OUT/barrier:$# QTTDM_BENCH_LOCK=$OUT/gpu.lock XLA_PYTHON_CLIENT_PREALLOCATE=false
+  rm -rf "$OUT/barrier"
+  local s
+  for s in "$@"; do step "${s%%|*}" 1500 ${s#*|} --json "$OUT/${s%%|*}.json" & done
+  wait
+  unset QTTDM_BENCH_BARRIER QTTDM_BENCH_LOCK XLA_PYTHON_CLIENT_PREALLOCATE
+}
+graphs="env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE"
+D="python -m experiments.bench_planning --task walker-walk --decisions 10"
+U="python -m experiments.bench_train --task walker-walk --seeds 1 --decisions 0 --updates 20 --repeats 5"
+# `compare`: before/after rows of one change. The baseline is the package in .lease-baseline/
+# (e.g. `git archive REV qttdm_jax | tar x -C .lease-baseline`), under this checkout's benchmarks.
 compare() {
-  export JAX_COMPILATION_CACHE_DIR=$OUT/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 \
-    JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=-1 XLA_PYTHON_CLIENT_PREALLOCATE=false \
-    QTTDM_BENCH_LOCK=$OUT/gpu.lock
-  local U="python -m experiments.bench_train --task walker-walk --seeds 1 --updates 20 --decisions 0"
-  local D="python -m experiments.bench_planning --task walker-walk --decisions 10 --repeats 5"
-  # `python -m` puts the working directory first on sys.path (before PYTHONPATH), so the
-  # baseline runs from its own directory, holding its package and this checkout's benchmarks
   if [[ ! -d .lease-baseline/qttdm_jax ]]; then
     echo "compare: no baseline package in .lease-baseline/qttdm_jax (git archive REV qttdm_jax | tar x -C .lease-baseline)" >&2
     return 2
   fi
+  # `python -m` puts the working directory first on sys.path (before PYTHONPATH), so the
+  # baseline runs from its own directory, holding its package and this checkout's benchmarks
   cp -r experiments envs .lease-baseline/  # each row's JSON names the package it timed
   local base="env -C $PWD/.lease-baseline"
-  local graphs="env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE"
-  # (no cuBLAS-only row, --xla_gpu_enable_triton_gemm=false: slower, BENCHMARKS.md 2026-12-22)
-  local -a steps=(
-    "upd_bf16|$U --precision bfloat16 --profile"
-    "upd_bf16_base|$base $U --precision bfloat16"
-    "upd_f32|$U --precision float32"
-    "dec_bf16|$D --batch 1,64 --precision bfloat16 --profile"
-    "dec_bf16_base|$base $D --batch 1,64 --precision bfloat16"
-    "dec_bf16_unroll|$D --batch 1,64 --precision bfloat16 --set planner.unroll_iterations=true"
-    "dec_bf16_graphs|$graphs $D --batch 1 --precision bfloat16"
-    "dec_bf16_unroll_graphs|$graphs $D --batch 1 --precision bfloat16 --set planner.unroll_iterations=true"
-    "dec_f32|$D --batch 1,64 --precision float32"
-  )
-  local s
-  for s in "${steps[@]}"; do
-    step "warm_${s%%|*}" 480 ${s#*|} --compile-only --json "$OUT/warm_${s%%|*}.json" &
-  done
-  # the whole agent step on MuJoCo C compiles its host callbacks afresh each time (no cache)
-  train_loop train_loop_c 540 --set env.simulator=mujoco &
-  wait
-  for s in "${steps[@]}"; do step "${s%%|*}" 120 ${s#*|} --json "$OUT/${s%%|*}.json"; done
+  side_by_side "upd_bf16|$U --precision bfloat16" "upd_bf16_base|$base $U --precision bfloat16" \
+    "dec_bf16|$D --batch 1 --precision bfloat16 --repeats 5" \
+    "dec_bf16_base|$base $D --batch 1 --precision bfloat16 --repeats 5" \
+    "dec_bf16_b64|$D --batch 64 --precision bfloat16 --repeats 3" \
+    "dec_bf16_b64_base|$base $D --batch 64 --precision bfloat16 --repeats 3"
+}
+# `agent-step`: the agent step measured whole on MuJoCo C (one training iteration, here of 200
+# decisions, each with its update and env step: the preset's float32, bf16, 8 seeds), its parts
+# alone, and the decision's two open options (unrolled iterations, CUDA graphs for while loops)
+agent_step() {
+  local L="python -m experiments.bench_train --task walker-walk --updates 0 --decisions 0 --loop 1 --set env.simulator=mujoco --set env.episode_env_steps=400"
+  local u="--set planner.unroll_iterations=true"
+  side_by_side "dec_bf16|$D --batch 1 --precision bfloat16 --repeats 5" \
+    "dec_bf16_unroll|$D --batch 1 --precision bfloat16 --repeats 5 $u" \
+    "dec_bf16_graphs|$graphs $D --batch 1 --precision bfloat16 --repeats 5" \
+    "dec_bf16_unroll_graphs|$graphs $D --batch 1 --precision bfloat16 --repeats 5 $u" \
+    "dec_bf16_b64|$D --batch 64 --precision bfloat16 --repeats 3" \
+    "dec_f32|$D --batch 1 --precision float32 --repeats 5" \
+    "dec_f32_unroll_graphs|$graphs $D --batch 1 --precision float32 --repeats 5 $u" \
+    "dec_f32_b64|$D --batch 64 --precision float32 --repeats 3" \
+    "upd_bf16|$U --precision bfloat16" "upd_f32|$U --precision float32" \
+    "loop_f32|$L --seeds 1 --precision float32" \
+    "loop_f32_unroll_graphs|$graphs $L --seeds 1 --precision float32 $u" \
+    "loop_bf16|$L --seeds 1 --precision bfloat16" \
+    "loop_bf16_s8|$L --seeds 8 --precision bfloat16"
 }
 if [[ $full == probe ]]; then probe; exit 0; fi
 if [[ $full == compare ]]; then compare; exit; fi
+if [[ $full == agent-step ]]; then agent_step; exit; fi
 if [[ $full == short ]]; then  # a lease of under 20 minutes: what no lease has measured yet first
   train_loop_c; train8; planning_hlo; planning_f32; envs_graphs
   exit 0

@@ -11,6 +11,7 @@ program's HLO text, it also says which part of the model each kernel's time belo
 
 from __future__ import annotations
 
+import atexit
 import collections
 import contextlib
 import fcntl
@@ -23,12 +24,43 @@ import time
 import jax
 
 LOCK_ENV = "QTTDM_BENCH_LOCK"
+BARRIER_ENV = "QTTDM_BENCH_BARRIER"  # "DIR:N"
+BARRIER_TIMEOUT_S = 1200.0
+
+
+def _barrier() -> tuple[str, int] | None:
+    spec = os.environ.get(BARRIER_ENV)
+    if not spec:
+        return None
+    path, _, count = spec.rpartition(":")
+    if not path or not count.isdigit():
+        raise ValueError(f"${BARRIER_ENV}={spec!r}: expected DIR:N (N processes to wait for)")
+    return path, int(count)
+
+
+def arrive() -> None:
+    """Count this process in at $QTTDM_BENCH_BARRIER's DIR (once; also at exit, so that one
+    that fails or has nothing to time does not keep the others waiting)."""
+    if (b := _barrier()) is not None:
+        os.makedirs(b[0], exist_ok=True)
+        open(os.path.join(b[0], str(os.getpid())), "a").close()
 
 
 @contextlib.contextmanager
 def gpu_turn():
-    """Hold the file lock named by $QTTDM_BENCH_LOCK (if set) while timing: benchmarks started
-    side by side on one GPU compile at once but take turns on the card."""
+    """Time inside this. Benchmarks started side by side on one machine compile at once; with
+    $QTTDM_BENCH_BARRIER=DIR:N each first waits until all N have compiled (a compile beside a
+    timed call slows it: BENCHMARKS.md), then they take turns on the card under the file lock
+    $QTTDM_BENCH_LOCK."""
+    if (b := _barrier()) is not None:
+        arrive()
+        t0 = time.monotonic()
+        while len(os.listdir(b[0])) < b[1]:
+            if time.monotonic() - t0 > BARRIER_TIMEOUT_S:
+                print(f"gpu_turn: {len(os.listdir(b[0]))} of {b[1]} processes at the barrier "
+                      f"after {BARRIER_TIMEOUT_S:.0f} s: timing anyway", flush=True)
+                break
+            time.sleep(0.5)
     path = os.environ.get(LOCK_ENV)
     if not path:
         yield
@@ -39,6 +71,10 @@ def gpu_turn():
             yield
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
+
+
+if _barrier() is not None:
+    atexit.register(arrive)
 
 
 def _key(name: str) -> str:

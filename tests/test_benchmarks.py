@@ -35,19 +35,19 @@ def test_bench_train_reports_updates_and_decisions(tmp_path):
     assert r["seeds"] == 1 and r["ms_per_update"] > 0 and r["ms_per_decision"] > 0
 
 
-def test_compile_only_compiles_and_times_nothing(tmp_path):
-    """A lease's warm-up fills the compilation cache side by side (--compile-only); --decisions 0
-    leaves the decision out of bench_train; each JSON names the package it ran."""
-    import math
-
+def test_bench_train_times_only_the_parts_asked_for(tmp_path):
+    """--updates 0 and --decisions 0 leave those parts out (a lease times each part in a process
+    of its own); nothing at all to time is refused; each JSON names the package it ran."""
     out = tmp_path / "t.json"
     assert bench_train.main(["--task", "reacher-easy", "--preset", "tiny", "--seeds", "1",
                              "--precision", "float32", "--updates", "1", "--decisions", "0",
-                             "--compile-only", "--json", str(out)]) == 0
+                             "--repeats", "1", "--json", str(out)]) == 0
     report = json.loads(out.read_text())
     (r,) = report["results"]
-    assert r["update_compile_s"] > 0 and math.isnan(r["ms_per_update"])
-    assert "ms_per_decision" not in r and report["package"].endswith("qttdm_jax")
+    assert r["ms_per_update"] > 0 and "ms_per_decision" not in r
+    assert report["package"].endswith("qttdm_jax")
+    assert bench_train.main(["--task", "reacher-easy", "--preset", "tiny", "--seeds", "1",
+                             "--updates", "0", "--decisions", "0"]) == 2
 
 
 def test_bench_envs_compares_line_search_caps(tmp_path):

@@ -77,6 +77,53 @@ def test_gpu_turn_holds_the_named_lock(tmp_path, monkeypatch):
         assert not path.exists()
 
 
+def test_gpu_turn_waits_at_the_barrier_for_every_process(tmp_path):
+    """A process that reaches its turn first times nothing until the N named have compiled: here
+    a second process enters its turn only after this one (the other N - 1 = 1) arrives."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    barrier, stamp = tmp_path / "barrier", tmp_path / "entered"
+    env = dict(os.environ, **{gpuprofile.BARRIER_ENV: f"{barrier}:2",
+                              gpuprofile.LOCK_ENV: str(tmp_path / "gpu.lock")})
+    child = subprocess.Popen(
+        [sys.executable, "-c", "import time; from experiments import gpuprofile\n"
+         f"with gpuprofile.gpu_turn(): open({str(stamp)!r}, 'w').write(repr(time.time()))"],
+        env=env)
+    deadline = time.time() + 60
+    while not (barrier.exists() and os.listdir(barrier)) and time.time() < deadline:
+        time.sleep(0.1)  # the child has arrived (its import takes seconds)
+    time.sleep(1.5)
+    assert not stamp.exists() and child.poll() is None  # still waiting for this process
+    arrived = time.time()
+    (barrier / "this-process").touch()
+    assert child.wait(timeout=60) == 0
+    assert float(stamp.read_text()) >= arrived
+
+
+def test_a_process_that_ends_without_a_turn_still_arrives(tmp_path):
+    """One that fails or has nothing to time must not keep the others waiting: it counts itself
+    in at exit."""
+    import os
+    import subprocess
+    import sys
+
+    barrier = tmp_path / "barrier"
+    env = dict(os.environ, **{gpuprofile.BARRIER_ENV: f"{barrier}:3"})
+    r = subprocess.run([sys.executable, "-c", "from experiments import gpuprofile\n"
+                        "raise SystemExit(3)"], env=env)
+    assert r.returncode == 3 and len(os.listdir(barrier)) == 1
+
+
+def test_a_malformed_barrier_names_the_variable(monkeypatch):
+    monkeypatch.setenv(gpuprofile.BARRIER_ENV, "/tmp/no-count")
+    with pytest.raises(ValueError, match="QTTDM_BENCH_BARRIER.*DIR:N"):
+        with gpuprofile.gpu_turn():
+            pass
+
+
 def test_per_call_divides_kernels_and_milliseconds():
     rows = [{"scope": "mlp [forward]", "kernels": 40, "ms": 8.0}]
     assert gpuprofile.per_call(rows, 20) == [{"scope": "mlp [forward]", "kernels": 2.0, "ms": 0.4}]
