@@ -6,8 +6,8 @@
 B independent agents (own parameters, observation, warm start and key) make `--decisions`
 decisions in one jitted `lax.scan`; after a warm-up, the median of `--repeats` calls gives ms per
 batched decision, decisions/s and TFLOP/s against `qttdm_jax.flops` (matrix products only);
-compile time is timed apart. Speed options are `--set agent.attention=cudnn` (or xla; cuDNN
-needs bfloat16) and `--set planner.unroll_iterations=true`.
+compile time is timed apart. A speed option is `--set agent.attention=cudnn` (or xla; cuDNN
+needs bfloat16).
 """
 
 from __future__ import annotations
@@ -99,7 +99,6 @@ def bench_one(config, batch: int, decisions: int, repeats: int, profile: bool = 
     row = {"batch": batch, "horizon": config.planner.horizon,
             "precision": config.agent.compute_dtype, "kv_cache": config.planner.use_kv_cache,
             "attention": config.agent.attention,
-            "unroll_iterations": config.planner.unroll_iterations,
             "ms_per_decision": 1e3 * t, "decisions_per_s": batch / t,
             "tflops": batch * per_decision / t / 1e12, "compile_s": compile_s,
             "flops_per_decision": per_decision}

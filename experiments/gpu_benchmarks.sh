@@ -2,7 +2,7 @@
 # The GPU figures of BENCHMARKS.md in one command; each step's time limit is sized to the H100
 # compile times recorded there. Rows print as JSON lines to each step's log under $OUT (default
 # bench-out) as they finish (a run cut short keeps what it measured).
-#   bash experiments/gpu_benchmarks.sh [full|envs|short|probe|compare|agent-step]
+#   bash experiments/gpu_benchmarks.sh [full|envs|short|compare|agent-step]
 # `envs` stops after the simulator's steps; `short` (a lease of under 20 minutes) runs the steps
 # no lease has measured yet (as of 2026-12-22); `full` adds float32 planning at every batch, batch 8,
 # horizon 9 and the no-cache variant.
@@ -58,33 +58,6 @@ planning_hlo() {
   find "$OUT/hlo" -type f ! -name "*after_optimizations.txt" -delete 2>/dev/null
   find "$OUT/hlo" -type d -empty -delete 2>/dev/null
 }
-# `probe`: what the update and the decision spend their time on, and the speed options against the
-# baseline, side by side: every step compiles at once (the host's 16 cores) and the timed parts
-# take turns on the card (gpuprofile.gpu_turn's lock); the 8-seed row then runs alone
-probe() {
-  export QTTDM_BENCH_LOCK=$OUT/gpu.lock XLA_PYTHON_CLIENT_PREALLOCATE=false
-  local U="python -m experiments.bench_train --task walker-walk --seeds 1 --updates 20 --decisions 0"
-  local nodrop="--set tdm.embd_pdrop=0 --set tdm.attn_pdrop=0 --set tdm.resid_pdrop=0 --set tdm.head_pdrop=0 --set qt.embd_pdrop=0 --set qt.attn_pdrop=0 --set qt.resid_pdrop=0"
-  local noattn="--set tdm.attn_pdrop=0 --set qt.attn_pdrop=0"
-  local graphs=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE
-  step upd_bf16 420 $U --precision bfloat16 --profile --json "$OUT/upd_bf16.json" &
-  step upd_f32 420 $U --precision float32 --profile --json "$OUT/upd_f32.json" &
-  step upd_nodrop 420 $U --precision bfloat16 $nodrop --json "$OUT/upd_nodrop.json" &
-  step upd_noattndrop 420 $U --precision bfloat16 $noattn --json "$OUT/upd_noattndrop.json" &
-  step upd_cudnn 420 $U --precision bfloat16 $noattn --set agent.attention=cudnn --json "$OUT/upd_cudnn.json" &
-  step upd_tdm 420 $U --precision bfloat16 --agent tdm --json "$OUT/upd_tdm.json" &
-  step dec_bf16 420 $P --batch 1,64 --precision bfloat16 --json "$OUT/dec_bf16.json" &
-  step dec_unroll 420 $P --batch 1 --precision bfloat16 --set planner.unroll_iterations=true --json "$OUT/dec_unroll.json" &
-  step dec_cudnn 420 $P --batch 1 --precision bfloat16 --set agent.attention=cudnn --json "$OUT/dec_cudnn.json" &
-  step dec_graphs 420 env XLA_FLAGS=$graphs $P --batch 1 --precision bfloat16 --json "$OUT/dec_graphs.json" &
-  step dec_unroll_graphs 420 env XLA_FLAGS=$graphs $P --batch 1 --precision bfloat16 --set planner.unroll_iterations=true --json "$OUT/dec_unroll_graphs.json" &
-  step dec_f32 420 $P --batch 64,1 --precision float32 --json "$OUT/dec_f32.json" &
-  train_loop train_loop_c 540 --set env.simulator=mujoco &
-  wait
-  unset QTTDM_BENCH_LOCK XLA_PYTHON_CLIENT_PREALLOCATE
-  step train8 300 python -m experiments.bench_train --task walker-walk --seeds 8 --precision bfloat16 \
-    --updates 20 --decisions 10 --json "$OUT/train8.json"
-}
 # Rows side by side, each timed alone: every row's process compiles at once (the host's 16
 # cores), waits at a barrier until all have compiled, then times in its turn on the card
 # (gpuprofile.gpu_turn). One program per row: a second compile would run beside another's timing
@@ -97,7 +70,6 @@ side_by_side() {  # "name|command" ...
   wait
   unset QTTDM_BENCH_BARRIER QTTDM_BENCH_LOCK XLA_PYTHON_CLIENT_PREALLOCATE
 }
-graphs="env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE"
 D="python -m experiments.bench_planning --task walker-walk --decisions 10"
 U="python -m experiments.bench_train --task walker-walk --seeds 1 --decisions 0 --updates 20 --repeats 5"
 # `compare`: before/after rows of one change. The baseline is the package in .lease-baseline/
@@ -118,26 +90,18 @@ compare() {
     "dec_bf16_b64_base|$base $D --batch 64 --precision bfloat16 --repeats 3"
 }
 # `agent-step`: the agent step measured whole on MuJoCo C (one training iteration, here of 200
-# decisions, each with its update and env step: the preset's float32, bf16, 8 seeds), its parts
-# alone, and the decision's two open options (unrolled iterations, CUDA graphs for while loops)
+# decisions, each with its update and env step), float32 (the preset's) and bf16, 1 and 8 seeds,
+# and its parts alone
 agent_step() {
   local L="python -m experiments.bench_train --task walker-walk --updates 0 --decisions 0 --loop 1 --set env.simulator=mujoco --set env.episode_env_steps=400"
-  local u="--set planner.unroll_iterations=true"
   side_by_side "dec_bf16|$D --batch 1 --precision bfloat16 --repeats 5" \
-    "dec_bf16_unroll|$D --batch 1 --precision bfloat16 --repeats 5 $u" \
-    "dec_bf16_graphs|$graphs $D --batch 1 --precision bfloat16 --repeats 5" \
-    "dec_bf16_unroll_graphs|$graphs $D --batch 1 --precision bfloat16 --repeats 5 $u" \
     "dec_bf16_b64|$D --batch 64 --precision bfloat16 --repeats 3" \
     "dec_f32|$D --batch 1 --precision float32 --repeats 5" \
-    "dec_f32_unroll_graphs|$graphs $D --batch 1 --precision float32 --repeats 5 $u" \
     "dec_f32_b64|$D --batch 64 --precision float32 --repeats 3" \
     "upd_bf16|$U --precision bfloat16" "upd_f32|$U --precision float32" \
-    "loop_f32|$L --seeds 1 --precision float32" \
-    "loop_f32_unroll_graphs|$graphs $L --seeds 1 --precision float32 $u" \
-    "loop_bf16|$L --seeds 1 --precision bfloat16" \
-    "loop_bf16_s8|$L --seeds 8 --precision bfloat16"
+    "loop_f32|$L --seeds 1 --precision float32" "loop_f32_s8|$L --seeds 8 --precision float32" \
+    "loop_bf16|$L --seeds 1 --precision bfloat16" "loop_bf16_s8|$L --seeds 8 --precision bfloat16"
 }
-if [[ $full == probe ]]; then probe; exit 0; fi
 if [[ $full == compare ]]; then compare; exit; fi
 if [[ $full == agent-step ]]; then agent_step; exit; fi
 if [[ $full == short ]]; then  # a lease of under 20 minutes: what no lease has measured yet first

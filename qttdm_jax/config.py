@@ -167,7 +167,6 @@ class PlannerConfig:
     qt_random_prob: float = 0.1  # per-dimension random bins in the QT-sampled sequences
     explore_prob: float = 0.1  # per-dimension random bins on executed training actions
     use_kv_cache: bool = True  # chunked KV cache in rollouts (False: full recompute)
-    unroll_iterations: bool = False  # speed option: the I iterations unrolled, not a fori_loop
     # Epsilon-greedy training actions (the authors' Q-Transformer baseline): the whole executed
     # action is uniformly random with probability epsilon, which falls linearly from
     # epsilon_start to epsilon_end over the first epsilon_decay fraction of the budget.
@@ -270,8 +269,14 @@ class ExperimentConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "ExperimentConfig":
-        """The inverse of `to_dict`, with `override`'s checks of sections, keys and values."""
-        return override(cls(), *flat(d).items())
+        """The inverse of `to_dict`, with `override`'s checks of sections, keys and values; a
+        removed key that a saved run holds is dropped where its value is what the code now does."""
+        items = flat(d)
+        for key, now in RETIRED.items():
+            if key in items and (was := items.pop(key)) != now:
+                raise ValueError(f"{key}={was!r}: the option is removed (only {now!r}, what every "
+                                 "run now does, is read)")
+        return override(cls(), *items.items())
 
 
 def flat(d: dict[str, Any]) -> dict[str, Any]:
@@ -286,6 +291,9 @@ def flat(d: dict[str, Any]) -> dict[str, Any]:
 
 
 RESUMABLE = ("train.env_steps", "env.workers")  # what a resumed run may change
+# Keys removed from the config, with the value that a run saved before still reads as.
+# planner.unroll_iterations (removed 2026-12-25): slower inside the training program (BENCHMARKS).
+RETIRED = {"planner.unroll_iterations": False}
 
 
 def differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:

@@ -267,14 +267,9 @@ def _plan(cfg: ExperimentConfig, models: Models, params, pstate: PlannerState, o
     n, k = pstate.mean.shape[1], p.num_elites
     carry = (pstate.mean.astype(jnp.float32), init_std, jnp.zeros((k, n), jnp.int32),
              jnp.zeros((k,), jnp.float32), jnp.zeros((k,), jnp.float32), jnp.zeros((), jnp.float32))
-    # A fori_loop by default: each iteration needs the previous one's mean and std, so unrolling
-    # leaves XLA nothing to overlap while it copies every TDM and QT call I times into the program
-    # (a longer compile). On a GPU the loop costs a predicate per iteration: `unroll_iterations`.
-    if p.unroll_iterations:
-        for i in range(p.iterations):
-            carry = iteration(i, carry)
-    else:
-        carry = lax.fori_loop(0, p.iterations, iteration, carry)
+    # A fori_loop: each iteration needs the previous one's mean and std, so unrolling leaves XLA
+    # nothing to overlap, compiles longer and made the training program slower (BENCHMARKS.md).
+    carry = lax.fori_loop(0, p.iterations, iteration, carry)
     mean, std, first, elite_f, log_w, qt_frac = carry
 
     # Algorithm 2's return: the first action of one elite drawn by its weight Omega.

@@ -125,11 +125,20 @@ def test_a_buffer_holds_at_least_one_iterations_episodes():
 def test_speed_options_reach_the_models():
     from qttdm_jax import qt, tdm
 
-    c = make_config("walker-walk", overrides=["agent.attention=cudnn",
-                                              "planner.unroll_iterations=true"])
+    c = make_config("walker-walk", overrides=["agent.attention=cudnn"])
     assert tdm.TDMSpec.from_config(c, 24, 6).gpt_spec.attention == "cudnn"
     assert qt.QTSpec.from_config(c, 24, 6).gpt_spec.attention == "cudnn"
-    assert c.planner.unroll_iterations and not make_config("walker-walk").planner.unroll_iterations
+
+
+def test_a_run_saved_with_a_removed_option_still_reads():
+    """A config.json written before planner.unroll_iterations was removed loads where it held
+    the value every run now has, and names the key where it did not."""
+    saved = make_config("walker-walk").to_dict()
+    saved["planner"]["unroll_iterations"] = False
+    assert ExperimentConfig.from_dict(saved) == make_config("walker-walk")
+    saved["planner"]["unroll_iterations"] = True
+    with pytest.raises(ValueError, match="planner.unroll_iterations=True.*removed"):
+        ExperimentConfig.from_dict(saved)
 
 
 def test_unknown_task_lists_valid_names():

@@ -432,20 +432,6 @@ def test_vmapped_planner_equals_per_agent():
     assert len({np.asarray(a[i]).tobytes() for i in range(3)}) == 3
 
 
-def test_unrolled_iterations_make_the_same_decision():
-    cfg, m = SMALL_QTTDM, models_for(32)
-    unrolled = dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner,
-                                                                    unroll_iterations=True))
-    lanes, obs, mean = _small_lanes()
-    ps = P.PlannerState(mean=mean[0])
-    a, s, info = P.act(cfg, m, lanes[0], ps, obs[0], jax.random.key(3), True)
-    b, t, info_u = P.act(unrolled, m, lanes[0], ps, obs[0], jax.random.key(3), True)
-    np.testing.assert_array_equal(a, b)
-    np.testing.assert_allclose(s.mean, t.mean, atol=1e-6)
-    for name in info:
-        np.testing.assert_allclose(info[name], info_u[name], rtol=1e-5, atol=1e-6)
-
-
 def test_same_key_same_decision_different_keys_differ():
     cfg, m = SMALL_QTTDM, models_for(32)
     lanes, obs, mean = _small_lanes()
