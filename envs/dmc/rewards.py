@@ -12,55 +12,28 @@ import math
 import jax
 import jax.numpy as jnp
 
-SIGMOIDS = ("gaussian", "hyperbolic", "long_tail", "reciprocal", "cosine", "linear", "quadratic",
-            "tanh_squared")
+# The shapes the three tasks use (dm_control has six more).
+SIGMOIDS = ("gaussian", "linear")
 # dm_control's default output at `margin` distance from the bounds.
 DEFAULT_VALUE_AT_MARGIN = 0.1
 
 
-def _check_value_at_1(value_at_1: float, sigmoid: str) -> None:
-    if sigmoid not in SIGMOIDS:
-        raise ValueError(f"invalid sigmoid={sigmoid!r}: accepted values are {', '.join(SIGMOIDS)}")
-    # These three reach exactly 0 at a finite distance, so 0 is a meaningful value there.
-    if sigmoid in ("cosine", "linear", "quadratic"):
-        if not 0 <= value_at_1 < 1:
-            raise ValueError(f"invalid value_at_margin={value_at_1!r} for sigmoid {sigmoid!r}: "
-                             "accepted values are 0 <= value_at_margin < 1")
-    elif not 0 < value_at_1 < 1:
-        raise ValueError(f"invalid value_at_margin={value_at_1!r} for sigmoid {sigmoid!r}: "
-                         "accepted values are 0 < value_at_margin < 1")
-
-
 def sigmoids(x: jax.Array, value_at_1: float, sigmoid: str) -> jax.Array:
     """1 at `x == 0`, `value_at_1` at `|x| == 1`, decreasing in `|x|` (shape of `x`)."""
-    _check_value_at_1(value_at_1, sigmoid)
+    if sigmoid not in SIGMOIDS:
+        raise ValueError(f"invalid sigmoid={sigmoid!r}: accepted values are {', '.join(SIGMOIDS)}")
+    # linear reaches exactly 0 at a finite distance, so 0 is a meaningful value there
+    zero_ok = sigmoid == "linear"
+    if not (0 <= value_at_1 < 1 and (zero_ok or value_at_1 > 0)):
+        raise ValueError(f"invalid value_at_margin={value_at_1!r} for sigmoid {sigmoid!r}: "
+                         f"accepted values are {'0 <=' if zero_ok else '0 <'} value_at_margin < 1")
     x = jnp.asarray(x, jnp.float32)
     if sigmoid == "gaussian":
         scale = math.sqrt(-2.0 * math.log(value_at_1))
         return jnp.exp(-0.5 * (x * scale) ** 2)
-    if sigmoid == "hyperbolic":
-        scale = math.acosh(1.0 / value_at_1)
-        return 1.0 / jnp.cosh(x * scale)
-    if sigmoid == "long_tail":
-        scale = math.sqrt(1.0 / value_at_1 - 1.0)
-        return 1.0 / ((x * scale) ** 2 + 1.0)
-    if sigmoid == "reciprocal":
-        scale = 1.0 / value_at_1 - 1.0
-        return 1.0 / (jnp.abs(x) * scale + 1.0)
-    if sigmoid == "cosine":
-        scale = math.acos(2.0 * value_at_1 - 1.0) / math.pi
-        scaled = x * scale
-        return jnp.where(jnp.abs(scaled) < 1, (1.0 + jnp.cos(jnp.pi * scaled)) / 2.0, 0.0)
-    if sigmoid == "linear":
-        scaled = x * (1.0 - value_at_1)
-        # Like dm_control, the value is 1 - scaled (not 1 - |scaled|): x is a distance >= 0.
-        return jnp.where(jnp.abs(scaled) < 1, 1.0 - scaled, 0.0)
-    if sigmoid == "quadratic":
-        scaled = x * math.sqrt(1.0 - value_at_1)
-        return jnp.where(jnp.abs(scaled) < 1, 1.0 - scaled**2, 0.0)
-    # tanh_squared
-    scale = math.atanh(math.sqrt(1.0 - value_at_1))
-    return 1.0 - jnp.tanh(x * scale) ** 2
+    scaled = x * (1.0 - value_at_1)
+    # Like dm_control, the value is 1 - scaled (not 1 - |scaled|): x is a distance >= 0.
+    return jnp.where(jnp.abs(scaled) < 1, 1.0 - scaled, 0.0)
 
 
 def tolerance(x: jax.Array, bounds: tuple[float, float] = (0.0, 0.0), margin: float = 0.0,
