@@ -10,7 +10,7 @@
 # First call of a lease:  bash experiments/gpu_lease.sh start && bash experiments/gpu_lease.sh poll 470
 # Every next call, at once after the last returns:  bash experiments/gpu_lease.sh poll 540
 # (carry .gpu-site.tar.gz, built by ../shared/gpu/make_gpu_site.sh; for "compare" also the
-# gitignored .lease-baseline/ holding the package to compare against). BENCH_ARG: "full", "short", "compare", "agent-step" or "envs"
+# gitignored .lease-baseline/ holding the package to compare against). BENCH_ARG: "full", "compare", "agent-step" or "envs"
 # passes to gpu_benchmarks.sh for the long set or the simulator's steps alone, "none" skips the
 # benchmarks, "metaworld" runs the MetaWorld worker-process benchmark on the CPU cores alone,
 # "metaworld-run" it and then the run, without the GPU set. The run's command is LEASE_TRAIN_ARGS (default: the paper preset,
@@ -117,7 +117,7 @@ stop)  # [SECONDS]: how long the run may take to checkpoint (default 480)
   summary
   ;;
 *)
-  echo "usage: bash experiments/gpu_lease.sh start [full|short|compare|agent-step|envs|none|metaworld|metaworld-run] | poll [SECONDS] | stop" >&2
+  echo "usage: bash experiments/gpu_lease.sh start [full|compare|agent-step|envs|none|metaworld|metaworld-run] | poll [SECONDS] | stop" >&2
   exit 2
   ;;
 esac
