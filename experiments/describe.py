@@ -58,7 +58,7 @@ def describe(task: str, agent: str = "qt-tdm", preset: str = "paper", overrides=
         other = flops.planning(p, tdm_spec, value, use_cache=not p.use_kv_cache)
         out["planning"] = {
             "horizon": p.horizon, "samples": p.num_samples,
-            "qt_samples": p.num_qt_samples if value is not None else 0, "iterations": p.iterations,
+            "qt_samples": cfg.qt_samples, "iterations": p.iterations,
             "rollouts": cost["rollouts"],
             "context_tokens_per_rollout": p.horizon * tdm_spec.tokens_per_step,
             "kv_cache": p.use_kv_cache,

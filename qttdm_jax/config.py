@@ -253,7 +253,7 @@ class ExperimentConfig:
         registry.settings(self.task, env, prefix="env.")
         p = self.planner
         if self.agent.plans:  # the elites are drawn from the sequences scored per iteration
-            candidates = p.num_samples + (p.num_qt_samples if self.agent.terminal_value else 0)
+            candidates = p.num_samples + self.qt_samples
             checks.require(p.num_elites <= candidates, "planner.num_elites", p.num_elites,
                            f"integers <= {candidates}, the sequences agent.kind="
                            f"{self.agent.kind!r} scores per iteration (planner.num_samples"
@@ -263,6 +263,12 @@ class ExperimentConfig:
             checks.require(self.planner.horizon <= c, "planner.horizon", self.planner.horizon,
                            f"integers in [1, tdm.context_steps={c}] (raise tdm.context_steps "
                            "with it)")
+
+    @property
+    def qt_samples(self) -> int:
+        """J_QT as a decision scores it: only an agent with the QT's terminal value samples
+        sequences from the QT (Algorithm 2)."""
+        return self.planner.num_qt_samples if self.agent.terminal_value else 0
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -153,6 +153,13 @@ def layer_norm(p, x):
     return (x - mean) * lax.rsqrt(var + LN_EPS) * p["scale"] + p["bias"]
 
 
+def state_token(params, obs, obs_size: int, dtype):
+    """`obs [..., M]` -> `[..., D]` float32: the learned Linear `params["obs_emb"]` that makes a
+    state one token (paper Sec. III-A, the TDM's and the QT's alike)."""
+    check_last("obs", obs, obs_size, "obs_size")
+    return dense(params["obs_emb"], obs, dtype, jnp.float32)
+
+
 def dense(p, x, dtype, out_dtype=None):
     """`x @ w + b` with inputs cast to `dtype`; accumulates in and returns `out_dtype` (default
     `dtype`)."""

@@ -158,7 +158,7 @@ def qt_sequences(cfg: ExperimentConfig, models: Models, params: Any, obs: jax.Ar
     probability `random_prob`), then the TDM predicts the next state and reward from its cache.
     obs: [M]. Returns (bins [J_QT, H, N] int32, F [J_QT] float32).
     """
-    num, horizon = cfg.planner.num_qt_samples, cfg.planner.horizon
+    num, horizon = cfg.qt_samples, cfg.planner.horizon
     s = jnp.broadcast_to(obs, (num,) + obs.shape)
     cache = models.rollout_init(params, num, horizon)
     keys = jax.random.split(key, horizon + 1)
@@ -222,7 +222,7 @@ def _validate(cfg: ExperimentConfig, models: Models, pstate: PlannerState, obs: 
         raise ValueError(f"obs has shape {tuple(obs.shape)}: expected [M] (one agent; "
                          "jax.vmap over agents)")
     needed = (("rollout",) if agent.plans else ()) + (("greedy",) if agent.uses_qt else ())
-    if agent.terminal_value and p.num_qt_samples > 0:
+    if cfg.qt_samples:
         needed += ("rollout_init", "rollout_step")
     for name in needed:
         checks.require(getattr(models, name) is not None, f"models.{name}", None,
@@ -241,7 +241,7 @@ def _plan(cfg: ExperimentConfig, models: Models, params, pstate: PlannerState, o
           explore: bool):
     p, num_bins = cfg.planner, cfg.agent.num_bins
     k_iter, k_qt, k_pick, k_explore = jax.random.split(key, 4)
-    use_qt = cfg.agent.terminal_value and p.num_qt_samples > 0
+    use_qt = cfg.qt_samples > 0
     if use_qt:
         # random bins in evaluation too: they make the J_QT proposals differ (the QT is
         # deterministic), as the authors' code does

@@ -71,16 +71,11 @@ def _heads(spec: QTSpec, p, h):
     return q + p["b2"][:, None, None, :]
 
 
-def _state_token(spec: QTSpec, params, obs):
-    gpt.check_last("obs", obs, spec.obs_size, "obs_size")
-    return gpt.dense(params["obs_emb"], obs, spec.gpt_spec.compute_dtype, jnp.float32)
-
-
 def _prefix_q(spec: QTSpec, params, obs, prefix_bins, *, key=None, train=False):
     """Q of dimensions 1..j+1 given `obs [B, M]` and `prefix_bins [B, j]` (j <= N-1):
     tokens `[s, a^1..a^j]` -> `[2, B, j+1, K]`."""
     j = prefix_bins.shape[1]
-    s = _state_token(spec, params, obs)[:, None]
+    s = gpt.state_token(params, obs, spec.obs_size, spec.gpt_spec.compute_dtype)[:, None]
     if j:
         a = jnp.asarray(params["action_emb"])[jnp.arange(j), jnp.asarray(prefix_bins, jnp.int32)]
         s = jnp.concatenate([s, a], axis=1)
@@ -129,7 +124,7 @@ def greedy(spec: QTSpec, params, obs, *, key=None, random_prob=0.0):
     gspec = spec.gpt_spec
     chosen = []
     cache = gpt.init_cache(gspec, B, N)
-    tok = _state_token(spec, params, obs)[:, None]
+    tok = gpt.state_token(params, obs, spec.obs_size, spec.gpt_spec.compute_dtype)[:, None]
     for i in range(N):
         y, cache = gpt.apply(gspec, params["gpt"], tok, cache=cache)
         q = jnp.mean(_heads(spec, params["heads"], y)[:, :, -1], axis=0)  # [B, K]

@@ -81,12 +81,6 @@ def init(spec: TDMSpec, key) -> dict:
 
 # ----------------------------------------------------------------------------- pieces
 
-def state_tokens(spec: TDMSpec, params, obs):
-    """`obs [..., M]` -> `[..., D]` float32 (learned Linear; paper Sec. III-A)."""
-    gpt.check_last("obs", obs, spec.obs_size, "obs_size")
-    return gpt.dense(params["obs_emb"], obs, spec.gpt_spec.compute_dtype, jnp.float32)
-
-
 def action_tokens(spec: TDMSpec, params, action_bins):
     """`action_bins [..., N]` int -> `[..., N, D]`: dimension n looks up its own table."""
     gpt.check_last("action_bins", action_bins, spec.action_size, "action_size")
@@ -108,7 +102,7 @@ def tokens(spec: TDMSpec, params, obs, action_bins):
     """`obs [B, T, M]`, `action_bins [B, T, N]` -> `[B, T*(N+1), D]` ordered
     `[s_0, a_0^1..a_0^N, s_1, ...]`."""
     B, T = action_bins.shape[:2]
-    s = state_tokens(spec, params, obs)[:, :, None, :]
+    s = gpt.state_token(params, obs, spec.obs_size, spec.gpt_spec.compute_dtype)[:, :, None, :]
     a = action_tokens(spec, params, action_bins)
     return jnp.concatenate([s, a], axis=2).reshape(B, T * spec.tokens_per_step, -1)
 
