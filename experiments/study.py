@@ -163,6 +163,11 @@ def train_one(out: Path, task: str, agent: str, preset: str, seeds: int, env_ste
     return record
 
 
+def _budget(args, task: str) -> int:
+    """The env steps a task's runs train for: --env-steps, else its BUDGETS entry."""
+    return args.env_steps or BUDGETS[task]
+
+
 def _request(preset: str, seeds: int, env_steps: int, extra: list[str]) -> dict:
     """The fields of study.json that a reused or resumed run must share with the request."""
     return {"preset": preset, "seeds": seeds, "env_steps": env_steps, "set": list(extra)}
@@ -362,11 +367,9 @@ def check_request(args, tasks: list[str], agents: list[str], out: Path) -> dict[
             config = make_config(task, agent, args.preset, EVAL + args.set)
             run = out / task / agent
             if not _run_done(run):  # what will train: its budget, its TDM's segments
-                make_schedule(override(config, ("train.env_steps",
-                                                args.env_steps or BUDGETS[task])))
+                make_schedule(override(config, ("train.env_steps", _budget(args, task))))
             if _run_done(run) or (run / "study.json").is_file() and _resumable(run / "run"):
-                request = _request(args.preset, args.seeds, args.env_steps or BUDGETS[task],
-                                   args.set)
+                request = _request(args.preset, args.seeds, _budget(args, task), args.set)
                 _check_same(run / "study.json", json.loads((run / "study.json").read_text()),
                             request, run)
     return references
@@ -395,7 +398,7 @@ def study(args, tasks: list[str], agents: list[str], out: Path, references: dict
                       f"{rec['wall_s'] / 60:.1f} min)", flush=True)
                 continue
             rec = train_one(out, task, agent, args.preset, args.seeds,
-                            args.env_steps or BUDGETS[task], args.set)
+                            _budget(args, task), args.set)
             print(f"{task} / {agent}: rc {rec['rc']}, {rec['wall_s'] / 60:.1f} min", flush=True)
             if rec["rc"] != 0:
                 log = out / task / agent / "train.log"
