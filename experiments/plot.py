@@ -20,13 +20,13 @@ from pathlib import Path
 import numpy as np
 
 from experiments import Parser, check_output, fail, inform, reference, replacing, run_main
-from experiments.runlog import EVAL_COLUMNS, METRICS_COLUMNS, read_log, runs_below
+from experiments.runlog import (EVAL_COLUMNS, KEY_COLUMNS, METRICS_COLUMNS, read_log,
+                                runs_below)
 from qttdm_jax.config import AGENT_KINDS, RESUMABLE, flat
 from qttdm_jax.update import MODEL_OF
 
-_KEYS = ("seed", "iteration", "env", "env_step")
-EVAL_METRICS = tuple(c for c in EVAL_COLUMNS if c not in _KEYS)
-TRAIN_METRICS = tuple(c for c in METRICS_COLUMNS if c not in _KEYS)
+EVAL_METRICS = tuple(c for c in EVAL_COLUMNS if c not in KEY_COLUMNS)
+TRAIN_METRICS = tuple(c for c in METRICS_COLUMNS if c not in KEY_COLUMNS)
 METRICS = EVAL_METRICS + TRAIN_METRICS
 _PERCENT = ("success_rate", "success")
 _LABELS = {"return_mean": "episode return", "return_std": "std of the episode return",

@@ -21,8 +21,8 @@ from qttdm_jax.update import COUNTS, METRIC_COLUMNS
 
 # per episode (one per env), then per iteration (the learning step's, named in update.py)
 EPISODE_COLUMNS = ("episode_return", "success", "physics_errors")
-METRICS_COLUMNS = ("seed", "iteration", "env", "env_step") + EPISODE_COLUMNS + tuple(
-    METRIC_COLUMNS.values())
+KEY_COLUMNS = ("seed", "iteration", "env", "env_step")  # where a row belongs, not a measurement
+METRICS_COLUMNS = KEY_COLUMNS + EPISODE_COLUMNS + tuple(METRIC_COLUMNS.values())
 EVAL_COLUMNS = ("seed", "iteration", "env_step", "return_mean", "return_std", "success_rate")
 
 
