@@ -293,6 +293,21 @@ def size_hint(preset: str, platform: str) -> str | None:
             "24 GiB machine; --preset tiny is the size for a CPU (README)")
 
 
+def shape_notes(config: ExperimentConfig, seeds: int, chunk: int, iterations: int) -> list[str]:
+    """Notes for a --chunk past the run's iterations and for MetaWorld worker processes that no
+    lane keeps busy (the lanes: an env per seed, or an evaluation episode per seed)."""
+    notes = []
+    if chunk > iterations:
+        notes.append(f"note: --chunk {chunk} is more than the run's {iterations} iteration(s): "
+                     "they run as one device call, checkpointed only at its end")
+    lanes = seeds * max(config.train.envs_per_seed, config.train.eval_episodes)
+    if (config.env.workers or 1) > lanes:
+        notes.append(f"note: env.workers={config.env.workers} starts more MetaWorld processes "
+                     f"than the {lanes} lane(s) any step has (seeds x envs or evaluation "
+                     f"episodes per seed): {config.env.workers - lanes} of them stay idle")
+    return notes
+
+
 def list_tasks() -> int:
     print(f"{'task':<22} {'obs':>4} {'act':>4} {'repeat':>7} {'decisions/episode':>18}")
     for name in TASKS:
@@ -326,7 +341,8 @@ def main(argv=None) -> int:
             inform(f"note: train.env_steps={plan.config.train.env_steps} is not a whole number "
                    f"of iterations (an episode of every env): the run takes {total} env steps")
         for hint in (simulator_hint(plan.config, len(plan.seeds), jax.default_backend()),
-                     size_hint(plan.command.get("preset"), jax.default_backend())):
+                     size_hint(plan.command.get("preset"), jax.default_backend()),
+                     *shape_notes(plan.config, len(plan.seeds), args.chunk, s.iterations)):
             if hint:
                 inform(hint)
         saved_trainer = None if plan.saved is None else make_train(plan.saved, env)

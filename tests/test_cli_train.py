@@ -761,6 +761,22 @@ def test_the_simulator_hint_is_given_only_where_mujoco_c_is_measured_faster():
         assert cli.simulator_hint(make_config(task, "qt-tdm", "paper"), 1, "gpu") is None
 
 
+def test_a_chunk_past_the_run_and_idle_workers_are_noted():
+    """--chunk 12 of a 10-iteration run runs it as one call; 2 seeds of the tiny preset have at
+    most 2 x 2 lanes (its 2 evaluation episodes a seed), so env.workers=4 is fine and 9 leaves
+    5 idle."""
+    from qttdm_jax.config import make_config
+
+    mw = make_config("mw-hammer", "qt-tdm", "tiny", ["env.workers=4"])
+    assert cli.shape_notes(mw, 2, 10, 10) == []
+    (note,) = cli.shape_notes(mw, 2, 12, 10)
+    assert "--chunk 12 is more than the run's 10 iteration(s)" in note
+    idle = make_config("mw-hammer", "qt-tdm", "tiny", ["env.workers=9"])
+    (note,) = cli.shape_notes(idle, 2, 1, 10)
+    assert "the 4 lane(s)" in note and "5 of them stay idle" in note
+    assert cli.shape_notes(make_config("walker-walk", "qt-tdm", "tiny"), 1, 1, 10) == []
+
+
 def test_the_paper_preset_on_a_cpu_is_told_of_tiny(tmp_path):
     """The README's commands run the default `paper` preset; on a CPU a user's walker run of it
     was killed for lack of memory after a 6-minute compile, with nothing said beforehand. The
