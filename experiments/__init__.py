@@ -40,7 +40,8 @@ def fail(msg) -> int:
 
 def int_in(least: int | None, most: int | None = None, *, many: bool = False):
     """An argparse type: an integer from `least` to `most` (no bound where None), written as
-    `checks.parse_int` reads it (5e5 too), or with `many` comma-separated ones, e.g. 1,64,1024."""
+    `checks.parse_int` reads it (5e5 and 500k too), or with `many` comma-separated ones, e.g.
+    1,64,1024."""
     accepted = ("integers" + (f" {least} to {most}" if None not in (least, most)
                               else f" >= {least}" if least is not None
                               else f" <= {most}" if most is not None else ""))

@@ -53,7 +53,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="number of seeds, numbered from --seed-offset on (default 1)")
     p.add_argument("--seed-offset", type=integer, default=None, help="first seed (default 0)")
     p.add_argument("--env-steps", type=integer,
-                   help=f"budget in env steps (default: {_budgets_text()})")
+                   help=f"budget in env steps, e.g. 500000, 5e5 or 500k (default: "
+                        f"{_budgets_text()})")
     p.add_argument("--out", help="run directory (required, except with --list-tasks)")
     p.add_argument("--preset", choices=tuple(SIZE_PRESETS),
                    help="paper (default: the paper's model sizes, a GPU run) or tiny (about 1%% "

@@ -50,12 +50,18 @@ def is_int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
+_SUFFIXES = {"k": 3, "m": 6}  # "500k", "1M": how budgets are written in RL papers
+
+
 def parse_int(text: str) -> int:
-    """The integer a text names: "500000", or in exponent form "5e5" (exactly: not through a float,
-    which rounds past 2**53); ValueError for anything else, "1.5" and "inf" included."""
+    """The integer a text names: "500000", in exponent form "5e5", or with a k or M suffix "500k",
+    "1.5M" (exactly: not through a float, which rounds past 2**53); ValueError for anything
+    else, "1.5" and "inf" included."""
+    t = text.strip()
+    power = _SUFFIXES.get(t[-1:].lower(), 0)
     try:
-        d = decimal.Decimal(text.strip())
-    except decimal.InvalidOperation:
+        d = decimal.Decimal(t[:-1] if power else t).scaleb(power)
+    except decimal.DecimalException:  # not a number, or past the context's exponent
         raise ValueError(f"not an integer: {text!r}") from None
     # adjusted() is the power of ten: "1e999999999" would take minutes to build as an int
     if not d.is_finite() or d.adjusted() > 100 or d != d.to_integral_value():
