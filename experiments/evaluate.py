@@ -270,7 +270,7 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
           f"{iteration} iteration(s) ({iteration * s.env_steps_per_iteration} env steps), "
           f"evaluation seed {args.seed}")
 
-    def run(record: bool):
+    def run(states, record: bool):
         try:
             return evaluate_states(trainer, states, i, args.seed, record=record)
         except jax.errors.JaxRuntimeError as e:  # the episodes run as one batch
@@ -283,7 +283,7 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
     # the printed numbers are always the program behind eval.csv's: the one that also returns
     # the states a DMC video draws is another compile, whose rounding may part from it
     try:
-        ev = run(False)
+        ev = run(states, False)
     except ValueError as e:
         return fail(e)
     for si, seed in enumerate(seeds):
@@ -294,13 +294,16 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
         print(line, flush=True)
     if video is None:
         return 0
-    try:
-        drawn = ev if mw else run(True)  # MetaWorld replays on the host instead
-    except ValueError as e:
-        return fail(e)
     shown = seeds[0] if args.video_seed is None else args.video_seed
-    return _record(trainer, states, i, drawn, args.seed, seeds.index(shown), shown, video,
-                   evaluated_return=float(ev["eval_returns"][seeds.index(shown)][0]))
+    si = seeds.index(shown)
+    evaluated = float(ev["eval_returns"][si][0])
+    if not mw:  # MetaWorld replays on the host; DMC draws the states of the shown seed alone
+        states, si = jax.tree.map(lambda x: x[si:si + 1], states), 0
+        try:
+            ev = run(states, True)
+        except ValueError as e:
+            return fail(e)
+    return _record(trainer, states, i, ev, args.seed, si, shown, video, evaluated)
 
 
 def _record(trainer, states, i: int, ev: dict, seed: int, si: int, shown: int,
