@@ -34,9 +34,13 @@ envs() {
 # (a compile beside a timed call slows it: BENCHMARKS.md).
 side_by_side() {  # "name|command" ...
   export QTTDM_BENCH_BARRIER=$OUT/barrier:$# QTTDM_BENCH_LOCK=$OUT/gpu.lock XLA_PYTHON_CLIENT_PREALLOCATE=false
-  rm -rf "$OUT/barrier"
-  local s
-  for s in "$@"; do step "${s%%|*}" 1500 ${s#*|} --json "$OUT/${s%%|*}.json" & done
+  rm -rf "$OUT/barrier" && mkdir -p "$OUT/barrier"
+  local s n
+  for s in "$@"; do
+    n=${s%%|*}
+    # a row counts itself in when its command ends, however it ends (a failed import, a kill)
+    ( export QTTDM_BENCH_ROW=$n; step "$n" 1500 ${s#*|} --json "$OUT/$n.json"; touch "$OUT/barrier/$n" ) &
+  done
   wait
   unset QTTDM_BENCH_BARRIER QTTDM_BENCH_LOCK XLA_PYTHON_CLIENT_PREALLOCATE
 }

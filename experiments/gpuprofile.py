@@ -25,6 +25,7 @@ import jax
 
 LOCK_ENV = "QTTDM_BENCH_LOCK"
 BARRIER_ENV = "QTTDM_BENCH_BARRIER"  # "DIR:N"
+ROW_ENV = "QTTDM_BENCH_ROW"  # the name a process arrives under (default: its pid)
 BARRIER_TIMEOUT_S = 1200.0
 
 
@@ -39,11 +40,17 @@ def _barrier() -> tuple[str, int] | None:
 
 
 def arrive() -> None:
-    """Count this process in at $QTTDM_BENCH_BARRIER's DIR (once; also at exit, so that one
-    that fails or has nothing to time does not keep the others waiting)."""
+    """Count this process in at $QTTDM_BENCH_BARRIER's DIR, as $QTTDM_BENCH_ROW (once however
+    often it arrives; also at exit, so that one that fails or has nothing to time does not keep
+    the others waiting; the lease script touches the row's name too when its command ends)."""
     if (b := _barrier()) is not None:
         os.makedirs(b[0], exist_ok=True)
-        open(os.path.join(b[0], str(os.getpid())), "a").close()
+        open(os.path.join(b[0], os.environ.get(ROW_ENV) or str(os.getpid())), "a").close()
+
+
+def _arrive_at_exit() -> None:
+    with contextlib.suppress(ValueError, OSError):  # a malformed barrier was named in gpu_turn
+        arrive()
 
 
 @contextlib.contextmanager
@@ -73,8 +80,8 @@ def gpu_turn():
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
-if _barrier() is not None:
-    atexit.register(arrive)
+if os.environ.get(BARRIER_ENV):
+    atexit.register(_arrive_at_exit)
 
 
 def _key(name: str) -> str:

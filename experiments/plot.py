@@ -22,7 +22,7 @@ import numpy as np
 from experiments import Parser, check_output, fail, inform, reference, replacing, run_main
 from experiments.runlog import (EVAL_COLUMNS, KEY_COLUMNS, METRICS_COLUMNS, read_log,
                                 runs_below)
-from qttdm_jax.config import AGENT_KINDS, RESUMABLE, flat
+from qttdm_jax.config import AGENT_KINDS, RESUMABLE, current, flat
 from qttdm_jax.update import MODEL_OF
 
 EVAL_METRICS = tuple(c for c in EVAL_COLUMNS if c not in KEY_COLUMNS)
@@ -94,8 +94,8 @@ def load_run(path: Path, metric: str | None = None) -> Run:
         task, agent = config["task"], config["agent"]["kind"]
         env = reference.episodes_env({k: v for k, v in (config.get("env") or {}).items()
                                       if v is not None})
-        setting = json.dumps({k: v for k, v in flat(config).items() if k not in RESUMABLE},
-                             sort_keys=True)
+        setting = json.dumps({k: v for k, v in current(flat(config)).items()
+                              if k not in RESUMABLE}, sort_keys=True)
     except (OSError, KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{cfg_path} is not a run's config ({type(e).__name__}: {e})") from None
     metric = metric or default_metric(task)

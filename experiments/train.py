@@ -294,13 +294,15 @@ def size_hint(preset: str, platform: str) -> str | None:
             "24 GiB machine; --preset tiny is the size for a CPU (README)")
 
 
-def shape_notes(config: ExperimentConfig, seeds: int, chunk: int, iterations: int) -> list[str]:
-    """Notes for a --chunk past the run's iterations and for MetaWorld worker processes that no
-    lane keeps busy (the lanes: an env per seed, or an evaluation episode per seed)."""
+def shape_notes(config: ExperimentConfig, seeds: int, chunk: int, eval_iterations) -> list[str]:
+    """Notes for a --chunk past the longest device call the run can make (a call ends at each
+    evaluation, `eval_iterations`) and for MetaWorld worker processes that no lane keeps busy
+    (the lanes: an env per seed, or an evaluation episode per seed)."""
     notes = []
-    if chunk > iterations:
-        notes.append(f"note: --chunk {chunk} is more than the run's {iterations} iteration(s): "
-                     "they run as one device call, checkpointed only at its end")
+    longest = max(e - p for p, e in zip((-1,) + tuple(eval_iterations), eval_iterations))
+    if chunk > longest:
+        notes.append(f"note: --chunk {chunk} acts as {longest}: a device call ends at each "
+                     f"evaluation, here at most {longest} iteration(s) apart")
     lanes = seeds * max(config.train.envs_per_seed, config.train.eval_episodes)
     if (config.env.workers or 1) > lanes:
         notes.append(f"note: env.workers={config.env.workers} starts more MetaWorld processes "
@@ -343,7 +345,7 @@ def main(argv=None) -> int:
                    f"of iterations (an episode of every env): the run takes {total} env steps")
         for hint in (simulator_hint(plan.config, len(plan.seeds), jax.default_backend()),
                      size_hint(plan.command.get("preset"), jax.default_backend()),
-                     *shape_notes(plan.config, len(plan.seeds), args.chunk, s.iterations)):
+                     *shape_notes(plan.config, len(plan.seeds), args.chunk, s.eval_iterations)):
             if hint:
                 inform(hint)
         saved_trainer = None if plan.saved is None else make_train(plan.saved, env)

@@ -60,9 +60,12 @@ def parse_int(text: str) -> int:
     t = text.strip()
     power = _SUFFIXES.get(t[-1:].lower(), 0)
     try:
-        d = decimal.Decimal(t[:-1] if power else t).scaleb(power)
-    except decimal.DecimalException:  # not a number, or past the context's exponent
+        d = decimal.Decimal(t[:-1] if power else t)
+    except decimal.InvalidOperation:
         raise ValueError(f"not an integer: {text!r}") from None
+    if d.is_finite():  # the suffix moves the exponent: exact, where scaleb rounds to 28 digits
+        sign, digits, exp = d.as_tuple()
+        d = decimal.Decimal((sign, digits, exp + power))
     # adjusted() is the power of ten: "1e999999999" would take minutes to build as an int
     if not d.is_finite() or d.adjusted() > 100 or d != d.to_integral_value():
         raise ValueError(f"not an integer: {text!r}")

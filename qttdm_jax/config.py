@@ -277,12 +277,7 @@ class ExperimentConfig:
     def from_dict(cls, d: dict[str, Any]) -> "ExperimentConfig":
         """The inverse of `to_dict`, with `override`'s checks of sections, keys and values; a
         removed key that a saved run holds is dropped where its value is what the code now does."""
-        items = flat(d)
-        for key, now in RETIRED.items():
-            if key in items and (was := items.pop(key)) != now:
-                raise ValueError(f"{key}={was!r}: the option is removed (only {now!r}, what every "
-                                 "run now does, is read)")
-        return override(cls(), *items.items())
+        return override(cls(), *current(flat(d)).items())
 
 
 def flat(d: dict[str, Any]) -> dict[str, Any]:
@@ -300,6 +295,17 @@ RESUMABLE = ("train.env_steps", "env.workers")  # what a resumed run may change
 # Keys removed from the config, with the value that a run saved before still reads as.
 # planner.unroll_iterations (removed 2026-12-25): slower inside the training program (BENCHMARKS).
 RETIRED = {"planner.unroll_iterations": False}
+
+
+def current(items: dict[str, Any]) -> dict[str, Any]:
+    """A saved run's `flat` config without the RETIRED keys that hold their retired value;
+    ValueError naming one that holds another."""
+    items = dict(items)
+    for key, now in RETIRED.items():
+        if key in items and (was := items.pop(key)) != now:
+            raise ValueError(f"{key}={was!r}: the option is removed (only {now!r}, what every "
+                             "run now does, is read)")
+    return items
 
 
 def differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:

@@ -761,20 +761,26 @@ def test_the_simulator_hint_is_given_only_where_mujoco_c_is_measured_faster():
         assert cli.simulator_hint(make_config(task, "qt-tdm", "paper"), 1, "gpu") is None
 
 
-def test_a_chunk_past_the_run_and_idle_workers_are_noted():
-    """--chunk 12 of a 10-iteration run runs it as one call; 2 seeds of the tiny preset have at
-    most 2 x 2 lanes (its 2 evaluation episodes a seed), so env.workers=4 is fine and 9 leaves
-    5 idle."""
+def test_a_chunk_past_the_longest_call_and_idle_workers_are_noted():
+    """Evaluations after iterations 3, 7 and 9 (10K env steps of 1000-step iterations, one every
+    4000) end the device calls: 4 iterations at most, so --chunk 5 acts as 4. 2 seeds of the tiny
+    preset have at most 2 x 2 lanes (its 2 evaluation episodes a seed): env.workers=4 is fine,
+    9 leaves 5 idle."""
     from qttdm_jax.config import make_config
+    from qttdm_jax.train import make_schedule
 
+    walker = make_config("walker-walk", "qt-tdm", "tiny",
+                         ["train.env_steps=10000", "train.eval_every=4000"])
+    evals = make_schedule(walker).eval_iterations
+    assert evals == (3, 7, 9)
+    assert cli.shape_notes(walker, 1, 4, evals) == []
+    (note,) = cli.shape_notes(walker, 1, 5, evals)
+    assert "--chunk 5 acts as 4" in note and "at most 4 iteration(s) apart" in note
     mw = make_config("mw-hammer", "qt-tdm", "tiny", ["env.workers=4"])
-    assert cli.shape_notes(mw, 2, 10, 10) == []
-    (note,) = cli.shape_notes(mw, 2, 12, 10)
-    assert "--chunk 12 is more than the run's 10 iteration(s)" in note
+    assert cli.shape_notes(mw, 2, 1, (9,)) == []
     idle = make_config("mw-hammer", "qt-tdm", "tiny", ["env.workers=9"])
-    (note,) = cli.shape_notes(idle, 2, 1, 10)
+    (note,) = cli.shape_notes(idle, 2, 1, (9,))
     assert "the 4 lane(s)" in note and "5 of them stay idle" in note
-    assert cli.shape_notes(make_config("walker-walk", "qt-tdm", "tiny"), 1, 1, 10) == []
 
 
 def test_the_paper_preset_on_a_cpu_is_told_of_tiny(tmp_path):

@@ -65,14 +65,17 @@ def test_bad_overrides_name_the_field(assignment, words):
                                         ("123456789012345678", 123456789012345678),
                                         ("1.23456789012345678e17", 123456789012345678),
                                         ("500k", 500_000), ("1M", 1_000_000),
-                                        ("1.5m", 1_500_000)])
+                                        ("1.5m", 1_500_000),
+                                        ("123456789012345678901234567891",
+                                         123456789012345678901234567891)])
 def test_an_integer_field_reads_exponent_and_suffix_forms_exactly(raw, value):
     # a float in between would round the last two (past 2**53)
     assert override(make_config("walker-walk"), f"train.env_steps={raw}").train.env_steps == value
 
 
 @pytest.mark.parametrize("raw", ["1.5", "1e-1", "inf", "nan", "1e999999999", "0x10", "",
-                                 "k", "1.0001k", "1e999999999k", "5g"])
+                                 "k", "1.0001k", "1e999999999k", "5g",
+                                 "12345678901234567890123456789.1"])
 def test_an_integer_field_refuses_what_is_not_one(raw):
     with pytest.raises(ValueError, match=r"for train\.env_steps: accepted values are integers"):
         override(make_config("walker-walk"), f"train.env_steps={raw}")

@@ -105,16 +105,21 @@ def test_gpu_turn_waits_at_the_barrier_for_every_process(tmp_path):
 
 def test_a_process_that_ends_without_a_turn_still_arrives(tmp_path):
     """One that fails or has nothing to time must not keep the others waiting: it counts itself
-    in at exit."""
+    in at exit, under its row's name, once however often it arrives (the lease script touches
+    the name again when the row ends)."""
     import os
     import subprocess
     import sys
 
     barrier = tmp_path / "barrier"
-    env = dict(os.environ, **{gpuprofile.BARRIER_ENV: f"{barrier}:3"})
+    env = dict(os.environ, **{gpuprofile.BARRIER_ENV: f"{barrier}:3", gpuprofile.ROW_ENV: "r1"})
     r = subprocess.run([sys.executable, "-c", "from experiments import gpuprofile\n"
-                        "raise SystemExit(3)"], env=env)
-    assert r.returncode == 3 and len(os.listdir(barrier)) == 1
+                        "gpuprofile.arrive()\nraise SystemExit(3)"], env=env)
+    assert r.returncode == 3 and os.listdir(barrier) == ["r1"]
+    bad = dict(os.environ, **{gpuprofile.BARRIER_ENV: "no-count"})
+    r = subprocess.run([sys.executable, "-c", "from experiments import gpuprofile"], env=bad,
+                       capture_output=True, text=True)
+    assert r.returncode == 0 and not r.stderr  # named where it is used (below), not at import
 
 
 def test_a_malformed_barrier_names_the_variable(monkeypatch):

@@ -97,6 +97,17 @@ def test_runs_with_the_same_steps_are_pooled(tmp_path, close_figures):
     assert "2 seeds" in label and list(x) == [500, 1000] and list(y) == [2.0, 4.0]
 
 
+def test_a_run_saved_before_an_option_was_removed_pools_with_a_new_one(tmp_path, close_figures):
+    """planner.unroll_iterations=false (config.json before 2026-12-25) is every run's setting
+    now: the old run and a new one of the same setting are one curve of 2 seeds."""
+    old = make_run(tmp_path, "old", evals=[(0, 500, 1.0, 0), (0, 1000, 2.0, 0)],
+                   sections={"planner": {"horizon": 3, "unroll_iterations": False}})
+    new = make_run(tmp_path, "new", evals=[(1, 500, 3.0, 0), (1, 1000, 6.0, 0)],
+                   sections={"planner": {"horizon": 3}})
+    ((label, (x, y, _)),) = curves(plot.figure([old, new]).axes[0]).items()
+    assert label == "qt-tdm (2 seeds)" and list(y) == [2.0, 4.0]
+
+
 def test_the_band_is_one_std_over_the_seeds_either_side_of_the_mean(tmp_path, close_figures):
     a = make_run(tmp_path, "a", evals=[(0, 500, 1.0, 0), (0, 1000, 2.0, 0)])
     b = make_run(tmp_path, "b", evals=[(0, 500, 3.0, 0), (0, 1000, 6.0, 0)])
