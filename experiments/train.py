@@ -298,8 +298,10 @@ def shape_notes(config: ExperimentConfig, seeds: int, chunk: int, eval_iteration
     """Notes for a --chunk past the longest device call the run can make (a call ends at each
     evaluation, `eval_iterations`) and for MetaWorld worker processes that no lane keeps busy
     (the lanes: an env per seed, or an evaluation episode per seed)."""
+    from qttdm_jax.train import eval_periods  # imports jax: after the flags are checked
+
     notes = []
-    longest = max(e - p for p, e in zip((-1,) + tuple(eval_iterations), eval_iterations))
+    longest = max(length for length, _ in eval_periods(eval_iterations))
     if chunk > longest:
         notes.append(f"note: --chunk {chunk} acts as {longest}: a device call ends at each "
                      f"evaluation, here at most {longest} iteration(s) apart")

@@ -272,7 +272,7 @@ class Trainer:
         state = self.init(key)
         metrics, evals = [], []
         start = 0
-        for length, count in _periods(self.schedule.eval_iterations):
+        for length, count in eval_periods(self.schedule.eval_iterations):
             def period(state, p, start=start, length=length):
                 first = start + p * length
                 state, m = self.run(state, first, length)
@@ -305,7 +305,7 @@ def evaluation_key(run_key: jax.Array, iteration) -> jax.Array:
     return jax.random.fold_in(jax.random.fold_in(run_key, iteration), _EVAL_STREAM)
 
 
-def _periods(eval_iterations: tuple[int, ...]) -> list[tuple[int, int]]:
+def eval_periods(eval_iterations: tuple[int, ...]) -> list[tuple[int, int]]:
     """Runs of equal evaluation periods: [(iterations per period, periods), ...]."""
     lengths = [e - p for p, e in zip((-1,) + tuple(eval_iterations), eval_iterations)]
     return [(length, len(list(run))) for length, run in itertools.groupby(lengths)]
