@@ -135,9 +135,6 @@ def _resume_plan(args, out: Path, extra: list[str]) -> Plan:
             raise ValueError(f"--env-steps={args.env_steps} is smaller than the run's budget "
                              f"({saved.train.env_steps}): a resumed run can only be extended")
         config = override(config, ("train.env_steps", args.env_steps))
-        if args.env_steps > saved.train.env_steps:
-            inform(f"note: the run's budget grows from {saved.train.env_steps} to "
-                   f"{args.env_steps} env steps")
     from qttdm_jax import checkpoint
 
     if checkpoint.latest_step(out / "checkpoints") is None:
@@ -341,16 +338,19 @@ def main(argv=None) -> int:
 
         env = envs.make(plan.config.task, **plan.config.env.overrides())
         trainer = make_train(plan.config, env)  # budget errors before --out is touched
+        saved_trainer = None if plan.saved is None else make_train(plan.saved, env)
         s = trainer.schedule
         if (total := s.iterations * s.env_steps_per_iteration) != plan.config.train.env_steps:
             inform(f"note: train.env_steps={plan.config.train.env_steps} is not a whole number "
                    f"of iterations (an episode of every env): the run takes {total} env steps")
+        if saved_trainer is not None and (
+                was := saved_trainer.schedule.iterations * s.env_steps_per_iteration) < total:
+            inform(f"note: the run's budget grows from {was} to {total} env steps")
         for hint in (simulator_hint(plan.config, len(plan.seeds), jax.default_backend()),
                      size_hint(plan.command.get("preset"), jax.default_backend()),
                      *shape_notes(plan.config, len(plan.seeds), args.chunk, s.eval_iterations)):
             if hint:
                 inform(hint)
-        saved_trainer = None if plan.saved is None else make_train(plan.saved, env)
         lock.take()
         out = prepare_out(args)
     except ValueError as e:

@@ -78,12 +78,13 @@ def test_resume_of_finished_run_extends_it_exactly(full_run, direct_1280, tmp_pa
 def test_extending_a_run_whose_budget_is_off_the_evaluation_grid_equals_the_larger_run(
         full_run, tmp_path, capsys):
     """640 env steps end with an evaluation (the final one) where a 960-step run has none: the
-    extension to 960 drops it, so that its logs are `full_run`'s (plot pools the two)."""
+    extension to 960 drops it, so that its logs are `full_run`'s (plot pools the two). Asked as
+    900, which rounds up to whole iterations: the note names the budget the run takes."""
     short = tmp_path / "short"
     assert cli.main(args_for(short, "--seeds", "2", steps=640)) == 0
     assert [r["env_step"] for r in read_csv(short / "eval.csv")] == ["480", "480", "640", "640"]
     capsys.readouterr()
-    assert cli.main(["--out", str(short), "--resume", "--env-steps", "960", "--no-progress"]) == 0
+    assert cli.main(["--out", str(short), "--resume", "--env-steps", "900", "--no-progress"]) == 0
     _assert_same_logs(short, full_run)
     err = capsys.readouterr().err  # what changes is said, not found missing later
     assert "note: the run's budget grows from 640 to 960 env steps" in err
