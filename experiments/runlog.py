@@ -139,24 +139,28 @@ class CsvLog:
                 f.write(",".join(self.columns) + "\n")
         self._f = open(self.path, "a", newline="")
 
-    def truncate_to(self, iterations: int, among: Iterable[int] | None = None) -> int:
+    def truncate_to(self, iterations: int, among: Iterable[int] | None = None
+                    ) -> tuple[int, list[dict[str, str]]]:
         """Keep only whole rows of iterations < `iterations` (a torn last line is dropped too),
-        and, if given, `among` them; returns how many rows are kept."""
+        and, if given, `among` them; returns how many rows are kept, and the rows of iterations
+        < `iterations` that `among` left out."""
         self._f.close()
         lines = _whole_lines(self.path)
         check_columns(self.path, self.columns)
         header = ",".join(self.columns)
         col = self.columns.index("iteration")
         among = None if among is None else set(among)
-        keep = []
+        keep, left_out = [], []
         for ln in lines[1:]:
             fields = ln.split(",")
-            if len(fields) == len(self.columns) and int(fields[col]) < iterations and (
-                    among is None or int(fields[col]) in among):
-                keep.append(ln)
+            if len(fields) == len(self.columns) and int(fields[col]) < iterations:
+                if among is None or int(fields[col]) in among:
+                    keep.append(ln)
+                else:
+                    left_out.append(dict(zip(self.columns, fields)))
         _write_atomic(self.path, "\n".join([header] + keep) + "\n")
         self._f = open(self.path, "a", newline="")
-        return len(keep)
+        return len(keep), left_out
 
     def append(self, rows: Iterable[dict[str, Any]]) -> None:
         """Append whole rows and flush them to disk."""

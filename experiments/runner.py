@@ -24,7 +24,7 @@ import numpy as np
 from envs import registry
 from experiments import inform
 from experiments.runlog import (EVAL_COLUMNS, METRICS_COLUMNS, CsvLog, TensorBoard,
-                                read_log, rows_from_eval, rows_from_metrics, write_json_atomic)
+                                rows_from_eval, rows_from_metrics, write_json_atomic)
 from qttdm_jax import checkpoint, replay, sharding
 from qttdm_jax.checkpoint import CheckpointError
 from qttdm_jax.config import differences, flat
@@ -208,22 +208,17 @@ class _Logs:
         self.metrics = CsvLog(out / "metrics.csv", METRICS_COLUMNS)
         self.evals = CsvLog(out / "eval.csv", EVAL_COLUMNS)
         if resume:
-            try:  # an extension's dropped evaluations, named before they go
-                dropped = sorted({int(r["env_step"]) for r in read_log(self.evals.path)[1]
-                                  if int(r["iteration"]) < start
-                                  and int(r["iteration"]) not in evals_at})
-            except (OSError, KeyError, ValueError):  # damaged: truncate_to below says so
-                dropped = []
+            metrics_kept = self.metrics.truncate_to(start)[0]
+            # an extended run drops the old budget's final evaluation where the new budget has
+            # none: its eval.csv is then the larger run's from the start
+            evals_kept, dropped = self.evals.truncate_to(start, among=evals_at)
             if dropped:
-                say(f"note: eval.csv's evaluation at {', '.join(map(str, dropped))} env steps "
+                steps = sorted({int(r["env_step"]) for r in dropped})
+                say(f"note: eval.csv's evaluation at {', '.join(map(str, steps))} env steps "
                     "(the old budget's last, not an evaluation point of the new one) is dropped")
-            kept = (self.metrics.truncate_to(start),
-                    # an extended run drops the old budget's final evaluation where the new
-                    # budget has none: its eval.csv is then the larger run's from the start
-                    self.evals.truncate_to(start, among=evals_at))
             want = (start * envs_per_seed * len(seeds),
                     sum(e < start for e in evals_at) * len(seeds))
-            for log, k, w in zip((self.metrics, self.evals), kept, want):
+            for log, k, w in zip((self.metrics, self.evals), (metrics_kept, evals_kept), want):
                 if k < w:  # damaged or edited outside a run: a run rewrites what it tore
                     say(f"warning: {log.path} lacks {w - k} of the {w} rows of the iterations "
                         f"before {start} that the checkpoint covers; they stay missing")
