@@ -68,30 +68,27 @@ def _lowering(ctx, arg, *, fn, out_shape, out_dtype):
 _host_p.def_impl(_impl)
 _host_p.def_effectful_abstract_eval(_abstract_eval)
 mlir.register_lowering(_host_p, _lowering)
-_FAST: list[bool] = []  # [whether the primitive passed its self-test], decided at first use
 
 
+@functools.cache  # the self-test runs once, at first use
 def _primitive_works() -> bool:
-    if not _FAST:
-        seen = []
+    seen = []
 
-        def echo(x):
-            seen.append(int(x[0, 0]))
-            return x + 1
+    def echo(x):
+        seen.append(int(x[0, 0]))
+        return x + 1
 
-        def body(c, x):
-            return c, _host_p.bind(x, fn=echo, out_shape=(1, 1), out_dtype=np.dtype(np.int32))
+    def body(c, x):
+        return c, _host_p.bind(x, fn=echo, out_shape=(1, 1), out_dtype=np.dtype(np.int32))
 
-        try:
-            # Run now even if called while some function is being traced.
-            with jax.ensure_compile_time_eval():
-                out = jax.jit(lambda xs: jax.lax.scan(body, 0, xs)[1])(
-                    jnp.arange(3, dtype=jnp.int32).reshape(3, 1, 1))
-                ok = seen == [0, 1, 2] and np.asarray(out).ravel().tolist() == [1, 2, 3]
-        except Exception:  # an API this JAX version changed: io_callback still works
-            ok = False
-        _FAST.append(ok)
-    return _FAST[0]
+    try:
+        # Run now even if called while some function is being traced.
+        with jax.ensure_compile_time_eval():
+            out = jax.jit(lambda xs: jax.lax.scan(body, 0, xs)[1])(
+                jnp.arange(3, dtype=jnp.int32).reshape(3, 1, 1))
+            return seen == [0, 1, 2] and np.asarray(out).ravel().tolist() == [1, 2, 3]
+    except Exception:  # an API this JAX version changed: io_callback still works
+        return False
 
 
 def kind() -> str:

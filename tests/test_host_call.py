@@ -145,7 +145,7 @@ def test_io_callback_fallback_gives_the_same_calls(monkeypatch):
     runs = {}
     for kind in ("primitive", "io_callback"):
         if kind == "io_callback":
-            monkeypatch.setattr(host_call, "_FAST", [False])
+            monkeypatch.setattr(host_call, "_primitive_works", lambda: False)
         assert host_call.kind() == kind
         rec = Recorder()
         op = host_call.host_op(rec, W_IN, W_OUT, jnp.float32)
