@@ -203,13 +203,12 @@ def make_task(name: str, base_factory: Callable[[], DMCEnv], overrides: dict[str
     """Task `name`'s base env with `overrides` (checked by `envs.registry.settings`), wrapped in
     the paper's protocol."""
     base = base_factory()
-    caps = {"ls_iterations": overrides["ls_iterations"]} if "ls_iterations" in overrides else {}
-    if caps:
-        base.mj_model.opt.ls_iterations = caps["ls_iterations"]
+    if "ls_iterations" in overrides:
+        base.mj_model.opt.ls_iterations = overrides["ls_iterations"]
         base.mjx_model = put_model(base.mj_model)
     if overrides.get("simulator", "mjx") == "mujoco":
         from envs.dmc.host import HostDMCEnv
 
-        base = HostDMCEnv(base, *name.split("-"), caps)
+        base = HostDMCEnv(base, *name.split("-"))
     repeat = overrides["action_repeat"]
     return wrap(base, repeat, overrides["episode_env_steps"] // repeat)

@@ -87,14 +87,14 @@ class HostDMCEnv(BaseEnv):
 
     host_callbacks = True
 
-    def __init__(self, port, domain: str, task: str, solver_caps: dict[str, int]):
+    def __init__(self, port, domain: str, task: str):
         self.port = port
         self.observation_size, self.action_size = port.observation_size, port.action_size
         self.control_timestep, self.mj_model = port.control_timestep, port.mj_model
         dm = suite.load(domain, task, task_kwargs={"random": 0})
         self._physics, self._task, self._n_sub = dm.physics, dm.task, dm._n_sub_steps
-        for name, cap in solver_caps.items():
-            setattr(self._physics.model.opt, name, cap)
+        # the same XML as the port's model: only an `ls_iterations` override can differ
+        self._physics.model.opt.ls_iterations = port.mj_model.opt.ls_iterations
         self._m, self._d = self._physics.model.ptr, self._physics.data.ptr
         self._lock = threading.Lock()
         self._state_size = mujoco.mj_stateSize(self._m, _STATE)
