@@ -20,9 +20,6 @@ from envs.core import BaseEnv, Env, State, initial_state, stepped, wrap
 from envs import metaworld_host as host
 from envs.metaworld_host import ACTION_SIZE, OBS_SIZE, LanePool
 
-# MetaWorld's Sawyer models: timestep 0.0025 s, frame_skip 5 per env step.
-_CONTROL_TIMESTEP = 0.0125
-
 
 def _bits(x: jax.Array) -> jax.Array:
     return jax.lax.bitcast_convert_type(x, jnp.int32)
@@ -47,12 +44,12 @@ class MetaWorldEnv(BaseEnv):
 
     observation_size = OBS_SIZE
     action_size = ACTION_SIZE
-    control_timestep = _CONTROL_TIMESTEP
+    control_timestep = 0.0125  # MetaWorld's Sawyer models: timestep 0.0025 s, frame_skip 5
     shardable = False  # its host calls are ordered (envs/host_call.py)
     host_callbacks = True
 
-    def __init__(self, task: str, *, episode_env_steps: int, reward_scale: float, max_lanes: int,
-                 workers: int):
+    def __init__(self, task: str, *, episode_env_steps: int, reward_scale: float = 1.0,
+                 max_lanes: int = 128, workers: int = 1):
         self.task = task
         self.episode_env_steps = episode_env_steps
         self.reward_scale = reward_scale
@@ -122,12 +119,9 @@ def _nothing_done(flat):
     return ~jnp.any(flat[:, 2] != 0), fallback
 
 
-_DEFAULTS = dict(reward_scale=1.0, max_lanes=128, workers=1)
-
-
 def make(task: str, *, action_repeat: int, episode_env_steps: int, **overrides: Any) -> Env:
     """The paper's protocol around MetaWorld `task` (e.g. "hammer"); built by `envs.make`
     ("mw-hammer"), which gives the paper's action repeat and episode length and checks them and
     the `overrides` (`envs.registry.SUITE_OVERRIDES`)."""
-    base = MetaWorldEnv(task, episode_env_steps=episode_env_steps, **dict(_DEFAULTS, **overrides))
+    base = MetaWorldEnv(task, episode_env_steps=episode_env_steps, **overrides)
     return wrap(base, action_repeat, episode_env_steps // action_repeat)
