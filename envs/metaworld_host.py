@@ -177,8 +177,7 @@ class LanePool:
                         lane.alive = False
                         lane.failure = f"its worker process {k} died"
             self._abandon(lanes, f"another part of its batch failed in {what}")
-            self.last_error = MetaWorldError(f"{self.name}: {exc}")
-            raise self.last_error from None
+            self._fail(str(exc))
         results = [(rows, result) for (_, rows), result in zip(groups, results)]
         errors = [(int(rows[i]), text) for rows, (_, errs) in results for i, text in errs]
         if not errors:
@@ -197,7 +196,7 @@ class LanePool:
     # ---- receipts -----------------------------------------------------------------------------
     def _fail(self, msg: str):
         self.last_error = MetaWorldError(f"{self.name}: {msg}")
-        raise self.last_error
+        raise self.last_error from None  # from the ShardError in `_execute`: its text is in msg
 
     def _check(self, lanes, gens, ts, what: str) -> np.ndarray:
         """Validates receipts (ts=None: any t) and returns the lanes as int64 [B]."""
@@ -269,11 +268,8 @@ class LanePool:
         pick([i for i, l in enumerate(lanes) if l.t >= self.max_path_length],
              "its episode was over and another reset took the lane")
         while len(taken) < n and len(lanes) < max(self.max_lanes, n):
-            shard = int(np.argmin(load))
-            lanes.append(_Lane(shard=shard))
-            taken.append(len(lanes) - 1)
-            chosen.add(len(lanes) - 1)
-            load[shard] += 1
+            lanes.append(_Lane(shard=int(np.argmin(load))))
+            pick([len(lanes) - 1], "")
         rest = sorted((i for i in range(len(lanes)) if i not in chosen),
                       key=lambda i: lanes[i].last_use)
         for i in rest[: n - len(taken)]:
