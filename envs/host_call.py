@@ -142,7 +142,8 @@ def host_op(callback: Callable, in_width: int, out_width: int, out_dtype,
                          "flat -> (pred, out)")
     checked = _checked(callback, out_width, dtype)
 
-    def flat_call(x):
+    @custom_vmap
+    def op(x):
         if x.ndim < 1 or x.shape[-1] != in_width:
             raise ValueError(f"host op input has shape {x.shape}: accepted shapes are "
                              f"[..., in_width={in_width}]")
@@ -156,10 +157,6 @@ def host_op(callback: Callable, in_width: int, out_width: int, out_dtype,
             pred, fallback = skip(flat)
             out = jax.lax.cond(pred, lambda: jnp.asarray(fallback, dtype), call)
         return out.reshape(lead + (out_width,))
-
-    @custom_vmap
-    def op(x):
-        return flat_call(x)
 
     @op.def_vmap
     def _rule(axis_size, in_batched, x):
