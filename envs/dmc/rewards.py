@@ -19,7 +19,7 @@ DEFAULT_VALUE_AT_MARGIN = 0.1
 
 
 def sigmoids(x: jax.Array, value_at_1: float, sigmoid: str) -> jax.Array:
-    """1 at `x == 0`, `value_at_1` at `|x| == 1`, decreasing in `|x|` (shape of `x`)."""
+    """1 at `x == 0`, `value_at_1` at `|x| == 1`, decreasing in `|x|` (float32 `x`, shape kept)."""
     if sigmoid not in SIGMOIDS:
         raise ValueError(f"invalid sigmoid={sigmoid!r}: accepted values are {', '.join(SIGMOIDS)}")
     # linear reaches exactly 0 at a finite distance, so 0 is a meaningful value there
@@ -27,7 +27,6 @@ def sigmoids(x: jax.Array, value_at_1: float, sigmoid: str) -> jax.Array:
     if not (0 <= value_at_1 < 1 and (zero_ok or value_at_1 > 0)):
         raise ValueError(f"invalid value_at_margin={value_at_1!r} for sigmoid {sigmoid!r}: "
                          f"accepted values are {'0 <=' if zero_ok else '0 <'} value_at_margin < 1")
-    x = jnp.asarray(x, jnp.float32)
     if sigmoid == "gaussian":
         scale = math.sqrt(-2.0 * math.log(value_at_1))
         return jnp.exp(-0.5 * (x * scale) ** 2)
