@@ -165,9 +165,7 @@ class HostDMCEnv(BaseEnv):
                     if done_steps < repeat:  # what an error in the next step falls back to
                         mujoco.mj_getState(self._m, self._d, kept, _STATE)
                 out[i], obs[i] = self._read()
-            except PhysicsError:
-                # as on MJX: the decision keeps its earlier control steps' reward and the last
-                # finite observation, and the state stays bad so that it is flagged until a reset
+            except PhysicsError:  # as on MJX (see the class docstring)
                 error[i], partial[i] = True, done_steps > 0
                 if partial[i]:
                     mujoco.mj_setState(self._m, self._d, kept, _STATE)
