@@ -135,16 +135,7 @@ class DMCEnv(BaseEnv):
         self.action_size = int(mj_model.nu)
         self.control_timestep = float(mj_model.opt.timestep) * self.n_sub_steps
 
-    # -- task hooks ------------------------------------------------------------------------
-    def _initial_data(self, draws: jax.Array) -> mjx.Data:
-        raise NotImplementedError
-
-    def _observe(self, data: mjx.Data) -> jax.Array:
-        raise NotImplementedError
-
-    def _reward(self, data: mjx.Data) -> jax.Array:
-        raise NotImplementedError
-
+    # -- task hooks (the others are the subclass's: see the class docstring) ----------------
     def _success(self, data: mjx.Data, reward: jax.Array) -> jax.Array:
         return jnp.zeros((), jnp.float32)
 
