@@ -195,13 +195,12 @@ def dump(args, results: list[dict], **extra) -> None:
                                       "overrides": args.set, "results": results, **extra})
 
 
-def report(args, results: list[dict], columns, **extra) -> str:
-    """Print the device line and the table of `results`, write `--json`; returns the device's
-    name."""
+def report(args, results: list[dict], columns) -> str:
+    """Print the device line and the table of `results` (`dump` wrote --json after the last
+    row); returns the device's name."""
     device = jax.devices()[0].device_kind
     print(f"device: {device}; task {args.task}, agent {args.agent}, preset {args.preset}")
     print(format_table(results, columns))
-    dump(args, results, **extra)
     return device
 
 
@@ -248,8 +247,7 @@ def main(argv=None) -> int:
             dump(args, results, precision=args.precision, config=configs[0].to_dict())
     cols = COLUMNS + tuple(k for k in ("kernels_per_decision", "gpu_busy_ms_per_decision",
                                        "gpu_busy_fraction") if any(k in r for r in results))
-    device = report(args, results, cols, precision=args.precision,
-                    config=configs[0].to_dict())
+    device = report(args, results, cols)
     if args.plot:
         plot(results, args.plot, f"{args.task} / {args.agent} on {device}")
     return 0
