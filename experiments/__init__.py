@@ -39,12 +39,11 @@ def fail(msg) -> int:
 
 
 def int_in(least: int | None, most: int | None = None, *, many: bool = False):
-    """An argparse type: an integer from `least` to `most` (no bound where None), written as
-    `checks.parse_int` reads it (5e5 and 500k too), or with `many` comma-separated ones, e.g.
-    1,64,1024."""
-    accepted = ("integers" + (f" {least} to {most}" if None not in (least, most)
-                              else f" >= {least}" if least is not None
-                              else f" <= {most}" if most is not None else ""))
+    """An argparse type: an integer from `least` to `most` (no bound where None; an upper one
+    comes with a lower), written as `checks.parse_int` reads it (5e5 and 500k too), or with
+    `many` comma-separated ones, e.g. 1,64,1024."""
+    accepted = "integers" + (f" {least} to {most}" if most is not None
+                             else f" >= {least}" if least is not None else "")
     accepted += ", comma-separated" if many else ""
 
     def parse(text: str):
