@@ -104,10 +104,6 @@ def evaluate_states(trainer, states, iteration: int, seed: int = 0, record: bool
     return jax.device_get(fn(states, jnp.int32(iteration)))
 
 
-def _is_metaworld(trainer) -> bool:
-    return trainer.config.task.startswith("mw-")
-
-
 # ---- rendering --------------------------------------------------------------------------------
 def _drift_warning(drift, say) -> None:
     """Says from which decision the replay (what the video shows) leaves the evaluated episode;
@@ -265,7 +261,7 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
         return fail(f"the checkpoint in {out / 'checkpoints'} holds no finished iteration")
     s = trainer.schedule
     i = iteration - 1  # the last iteration done
-    mw = _is_metaworld(trainer)
+    mw = config.task.startswith("mw-")
     print(f"{config.task} / {config.agent.kind}: {episodes} evaluation episode(s) per seed after "
           f"{iteration} iteration(s) ({iteration * s.env_steps_per_iteration} env steps), "
           f"evaluation seed {args.seed}")
@@ -313,9 +309,9 @@ def _record(trainer, states, i: int, ev: dict, seed: int, si: int, shown: int,
     the printed numbers' program computed it."""
     from qttdm_jax import bins
 
-    env = trainer.env
+    env, mw = trainer.env, trainer.config.task.startswith("mw-")
     try:
-        if _is_metaworld(trainer):
+        if mw:
             k_reset = trainer.evaluation_reset_key(_eval_keys(states, seed)[si], i)
             actions = np.asarray(bins.from_bins(ev["eval_first_actions"][si],
                                                 trainer.config.agent.num_bins))
@@ -334,7 +330,7 @@ def _record(trainer, states, i: int, ev: dict, seed: int, si: int, shown: int,
     drawn = float(ev["eval_returns"][si][0])
     line = (f"video: seed {shown}, episode 0, return {drawn:.3f}, "
             f"{len(frames)} frames (one per decision) at {fps:.3g} fps -> {video}")
-    if _is_metaworld(trainer):
+    if mw:
         line += f" (success at the end: {bool(ev['eval_successes'][si][0] > 0)})"
     print(line)
     parted_warning(drawn, evaluated_return, inform)
