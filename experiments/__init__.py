@@ -232,18 +232,15 @@ def inform(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-class _AbslFilter(logging.Filter):
-    """Drops MuJoCo's deprecation warning for dm_control's `settotalmass` attribute."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        return not (record.levelno == logging.WARNING
-                    and str(record.msg).startswith(_SETTOTALMASS))
+def _drop_settotalmass(record: logging.LogRecord) -> bool:
+    """A logging filter: drops MuJoCo's deprecation warning for dm_control's `settotalmass`."""
+    return not (record.levelno == logging.WARNING and str(record.msg).startswith(_SETTOTALMASS))
 
 
 def _filter_absl() -> None:
     logger = logging.getLogger("absl")  # absl.logging has made it an ABSLLogger by now
-    if not any(isinstance(f, _AbslFilter) for f in logger.filters):
-        logger.addFilter(_AbslFilter())
+    if _drop_settotalmass not in logger.filters:
+        logger.addFilter(_drop_settotalmass)
 
 
 def _run_warp_quietly(exec_module):
