@@ -300,19 +300,17 @@ def figure(run_dirs: list[Path], metric: str | None = None):
     return fig
 
 
-def save(fig, out: Path) -> None:
-    """Write `fig` to `out` (its folder created), atomically; OSError/ValueError on failure."""
-    check_output(out, "--out", image=True)
-    with replacing(out) as tmp:
-        fig.savefig(tmp, dpi=120, format=out.suffix.lower().lstrip("."))
-
-
 def plot(run_dirs: list[Path], out: Path, metric: str | None = None) -> None:
+    """Write the runs' figure to `out` (its folder created), atomically; OSError/ValueError on
+    failure."""
     import matplotlib.pyplot as plt
 
     fig = figure(run_dirs, metric)
+    out = Path(out)
     try:
-        save(fig, Path(out))
+        check_output(out, "--out", image=True)
+        with replacing(out) as tmp:
+            fig.savefig(tmp, dpi=120, format=out.suffix.lower().lstrip("."))
     finally:
         plt.close(fig)
 
