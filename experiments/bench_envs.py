@@ -28,8 +28,7 @@ from experiments.runlog import write_json_atomic
 
 
 def bench_task(task: str, batches: list[int], steps: int, repeats: int, autoreset: bool,
-               seed: int = 0, ls_iterations: int | None = None, simulator: str = "mjx",
-               on_row=None) -> dict:
+               seed: int, ls_iterations: int | None, simulator: str, on_row) -> dict:
     """The report of `task` at each batch; `on_row(report so far)` after each measured row."""
     overrides = {"simulator": simulator, "ls_iterations": ls_iterations}
     env = envs.make(task, **overrides)
@@ -78,8 +77,7 @@ def bench_task(task: str, batches: list[int], steps: int, repeats: int, autorese
         # each row as it is measured, so a run stopped by a time limit keeps what it had
         print(json.dumps({"task": task, **overrides, **results[-1]}),
               file=sys.stderr, flush=True)
-        if on_row is not None:
-            on_row(report)
+        on_row(report)
     return report
 
 
