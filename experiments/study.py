@@ -202,12 +202,11 @@ def report(out: Path) -> str:
              "|---|---|---|---|---|---|---|---|---|"]
     unrun = []  # (task, reference) of the tasks with a reference and no finished run
     for task in TASKS:
-        ref_path = out / task / "random.json"
+        ref_path, mw = out / task / "random.json", task.startswith("mw-")
         ref = None
         if ref_path.is_file():
             try:  # DMC's table gives no success rate: its file needs none
-                ref = reference.read(ref_path, reference.COLUMNS if task.startswith("mw-")
-                                     else ("returns",))
+                ref = reference.read(ref_path, reference.COLUMNS if mw else ("returns",))
             except ValueError as e:
                 inform(f"warning: {e}; the table gives '?' for its random columns")
             if ref is not None and ref["task"] not in (None, task):
@@ -233,7 +232,6 @@ def report(out: Path) -> str:
                 row_ref = None
             rets = [float(r["return_mean"]) for r in rows]
             succ = [float(r["success_rate"]) for r in rows]
-            mw = task.startswith("mw-")
             if row_ref is not None:
                 rr = row_ref["returns"]
                 rand, rand_s = reference.summary(row_ref)
