@@ -239,7 +239,7 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
     from experiments.runner import restore_run
     from experiments.train import compile_cache
     from qttdm_jax import checkpoint
-    from qttdm_jax.config import override
+    from qttdm_jax.config import METAWORLD_TASKS, override
     from qttdm_jax.train import make_train
 
     compile_cache(not args.no_compile_cache)
@@ -261,7 +261,7 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
         return fail(f"the checkpoint in {out / 'checkpoints'} holds no finished iteration")
     s = trainer.schedule
     i = iteration - 1  # the last iteration done
-    mw = config.task.startswith("mw-")
+    mw = config.task in METAWORLD_TASKS
     print(f"{config.task} / {config.agent.kind}: {episodes} evaluation episode(s) per seed after "
           f"{iteration} iteration(s) ({iteration * s.env_steps_per_iteration} env steps), "
           f"evaluation seed {args.seed}")
@@ -305,8 +305,9 @@ def _record(trainer, states, i: int, ev: dict, seed: int, si: int, shown: int,
     `ev`, the recording program's evaluation; `evaluated_return` is that episode's return as
     the printed numbers' program computed it."""
     from qttdm_jax import bins
+    from qttdm_jax.config import METAWORLD_TASKS
 
-    env, mw = trainer.env, trainer.config.task.startswith("mw-")
+    env, mw = trainer.env, trainer.config.task in METAWORLD_TASKS
     try:
         if mw:
             k_reset = trainer.evaluation_reset_key(_eval_keys(states, seed)[si], i)

@@ -22,7 +22,7 @@ import numpy as np
 from experiments import Parser, check_output, fail, inform, reference, replacing, run_main
 from experiments.runlog import (EVAL_COLUMNS, KEY_COLUMNS, METRICS_COLUMNS, read_log,
                                 runs_below)
-from qttdm_jax.config import AGENT_KINDS, RESUMABLE, current, flat
+from qttdm_jax.config import AGENT_KINDS, METAWORLD_TASKS, RESUMABLE, current, flat
 from qttdm_jax.update import MODEL_OF
 
 EVAL_METRICS = tuple(c for c in EVAL_COLUMNS if c not in KEY_COLUMNS)
@@ -35,7 +35,7 @@ _LABELS = {"return_mean": "episode return", "return_std": "std of the episode re
 
 
 def default_metric(task: str) -> str:
-    return "success_rate" if task.startswith("mw-") else "return_mean"
+    return "success_rate" if task in METAWORLD_TASKS else "return_mean"
 
 
 def check_metric(metric: str | None) -> None:

@@ -27,12 +27,13 @@ from experiments import (OutLock, Parser, as_flag, check_output, fail, inform, p
                          reference, replacing, run_main, set_keys)
 from experiments.reference import random_reference
 from experiments.runlog import read_log
-from qttdm_jax.config import AGENTS, RESUMABLE, SIZE_PRESETS, TASKS, ExperimentConfig
+from qttdm_jax.config import (AGENTS, METAWORLD_TASKS, RESUMABLE, SIZE_PRESETS, TASKS,
+                              ExperimentConfig)
 
 # Env steps per task sized to a short CPU run of the `tiny` preset with 2 seeds (BENCHMARKS.md):
 # a decision costs the same everywhere, so tasks with less action repeat (walker: 2) get fewer.
 BUDGETS = {"walker-walk": 30_000, "cheetah-run": 50_000, "reacher-easy": 50_000,
-           **{t: 50_000 for t in TASKS if t.startswith("mw-")}}
+           **{t: 50_000 for t in METAWORLD_TASKS}}
 def _budgets_text() -> str:
     """BUDGETS in words: the exceptions by name, then the most common budget."""
     common = collections.Counter(BUDGETS.values()).most_common(1)[0][0]
@@ -202,7 +203,7 @@ def report(out: Path) -> str:
              "|---|---|---|---|---|---|---|---|---|"]
     unrun = []  # (task, reference) of the tasks with a reference and no finished run
     for task in TASKS:
-        ref_path, mw = out / task / "random.json", task.startswith("mw-")
+        ref_path, mw = out / task / "random.json", task in METAWORLD_TASKS
         ref = None
         if ref_path.is_file():
             try:  # DMC's table gives no success rate: its file needs none
@@ -386,7 +387,7 @@ def study(args, tasks: list[str], agents: list[str], out: Path, references: dict
         if not agents:  # --agents none: the references are what was asked for
             ref = reference.read(ref_path)
             ret, success = reference.summary(ref)
-            success = f", success {success}" if task.startswith("mw-") else ""
+            success = f", success {success}" if task in METAWORLD_TASKS else ""
             print(f"{task}: random return {ret}{success} over {ref['episodes']} episodes "
                   f"({ref_path})", flush=True)
         for agent in agents:
