@@ -142,10 +142,8 @@ def sequence_returns(cfg: ExperimentConfig, models: Models, params: Any, obs: ja
     obs0 = jnp.broadcast_to(obs, (batch,) + obs.shape)
     with jax.named_scope("rollout"):
         next_obs, reward = models.rollout(params, obs0, bins)
-    for name, x, shape in (("next_obs", next_obs, (batch, bins.shape[1], obs.shape[0])),
-                           ("reward", reward, (batch, bins.shape[1]))):
-        if tuple(x.shape) != shape:
-            raise ValueError(f"models.rollout {name} has shape {tuple(x.shape)}: expected {shape}")
+    checks.shape("models.rollout next_obs", next_obs, (batch, bins.shape[1], obs.shape[0]))
+    checks.shape("models.rollout reward", reward, (batch, bins.shape[1]))
     value = _terminal_value(cfg, models, params, next_obs[:, -1], key)
     return discounted_return(reward, value, cfg.agent.discount)
 
