@@ -225,9 +225,7 @@ def _validate(cfg: ExperimentConfig, models: Models, pstate: PlannerState, obs: 
     for name in needed:
         checks.require(getattr(models, name) is not None, f"models.{name}", None,
                        f"callables (agent.kind={agent.kind!r} needs it)")
-    if not agent.plans:
-        return
-    if pstate.mean.ndim != 2 or pstate.mean.shape[0] != p.horizon:
+    if agent.plans and (pstate.mean.ndim != 2 or pstate.mean.shape[0] != p.horizon):
         raise ValueError(f"pstate.mean has shape {tuple(pstate.mean.shape)}: expected "
                          f"[planner.horizon={p.horizon}, N] (build it with init_state(cfg, N))")
 
