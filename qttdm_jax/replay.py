@@ -170,13 +170,12 @@ def segment_indices(buffer: Buffer, key, batch: int, length: int,
 def gather_segments(buffer: Buffer, episode, start, length: int) -> dict[str, jax.Array]:
     """The TDM batch (paper eq. 8) at given indices: {"obs": [B, L+1, M] (s_start .. s_start+L),
     "action_bins": [B, L, N] int32, "reward": [B, L]}."""
-    steps = start[:, None] + jnp.arange(length)  # [B, L]
+    steps = start[:, None] + jnp.arange(length + 1)  # [B, L+1]; transitions: the first L
     ep = episode[:, None]
-    obs_steps = start[:, None] + jnp.arange(length + 1)
     return {
-        "obs": buffer.obs[ep, obs_steps],
-        "action_bins": buffer.action_bins[ep, steps].astype(jnp.int32),
-        "reward": buffer.reward[ep, steps],
+        "obs": buffer.obs[ep, steps],
+        "action_bins": buffer.action_bins[ep, steps[:, :-1]].astype(jnp.int32),
+        "reward": buffer.reward[ep, steps[:, :-1]],
     }
 
 
