@@ -258,9 +258,8 @@ class ExperimentConfig:
                            f"integers <= {candidates}, the sequences agent.kind="
                            f"{self.agent.kind!r} scores per iteration (planner.num_samples"
                            + (" + planner.num_qt_samples)" if self.agent.terminal_value else ")"))
-        if self.agent.uses_tdm:  # a rollout's positions must fit in the TDM's context
-            c = self.tdm.context_steps
-            checks.require(self.planner.horizon <= c, "planner.horizon", self.planner.horizon,
+            c = self.tdm.context_steps  # a rollout's positions must fit in the TDM's context
+            checks.require(p.horizon <= c, "planner.horizon", p.horizon,
                            f"integers in [1, tdm.context_steps={c}] (raise tdm.context_steps "
                            "with it)")
 
