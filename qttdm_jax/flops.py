@@ -100,9 +100,8 @@ def planning(planner: PlannerConfig, tdm_spec: TDMSpec, qt_spec: QTSpec | None =
     """
     use_cache = planner.use_kv_cache if use_cache is None else use_cache
     H, I, J = planner.horizon, planner.iterations, planner.num_samples
-    jq = planner.num_qt_samples if qt_spec is not None else 0
-    N = qt_spec.action_size if qt_spec is not None else 0
-    dec = qt_greedy(qt_spec) if qt_spec is not None else 0
+    jq, N, dec = ((planner.num_qt_samples, qt_spec.action_size, qt_greedy(qt_spec))
+                  if qt_spec is not None else (0, 0, 0))
     rollouts = I * J * tdm_rollout(tdm_spec, H, use_cache)
     terminal = I * J * dec
     sampling = jq * (tdm_rollout(tdm_spec, H, True) + (H + 1) * dec)
@@ -122,7 +121,6 @@ def update(tdm_spec: TDMSpec | None, qt_spec: QTSpec | None, tdm_batch: int | No
         B = tdm_spec.cfg.batch_size if tdm_batch is None else tdm_batch
         out["tdm_flops"] = 3 * B * tdm_forward(tdm_spec, tdm_spec.cfg.context_steps)
     if qt_spec is not None:
-        out["qt_flops"] = qt_spec.cfg.batch_size * (3 * qt_forward(qt_spec) + qt_forward(qt_spec)
-                                                    + qt_forward(qt_spec, 1))
+        out["qt_flops"] = qt_spec.cfg.batch_size * (4 * qt_forward(qt_spec) + qt_forward(qt_spec, 1))
     out["flops"] = out["tdm_flops"] + out["qt_flops"]
     return out
