@@ -122,8 +122,7 @@ def all_steps(directory) -> list[int]:
 
 
 def latest_step(directory) -> int | None:
-    steps = all_steps(directory)
-    return steps[-1] if steps else None
+    return max(all_steps(directory), default=None)
 
 
 def save(directory, step: int, state, metadata: dict, keep: int = 2) -> pathlib.Path:
