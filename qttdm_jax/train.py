@@ -118,8 +118,7 @@ class Trainer:
         )
 
     # -- acting ------------------------------------------------------------------------------
-    def _episode(self, params, key: jax.Array, explore: bool, random_phase=False, decision0=0,
-                 record=False):
+    def _episode(self, params, key: jax.Array, explore: bool, random_phase, decision0, record):
         """One episode of one env: uniform random bins while `random_phase` (the seed phase; a
         traced bool shared by all seeds), else planning with exploration (`explore`, training;
         epsilon-greedy at the rate of the run's decision `decision0 + t`) or without. The cond
