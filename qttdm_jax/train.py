@@ -293,10 +293,9 @@ def _episode_keys(key: jax.Array, count: int) -> jax.Array:
     return jax.random.split(key, count)
 
 
-def _reset_and_steps(episode_key: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """An episode's key -> (its reset key, the key its decisions fold their index into)."""
-    k_reset, k_steps = jax.random.split(episode_key)
-    return k_reset, k_steps
+def _reset_and_steps(episode_key: jax.Array) -> jax.Array:
+    """An episode's key -> [its reset key, the key its decisions fold their index into]."""
+    return jax.random.split(episode_key)
 
 
 def evaluation_key(run_key: jax.Array, iteration) -> jax.Array:
