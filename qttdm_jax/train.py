@@ -324,8 +324,7 @@ def _check_env_follows(config: ExperimentConfig, env: Env) -> None:
                              "**config.env.overrides())")
 
 
-def make_train(config: ExperimentConfig, env: Env) -> Trainer:
-    return Trainer(config, env)
+make_train = Trainer  # make_train(config, env), purejaxrl's name for building a run
 
 
 def seed_keys(seeds) -> jax.Array:
