@@ -142,13 +142,17 @@ def episode_probs(buffer: Buffer, weighting: str = "uniform") -> jax.Array:
     return jnp.where(usable, w / jnp.where(usable, total, 1.0), uniform)
 
 
-def _draw_episodes(buffer: Buffer, key, batch: int, weighting: str) -> jax.Array:
+def _draw(buffer: Buffer, key, batch: int, weighting: str, steps: int):
+    """(episode [B] int32 drawn by `weighting`, step [B] int32 uniform in [0, steps))."""
+    k_ep, k_step = jax.random.split(key)
+    step = jax.random.randint(k_step, (batch,), 0, steps, jnp.int32)
     if weighting == "uniform":
-        return jax.random.randint(key, (batch,), 0, jnp.maximum(size(buffer), 1), jnp.int32)
+        return jax.random.randint(k_ep, (batch,), 0, jnp.maximum(size(buffer), 1), jnp.int32), step
     # Inverse-CDF draw (jax.random.choice): zero-probability slots have empty CDF intervals and
     # so are never returned.
     p = episode_probs(buffer, weighting)
-    return jax.random.choice(key, buffer.capacity, (batch,), replace=True, p=p).astype(jnp.int32)
+    episode = jax.random.choice(k_ep, buffer.capacity, (batch,), replace=True, p=p)
+    return episode.astype(jnp.int32), step
 
 
 def segment_indices(buffer: Buffer, key, batch: int, length: int,
@@ -161,10 +165,7 @@ def segment_indices(buffer: Buffer, key, batch: int, length: int,
     """
     t = buffer.episode_length
     checks.require(length <= t, "length", length, f"integers in [1, {t}] (the episode length)")
-    k_ep, k_start = jax.random.split(key)
-    episode = _draw_episodes(buffer, k_ep, batch, weighting)
-    start = jax.random.randint(k_start, (batch,), 0, t - length + 1, jnp.int32)
-    return episode, start
+    return _draw(buffer, key, batch, weighting, t - length + 1)
 
 
 def gather_segments(buffer: Buffer, episode, start, length: int) -> dict[str, jax.Array]:
@@ -193,10 +194,7 @@ def nstep_indices(buffer: Buffer, key, batch: int,
     """Draw `batch` transitions: (episode [B] int32, t [B] int32), t uniform over all T
     transitions of the episode (t = T-1 included: it bootstraps from s_T, episodes only
     truncate)."""
-    k_ep, k_t = jax.random.split(key)
-    episode = _draw_episodes(buffer, k_ep, batch, weighting)
-    t = jax.random.randint(k_t, (batch,), 0, buffer.episode_length, jnp.int32)
-    return episode, t
+    return _draw(buffer, key, batch, weighting, buffer.episode_length)
 
 
 def gather_nstep(buffer: Buffer, episode, t, n: int, discount) -> dict[str, jax.Array]:
