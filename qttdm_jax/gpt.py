@@ -314,8 +314,7 @@ def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=Non
                              f"{S} slots")
     if isinstance(offset, int):  # static (always without a cache): the filled slots, no mask
         pos = params["pos"][offset:offset + T]
-        k_old = cache.k[:, :, :offset] if offset else None
-        v_old = cache.v[:, :, :offset] if offset else None
+        k_old, v_old = (cache.k[:, :, :offset], cache.v[:, :, :offset]) if offset else (None, None)
         old_valid = None
     else:
         pos = lax.dynamic_slice_in_dim(params["pos"], offset, T, axis=0)
@@ -339,8 +338,7 @@ def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=Non
     ks, vs = [], []
     for l in range(L):
         p = jax.tree.map(lambda a: a[l], params["blocks"])
-        ko = None if k_old is None else k_old[l]
-        vo = None if v_old is None else v_old[l]
+        ko, vo = (None, None) if k_old is None else (k_old[l], v_old[l])  # None together
         lb = None if layer_bits is None else layer_bits[l]
         h, kn, vn = _block(spec, p, h, ko, vo, old_valid, lb,
                            rows if l == L - 1 else slice(None))
