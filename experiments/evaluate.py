@@ -280,22 +280,25 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
     # the states a DMC video draws is another compile, whose rounding may part from it
     try:
         ev = run(states, False)
-        for si, seed in enumerate(seeds):
-            line = (f"seed {seed}: return {float(ev['eval_return_mean'][si]):.3f} +- "
-                    f"{float(ev['eval_return_std'][si]):.3f}")
-            if mw:
-                line += f", success {100 * float(ev['eval_success'][si]):.1f}%"
-            print(line, flush=True)
-        if video is None:
-            return 0
-        shown = seeds[0] if args.video_seed is None else args.video_seed
-        si = seeds.index(shown)
-        evaluated = float(ev["eval_returns"][si][0])
-        if not mw:  # MetaWorld replays on the host; DMC draws the states of the shown seed alone
-            states, si = jax.tree.map(lambda x: x[si:si + 1], states), 0
-            ev = run(states, True)
-    except ValueError as e:  # an evaluation that does not fit (run's)
+    except ValueError as e:
         return fail(e)
+    for si, seed in enumerate(seeds):
+        line = (f"seed {seed}: return {float(ev['eval_return_mean'][si]):.3f} +- "
+                f"{float(ev['eval_return_std'][si]):.3f}")
+        if mw:
+            line += f", success {100 * float(ev['eval_success'][si]):.1f}%"
+        print(line, flush=True)
+    if video is None:
+        return 0
+    shown = seeds[0] if args.video_seed is None else args.video_seed
+    si = seeds.index(shown)
+    evaluated = float(ev["eval_returns"][si][0])
+    if not mw:  # MetaWorld replays on the host; DMC draws the states of the shown seed alone
+        states, si = jax.tree.map(lambda x: x[si:si + 1], states), 0
+        try:
+            ev = run(states, True)
+        except ValueError as e:
+            return fail(e)
     return _record(trainer, states, i, ev, args.seed, si, shown, video, evaluated)
 
 
