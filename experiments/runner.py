@@ -212,7 +212,7 @@ class _Logs:
             # an extended run drops the old budget's final evaluation where the new budget has
             # none: its eval.csv is then the larger run's from the start
             evals_kept, dropped = self.evals.truncate_to(start, among=evals_at)
-            if steps := sorted({int(r["env_step"]) for r in dropped if r["env_step"].isdigit()}):
+            if steps := sorted({int(r["env_step"]) for r in dropped if r["env_step"].isdecimal()}):
                 say(f"note: eval.csv's evaluation at {', '.join(map(str, steps))} env steps "
                     "(the old budget's last, not an evaluation point of the new one) is dropped")
             want = (start * envs_per_seed * len(seeds),

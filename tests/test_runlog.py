@@ -52,3 +52,20 @@ def test_eval_rows_hold_each_seeds_evaluation():
          "success_rate": 0.0},
         {"seed": 7, "iteration": 9, "env_step": 2000, "return_mean": 22.5, "return_std": 2.5,
          "success_rate": 0.5}]
+
+
+def test_truncate_to_keeps_the_rows_before_the_cut_among_the_points_and_returns_the_rest(tmp_path):
+    """Rows of iterations >= 3 go; of those before, the ones outside `among` are returned as
+    dicts (the resume's dropped-evaluation note reads them); a torn last line is dropped too."""
+    from experiments.runlog import EVAL_COLUMNS, CsvLog
+
+    path = tmp_path / "eval.csv"
+    rows = ["0,0,100,1.5,0.5,0.0", "0,1,200,2.5,0.5,0.0", "0,2,²,3.5,0.5,0.0",
+            "0,3,400,4.5,0.5,0.0", "0,4,5"]  # a hand-edited env_step; a torn line
+    path.write_text(",".join(EVAL_COLUMNS) + "\n" + "\n".join(rows))
+    log = CsvLog(path, EVAL_COLUMNS)
+    kept, left_out = log.truncate_to(3, among=[1])
+    log.close()
+    assert kept == 1
+    assert path.read_text() == ",".join(EVAL_COLUMNS) + "\n0,1,200,2.5,0.5,0.0\n"
+    assert left_out == [dict(zip(EVAL_COLUMNS, r.split(","))) for r in (rows[0], rows[2])]
