@@ -305,8 +305,8 @@ def plot(run_dirs: list[Path], out: Path, metric: str | None = None) -> None:
     failure."""
     import matplotlib.pyplot as plt
 
-    fig = figure(run_dirs, metric)
     out = Path(out)
+    fig = figure(run_dirs, metric)
     try:
         check_output(out, "--out", image=True)
         with replacing(out) as tmp:
