@@ -340,11 +340,10 @@ def main(argv=None) -> int:
         trainer = make_train(plan.config, env)  # budget errors before --out is touched
         saved_trainer = None if plan.saved is None else make_train(plan.saved, env)
         s = trainer.schedule
-        if (total := s.iterations * s.env_steps_per_iteration) != plan.config.train.env_steps:
+        if (total := s.env_steps) != plan.config.train.env_steps:
             inform(f"note: train.env_steps={plan.config.train.env_steps} is not a whole number "
                    f"of iterations (an episode of every env): the run takes {total} env steps")
-        if saved_trainer is not None and (
-                was := saved_trainer.schedule.iterations * s.env_steps_per_iteration) < total:
+        if saved_trainer is not None and (was := saved_trainer.schedule.env_steps) < total:
             inform(f"note: the run's budget grows from {was} to {total} env steps")
         for hint in (simulator_hint(plan.config, len(plan.seeds), jax.default_backend()),
                      size_hint(plan.command.get("preset"), jax.default_backend()),

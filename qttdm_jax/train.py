@@ -52,6 +52,11 @@ class Schedule:
     def env_steps_per_iteration(self) -> int:
         return self.episode_length * self.envs * self.action_repeat
 
+    @property
+    def env_steps(self) -> int:
+        """The run's env steps per seed: its budget rounded up to whole iterations."""
+        return self.iterations * self.env_steps_per_iteration
+
 
 def make_schedule(config: ExperimentConfig, env: Env | None = None) -> Schedule:
     """The run's iteration plan on `env`; without one, on the task table's sizes under the
