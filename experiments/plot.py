@@ -34,6 +34,15 @@ _LABELS = {"return_mean": "episode return", "return_std": "std of the episode re
            "success": "training success (%)"}
 
 
+def steps_label(x: float, _pos=None) -> str:
+    """An env-step tick as the paper writes its axes (250K, 1M): plain numbers side by side
+    overran each other from 100K on."""
+    for scale, suffix in ((1e6, "M"), (1e3, "K")):
+        if abs(x) >= scale:
+            return f"{x / scale:.3g}{suffix}"
+    return f"{x:.3g}"
+
+
 def default_metric(task: str) -> str:
     return "success_rate" if task in METAWORLD_TASKS else "return_mean"
 
@@ -288,6 +297,7 @@ def figure(run_dirs: list[Path], metric: str | None = None):
                        label=None if i else f"random actions ({episodes} episodes)")
         ax.set_title(task)
         ax.set_xlabel("env steps")
+        ax.xaxis.set_major_formatter(steps_label)
         shown = metric or default_metric(task)  # load_run's choice: one metric per task
         ax.set_ylabel(_LABELS.get(shown, shown))
         if shown in _PERCENT:  # the whole 0-100 scale, as the paper's panels: a flat 0 reads as 0

@@ -421,3 +421,13 @@ def test_a_torn_or_short_row_is_no_value(tmp_path, capsys, saved):
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"error: {d / 'eval.csv'}, line 5: 4 fields under a header of 6: not a row "
                    "of a run's log"], err
+
+
+def test_env_step_ticks_read_as_thousands_and_millions(tmp_path, close_figures):
+    d = make_run(tmp_path, "long", evals=[(0, s, 1.0, 0) for s in range(20_000, 140_001, 20_000)])
+    fig = plot.figure([d])
+    fig.canvas.draw()
+    labels = [t.get_text() for t in fig.axes[0].get_xticklabels() if t.get_text()]
+    assert "20K" in labels and "100K" in labels and all(len(t) <= 5 for t in labels), labels
+    assert [plot.steps_label(x) for x in (0, 500, 1500, 250_000, 1_000_000, 2_500_000)] == [
+        "0", "500", "1.5K", "250K", "1M", "2.5M"]
