@@ -64,6 +64,15 @@ positive_ints = int_in(1, many=True)
 integer = int_in(None)
 
 
+def steps_label(x: float, _pos=None) -> str:
+    """Env steps as the paper and parse_int write them: 500000 -> 500K, 1e6 -> 1M, 1500 -> 1.5K
+    (`_pos`: so that it is a matplotlib tick formatter as it stands)."""
+    for scale, suffix in ((1e6, "M"), (1e3, "K")):
+        if abs(x) >= scale:
+            return f"{x / scale:g}{suffix}"
+    return f"{x:g}"
+
+
 def names_of(*accepted: str):
     """An argparse type: comma-separated names, each one of `accepted`."""
     def names(text: str) -> list[str]:

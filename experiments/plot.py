@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import Parser, check_output, fail, inform, reference, replacing, run_main
+from experiments import (Parser, check_output, fail, inform, reference, replacing, run_main,
+                         steps_label)
 from experiments.runlog import (EVAL_COLUMNS, KEY_COLUMNS, METRICS_COLUMNS, read_log,
                                 runs_below)
 from qttdm_jax.config import AGENT_KINDS, METAWORLD_TASKS, RESUMABLE, current, flat
@@ -32,15 +33,6 @@ _PERCENT = ("success_rate", "success")
 _LABELS = {"return_mean": "episode return", "return_std": "std of the episode return",
            "success_rate": "success (%)", "episode_return": "training episode return",
            "success": "training success (%)"}
-
-
-def steps_label(x: float, _pos=None) -> str:
-    """An env-step tick as the paper writes its axes (250K, 1M): plain numbers side by side
-    overran each other from 100K on."""
-    for scale, suffix in ((1e6, "M"), (1e3, "K")):
-        if abs(x) >= scale:
-            return f"{x / scale:.3g}{suffix}"
-    return f"{x:.3g}"
 
 
 def default_metric(task: str) -> str:
@@ -297,7 +289,7 @@ def figure(run_dirs: list[Path], metric: str | None = None):
                        label=None if i else f"random actions ({episodes} episodes)")
         ax.set_title(task)
         ax.set_xlabel("env steps")
-        ax.xaxis.set_major_formatter(steps_label)
+        ax.xaxis.set_major_formatter(steps_label)  # plain numbers overran each other from 100K
         shown = metric or default_metric(task)  # load_run's choice: one metric per task
         ax.set_ylabel(_LABELS.get(shown, shown))
         if shown in _PERCENT:  # the whole 0-100 scale, as the paper's panels: a flat 0 reads as 0

@@ -278,7 +278,7 @@ class _Progress:
             from tqdm import tqdm
 
             # without tqdm's own rate: it counts the evaluations, the suffix's does not
-            self.bar = tqdm(total=schedule.iterations * schedule.env_steps_per_iteration,
+            self.bar = tqdm(total=schedule.env_steps,
                             initial=start * schedule.env_steps_per_iteration, unit="step",
                             unit_scale=True, dynamic_ncols=True, file=sys.stderr,
                             bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} "

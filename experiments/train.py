@@ -20,7 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from envs import registry
-from experiments import OutLock, Parser, as_flag, fail, inform, integer, run_main, set_keys
+from experiments import (OutLock, Parser, as_flag, fail, inform, integer, run_main, set_keys,
+                         steps_label)
 from qttdm_jax.config import (AGENTS, SIZE_PRESETS, TASK_PRESETS, TASKS, ExperimentConfig,
                               differences, flat, make_config, override)
 
@@ -29,17 +30,11 @@ CACHE_ENV = "QTTDM_COMPILE_CACHE"
 
 def _budgets_text() -> str:
     """The presets' env-step budgets in words, read from the config's tables."""
-    def short(n: int) -> str:  # 500000 -> 500K
-        for unit, size in (("M", 10**6), ("K", 10**3)):
-            if n % size == 0:
-                return f"{n // size}{unit}"
-        return str(n)
-
     per_suite = []
     for label, suite in (("DMC", "dmc"), ("MetaWorld", "metaworld")):
         budgets = sorted({TASK_PRESETS[t]["train.env_steps"] for t in registry.names(suite)})
-        per_suite.append(f"{label} {'/'.join(map(short, budgets))}")
-    sized = [f"{name} {short(over['train.env_steps'])}" for name, over in SIZE_PRESETS.items()
+        per_suite.append(f"{label} {'/'.join(map(steps_label, budgets))}")
+    sized = [f"{name} {steps_label(over['train.env_steps'])}" for name, over in SIZE_PRESETS.items()
              if "train.env_steps" in over]
     return f"the preset's: paper {' and '.join(per_suite)}, " + ", ".join(sized)
 

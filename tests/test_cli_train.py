@@ -1128,7 +1128,8 @@ def test_the_log_line_of_an_evaluation_gives_metaworlds_success_rate(metaworld, 
     from experiments.runner import _Progress
 
     lines = []
-    progress = _Progress(SimpleNamespace(iterations=10, env_steps_per_iteration=200), 0, bar,
+    progress = _Progress(SimpleNamespace(iterations=10, env_steps_per_iteration=200,
+                                         env_steps=2000), 0, bar,
                          lines.append, metaworld)
     metrics = {"episode_return": np.array([[1.0, 3.0], [2.0, 5.0]])}
     evals = [{"seed": 3, "return_mean": 12.5, "success_rate": 0.5},
@@ -1171,7 +1172,8 @@ def test_a_log_lines_rate_counts_the_training_steps_since_the_last_line(bar, mon
     clock = iter([0.0, 1.0, 101.0, 201.0])
     monkeypatch.setattr(runner.time, "perf_counter", lambda: next(clock))
     lines = []
-    progress = runner._Progress(SimpleNamespace(iterations=10, env_steps_per_iteration=1000), 0,
+    progress = runner._Progress(SimpleNamespace(iterations=10, env_steps_per_iteration=1000,
+                                                env_steps=10000), 0,
                                 bar, lines.append, False)
     metrics = {"episode_return": np.array([[1.0]])}
     evals = [{"seed": 0, "return_mean": 5.0, "success_rate": 0.0}]
