@@ -44,7 +44,7 @@ def int_in(least: int | None, most: int | None = None, *, many: bool = False):
     `many` comma-separated ones, e.g. 1,64,1024."""
     accepted = "integers" + (f" {least} to {most}" if most is not None
                              else f" >= {least}" if least is not None else "")
-    accepted += ", comma-separated" if many else ""
+    accepted += (", comma-separated" if many else "") + " (5e5 and 500k read as 500000)"
 
     def parse(text: str):
         try:
