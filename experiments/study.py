@@ -26,9 +26,10 @@ from pathlib import Path
 from experiments import (OutLock, Parser, as_flag, check_output, fail, inform, positive_int,
                          reference, replacing, run_main, set_keys)
 from experiments.reference import random_reference
-from experiments.runlog import read_log
+from experiments.runlog import read_log, write_json_atomic
 from qttdm_jax.config import (AGENTS, METAWORLD_TASKS, RESUMABLE, SIZE_PRESETS, TASKS,
-                              ExperimentConfig)
+                              ExperimentConfig, make_config, override)
+from qttdm_jax.train import make_schedule
 
 # Env steps per task sized to a short CPU run of the `tiny` preset with 2 seeds (BENCHMARKS.md):
 # a decision costs the same everywhere, so tasks with less action repeat (walker: 2) get fewer.
@@ -57,7 +58,7 @@ def _finished_runs(out: Path) -> list[Path]:
 
 def _resumable(run_dir: Path) -> bool:
     """Whether the train run in `run_dir` saved a checkpoint to continue from with --resume."""
-    from qttdm_jax import checkpoint  # imports jax: only when a run was interrupted
+    from qttdm_jax import checkpoint  # imports orbax: only when a run was interrupted
 
     return ((run_dir / "config.json").is_file()
             and bool(checkpoint.all_steps(run_dir / "checkpoints")))
@@ -131,8 +132,6 @@ def train_one(out: Path, task: str, agent: str, preset: str, seeds: int, env_ste
     A run that saved a checkpoint (an interrupted study) is continued with --resume; one without
     is started afresh. Raises Stopped after recording the run when a signal stopped the study.
     """
-    from experiments.runlog import write_json_atomic  # imports jax: only when something trains
-
     run = out / task / agent
     resume = _resumable(run / "run")
     cmd = [sys.executable, "-m", "experiments.train", "--task", task, "--agent", agent,
@@ -338,9 +337,6 @@ def check_request(args, tasks: list[str], agents: list[str], out: Path) -> dict[
     """Everything checkable before anything trains: the --set entries of every run, the
     --report and --figure paths, and the stored records this study would reuse against the
     request. Returns each task's random.json request (its env overrides and episodes)."""
-    from qttdm_jax.config import make_config, override
-    from qttdm_jax.train import make_schedule
-
     for flag, path in (("--report", args.report), ("--figure", args.figure)):
         if path is not None:
             check_output(path, flag, image=flag == "--figure")
