@@ -378,8 +378,7 @@ def study(args, tasks: list[str], agents: list[str], out: Path, references: dict
         if not ref_path.is_file():
             ref = random_reference(task, args.random_episodes, **references[task]["env"])
             ref_path.parent.mkdir(parents=True, exist_ok=True)
-            with replacing(ref_path) as tmp:
-                tmp.write_text(json.dumps(ref))
+            write_json_atomic(ref_path, ref)
         if not agents:  # --agents none: the references are what was asked for
             ref = reference.read(ref_path)
             ret, success = reference.summary(ref)
