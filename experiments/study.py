@@ -234,8 +234,7 @@ def report(out: Path) -> str:
             succ = [float(r["success_rate"]) for r in rows]
             if row_ref is not None:
                 rr = row_ref["returns"]
-                rand, rand_s = reference.summary(row_ref)
-                rand_s = rand_s if mw else "-"
+                rand, rand_s = reference.summary(row_ref)  # "-": DMC's was read without successes
                 # a seed beats random when its evaluation mean is above random's mean + 2 std
                 beats = sum(x > rr.mean() + 2 * rr.std() for x in rets)
                 verdict = f"{beats}/{len(rets)} seeds"
