@@ -178,10 +178,8 @@ def _final_evals(run_dir: Path) -> tuple[int, list[dict]]:
     try:
         _, rows = read_log(run_dir / "eval.csv")
     except FileNotFoundError:
-        return 0, []
-    if not rows:
-        return 0, []
-    last = max(int(r["env_step"]) for r in rows)
+        rows = []
+    last = max((int(r["env_step"]) for r in rows), default=0)
     return last, sorted((r for r in rows if int(r["env_step"]) == last), key=lambda r: int(r["seed"]))
 
 
