@@ -14,7 +14,7 @@ import csv
 import json
 import math
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -53,9 +53,9 @@ class Run:
     agent: str
     metric: str
     curves: dict[int, list[tuple[int, float]]]  # seed -> [(env_step, value)], steps ascending
-    setting: str = ""  # the config but for the budget and env.workers: runs pool only if equal
-    logs: dict[int, int] = field(default_factory=dict)  # seed -> hash of its rows in both logs
-    env: dict = field(default_factory=dict)  # its env overrides but workers (a random.json's)
+    setting: str  # the config but for the budget and env.workers: runs pool only if equal
+    logs: dict[int, int]  # seed -> hash of its rows in both logs
+    env: dict  # its env overrides but workers (a random.json's)
 
 
 def _read_log(table: Path) -> tuple[list[str], list[dict]] | None:
@@ -110,7 +110,7 @@ def load_run(path: Path, metric: str | None = None) -> Run:
                 raise
             logs[name] = None
     if logs[table.name] is None:
-        return Run(path, task, agent, metric, {}, setting, env=env)
+        return Run(path, task, agent, metric, {}, setting, {}, env)
     columns, rows = logs[table.name]
     if metric not in columns:
         raise ValueError(f"{table} has no {metric} column")
