@@ -162,8 +162,8 @@ def group_curves(runs: list[Run]) -> list[tuple[str, dict]]:
     run whose seeds' steps differ), so that no curve averages two settings or loses points to
     another's steps."""
     agent = runs[0].agent
-    everything = {(str(r.path), s): pts for r in runs for s, pts in r.curves.items()}
-    if len({_steps(p) for p in everything.values()}) == 1 and len({r.setting for r in runs}) == 1:
+    steps = {_steps(p) for r in runs for p in r.curves.values()}
+    if len(steps) == 1 and len({r.setting for r in runs}) == 1:
         pooled = _pool_seeds(runs)
         return [(f"{agent} ({_seeds(len(pooled))})", pooled)]
     out = []
