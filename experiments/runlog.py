@@ -17,6 +17,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from experiments import replacing
+from qttdm_jax.config import ExperimentConfig
 from qttdm_jax.update import COUNTS, METRIC_COLUMNS
 
 # per episode (one per env), then per iteration (the learning step's, named in update.py)
@@ -40,8 +41,6 @@ def write_json_atomic(path: Path | str, obj: Any) -> None:
 def read_run_config(out: Path) -> tuple[dict, Any, list[int]]:
     """(config.json as saved, its ExperimentConfig, its seeds) of run directory `out`; ValueError
     naming the file when it is missing or not a run's config."""
-    from qttdm_jax.config import ExperimentConfig
-
     path = Path(out) / "config.json"
     if not Path(out).exists():
         raise ValueError(f"{out} does not exist: give a run directory (from experiments.train)")
