@@ -25,6 +25,7 @@ from pathlib import Path
 
 from experiments import (OutLock, Parser, as_flag, check_output, fail, inform, positive_int,
                          reference, replacing, run_main, set_keys)
+from experiments.plot import plot
 from experiments.reference import random_reference
 from experiments.runlog import read_log, write_json_atomic
 from qttdm_jax.config import (AGENTS, METAWORLD_TASKS, RESUMABLE, SIZE_PRESETS, TASKS,
@@ -404,8 +405,6 @@ def study(args, tasks: list[str], agents: list[str], out: Path, references: dict
             tmp.write_text(table)
         print(f"table: {args.report}", flush=True)
     if args.figure:
-        from experiments.plot import plot
-
         if runs:
             plot(runs, args.figure)
             print(f"figure: {args.figure}", flush=True)
