@@ -269,8 +269,7 @@ def figure(run_dirs: list[Path], metric: str | None = None):
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
     for ax, task in zip(axes.flat, tasks):
         for agent in sorted(groups[task]):
-            labelled = group_curves(groups[task][agent])
-            for j, (label, curves) in enumerate(labelled):
+            for j, (label, curves) in enumerate(group_curves(groups[task][agent])):
                 steps, mean, std = aggregate(curves)
                 c, marker = colour[agent], _MARKERS[j % len(_MARKERS)]
                 if len(steps) == 1:
