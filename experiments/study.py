@@ -125,21 +125,20 @@ def _wait_forwarding(cmd: list[str], log) -> tuple[int, int | None]:
     return rc, (got[0] if got else None)
 
 
-def train_one(out: Path, task: str, agent: str, preset: str, seeds: int, env_steps: int,
-              extra: list[str]) -> dict:
+def train_one(args, out: Path, task: str, agent: str) -> dict:
     """One `experiments.train` subprocess (of a run not yet finished); returns its study.json
     record.
 
     A run that saved a checkpoint (an interrupted study) is continued with --resume; one without
     is started afresh. Raises Stopped after recording the run when a signal stopped the study.
     """
-    run = out / task / agent
+    run, env_steps = out / task / agent, _budget(args, task)
     resume = _resumable(run / "run")
     cmd = [sys.executable, "-m", "experiments.train", "--task", task, "--agent", agent,
-           "--preset", preset, "--seeds", str(seeds), "--env-steps", str(env_steps),
+           "--preset", args.preset, "--seeds", str(args.seeds), "--env-steps", str(env_steps),
            "--out", str(run / "run"), "--resume" if resume else "--force", "--no-progress",
            "--no-tensorboard"]
-    for item in EVAL + extra:
+    for item in EVAL + args.set:
         cmd += ["--set", item]
     run.mkdir(parents=True, exist_ok=True)
     # a resumed run's time so far counts in the table's wall-clock and CPU time
@@ -155,7 +154,7 @@ def train_one(out: Path, task: str, agent: str, preset: str, seeds: int, env_ste
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = ((after.ru_utime - usage.ru_utime) + (after.ru_stime - usage.ru_stime)
            + before.get("cpu_s", 0.0))
-    record = {"task": task, "agent": agent, **_request(preset, seeds, env_steps, extra),
+    record = {"task": task, "agent": agent, **_request(args, task),
               "rc": rc, "wall_s": wall, "cpu_s": cpu, "load_avg_end": os.getloadavg()[0],
               "command": " ".join(cmd[1:])}
     write_json_atomic(info, record)
@@ -169,9 +168,10 @@ def _budget(args, task: str) -> int:
     return args.env_steps or BUDGETS[task]
 
 
-def _request(preset: str, seeds: int, env_steps: int, extra: list[str]) -> dict:
+def _request(args, task: str) -> dict:
     """The fields of study.json that a reused or resumed run must share with the request."""
-    return {"preset": preset, "seeds": seeds, "env_steps": env_steps, "set": list(extra)}
+    return {"preset": args.preset, "seeds": args.seeds, "env_steps": _budget(args, task),
+            "set": list(args.set)}
 
 
 def _final_evals(run_dir: Path) -> tuple[int, list[dict]]:
@@ -362,9 +362,8 @@ def check_request(args, tasks: list[str], agents: list[str], out: Path) -> dict[
             if not _run_done(run):  # what will train: its budget, its TDM's segments
                 make_schedule(override(config, ("train.env_steps", _budget(args, task))))
             if _run_done(run) or (run / "study.json").is_file() and _resumable(run / "run"):
-                request = _request(args.preset, args.seeds, _budget(args, task), args.set)
                 _check_same(run / "study.json", json.loads((run / "study.json").read_text()),
-                            request, run)
+                            _request(args, task), run)
     return references
 
 
@@ -389,8 +388,7 @@ def study(args, tasks: list[str], agents: list[str], out: Path, references: dict
                 print(f"{task} / {agent}: finished earlier, kept (rc 0, "
                       f"{rec['wall_s'] / 60:.1f} min)", flush=True)
                 continue
-            rec = train_one(out, task, agent, args.preset, args.seeds,
-                            _budget(args, task), args.set)
+            rec = train_one(args, out, task, agent)
             print(f"{task} / {agent}: rc {rec['rc']}, {rec['wall_s'] / 60:.1f} min", flush=True)
             if rec["rc"] != 0:
                 log = out / task / agent / "train.log"
