@@ -22,7 +22,6 @@ def random_reference(task: str, episodes: int, seed: int = 0, hold: tuple[int, f
     and draws the others at random, which tells what one dimension alone is worth.
     """
     import jax
-    import jax.numpy as jnp
 
     import envs
 
@@ -48,7 +47,7 @@ def random_reference(task: str, episodes: int, seed: int = 0, hold: tuple[int, f
 
         _, (rewards, success) = jax.lax.scan(step, env.reset(k_reset),
                                              jax.random.split(k_act, env.episode_length))
-        return jnp.sum(rewards), success[-1]
+        return rewards.sum(), success[-1]
 
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
     ret, succ = jax.jit(jax.vmap(episode))(keys)
