@@ -180,8 +180,8 @@ class OutLock:
         self.out, self.fd = out, None
 
     def early(self) -> None:
-        if self.fd is None and self.out.is_dir():
-            self.fd = lock_out(self.out)
+        if self.out.is_dir():
+            self.take()
 
     def take(self) -> None:
         if self.fd is None:
