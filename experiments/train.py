@@ -46,7 +46,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--agent", choices=AGENTS, help="qt-tdm (default), tdm or qt")
     p.add_argument("--seeds", type=integer,
                    help="number of seeds, numbered from --seed-offset on (default 1)")
-    p.add_argument("--seed-offset", type=integer, default=None, help="first seed (default 0)")
+    p.add_argument("--seed-offset", type=integer, help="first seed (default 0)")
     p.add_argument("--env-steps", type=integer,
                    help=f"budget in env steps, e.g. 500000, 5e5 or 500k (default: "
                         f"{_budgets_text()})")
@@ -149,7 +149,7 @@ def _logged(out: Path) -> bool:
     """Whether the run's metrics.csv holds rows (iterations ran), not its header alone."""
     try:
         with open(out / "metrics.csv") as f:
-            return sum(1 for _ in zip(range(2), f)) > 1
+            return bool(f.readline() and f.readline())
     except OSError:
         return False
 
