@@ -34,7 +34,7 @@ def count_params(init_fn, spec) -> int:
 
 def describe(task: str, agent: str = "qt-tdm", preset: str = "paper", overrides=()) -> dict:
     """The description as a dict (see the module docstring). Unknown names raise ValueError."""
-    cfg = make_config(task, agent=agent, preset=preset, overrides=list(overrides))
+    cfg = make_config(task, agent, preset, overrides)
     make_schedule(cfg)  # what train would refuse
     M, N = task_sizes(task)
     uses_tdm, uses_qt = cfg.agent.uses_tdm, cfg.agent.uses_qt

@@ -378,7 +378,7 @@ def _parse_value(key: str, raw: str, tp: Any) -> Any:
             return checks.parse_int(raw)
         if tp is float:
             return float(raw)
-        return str(raw)
+        return raw
     except (KeyError, ValueError):
         accepted = checks.TYPES[tp][1]
         raise ValueError(f"invalid value {raw!r} for {key}: accepted values are {accepted}") from None
