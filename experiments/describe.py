@@ -65,8 +65,7 @@ def describe(task: str, agent: str = "qt-tdm", preset: str = "paper", overrides=
             "tdm_calls": cost["tdm_calls"], "qt_calls": cost["qt_calls"],
             "sequential_calls": cost["tdm_calls"] + cost["qt_calls"],
             "flops": cost["flops"],
-            "flops_breakdown": {k: v for k, v in cost.items()
-                                if k.endswith("_flops") and k != "flops"},
+            "flops_breakdown": {k: v for k, v in cost.items() if k.endswith("_flops")},
             ("flops_without_cache" if p.use_kv_cache else "flops_with_cache"): other["flops"],
         }
     else:  # model-free: one greedy QT decode per decision
