@@ -245,7 +245,7 @@ class CacheHits:
         self.events = collections.Counter()
         jax.monitoring.register_event_listener(lambda event, **_: self.events.update([event]))
 
-    def summary(self, host_callbacks: bool = False) -> str:
+    def summary(self, host_callbacks: bool) -> str:
         """How the programs compiled so far came; `host_callbacks`: whether the run's env steps
         through them (JAX stores no such program, so it compiles at every start)."""
         hits = self.events["/jax/compilation_cache/cache_hits"]
