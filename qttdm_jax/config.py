@@ -197,7 +197,7 @@ class EnvConfig:
     def __post_init__(self):  # the values: registry.settings, for the task they apply to
         checks.section(self, "env")
 
-    def overrides(self) -> dict[str, int]:
+    def overrides(self) -> dict[str, Any]:
         return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
 
 
