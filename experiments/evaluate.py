@@ -238,7 +238,7 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
 
     from experiments.runner import restore_run
     from experiments.train import compile_cache
-    from qttdm_jax import checkpoint
+    from qttdm_jax import bins, checkpoint
     from qttdm_jax.config import METAWORLD_TASKS, override
     from qttdm_jax.train import make_train
 
@@ -290,6 +290,8 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
         print(line, flush=True)
     if video is None:
         return 0
+    # the video: the first evaluation episode of seed `shown`; `evaluated` is its return as the
+    # printed numbers' program computed it, `drawn` as the recording program did
     shown = seeds[0] if args.video_seed is None else args.video_seed
     si = seeds.index(shown)
     evaluated = float(ev["eval_returns"][si][0])
@@ -299,27 +301,13 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
             ev = run(states, True)
         except ValueError as e:
             return fail(e)
-    return _record(trainer, states, i, ev, args.seed, si, shown, video, evaluated)
-
-
-def _record(trainer, states, i: int, ev: dict, seed: int, si: int, shown: int,
-            video: Path, evaluated_return: float) -> int:
-    """The video of the first evaluation episode of the run's seed `shown` (index `si`), from
-    `ev`, the recording program's evaluation; `evaluated_return` is that episode's return as
-    the printed numbers' program computed it."""
-    from qttdm_jax import bins
-    from qttdm_jax.config import METAWORLD_TASKS
-
-    env, mw = trainer.env, trainer.config.task in METAWORLD_TASKS
     try:
         if mw:
-            k_reset = trainer.evaluation_reset_key(_eval_keys(states, seed)[si], i)
+            k_reset = trainer.evaluation_reset_key(_eval_keys(states, args.seed)[si], i)
             actions = np.asarray(bins.from_bins(ev["eval_first_actions"][si],
-                                                trainer.config.agent.num_bins))
+                                                config.agent.num_bins))
             frames = render_metaworld(env, k_reset, actions, ev["eval_first_obs"][si][1:], inform)
         else:
-            import jax
-
             frames = render_dmc(env, jax.tree.map(lambda x: x[si], ev["eval_first_data"]))
     except Exception as e:  # the renderer failed on the episode's own model
         return fail(_cannot_render(e))
@@ -334,7 +322,7 @@ def _record(trainer, states, i: int, ev: dict, seed: int, si: int, shown: int,
     if mw:
         line += f" (success at the end: {bool(ev['eval_successes'][si][0] > 0)})"
     print(line)
-    parted_warning(drawn, evaluated_return, inform)
+    parted_warning(drawn, evaluated, inform)
     return 0
 
 
