@@ -95,13 +95,22 @@ def _eval_keys(states, seed: int):
 def evaluate_states(trainer, states, iteration: int, seed: int = 0, record: bool = False) -> dict:
     """`Trainer.evaluate` of every seed of `states` ([S]-stacked) after iteration `iteration`,
     with the evaluation randomness of `seed` (the run's own evaluation program; `record` adds
-    the first episode's states); host numpy arrays [S, ...]."""
+    the first episode's states); host numpy arrays [S, ...]. ValueError naming --episodes when
+    the episodes do not fit in the device's memory."""
     import jax
     import jax.numpy as jnp
 
     states = states.replace(key=_eval_keys(states, seed))
     fn = jax.jit(jax.vmap(lambda st, i: trainer.evaluate(st, i, record), in_axes=(0, None)))
-    return jax.device_get(fn(states, jnp.int32(iteration)))
+    try:
+        return jax.device_get(fn(states, jnp.int32(iteration)))
+    except jax.errors.JaxRuntimeError as e:  # the episodes run as one batch
+        if "RESOURCE_EXHAUSTED" not in str(e):
+            raise
+        episodes = trainer.config.train.eval_episodes
+        raise ValueError(f"--episodes {episodes}: the episodes of every seed run at once, "
+                         f"and {episodes} do not fit in the device's memory (XLA: "
+                         f"{str(e).splitlines()[0]}): give fewer") from None
 
 
 # ---- rendering --------------------------------------------------------------------------------
@@ -266,20 +275,10 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
           f"{iteration} iteration(s) ({iteration * s.env_steps_per_iteration} env steps), "
           f"evaluation seed {args.seed}")
 
-    def run(states, record: bool):
-        try:
-            return evaluate_states(trainer, states, i, args.seed, record=record)
-        except jax.errors.JaxRuntimeError as e:  # the episodes run as one batch
-            if "RESOURCE_EXHAUSTED" not in str(e):
-                raise
-            raise ValueError(f"--episodes {episodes}: the episodes of every seed run at once, "
-                             f"and {episodes} do not fit in the device's memory (XLA: "
-                             f"{str(e).splitlines()[0]}): give fewer") from None
-
     # the printed numbers are always the program behind eval.csv's: the one that also returns
     # the states a DMC video draws is another compile, whose rounding may part from it
     try:
-        ev = run(states, False)
+        ev = evaluate_states(trainer, states, i, args.seed)
     except ValueError as e:
         return fail(e)
     for si, seed in enumerate(seeds):
@@ -298,7 +297,7 @@ def _evaluate(args, out: Path, config, seeds, env, video: Path | None) -> int:
     if not mw:  # MetaWorld replays on the host; DMC draws the states of the shown seed alone
         states, si = jax.tree.map(lambda x: x[si:si + 1], states), 0
         try:
-            ev = run(states, True)
+            ev = evaluate_states(trainer, states, i, args.seed, record=True)
         except ValueError as e:
             return fail(e)
     try:
