@@ -109,8 +109,9 @@ def _leaves(state) -> tuple[list, list[str]]:
     return [x for _, x in with_paths], [jax.tree_util.keystr(p) for p, _ in with_paths]
 
 
-def _crc32(host: np.ndarray) -> int:
-    return zlib.crc32(np.ascontiguousarray(host).reshape(-1).view(np.uint8).data)
+def _crc32(leaf) -> int:
+    host = np.ascontiguousarray(jax.device_get(leaf))
+    return zlib.crc32(host.reshape(-1).view(np.uint8).data)
 
 
 def all_steps(directory) -> list[int]:
@@ -141,8 +142,7 @@ def save(directory, step: int, state, metadata: dict, keep: int = 2) -> pathlib.
                              f"{getattr(leaf, 'size', '?')} and dtype {getattr(leaf, 'dtype', '?')}; "
                              "accepted values are non-empty jax or numpy arrays (a typed PRNG key "
                              "is stored as jax.random.key_data(key))")
-        host = np.asarray(jax.device_get(leaf))
-        manifest.append([where, list(host.shape), str(host.dtype), _crc32(host)])
+        manifest.append([where, list(leaf.shape), str(leaf.dtype), _crc32(leaf)])
     meta = {"format_version": FORMAT_VERSION, "leaves": manifest, "metadata": metadata}
     try:  # before any older checkpoint is touched: orbax would fail in its writer thread
         json.dumps(meta)
@@ -223,7 +223,7 @@ def _restore_step(m: ocp.CheckpointManager, path: pathlib.Path, step: int, templ
     if failure:
         raise CheckpointError(failure)
     for (where, _, _, crc), leaf in zip(saved, _leaves(state)[0]):
-        if _crc32(np.asarray(jax.device_get(leaf))) != crc:
+        if _crc32(leaf) != crc:
             raise CheckpointError(f"{path} is damaged: leaf {where} does not match its checksum")
     return state, meta["metadata"]
 
