@@ -10,13 +10,13 @@ replayed: never step lanes in a `lax.cond` or `lax.while_loop` whose predicate d
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
 
 from envs import host_call
-from envs.core import BaseEnv, Env, State, initial_state, stepped, wrap
+from envs.core import BaseEnv, State, initial_state, stepped
 from envs import metaworld_host as host
 from envs.metaworld_host import ACTION_SIZE, OBS_SIZE, LanePool
 
@@ -37,7 +37,7 @@ class MetaWorldEnv(BaseEnv):
     """One MetaWorld v3 task; `step` is one env step, `step_repeat` a whole decision.
 
     obs [39] float32 (hand, gripper, objects, the previous frame of those, goal), action [4] in
-    [-1, 1] (hand xyz delta, gripper effort). Wrap with `envs.core.wrap` (the factories do).
+    [-1, 1] (hand xyz delta, gripper effort). Wrap with `envs.core.wrap` (`envs.make` does).
     The first observation is the reset's own (the authors' wrapper also takes one zero-action
     step after each reset; that quirk is not copied).
     """
@@ -118,10 +118,3 @@ def _nothing_done(flat):
     fallback = jnp.zeros((flat.shape[0], host.MASKED_OUT), jnp.int32).at[:, 0].set(flat[:, 1])
     return ~jnp.any(flat[:, 2] != 0), fallback
 
-
-def make(task: str, *, action_repeat: int, episode_env_steps: int, **overrides: Any) -> Env:
-    """The paper's protocol around MetaWorld `task` (e.g. "hammer"); built by `envs.make`
-    ("mw-hammer"), which gives the paper's action repeat and episode length and checks them and
-    the `overrides` (`envs.registry.SUITE_OVERRIDES`)."""
-    base = MetaWorldEnv(task, episode_env_steps=episode_env_steps, **overrides)
-    return wrap(base, action_repeat, episode_env_steps // action_repeat)

@@ -12,7 +12,7 @@ import importlib
 from dataclasses import dataclass
 from typing import Any
 
-from envs.core import Env, positive_int, positive_number
+from envs.core import Env, positive_int, positive_number, wrap
 
 
 @dataclass(frozen=True)
@@ -41,7 +41,7 @@ METAWORLD_OBS_SIZE, METAWORLD_ACTION_SIZE = 39, 4  # every MetaWorld v3 task's
 
 def _mw(task: str) -> TaskSpec:
     return TaskSpec("metaworld", METAWORLD_OBS_SIZE, METAWORLD_ACTION_SIZE, 2, 200,
-                    "envs.metaworld", "make", (task,))
+                    "envs.metaworld", "MetaWorldEnv", (task,))
 
 
 _TASKS: dict[str, TaskSpec] = {
@@ -125,9 +125,12 @@ def make(name: str, **overrides: Any) -> Env:
     `episode_env_steps // action_repeat` decisions."""
     s = spec(name)
     kwargs = settings(name, overrides)
+    repeat = kwargs.pop("action_repeat")
     module = importlib.import_module(s.module)
     if s.suite == "dmc":
         from envs.dmc.common import make_task
 
-        return make_task(name, getattr(module, s.factory), kwargs)
-    return getattr(module, s.factory)(*s.args, **kwargs)
+        base = make_task(name, getattr(module, s.factory), kwargs)
+    else:
+        base = getattr(module, s.factory)(*s.args, **kwargs)
+    return wrap(base, repeat, kwargs["episode_env_steps"] // repeat)

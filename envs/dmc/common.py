@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs.core import BaseEnv, State, initial_state, stepped, wrap
+from envs.core import BaseEnv, State, initial_state, stepped
 
 
 def load_model(domain_module: Any) -> mujoco.MjModel:
@@ -190,9 +190,9 @@ class DMCEnv(BaseEnv):
                 & jnp.all(jnp.isfinite(data.act)))
 
 
-def make_task(name: str, base_factory: Callable[[], DMCEnv], overrides: dict[str, Any]):
-    """Task `name`'s base env with `overrides` (checked by `envs.registry.settings`), wrapped in
-    the paper's protocol."""
+def make_task(name: str, base_factory: Callable[[], DMCEnv], overrides: dict[str, Any]) -> BaseEnv:
+    """Task `name`'s base env with `overrides` (checked by `envs.registry.settings`), which
+    `envs.make` wraps in the paper's protocol."""
     base = base_factory()
     if "ls_iterations" in overrides:
         base.mj_model.opt.ls_iterations = overrides["ls_iterations"]
@@ -201,5 +201,4 @@ def make_task(name: str, base_factory: Callable[[], DMCEnv], overrides: dict[str
         from envs.dmc.host import HostDMCEnv
 
         base = HostDMCEnv(base, *name.split("-"))
-    repeat = overrides["action_repeat"]
-    return wrap(base, repeat, overrides["episode_env_steps"] // repeat)
+    return base
