@@ -168,8 +168,9 @@ class DMCEnv(BaseEnv):
         """
         data = self._advance(state.data, action)
         reward = self._reward(data)
+        state_finite = jnp.all(jnp.isfinite(jnp.concatenate([data.qpos, data.qvel, data.act])))
         return stepped(state, data, self._observe(data), reward, self._success(data, reward),
-                       self._physics_finite(data))
+                       state_finite)
 
     def replayed(self, data: mjx.Data) -> tuple[mujoco.MjModel, list[mujoco.MjData]]:
         """For drawing: the model and one MjData per state of `data` (leading axis: steps), as
@@ -182,12 +183,6 @@ class DMCEnv(BaseEnv):
         for d in frames:
             mujoco.mj_camlight(self.mj_model, d)
         return self.mj_model, frames
-
-    @staticmethod
-    def _physics_finite(data: mjx.Data) -> jax.Array:
-        """Whether the MuJoCo state (qpos, qvel, act) is finite: [] bool."""
-        return (jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
-                & jnp.all(jnp.isfinite(data.act)))
 
 
 def make_task(name: str, base_factory: Callable[[], DMCEnv], overrides: dict[str, Any]) -> BaseEnv:
