@@ -248,17 +248,15 @@ class LanePool:
         programs sharing one Env get disjoint lanes, and repeated evaluations reuse the previous
         one's finished lanes."""
         taken: list[int] = []
-        chosen: set[int] = set()
         load = np.zeros(self.workers, np.int64)
 
         def pick(candidates, ended):
             # Spread one batch over the shards, so that every shard steps its part in parallel.
-            candidates = [i for i in candidates if i not in chosen]
+            candidates = [i for i in candidates if i not in taken]
             while len(taken) < n and candidates:
                 best = min(candidates, key=lambda i: (load[self._lanes[i].shard], i))
                 candidates.remove(best)
                 taken.append(best)
-                chosen.add(best)
                 load[self._lanes[best].shard] += 1
                 self._lanes[best].ended = ended
 
@@ -270,7 +268,7 @@ class LanePool:
         while len(taken) < n and len(lanes) < max(self.max_lanes, n):
             lanes.append(_Lane(shard=int(np.argmin(load))))
             pick([len(lanes) - 1], "")
-        rest = sorted((i for i in range(len(lanes)) if i not in chosen),
+        rest = sorted((i for i in range(len(lanes)) if i not in taken),
                       key=lambda i: lanes[i].last_use)
         for i in rest[: n - len(taken)]:
             taken.append(i)
