@@ -16,16 +16,16 @@ import platform
 import time
 import warnings
 
+import jax
 import numpy as np
 
+import envs
 from envs.registry import names
 from experiments import Parser, check_output, positive_int, positive_ints, run_main
 from experiments.runlog import write_json_atomic
 
 
 def _keys(rep: int, batch: int):
-    import jax
-
     return jax.random.split(jax.random.key(rep), batch)
 
 
@@ -48,10 +48,6 @@ def _time_plain(envs, actions: np.ndarray, seeds=None) -> tuple[float, float]:
 
 
 def _callback_runner(task: str, batch: int, steps: int, repeat: int, workers: int):
-    import jax
-
-    import envs
-
     env = envs.make(f"mw-{task}", action_repeat=repeat, episode_env_steps=steps,
                     workers=workers)
 
@@ -102,7 +98,6 @@ def main(argv=None) -> None:
     task = args.task[len("mw-"):]
     warnings.simplefilter("ignore")
     import gymnasium as gym
-    import jax
     import metaworld  # noqa: F401  (registers Meta-World/MT1)
 
     from envs.metaworld_host import make_simulator
