@@ -24,6 +24,7 @@ from envs.core import AutoReset
 from envs.registry import SIMULATORS
 from experiments import (Parser, check_output, fail, int_in, names_of, positive_int, positive_ints,
                          run_main)
+from experiments.gpuprofile import compiled
 from experiments.runlog import write_json_atomic
 
 
@@ -53,14 +54,10 @@ def bench_task(task: str, batches: list[int], steps: int, repeats: int, autorese
 
     for batch in batches:
         keys = jax.random.split(jax.random.key(seed), batch)
-        t0 = time.perf_counter()
-        reset = jax.jit(jax.vmap(env.reset)).lower(keys).compile()
-        reset_compile_s = time.perf_counter() - t0
+        reset, reset_compile_s = compiled(jax.vmap(env.reset), keys)
         states = jax.block_until_ready(reset(keys))
         key = jax.random.key(seed + 1)
-        t0 = time.perf_counter()
-        run = jax.jit(rollout).lower(states, key).compile()
-        compile_s = time.perf_counter() - t0
+        run, compile_s = compiled(rollout, states, key)
         states, total = jax.block_until_ready(run(states, key))  # warm-up
         best = float("inf")
         for r in range(repeats):

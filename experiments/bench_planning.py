@@ -17,16 +17,14 @@ import itertools
 import json
 import os
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from experiments import (Parser, check_output, fail, int_in, names_of, positive_int, positive_ints,
                          run_main, set_keys)
 from experiments.describe import task_sizes
-from experiments.gpuprofile import device_profile, gpu_turn, per_call
+from experiments.gpuprofile import compiled, device_profile, per_call, timed
 from experiments.runlog import format_table, write_json_atomic
 from qttdm_jax import flops, models, normalizer, planner, qt, tdm
 from qttdm_jax.config import AGENTS, SIZE_PRESETS, TASKS, make_config, override
@@ -45,28 +43,6 @@ def _params(tdm_spec, qt_spec, batch: int):
         obs = jax.random.normal(k3, (64, tdm_spec.obs_size))
         return dict(p, obs_norm=normalizer.update(normalizer.init(tdm_spec.obs_size), obs))
     return jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(0), batch))
-
-
-def compiled(fn, *args, **static):
-    """(`fn` compiled for `args`, seconds the compile took): compiled ahead, beside other
-    benchmarks, and then timed in its turn on the card."""
-    t0 = time.perf_counter()
-    out = jax.jit(fn, static_argnames=tuple(static)).lower(*args, **static).compile()
-    return out, time.perf_counter() - t0
-
-
-def timed(fn, *args, repeats: int = 3, warmups: int = 2) -> float:
-    """The median seconds of `repeats` calls after `warmups` untimed ones (the first call after
-    a compile runs slower), all in their turn on the card (`gpu_turn`)."""
-    times = []
-    with gpu_turn():
-        for _ in range(warmups):
-            jax.block_until_ready(fn(*args))
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(*args))
-            times.append(time.perf_counter() - t0)
-    return float(np.median(times))
 
 
 def decision_scan(config, bundle, action_size: int, decisions: int):

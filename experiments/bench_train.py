@@ -19,9 +19,8 @@ import jax.numpy as jnp
 
 import envs
 from experiments import check_output, fail, int_in, positive_ints, run_main
-from experiments.bench_planning import (compiled, decision_scan, dump, parser, refuse_set_of,
-                                        report, timed)
-from experiments.gpuprofile import device_profile, per_call
+from experiments.bench_planning import decision_scan, dump, parser, refuse_set_of, report
+from experiments.gpuprofile import compiled, device_profile, per_call, timed
 from qttdm_jax import flops, replay
 from qttdm_jax import train as train_lib
 from qttdm_jax.config import make_config

@@ -22,6 +22,7 @@ import tempfile
 import time
 
 import jax
+import numpy as np
 
 LOCK_ENV = "QTTDM_BENCH_LOCK"
 BARRIER_ENV = "QTTDM_BENCH_BARRIER"  # "DIR:N"
@@ -82,6 +83,28 @@ def gpu_turn():
 
 if os.environ.get(BARRIER_ENV):
     atexit.register(_arrive_at_exit)
+
+
+def compiled(fn, *args, **static):
+    """(`fn` compiled for `args`, seconds the compile took): compiled ahead, beside other
+    benchmarks, and then timed in its turn on the card."""
+    t0 = time.perf_counter()
+    out = jax.jit(fn, static_argnames=tuple(static)).lower(*args, **static).compile()
+    return out, time.perf_counter() - t0
+
+
+def timed(fn, *args, repeats: int = 3, warmups: int = 2) -> float:
+    """The median seconds of `repeats` calls after `warmups` untimed ones (the first call after
+    a compile runs slower), all in their turn on the card (`gpu_turn`)."""
+    times = []
+    with gpu_turn():
+        for _ in range(warmups):
+            jax.block_until_ready(fn(*args))
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times.append(time.perf_counter() - t0)
+    return float(np.median(times))
 
 
 def _key(name: str) -> str:
