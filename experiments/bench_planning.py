@@ -16,13 +16,12 @@ import argparse
 import itertools
 import json
 import os
-import sys
 
 import jax
 import jax.numpy as jnp
 
-from experiments import (Parser, check_output, fail, int_in, names_of, positive_int, positive_ints,
-                         run_main, set_keys)
+from experiments import (Parser, check_output, fail, inform, int_in, names_of, positive_int,
+                         positive_ints, run_main, set_keys)
 from experiments.describe import task_sizes
 from experiments.gpuprofile import compiled, device_profile, per_call, timed
 from experiments.runlog import format_table, write_json_atomic
@@ -159,8 +158,9 @@ def refuse_set_of(args, flags: dict[str, str]) -> None:
 
 
 def dump(args, results: list[dict], **extra) -> None:
-    """Write `--json` (the common keys and `extra`), if given: after each row, so that a run cut
-    short (a lease's time limit) keeps what it measured."""
+    """After each row: print it as a JSON line on stderr and write `--json` (the common keys and
+    `extra`), if given, so that a run cut short (a lease's time limit) keeps what it measured."""
+    inform(json.dumps(results[-1]))
     if args.json:
         import qttdm_jax
 
@@ -219,7 +219,6 @@ def main(argv=None) -> int:
     for c in configs:
         for b in args.batch:
             results.append(bench_one(c, b, args.decisions, args.repeats, args.profile))
-            print(json.dumps(results[-1]), file=sys.stderr, flush=True)
             dump(args, results, precision=args.precision, config=configs[0].to_dict())
     cols = COLUMNS + tuple(k for k in ("kernels_per_decision", "gpu_busy_ms_per_decision",
                                        "gpu_busy_fraction") if any(k in r for r in results))

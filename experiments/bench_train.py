@@ -11,9 +11,6 @@ training iterations (collect, store, one update per decision): env steps/s, ms p
 
 from __future__ import annotations
 
-import json
-import sys
-
 import jax
 import jax.numpy as jnp
 
@@ -126,7 +123,6 @@ def main(argv=None) -> int:
         for n in args.seeds:
             results.append(bench(trainer, n, args.updates, args.decisions, args.loop, args.repeats,
                                  args.profile))
-            print(json.dumps(results[-1]), file=sys.stderr, flush=True)
             dump(args, results)
     report(args, results, COLUMNS)
     return 0
