@@ -19,8 +19,7 @@ import warnings
 import jax
 import numpy as np
 
-import envs
-from envs.registry import names
+from envs.registry import make, names
 from experiments import Parser, check_output, positive_int, positive_ints, run_main
 from experiments.runlog import write_json_atomic
 
@@ -48,8 +47,7 @@ def _time_plain(envs, actions: np.ndarray, seeds=None) -> tuple[float, float]:
 
 
 def _callback_runner(task: str, batch: int, steps: int, repeat: int, workers: int):
-    env = envs.make(f"mw-{task}", action_repeat=repeat, episode_env_steps=steps,
-                    workers=workers)
+    env = make(f"mw-{task}", action_repeat=repeat, episode_env_steps=steps, workers=workers)
 
     def rollout(state, actions):  # actions [decisions, B, 4]
         def body(s, a):
