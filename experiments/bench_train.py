@@ -79,8 +79,8 @@ def bench(trainer, num_seeds: int, updates: int, decisions: int, loop: int, repe
         start = jnp.int32(-(-config.train.seed_steps // (s.episode_length * s.envs)))
         states = states.replace(buffer=jax.vmap(replay.add_batch, in_axes=(0, None, None, None))(
             states.buffer, buffer.obs, buffer.action_bins, buffer.reward))
-        run, compile_s = compiled(lambda st, i, *, n: jax.vmap(trainer.run, in_axes=(0, None, None))(
-            st, i, n), states, start, n=loop)
+        run, compile_s = compiled(
+            jax.vmap(lambda st, i: trainer.run(st, i, loop), in_axes=(0, None)), states, start)
         t = timed(run, states, start, repeats=1, warmups=1)
         agent_steps = loop * s.episode_length * s.envs
         row.update(loop_compile_s=compile_s, ms_per_agent_step=1e3 * t / agent_steps,

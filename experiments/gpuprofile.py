@@ -85,11 +85,11 @@ if os.environ.get(BARRIER_ENV):
     atexit.register(_arrive_at_exit)
 
 
-def compiled(fn, *args, **static):
+def compiled(fn, *args):
     """(`fn` compiled for `args`, seconds the compile took): compiled ahead, beside other
     benchmarks, and then timed in its turn on the card."""
     t0 = time.perf_counter()
-    out = jax.jit(fn, static_argnames=tuple(static)).lower(*args, **static).compile()
+    out = jax.jit(fn).lower(*args).compile()
     return out, time.perf_counter() - t0
 
 
