@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import sys
 import time
 
 import jax
@@ -22,8 +21,8 @@ import jax.numpy as jnp
 import envs
 from envs.core import AutoReset
 from envs.registry import SIMULATORS
-from experiments import (Parser, check_output, fail, int_in, names_of, positive_int, positive_ints,
-                         run_main)
+from experiments import (Parser, check_output, fail, inform, int_in, names_of, positive_int,
+                         positive_ints, run_main)
 from experiments.gpuprofile import compiled
 from experiments.runlog import write_json_atomic
 
@@ -72,8 +71,7 @@ def bench_task(task: str, batches: list[int], steps: int, repeats: int, autorese
             "reset_compile_s": reset_compile_s, "finite": bool(jnp.isfinite(total)),
         })
         # each row as it is measured, so a run stopped by a time limit keeps what it had
-        print(json.dumps({"task": task, **overrides, **results[-1]}),
-              file=sys.stderr, flush=True)
+        inform(json.dumps({"task": task, **overrides, **results[-1]}))
         on_row(report)
     return report
 
