@@ -98,6 +98,13 @@ def _split(flat, shapes) -> list:
     return [x.reshape(shape) for x, shape in zip(jnp.split(flat, ends[:-1]), shapes)]
 
 
+def linear(n_in: int, n_out: int, *lead: int, zero: bool = False) -> dict:
+    """A Linear layer `{"w": [*lead, n_in, n_out], "b": [*lead, n_out]}`: weights N(0, 0.02) (a
+    `Normal` placeholder) or with `zero` zeros, biases 0."""
+    w = jnp.zeros((*lead, n_in, n_out), jnp.float32) if zero else Normal(*lead, n_in, n_out)
+    return {"w": w, "b": jnp.zeros((*lead, n_out), jnp.float32)}
+
+
 def _ln_params(*lead, d):
     return {"scale": jnp.ones((*lead, d), jnp.float32), "bias": jnp.zeros((*lead, d), jnp.float32)}
 
@@ -105,14 +112,13 @@ def _ln_params(*lead, d):
 def template(spec: GPTSpec) -> dict:
     """The parameter tree with `Normal` placeholders for the random weights (see `init`)."""
     L, D = spec.n_layer, spec.d_model
-    z = lambda *shape: jnp.zeros(shape, jnp.float32)  # noqa: E731
     blocks = {
         "ln1": _ln_params(L, d=D),
-        "qkv": {"w": Normal(L, D, 3 * D), "b": z(L, 3 * D)},
-        "proj": {"w": Normal(L, D, D), "b": z(L, D)},
+        "qkv": linear(D, 3 * D, L),
+        "proj": linear(D, D, L),
         "ln2": _ln_params(L, d=D),
-        "fc": {"w": Normal(L, D, 4 * D), "b": z(L, 4 * D)},
-        "out": {"w": Normal(L, 4 * D, D), "b": z(L, D)},
+        "fc": linear(D, 4 * D, L),
+        "out": linear(4 * D, D, L),
     }
     params = {"pos": Normal(spec.max_len, D), "blocks": blocks, "ln_f": _ln_params(d=D)}
     if spec.input_ln:

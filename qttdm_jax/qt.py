@@ -53,7 +53,7 @@ def init(spec: QTSpec, key) -> dict:
     D, K, N = spec.cfg.d_model, spec.num_bins, spec.action_size
     z = lambda *shape: jnp.zeros(shape, jnp.float32)  # noqa: E731
     return gpt.fill_normal({
-        "obs_emb": {"w": gpt.Normal(spec.obs_size, D), "b": z(D)},
+        "obs_emb": gpt.linear(spec.obs_size, D),
         "action_emb": z(N - 1, K, D),
         "gpt": gpt.template(spec.gpt_spec),
         "heads": {"w1": gpt.Normal(2, D, D), "b1": z(2, D), "w2": z(2, D, K), "b2": z(2, K)},

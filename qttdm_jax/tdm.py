@@ -53,15 +53,10 @@ class TDMSpec:
 
 # ----------------------------------------------------------------------------- parameters
 
-def _linear(n_in, n_out, zero=False):
-    w = jnp.zeros((n_in, n_out), jnp.float32) if zero else gpt.Normal(n_in, n_out)
-    return {"w": w, "b": jnp.zeros((n_out,), jnp.float32)}
-
-
 def _mlp_template(sizes):
     """Linear layers of `sizes`; the last one zero (weights and bias), as in the authors' heads."""
-    n = len(sizes) - 1
-    return [_linear(a, b, zero=(i == n - 1)) for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:]))]
+    pairs = list(zip(sizes[:-1], sizes[1:]))
+    return [gpt.linear(a, b, zero=i == len(pairs) - 1) for i, (a, b) in enumerate(pairs)]
 
 
 def init(spec: TDMSpec, key) -> dict:
@@ -71,7 +66,7 @@ def init(spec: TDMSpec, key) -> dict:
     c = spec.cfg
     hidden = [c.d_model] + [c.head_hidden] * c.head_layers
     return gpt.fill_normal({
-        "obs_emb": _linear(spec.obs_size, c.d_model),
+        "obs_emb": gpt.linear(spec.obs_size, c.d_model),
         "action_emb": jnp.zeros((spec.action_size, spec.num_bins, c.d_model), jnp.float32),
         "gpt": gpt.template(spec.gpt_spec),
         "state_head": _mlp_template(hidden + [spec.obs_size]),
