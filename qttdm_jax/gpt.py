@@ -147,8 +147,7 @@ def init_cache(spec: GPTSpec, batch: int, max_len: int | None = None) -> Cache:
 
 def check_last(name: str, arr, size: int, what: str) -> None:
     """ValueError unless `arr.shape[-1] == size`, naming the size `what`."""
-    if arr.shape[-1] != size:
-        checks.fail(f"{name}.shape[-1]", arr.shape[-1], f"{what}={size}")
+    checks.require(arr.shape[-1] == size, f"{name}.shape[-1]", arr.shape[-1], f"{what}={size}")
 
 
 def layer_norm(p, x):
@@ -299,10 +298,9 @@ def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=Non
     """
     B, T, D = x.shape
     check_last("x", x, spec.d_model, "d_model")
-    if not isinstance(rows, slice) or not len(range(T)[rows]):
-        checks.fail("rows", rows, f"slices selecting at least one of the chunk's {T} tokens")
-    if T > spec.max_len:
-        checks.fail("x.shape[1]", T, f"lengths <= max_len={spec.max_len}")
+    checks.require(isinstance(rows, slice) and len(range(T)[rows]) > 0, "rows", rows,
+                   f"slices selecting at least one of the chunk's {T} tokens")
+    checks.require(T <= spec.max_len, "x.shape[1]", T, f"lengths <= max_len={spec.max_len}")
     needs_key = train and max(spec.embd_pdrop, spec.attn_pdrop, spec.resid_pdrop) > 0
     if needs_key and key is None:
         raise ValueError("apply(train=True) with dropout needs a PRNG key: pass key=...")
@@ -311,10 +309,9 @@ def apply(spec: GPTSpec, params: dict, x, *, cache: Cache | None = None, key=Non
     offset = 0 if cache is None else cache.length
     if cache is not None:
         S = cache.k.shape[2]
-        if cache.k.shape[1] != B:
-            checks.fail("cache batch", cache.k.shape[1], f"the chunk's batch {B}")
-        if T > S:
-            checks.fail("x.shape[1]", T, f"lengths <= the cache's {S} slots")
+        checks.require(cache.k.shape[1] == B, "cache batch", cache.k.shape[1],
+                       f"the chunk's batch {B}")
+        checks.require(T <= S, "x.shape[1]", T, f"lengths <= the cache's {S} slots")
         if not isinstance(cache.length, jax.core.Tracer) and int(cache.length) + T > S:
             raise ValueError(f"cache overflow: {int(cache.length)} cached + {T} new tokens > "
                              f"{S} slots")
